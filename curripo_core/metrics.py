@@ -1,0 +1,73 @@
+"""Ground-truth evaluation: per-user satisfaction G_u and the population welfare criteria.
+
+* G_u(pi) (paper, Evaluation Metrics): the temporal average of g_u(d_t) (Eq. per-step-utility)
+  over fresh rollouts; here over the full horizon T, with steps after a termination counting 0.
+* W_util, W_nash, W_egal (Appendix, Metrics, Eq. welfare).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from curripo_core.users import Population
+
+
+def satisfaction(
+    pop: Population, features: np.ndarray, alive: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """G_u and its standard error over episodes, both (N,) float64.
+
+    ``features`` (E, T, F) are rollouts shared by every user (one policy evaluated for all), or
+    (N, E, T, F) one set of rollouts per user (user u's own policy pi_u). ``alive`` (E, T) or
+    (N, E, T) bool: steps where it is False count g = 0 (falling is never rewarded) whatever
+    their features hold. Per episode G = (1/T) sum_t alive_t g_u(d_t); G_u is the mean over
+    episodes and se = std(ddof=1) / sqrt(E), 0 when E == 1.
+    """
+    x = np.asarray(features, dtype=np.float64)
+    a = np.asarray(alive)
+    nf = pop.n_features
+    if a.dtype != np.bool_:
+        raise ValueError(f"alive must be a bool array, got dtype {a.dtype}")
+    if x.ndim == 3:
+        if x.shape[2] != nf or a.shape != x.shape[:2]:
+            raise ValueError(
+                f"shared rollouts need features (E, T, {nf}) and alive (E, T); got {x.shape} and {a.shape}"
+            )
+        g = pop.utility(np.where(a[..., None], x, 0.0))  # (N, E, T)
+        g = np.where(a[None], g, 0.0)
+    elif x.ndim == 4:
+        if x.shape[0] != pop.n_users or x.shape[3] != nf or a.shape != x.shape[:3]:
+            raise ValueError(
+                f"per-user rollouts need features ({pop.n_users}, E, T, {nf}) and alive "
+                f"({pop.n_users}, E, T); got {x.shape} and {a.shape}"
+            )
+        xs = np.where(a[..., None], x, 0.0)
+        g = np.stack([pop.select(u).utility(xs[u])[0] for u in range(pop.n_users)])
+        g = np.where(a, g, 0.0)
+    else:
+        raise ValueError(f"features must be (E, T, F) or (N, E, T, F), got shape {x.shape}")
+    n_ep, horizon = g.shape[1], g.shape[2]
+    if n_ep < 1 or horizon < 1:
+        raise ValueError(f"need at least one episode and one step, got E={n_ep}, T={horizon}")
+    per_episode = g.mean(axis=2)  # (N, E): average over the full horizon T
+    G = per_episode.mean(axis=1)
+    if n_ep == 1:
+        se = np.zeros_like(G)
+    else:
+        se = per_episode.std(axis=1, ddof=1) / np.sqrt(n_ep)
+    return G, se
+
+
+def welfare(G: np.ndarray) -> dict[str, float]:
+    """Eq. welfare: W_util = mean G_u, W_nash = (prod G_u)^(1/N) (log space; exactly 0 if any
+    G_u = 0), W_egal = min G_u. G: (N,) non-negative finite satisfactions."""
+    g = np.asarray(G, dtype=np.float64)
+    if g.ndim != 1 or g.size == 0:
+        raise ValueError(f"G must be a non-empty 1-D array of per-user satisfactions, got shape {g.shape}")
+    if not np.all(np.isfinite(g)) or np.any(g < 0):
+        raise ValueError("G must be finite and >= 0 (satisfactions are averages of g_u in [0, 1])")
+    if np.any(g == 0):
+        nash = 0.0
+    else:
+        nash = float(np.exp(np.mean(np.log(g))))
+    return {"W_util": float(g.mean()), "W_nash": nash, "W_egal": float(g.min())}

@@ -1,0 +1,165 @@
+"""PPO: GAE by hand, gradients against torch autograd, KL, determinism, checkpoints, learning."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from curripo_core.config import PPOConfig
+from curripo_core.policy import ActorCritic, gaussian_kl, load_checkpoint, save_checkpoint
+from curripo_core.ppo import PPO, compute_gae, target_speed_reward, train_ppo
+from curripo_core.tasks import get_task
+
+HC = get_task("hc-1d")
+
+
+def test_gae_matches_hand_computation():
+    g, lam = 0.9, 0.8
+    r = np.array([[1.0], [2.0], [3.0]])
+    v = np.array([[0.5], [1.0], [1.5]])
+    dones = np.array([[0.0], [1.0], [0.0]])  # episode ends after step 1
+    last = np.array([2.0])
+    adv, ret = compute_gae(r, v, dones, last, g, lam)
+    d2 = 3.0 + g * 2.0 - 1.5
+    d1 = 2.0 - 1.0  # no bootstrap across the end
+    d0 = 1.0 + g * 1.0 - 0.5
+    a2, a1 = d2, d1
+    a0 = d0 + g * lam * a1
+    np.testing.assert_allclose(adv[:, 0], [a0, a1, a2])
+    np.testing.assert_allclose(ret, adv + v)
+
+
+def test_gae_with_constant_critic_and_lambda_one_is_discounted_return():
+    T, g = 5, 0.95
+    r = np.ones((T, 1))
+    v = np.full((T, 1), 0.0)
+    adv, ret = compute_gae(r, v, np.zeros((T, 1)), np.array([0.0]), g, 1.0)
+    expected = [sum(g**k for k in range(T - t)) for t in range(T)]
+    np.testing.assert_allclose(ret[:, 0], expected)
+
+
+def _torch_loss(pol: ActorCritic, cfg: PPOConfig, x, a, old_logp, adv, ret, mu_ref, ref_log_std):
+    P = {k: torch.tensor(v, dtype=torch.float64, requires_grad=True) for k, v in pol.p.items()}
+    X = torch.tensor(x, dtype=torch.float64)
+    h1 = torch.tanh(X @ P["actor.w1"] + P["actor.b1"])
+    h2 = torch.tanh(h1 @ P["actor.w2"] + P["actor.b2"])
+    mu = h2 @ P["actor.w3"] + P["actor.b3"]
+    dist = torch.distributions.Normal(mu, P["log_std"].exp())
+    logp = dist.log_prob(torch.tensor(a, dtype=torch.float64)).sum(-1)
+    ratio = (logp - torch.tensor(old_logp, dtype=torch.float64)).exp()
+    A = torch.tensor(adv, dtype=torch.float64)
+    pg = -torch.min(ratio * A, ratio.clamp(1 - cfg.clip_range, 1 + cfg.clip_range) * A).mean()
+    c1 = torch.tanh(X @ P["critic.w1"] + P["critic.b1"])
+    c2 = torch.tanh(c1 @ P["critic.w2"] + P["critic.b2"])
+    v = (c2 @ P["critic.w3"])[:, 0] + P["critic.b3"][0]
+    loss = pg + cfg.vf_coef * ((v - torch.tensor(ret, dtype=torch.float64)) ** 2).mean()
+    loss = loss - cfg.ent_coef * dist.entropy().sum(-1).mean()
+    if cfg.kl_mode == "loss" and cfg.kl_beta > 0:
+        ref = torch.distributions.Normal(torch.tensor(mu_ref, dtype=torch.float64),
+                                         torch.tensor(ref_log_std, dtype=torch.float64).exp())
+        loss = loss + cfg.kl_beta * torch.distributions.kl_divergence(dist, ref).sum(-1).mean()
+    loss.backward()
+    return {k: t.grad.numpy() for k, t in P.items()}
+
+
+@pytest.mark.parametrize("kl_mode", ["logratio", "loss"])
+def test_analytic_gradient_equals_autograd(kl_mode):
+    cfg = PPOConfig(kl_beta=0.3, kl_mode=kl_mode, ent_coef=0.01, minibatch_size=32)
+    ppo = PPO(HC, target_speed_reward(1.0), cfg, seed=3)
+    pol = ppo.policy
+    rng = np.random.default_rng(0)
+    pol.p["log_std"][:] = rng.normal(-0.3, 0.2, size=pol.act_dim)
+    pol.p["actor.w3"][:] = rng.normal(0, 0.3, size=pol.p["actor.w3"].shape)
+    ppo.ref.p["log_std"][:] = -0.5
+    m = 32
+    x = rng.standard_normal((m, pol.obs_dim)).astype(np.float32)
+    a = rng.standard_normal((m, pol.act_dim)).astype(np.float32)
+    old_logp = (pol.log_prob(x, a) + rng.normal(0, 0.3, m)).astype(np.float32)  # some ratios clip
+    adv = rng.standard_normal(m).astype(np.float32)
+    ret = rng.standard_normal(m).astype(np.float32)
+    mu_ref = rng.standard_normal((m, pol.act_dim)).astype(np.float32)
+    ppo._grad(x, a, old_logp, adv, ret, mu_ref)
+    ref = _torch_loss(pol, cfg, x, a, old_logp, adv, ret, mu_ref, ppo.ref.log_std)
+    for k, gk in ref.items():
+        np.testing.assert_allclose(ppo.g[k], gk, rtol=2e-3, atol=2e-5, err_msg=k)
+
+
+def test_kl_is_zero_at_the_reference_and_positive_elsewhere():
+    pol = ActorCritic(17, 6, seed=0)
+    x = np.random.default_rng(0).standard_normal((50, 17)).astype(np.float32)
+    mu = pol.actor(x).mu
+    assert np.abs(gaussian_kl(mu, pol.log_std, mu, pol.log_std)).max() < 1e-6
+    assert gaussian_kl(mu + 0.1, pol.log_std, mu, pol.log_std).min() > 0
+    # a stage starts at its reference: identical policies before any step
+    ppo = PPO(HC, target_speed_reward(1.0), PPOConfig(kl_beta=0.5, n_steps=16), seed=1)
+    obs = ppo.obs
+    mu_p = ppo.policy.actor(ppo.policy.normalize(obs)).mu
+    mu_r = ppo.ref.actor(ppo.ref.normalize(obs)).mu
+    assert np.abs(gaussian_kl(mu_p, ppo.policy.log_std, mu_r, ppo.ref.log_std)).max() < 1e-7
+    # during the first rollout only the running obs normaliser moves pi away from pi_ref (frozen)
+    ro = ppo.collect_rollouts()
+    log = ppo.compute_rewards(ro)
+    assert 0 <= log["kl_ref"] < 1e-3
+    np.testing.assert_allclose(ro.rewards, ro.extrinsic, atol=0.05)
+
+
+def test_same_seed_same_actions_and_different_seed_differs():
+    cfg = PPOConfig(n_steps=32)
+    r1 = train_ppo(HC, target_speed_reward(1.0), 2 * cfg.batch_size, cfg, seed=5)
+    r2 = train_ppo(HC, target_speed_reward(1.0), 2 * cfg.batch_size, cfg, seed=5)
+    r3 = train_ppo(HC, target_speed_reward(1.0), 2 * cfg.batch_size, cfg, seed=6)
+    np.testing.assert_array_equal(r1.policy.theta, r2.policy.theta)
+    assert not np.array_equal(r1.policy.theta, r3.policy.theta)
+    obs = np.random.default_rng(0).standard_normal((8, 17))
+    np.testing.assert_array_equal(
+        r1.policy.act(obs, np.random.default_rng(1)), r2.policy.act(obs, np.random.default_rng(1))
+    )
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    cfg = PPOConfig(n_steps=32)
+    pol = train_ppo(HC, target_speed_reward(1.0), cfg.batch_size, cfg, seed=2).policy
+    path = tmp_path / "p.safetensors"
+    save_checkpoint(path, pol, {"task": "hc-1d"})
+    back, meta = load_checkpoint(path)
+    assert meta == {"task": "hc-1d"}
+    obs = np.random.default_rng(0).standard_normal((16, 17)) * 3
+    np.testing.assert_array_equal(pol.act(obs, deterministic=True), back.act(obs, deterministic=True))
+    np.testing.assert_array_equal(pol.act(obs, np.random.default_rng(4)), back.act(obs, np.random.default_rng(4)))
+    np.testing.assert_array_equal(back.obs_rms.mean, pol.obs_rms.mean)
+    assert back.obs_rms.count == pol.obs_rms.count
+    # a file that is not a checkpoint is refused with a reason
+    from safetensors.numpy import save_file
+
+    save_file({"x": np.zeros(1)}, str(tmp_path / "bad.safetensors"))
+    with pytest.raises(ValueError, match="not a curripo policy"):
+        load_checkpoint(tmp_path / "bad.safetensors")
+
+
+def test_warm_start_rejects_wrong_env():
+    with pytest.raises(ValueError, match="warm-start"):
+        PPO(get_task("h-1d"), target_speed_reward(1.0), PPOConfig(), init=ActorCritic(17, 6))
+
+
+def test_large_beta_keeps_a_stage_near_its_reference_and_zero_beta_does_not():
+    """A stage pushed toward a new speed: KL to the frozen start stays small only with a large beta."""
+    cfg = PPOConfig(n_steps=128)
+    start = train_ppo(HC, target_speed_reward(1.0), 4 * cfg.batch_size, cfg, seed=0).policy
+    kl = {}
+    for beta in (0.0, 2.0):
+        stage_cfg = PPOConfig(n_steps=128, kl_beta=beta)
+        ppo = PPO(HC, target_speed_reward(4.0), stage_cfg, seed=1, init=start, ref=start)
+        ppo.learn(10 * stage_cfg.batch_size)
+        kl[beta] = np.mean([log["kl_ref"] for log in ppo.logs[-3:]])
+    assert kl[2.0] < 0.5 * kl[0.0], kl
+
+
+def test_short_ppo_run_raises_mean_velocity():
+    cfg = PPOConfig()
+    res = train_ppo(HC, target_speed_reward(3.0), 40 * cfg.batch_size, cfg, seed=0)
+    first = np.mean([log["mean_velocity"] for log in res.logs[:3]])
+    last = np.mean([log["mean_velocity"] for log in res.logs[-3:]])
+    assert last > first + 0.3, (first, last)
+    for log in res.logs:
+        assert math.isfinite(log["approx_kl"]) and 0 <= log["clipfrac"] <= 1
