@@ -121,6 +121,9 @@ class PoolConfig:
     """steps per segment L."""
     seed: int = 0
     """base seed; policy i trains with seed + i."""
+    chain: bool = False
+    """warm-start policy i from policy i-1's final weights (targets in increasing order), so a short
+    per-policy budget still reaches fast gaits; False = each policy from scratch (paper)."""
 
     def __post_init__(self) -> None:
         _check(self.n_policies >= 1 and self.n_checkpoints >= 1, "need at least one policy and checkpoint")
@@ -130,8 +133,11 @@ class PoolConfig:
 
 POOL_PROFILES: dict[str, PoolConfig] = {
     "paper": PoolConfig(),
-    # minutes on 2 cores: same structure, a tenth of the PPO budget.
-    "quick": PoolConfig(steps_per_policy=60_000, steps_per_checkpoint=1_000, random_steps=8_000),
+    # minutes on 2 cores: same structure, a sixth of the PPO budget, chained so it still spans speeds.
+    # seconds: two short policies, for smoke tests of the whole pipeline (not for experiments).
+    "tiny": PoolConfig(n_policies=2, steps_per_policy=4096, n_checkpoints=2, steps_per_checkpoint=800,
+                       random_steps=800),
+    "quick": PoolConfig(steps_per_policy=100_000, steps_per_checkpoint=1_000, random_steps=8_000, chain=True),
 }
 
 
@@ -155,23 +161,23 @@ class TeacherConfig:
 class BankConfig:
     """Bradley-Terry reward-model bank, one MLP per user, trained as one batched network."""
 
-    hidden: int = 64
+    hidden: int = 32
     """width of each user's MLP (docs/decisions.md)."""
-    n_layers: int = 3
+    n_layers: int = 2
     """hidden layers (LeakyReLU)."""
-    pairs_per_user: int = 1000
+    pairs_per_user: int = 4000
     """labelled segment pairs drawn per user (train + held-out)."""
     held_out: float = 0.2
     """fraction of each user's pairs held out for accuracy."""
     batch_pairs: int = 32
     """pairs per user per gradient step."""
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-3
     """Adam step size."""
     weight_decay: float = 0.0
     """Adam weight decay."""
     max_steps: int = 3000
     """cap on gradient steps."""
-    eval_every: int = 250
+    eval_every: int = 100
     """steps between held-out evaluations."""
     target_accuracy: float = 0.9
     """held-out accuracy against oracle labels every user should reach (paper assumption)."""

@@ -71,3 +71,41 @@ def welfare(G: np.ndarray) -> dict[str, float]:
     else:
         nash = float(np.exp(np.mean(np.log(g))))
     return {"W_util": float(g.mean()), "W_nash": nash, "W_egal": float(g.min())}
+
+
+def rollout_episodes(task, act_fn, episodes: int, horizon: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Run ``episodes`` fresh episodes of ``horizon`` steps at once; ``act_fn(obs (E, D)) -> (E, A)``.
+
+    Returns the task's features (E, T, F) and ``alive`` (E, T): False from the step after a
+    termination on (the env is not restarted for evaluation purposes; those steps count 0).
+    """
+    from curripo_core.vecenv import VecEnv
+
+    env = VecEnv(task, episodes, seed=seed, max_episode_steps=max(horizon, 1))
+    obs = env.reset()
+    idx = list(task.feature_index)
+    feats = np.zeros((episodes, horizon, task.n_features))
+    alive = np.zeros((episodes, horizon), dtype=bool)
+    living = np.ones(episodes, dtype=bool)
+    for t in range(horizon):
+        res = env.step(act_fn(obs))
+        alive[:, t] = living
+        feats[:, t] = res.features[:, idx]
+        living &= ~res.terminated
+        obs = res.obs
+    return feats, alive
+
+
+def evaluate_policy(task, policy, pop: Population, episodes: int = 10, horizon: int = 1000, seed: int = 0,
+                    deterministic: bool = False) -> tuple[np.ndarray, np.ndarray, dict]:  # fmt: skip
+    """G_u(pi) for every user of ``pop`` from the same fresh stochastic rollouts of ``policy``.
+
+    Returns (G (N,), se (N,), info) where info holds the rollouts' mean velocity and alive fraction.
+    """
+    rng = np.random.default_rng(seed + 12345)
+    feats, alive = rollout_episodes(task, lambda o: policy.act(o, rng, deterministic=deterministic),
+                                    episodes, horizon, seed)  # fmt: skip
+    G, se = satisfaction(pop, feats, alive)
+    v = feats[..., 0][alive]
+    info = {"mean_velocity": float(v.mean()) if v.size else 0.0, "alive_fraction": float(alive.mean())}
+    return G, se, info

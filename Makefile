@@ -1,0 +1,36 @@
+# Set-up and checks. Every install step lives here; `make test` is what CI runs.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+# torch first, pinned: 2.13.0 is the CPU build on this disk; an unpinned torch pulls GBs of CUDA.
+TORCH   := torch==2.13.0
+
+.PHONY: venv demo test test-slow bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet $(TORCH)
+	$(BIN)/pip install --quiet -e ".[test,bench]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+## main job: build the quick pool, fit a bank of 12 scripted users, print both
+demo: $(STAMP)
+	$(BIN)/curripo demo --task hc-1d --users 12
+
+## the test suite (CI): under 10 minutes on 2 cores
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+## long checks kept out of CI (minutes each)
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+bench: $(STAMP)
+	$(BIN)/curripo bench ppo --task hc-1d --json
+
+clean:
+	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,153 @@
+"""The ``curripo`` command: pool, bank, bench and a quick demo.
+
+Human-readable output by default; ``--json`` prints exactly one JSON object on stdout. Progress
+always goes to stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="CurriPO: per-user policies from pairwise preferences.")
+pool_app = typer.Typer(no_args_is_help=True, help="The behaviour pool D.")
+bank_app = typer.Typer(no_args_is_help=True, help="The reward-model bank.")
+bench_app = typer.Typer(no_args_is_help=True, help="Speed benchmarks against a named peer.")
+app.add_typer(pool_app, name="pool")
+app.add_typer(bank_app, name="bank")
+app.add_typer(bench_app, name="bench")
+
+TaskOpt = typer.Option("hc-1d", "--task", help="hc-1d | hc-2d | h-1d | h-2d")
+ProfileOpt = typer.Option("quick", "--profile", help="pool profile: quick | paper")
+DataOpt = typer.Option(None, "--data-dir", help="data directory (default $CURRIPO_DATA_DIR or ./data)")
+JsonOpt = typer.Option(False, "--json", help="print one JSON object on stdout")
+
+
+def _err(msg: str) -> None:
+    typer.echo(msg, err=True)
+
+
+def _progress(prefix: str):
+    def cb(frac: float, msg: str) -> None:
+        _err(f"[{prefix}] {100 * frac:5.1f}% {msg}")
+
+    return cb
+
+
+def _emit(obj: dict, as_json: bool, human: str) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(obj) + "\n")
+    else:
+        typer.echo(human)
+
+
+def _fail(msg: str) -> None:
+    _err(f"error: {msg}")
+    raise typer.Exit(2)
+
+
+@pool_app.command("build")
+def pool_build(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
+               force: bool = typer.Option(False, help="rebuild even if cached"),
+               workers: int = typer.Option(0, help="processes (0 = both cores)"), as_json: bool = JsonOpt):  # fmt: skip
+    """Build (or load from cache) the pool of a task's env and report its velocity range."""
+    from .pool import build_pool
+
+    try:
+        t0 = time.perf_counter()
+        p = build_pool(task, profile, data_dir, workers=workers or None, progress=_progress("pool"), force=force)
+    except ValueError as e:
+        _fail(str(e))
+    out = {"task": p.task.name, "profile": p.info["profile"], "segments": len(p.segments),
+           "velocity": p.velocity_summary(), "seconds": round(time.perf_counter() - t0, 3),
+           "build_seconds": round(p.info["seconds"], 1), "path": str(p.path)}  # fmt: skip
+    v = out["velocity"]
+    _emit(out, as_json, f"pool {out['path']}: {out['segments']} segments, segment velocity "
+                        f"min {v['min']:.2f} / median {v['median']:.2f} / max {v['max']:.2f} m/s")  # fmt: skip
+
+
+@bank_app.command("fit")
+def bank_fit(task: str = TaskOpt, users: int = typer.Option(12, help="population size N"),
+             feedback: str = typer.Option("oracle", help="oracle | noisy"), seed: int = typer.Option(0),
+             profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
+             pairs: int = typer.Option(0, help="labelled pairs per user (0 = BankConfig default)"),
+             max_steps: int = typer.Option(0, help="cap on gradient steps (0 = BankConfig default)"),
+             as_json: bool = JsonOpt):  # fmt: skip
+    """Sample N scripted users, label pool pairs with a teacher, fit the batched Bradley-Terry bank."""
+    from .pipeline import fit_population_bank
+
+    from dataclasses import replace
+
+    from .config import BankConfig
+
+    if users < 1:
+        _fail("--users must be >= 1")
+    if pairs < 0 or max_steps < 0:
+        _fail("--pairs and --max-steps must be >= 0")
+    try:
+        cfg = replace(BankConfig(), max_steps=max_steps) if max_steps else BankConfig()
+        res = fit_population_bank(task, users, feedback, seed, profile, data_dir, pairs or None,
+                                  progress=_progress("bank"), cfg=cfg)  # fmt: skip
+    except ValueError as e:
+        _fail(str(e))
+    acc = res["accuracy"]
+    _emit(res, as_json, f"bank of {users} users: held-out accuracy mean {sum(acc) / len(acc):.3f}, "
+                        f"min {min(acc):.3f}; {res['below_90']} below 0.90; {res['seconds']:.1f} s; {res['path']}")  # fmt: skip
+
+
+@bench_app.command("ppo")
+def bench_ppo_cmd(task: str = TaskOpt, steps: int = typer.Option(200_000, help="env steps per run"),
+                  minibatch: int = typer.Option(64, help="minibatch size, the same for both peers"),
+                  target: float = typer.Option(3.0, help="target speed of the reward"),
+                  seed: int = typer.Option(0), no_sb3: bool = typer.Option(False, help="skip the SB3 peer"),
+                  as_json: bool = JsonOpt):  # fmt: skip
+    """Our PPO vs Stable-Baselines3 PPO: env-steps/s, ratio, physics limit, learning check."""
+    from .bench import bench_ppo
+    from .tasks import get_task
+
+    try:
+        t = get_task(task)
+        out = bench_ppo(t, steps, minibatch, target, seed, sb3=not no_sb3)
+    except ImportError:
+        _fail("stable-baselines3 is not installed: pip install -e '.[bench]' (or pass --no-sb3)")
+    except ValueError as e:
+        _fail(str(e))
+    human = f"ours {out['ours_sps']:.0f} env-steps/s"
+    if out["sb3_sps"]:
+        human += f", SB3 {out['sb3_sps']:.0f} env-steps/s, ratio {out['ratio']:.2f}x"
+    human += f", physics limit {out['physics_limit_sps']:.0f}/s per core"
+    _emit(out, as_json, human + "\n" + json.dumps(out))
+
+
+@app.command("demo")
+def demo(task: str = TaskOpt, users: int = typer.Option(12), data_dir: Optional[Path] = DataOpt,
+         as_json: bool = JsonOpt):  # fmt: skip
+    """Build the quick pool, fit a bank of scripted users on oracle labels, and print both."""
+    from .pipeline import fit_population_bank
+    from .pool import build_pool
+
+    try:
+        p = build_pool(task, "quick", data_dir, progress=_progress("pool"))
+        res = fit_population_bank(task, users, "oracle", 0, "quick", data_dir, progress=_progress("bank"))
+    except ValueError as e:
+        _fail(str(e))
+    out = {"pool": {"path": str(p.path), "segments": len(p.segments), "velocity": p.velocity_summary()}, "bank": res}
+    lines = [f"pool: {len(p.segments)} segments at {p.path}",
+             "  segment velocity min {min:.2f} median {median:.2f} max {max:.2f} m/s".format(**p.velocity_summary()),
+             f"bank: {users} users, {res['seconds']:.1f} s, {res['below_90']} below 0.90 held-out accuracy"]  # fmt: skip
+    for u, (tgt, acc) in enumerate(zip(res["targets"], res["accuracy"])):
+        lines.append(f"  user {u:3d} target {', '.join(f'{x:.2f}' for x in tgt)}  accuracy {acc:.3f}")
+    _emit(out, as_json, "\n".join(lines))
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
