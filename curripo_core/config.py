@@ -80,6 +80,8 @@ class PPOConfig:
     kl_mode: str = "logratio"
     """'logratio': beta*(log pi - log pi_ref) subtracted from the reward (RLHF form);
     'loss': beta * analytic KL(pi || pi_ref) added to the PPO loss. docs/decisions.md says which and why."""
+    env_threads: int = 2
+    """threads stepping the physics (mj_step releases the GIL); results do not depend on it."""
     rnd_coef: float = 0.0
     """weight of the RND intrinsic reward (RM+RND uses 1.0)."""
     rnd_hidden: int = 256

@@ -81,7 +81,7 @@ def rollout_episodes(task, act_fn, episodes: int, horizon: int, seed: int) -> tu
     """
     from curripo_core.vecenv import VecEnv
 
-    env = VecEnv(task, episodes, seed=seed, max_episode_steps=max(horizon, 1))
+    env = VecEnv(task, episodes, seed=seed, max_episode_steps=max(horizon, 1), threads=2)
     obs = env.reset()
     idx = list(task.feature_index)
     feats = np.zeros((episodes, horizon, task.n_features))

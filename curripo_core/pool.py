@@ -47,7 +47,7 @@ def collect_segments(task: Task, policy: ActorCritic | None, n_steps: int, seed:
     A segment is ``segment_len`` consecutive steps of one episode; the partial tail of an episode
     (termination or time limit) is dropped. Features are the full (velocity, energy, height).
     """
-    env = VecEnv(task, n_envs, seed=seed)
+    env = VecEnv(task, n_envs, seed=seed, threads=2)
     rng = np.random.default_rng(seed + 7)
     obs = env.reset()
     L = segment_len

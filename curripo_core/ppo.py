@@ -168,7 +168,7 @@ class PPO:
     def __init__(self, task: Task, reward_fn: RewardFn, cfg: PPOConfig = PPOConfig(), seed: int = 0,
                  init: ActorCritic | None = None, ref: ActorCritic | None = None):  # fmt: skip
         self.task, self.reward_fn, self.cfg, self.seed = task, reward_fn, cfg, seed
-        self.env = VecEnv(task, cfg.n_envs, seed=seed * 1000 + 1)
+        self.env = VecEnv(task, cfg.n_envs, seed=seed * 1000 + 1, threads=cfg.env_threads)
         if init is None:
             self.policy = ActorCritic(self.env.obs_dim, self.env.act_dim, cfg.hidden, seed=seed,
                                       init_log_std=cfg.init_log_std, norm_obs=cfg.norm_obs, obs_clip=cfg.obs_clip)  # fmt: skip
@@ -284,7 +284,8 @@ class PPO:
         ratio = np.exp(log_ratio)
         s1 = ratio * adv
         s2 = np.clip(ratio, 1 - cfg.clip_range, 1 + cfg.clip_range) * adv
-        pg_loss = -float(np.mean(np.minimum(s1, s2)))
+        inv_m = 1.0 / m
+        pg_loss = -float(np.minimum(s1, s2).sum()) * inv_m
         # d loss / d new_logp: only where the unclipped term is the minimum
         g_logp = np.where(s1 <= s2, -s1 / m, 0.0).astype(np.float32)
         g_mu = g_logp[:, None] * z * inv_std
@@ -304,8 +305,9 @@ class PPO:
         g["actor.b1"][:] = d1.sum(0)
         # critic backward: vf_coef * mean((v - R)^2)
         v, c1, c2 = self.policy.critic_hidden(x)
-        v_loss = float(np.mean((v - ret) ** 2))
-        g_v = ((2.0 * cfg.vf_coef / m) * (v - ret)).astype(np.float32)[:, None]
+        dv = v - ret
+        v_loss = float(np.dot(dv, dv)) * inv_m
+        g_v = ((2.0 * cfg.vf_coef * inv_m) * dv)[:, None]
         np.matmul(c2.T, g_v, out=g["critic.w3"])
         g["critic.b3"][:] = g_v.sum()
         e2 = (g_v @ p["critic.w3"].T) * (1 - c2 * c2)
@@ -314,8 +316,8 @@ class PPO:
         e1 = (e2 @ p["critic.w2"].T) * (1 - c1 * c1)
         np.matmul(x.T, e1, out=g["critic.w1"])
         g["critic.b1"][:] = e1.sum(0)
-        approx_kl = float(np.mean((ratio - 1.0) - log_ratio))
-        clipfrac = float(np.mean(np.abs(ratio - 1.0) > cfg.clip_range))
+        approx_kl = float(((ratio - 1.0) - log_ratio).sum()) * inv_m
+        clipfrac = float(np.count_nonzero(np.abs(ratio - 1.0) > cfg.clip_range)) * inv_m
         return approx_kl, clipfrac, pg_loss, v_loss
 
     def _adam_step(self) -> None:
@@ -350,7 +352,8 @@ class PPO:
                 idx = perm[s : s + mb]
                 adv = adv_all[idx]
                 if mb > 1:  # advantage normalisation per minibatch (SB3 / CleanRL)
-                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                    adv = adv - adv.sum() / mb
+                    adv = adv / (math.sqrt(float(np.dot(adv, adv)) / mb) + 1e-8)
                 kl, cf, pg, vl = self._grad(x_all[idx], a_all[idx], logp_all[idx], adv, ret_all[idx],
                                             None if mu_ref_all is None else mu_ref_all[idx])  # fmt: skip
                 kls.append(kl); clips.append(cf); pgs.append(pg); vls.append(vl)  # fmt: skip

@@ -48,7 +48,8 @@ class StepResult:
 class VecEnv:
     """n_envs copies of one MuJoCo locomotion env, stepped in a tight loop."""
 
-    def __init__(self, spec: EnvSpec | Task, n_envs: int, seed: int, max_episode_steps: int | None = None):
+    def __init__(self, spec: EnvSpec | Task, n_envs: int, seed: int, max_episode_steps: int | None = None,
+                 threads: int = 1):  # fmt: skip
         if isinstance(spec, Task):
             spec = spec.env
         if n_envs < 1:
@@ -69,6 +70,42 @@ class VecEnv:
         self.rngs = [np.random.default_rng(seed + i) for i in range(n_envs)]
         self.elapsed = np.zeros(n_envs, dtype=np.int64)
         self._obs = np.zeros((n_envs, self.obs_dim))
+        # mj_step releases the GIL: with threads=2 a helper thread steps the second half of the envs,
+        # fed through C-level SimpleQueues (a ThreadPoolExecutor's futures cost ~20 us per step).
+        self._todo = None
+        self._split = n_envs
+        if threads > 1 and n_envs > 1:
+            import queue
+            import threading
+
+            self._split = n_envs // 2
+            self._todo, self._done = queue.SimpleQueue(), queue.SimpleQueue()
+            self._worker = threading.Thread(target=self._serve, args=(self._todo, self._done), daemon=True)
+            self._worker.start()
+
+    @staticmethod
+    def _serve(todo, done) -> None:
+        while True:
+            job = todo.get()
+            if job is None:
+                return
+            try:
+                job()
+                done.put(None)
+            except BaseException as e:  # surfaced in the stepping thread
+                done.put(e)
+
+    def close(self) -> None:
+        """Stop the helper thread (also happens when the env is garbage-collected)."""
+        if self._todo is not None:
+            self._todo.put(None)
+            self._todo = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
 
     # -- state ------------------------------------------------------------------------------
     def _get_obs(self, d: mujoco.MjData) -> np.ndarray:
@@ -78,13 +115,15 @@ class VecEnv:
         return np.concatenate((d.qpos[1:], qvel))
 
     def _healthy(self, d: mujoco.MjData) -> bool:
-        z, angle = d.qpos[1], d.qpos[2]
-        state = np.concatenate((d.qpos, d.qvel))[2:]
+        """Hopper-v5's is_healthy: state_vector()[2:] inside (-100, 100), z and angle in range."""
+        qpos, qvel = d.qpos, d.qvel
+        z, angle = qpos[1], qpos[2]
+        lo, hi = HOPPER_HEALTHY_STATE
+        state_ok = lo < min(qpos[2:].min(), qvel.min()) and max(qpos[2:].max(), qvel.max()) < hi
         return bool(
-            np.all((HOPPER_HEALTHY_STATE[0] < state) & (state < HOPPER_HEALTHY_STATE[1]))
-            and HOPPER_HEALTHY_Z[0] < z < HOPPER_HEALTHY_Z[1]
+            state_ok and HOPPER_HEALTHY_Z[0] < z < HOPPER_HEALTHY_Z[1]
             and HOPPER_HEALTHY_ANGLE[0] < angle < HOPPER_HEALTHY_ANGLE[1]
-        )
+        )  # fmt: skip
 
     def _reset_one(self, i: int) -> np.ndarray:
         d, rng, s = self.datas[i], self.rngs[i], self.spec.reset_noise_scale
@@ -124,14 +163,31 @@ class VecEnv:
         qpos_after = np.empty((n, self.nq))
         obs = np.empty((n, self.obs_dim))
         terminated = np.zeros(n, dtype=bool)
-        for i, d in enumerate(self.datas):
-            x_before[i] = d.qpos[0]
-            d.ctrl[:] = actions[i]
-            mujoco.mj_step(m, d, nstep=fs)
-            qpos_after[i] = d.qpos
-            obs[i] = self._get_obs(d)
-            if self.spec.terminates:
-                terminated[i] = not self._healthy(d)
+        nq1 = self.nq - 1
+
+        def run(lo: int, hi: int) -> None:
+            for i in range(lo, hi):
+                d = self.datas[i]
+                x_before[i] = d.qpos[0]
+                d.ctrl[:] = actions[i]
+                mujoco.mj_step(m, d, nstep=fs)
+                qpos_after[i] = d.qpos
+                obs[i, :nq1] = d.qpos[1:]
+                obs[i, nq1:] = d.qvel
+                if self.spec.terminates:
+                    terminated[i] = not self._healthy(d)
+
+        if self._todo is None:
+            run(0, n)
+        else:
+            self._todo.put(lambda: run(self._split, n))
+            run(0, self._split)
+            err = self._done.get()
+            if err is not None:
+                raise err
+        if self.spec.obs_qvel_clip is not None:
+            c = self.spec.obs_qvel_clip
+            np.clip(obs[:, nq1:], -c, c, out=obs[:, nq1:])
         features = step_features(x_before, qpos_after, actions, self.dt)
         self.elapsed += 1
         truncated = (self.elapsed >= self.max_episode_steps) & ~terminated

@@ -75,3 +75,17 @@ def test_no_mujoco_log_left_behind(tmp_path, monkeypatch):
     env.step(np.zeros((1, 6)))
     gym.make("HalfCheetah-v5").reset(seed=0)
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+@pytest.mark.parametrize("spec", [HALF_CHEETAH, HOPPER], ids=lambda s: s.env_id)
+def test_threaded_stepping_gives_identical_results(spec):
+    a = np.random.default_rng(3).uniform(-1, 1, size=(300, 4, spec and load_model(spec).nu))
+    outs = []
+    for threads in (1, 2):
+        env = VecEnv(spec, n_envs=4, seed=5, threads=threads)
+        obs = [env.reset()]
+        for t in range(300):
+            r = env.step(a[t])
+            obs.append(np.concatenate([r.obs, r.final_obs, r.features, r.terminated[:, None]], axis=1))
+        outs.append(np.stack(obs[1:]))
+    np.testing.assert_array_equal(outs[0], outs[1])
