@@ -90,19 +90,78 @@ def bench_sb3(task: Task, steps: int, cfg: PPOConfig, target: float, seed: int, 
             "torch_threads": torch.get_num_threads()}  # fmt: skip
 
 
+def _mean_metric(runs: list[dict]) -> dict:
+    """Mean over seeds of each metric, plus the across-seed std of mean velocity and G."""
+    keys = runs[0]["metric"].keys()
+    out = {k: float(np.mean([r["metric"][k] for r in runs])) for k in keys}
+    for k in ("mean_velocity", "G_target"):
+        out[k + "_seed_std"] = float(np.std([r["metric"][k] for r in runs]))
+    out["per_seed_velocity"] = [round(r["metric"]["mean_velocity"], 3) for r in runs]
+    return out
+
+
 def bench_ppo(task: Task, steps: int = 200_000, minibatch_size: int = 64, target: float = 3.0, seed: int = 0,
-              episodes: int = 10, sb3: bool = True) -> dict:  # fmt: skip
+              episodes: int = 10, sb3: bool = True, seeds: int = 3) -> dict:  # fmt: skip
+    """Both peers, ``seeds`` training seeds each, interleaved so machine load hits both alike."""
     cfg = PPOConfig(minibatch_size=minibatch_size)
-    ours = bench_ours(task, steps, cfg, target, seed, episodes)
+    ours, peer = [], []
+    for s in range(seed, seed + seeds):
+        ours.append(bench_ours(task, steps, cfg, target, s, episodes))
+        if sb3:
+            peer.append(bench_sb3(task, steps, cfg, target, s, episodes))
+    ours_sps = sum(r["steps"] for r in ours) / sum(r["seconds"] for r in ours)
     out = {
-        "task": task.name, "steps": steps, "minibatch_size": minibatch_size, "target_kl": cfg.target_kl,
-        "ours_sps": round(ours["sps"], 1), "ours_metric": ours["metric"],
+        "task": task.name, "steps": steps, "seeds": seeds, "minibatch_size": minibatch_size,
+        "target_kl": cfg.target_kl, "target_speed": target, "ours_sps": round(ours_sps, 1),
+        "ours_metric": _mean_metric(ours),
     }  # fmt: skip
     if sb3:
-        peer = bench_sb3(task, steps, cfg, target, seed, episodes)
-        out.update(sb3_sps=round(peer["sps"], 1), sb3_metric=peer["metric"], ratio=round(ours["sps"] / peer["sps"], 2),
-                   sb3_torch_threads=peer["torch_threads"])  # fmt: skip
+        sb3_sps = sum(r["steps"] for r in peer) / sum(r["seconds"] for r in peer)
+        out.update(sb3_sps=round(sb3_sps, 1), sb3_metric=_mean_metric(peer), ratio=round(ours_sps / sb3_sps, 2),
+                   sb3_torch_threads=peer[0]["torch_threads"])  # fmt: skip
     else:
         out.update(sb3_sps=None, sb3_metric=None, ratio=None)
     out["physics_limit_sps"] = round(physics_rate(task), 1)
     return out
+
+
+def bench_kl(task: Task, data_dir=None, profile: str = "quick", n_users: int = 12, seed: int = 0,
+             steps: int = 400_000, betas: tuple[float, ...] = (0.0, 0.01, 0.1, 1.0), episodes: int = 10,
+             progress=None) -> dict:  # fmt: skip
+    """Does the KL penalty of Eq. (stage) restrain a stage? Both forms, several beta, one warm start.
+
+    A policy is trained from scratch on the z-scored reward model of the user nearest 2 m/s (a
+    stage budget); then a stage toward the user nearest 3 m/s starts from it with each
+    (kl_mode, beta). Reported per run: mean KL(pi || pi_ref) over the stage's last 5 rollouts and at
+    its peak, G of both users after the stage, and mean velocity.
+    """
+    from .metrics import evaluate_policy
+    from .pipeline import fit_population_bank
+    from .reward_bank import load_bank, user_reward
+
+    summary = fit_population_bank(task.name, n_users, "oracle", seed, profile, data_dir, progress=progress)
+    bank, stats, meta = load_bank(summary["path"])
+    pop = Population.from_dict(meta["population"])
+    v = pop.targets[:, 0]
+    ua, ub = int(np.argmin(np.abs(v - 2.0))), int(np.argmin(np.abs(v - 3.0)))
+    pair = pop.select([ua, ub])
+    base = train_ppo(task, user_reward(bank, stats, ua), steps, PPOConfig(), seed=seed).policy
+    G0, se0, info0 = evaluate_policy(task, base, pair, episodes, seed=seed + 7)
+    runs = []
+    for mode in ("logratio", "loss"):
+        for beta in betas:
+            if beta == 0.0 and mode == "loss":
+                continue  # beta = 0 is the same run in both forms
+            cfg = PPOConfig(kl_beta=beta, kl_mode=mode)
+            res = train_ppo(task, user_reward(bank, stats, ub), steps, cfg, seed=seed + 1, init=base, ref=base)
+            G, se, info = evaluate_policy(task, res.policy, pair, episodes, seed=seed + 7)
+            kls = [log["kl_ref"] for log in res.logs]
+            runs.append({"kl_mode": mode if beta > 0 else "none", "beta": beta, "kl_last": float(np.mean(kls[-5:])),
+                         "kl_max": float(np.max(kls)), "G_start_user": float(G[0]), "G_stage_user": float(G[1]),
+                         "G_se": [float(se[0]), float(se[1])], "mean_velocity": info["mean_velocity"],
+                         "approx_kl": float(np.mean([log["approx_kl"] for log in res.logs]))})  # fmt: skip
+            if progress:
+                progress(len(runs) / (2 * len(betas) - 1), f"{mode} beta={beta}: KL {runs[-1]['kl_last']:.3f}")
+    return {"task": task.name, "steps": steps, "start_user_target": float(v[ua]), "stage_user_target": float(v[ub]),
+            "start": {"G_start_user": float(G0[0]), "G_stage_user": float(G0[1]), "mean_velocity": info0["mean_velocity"]},
+            "runs": runs}  # fmt: skip

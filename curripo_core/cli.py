@@ -104,15 +104,17 @@ def bank_fit(task: str = TaskOpt, users: int = typer.Option(12, help="population
 def bench_ppo_cmd(task: str = TaskOpt, steps: int = typer.Option(200_000, help="env steps per run"),
                   minibatch: int = typer.Option(64, help="minibatch size, the same for both peers"),
                   target: float = typer.Option(3.0, help="target speed of the reward"),
-                  seed: int = typer.Option(0), no_sb3: bool = typer.Option(False, help="skip the SB3 peer"),
-                  as_json: bool = JsonOpt):  # fmt: skip
+                  seed: int = typer.Option(0), seeds: int = typer.Option(3, help="training seeds per peer"),
+                  no_sb3: bool = typer.Option(False, help="skip the SB3 peer"), as_json: bool = JsonOpt):  # fmt: skip
     """Our PPO vs Stable-Baselines3 PPO: env-steps/s, ratio, physics limit, learning check."""
     from .bench import bench_ppo
     from .tasks import get_task
 
     try:
         t = get_task(task)
-        out = bench_ppo(t, steps, minibatch, target, seed, sb3=not no_sb3)
+        if steps < 1 or seeds < 1 or minibatch < 1:
+            raise ValueError("--steps, --seeds and --minibatch must be >= 1")
+        out = bench_ppo(t, steps, minibatch, target, seed, sb3=not no_sb3, seeds=seeds)
     except ImportError:
         _fail("stable-baselines3 is not installed: pip install -e '.[bench]' (or pass --no-sb3)")
     except ValueError as e:
@@ -122,6 +124,25 @@ def bench_ppo_cmd(task: str = TaskOpt, steps: int = typer.Option(200_000, help="
         human += f", SB3 {out['sb3_sps']:.0f} env-steps/s, ratio {out['ratio']:.2f}x"
     human += f", physics limit {out['physics_limit_sps']:.0f}/s per core"
     _emit(out, as_json, human + "\n" + json.dumps(out))
+
+
+@bench_app.command("kl")
+def bench_kl_cmd(task: str = TaskOpt, steps: int = typer.Option(400_000, help="env steps of the start policy and of each stage"),
+                 seed: int = typer.Option(0), profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
+                 as_json: bool = JsonOpt):  # fmt: skip
+    """Measure whether the KL penalty (both forms, several beta) keeps a stage near its reference."""
+    from .bench import bench_kl
+    from .tasks import get_task
+
+    try:
+        out = bench_kl(get_task(task), data_dir, profile, seed=seed, steps=steps, progress=_progress("kl"))
+    except ValueError as e:
+        _fail(str(e))
+    lines = [f"start user {out['start_user_target']:.2f} m/s -> stage user {out['stage_user_target']:.2f} m/s"]
+    for r in out["runs"]:
+        lines.append(f"  {r['kl_mode']:8s} beta={r['beta']:<5} KL last {r['kl_last']:.3f} max {r['kl_max']:.3f} "
+                     f"G start {r['G_start_user']:.3f} G stage {r['G_stage_user']:.3f} v {r['mean_velocity']:.2f}")
+    _emit(out, as_json, "\n".join(lines))
 
 
 @app.command("demo")

@@ -122,6 +122,12 @@ class RND:
         z = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + 1e-8), -5, 5)
         return self.torch.as_tensor(z, dtype=self.torch.float32)
 
+    def prediction_error(self, obs: np.ndarray) -> np.ndarray:
+        """Squared predictor error per observation under the current statistics (no updates)."""
+        with self.torch.no_grad():
+            x = self._norm(obs)
+            return ((self.predictor(x) - self.target(x)) ** 2).mean(-1).numpy().astype(np.float64)
+
     def bonus(self, next_obs: np.ndarray) -> np.ndarray:
         """Intrinsic reward per transition, divided by its running std; updates the statistics."""
         bm, bv, bc = next_obs.mean(0), next_obs.var(0), next_obs.shape[0]
@@ -130,9 +136,7 @@ class RND:
         self.obs_mean = self.obs_mean + delta * bc / tot
         self.obs_var = (self.obs_var * self.obs_count + bv * bc + delta**2 * self.obs_count * bc / tot) / tot
         self.obs_count = tot
-        with self.torch.no_grad():
-            x = self._norm(next_obs)
-            err = ((self.predictor(x) - self.target(x)) ** 2).mean(-1).numpy().astype(np.float64)
+        err = self.prediction_error(next_obs)
         n = err.shape[0]
         tot = self.r_count + n
         self.r_var = (self.r_var * self.r_count + err.var() * n + err.mean() ** 2 * self.r_count * n / tot) / tot
@@ -150,7 +154,7 @@ class RND:
             self.opt.zero_grad()
             loss.backward()
             self.opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         return float(np.mean(losses))
 
 

@@ -578,3 +578,16 @@ def load_bank(path: str | os.PathLike) -> tuple[RewardBank, BankStats | None, di
                           sigma=tensors["stats.sigma"].numpy().astype(np.float64),
                           sorted_scores=tensors["stats.sorted_scores"].numpy().astype(np.float32))
     return bank, stats, json.loads(metadata.get("meta", "{}"))
+
+
+def user_reward(bank: RewardBank, stats: BankStats, user: int):
+    """User ``user``'s z-scored reward model r̂_u (Eq. zscore) as a PPO reward function
+    ``(obs (B, D), act (B, A), features) -> (B,)``; the features are ignored: the reward sees only (s, a)."""
+    if not 0 <= user < bank.n_users:
+        raise ValueError(f"user {user} is not in this bank of {bank.n_users} users")
+    sub, sub_stats = bank.select([user]), stats.select([user])
+
+    def reward(obs: np.ndarray, act: np.ndarray, features: np.ndarray) -> np.ndarray:
+        return zscore(sub, sub_stats, np.asarray(obs, np.float32), np.asarray(act, np.float32))[0].astype(np.float64)
+
+    return reward

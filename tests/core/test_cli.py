@@ -44,7 +44,7 @@ def test_bank_fit_json(data_dir):
 
 
 def test_bench_ppo_json_with_sb3_peer(data_dir):
-    p = run(["bench", "ppo", "--task", "hc-1d", "--steps", "4096", "--json"], data_dir)
+    p = run(["bench", "ppo", "--task", "hc-1d", "--steps", "4096", "--seeds", "1", "--json"], data_dir)
     out = json.loads(p.stdout)
     for k in ("ours_sps", "sb3_sps", "ratio", "physics_limit_sps", "ours_metric", "sb3_metric"):
         assert out[k] is not None, k
@@ -60,6 +60,7 @@ def test_bench_ppo_json_with_sb3_peer(data_dir):
         (["bank", "fit", "--feedback", "psychic", "--profile", "tiny"], "unknown feedback"),
         (["bank", "fit", "--users", "0"], "--users"),
         (["bank", "fit", "--pairs", "-3"], "--pairs"),
+        (["bench", "ppo", "--seeds", "0"], "--seeds"),
     ],
 )
 def test_bad_input_is_a_clear_error(data_dir, args, needle):

@@ -163,3 +163,29 @@ def test_short_ppo_run_raises_mean_velocity():
     assert last > first + 0.3, (first, last)
     for log in res.logs:
         assert math.isfinite(log["approx_kl"]) and 0 <= log["clipfrac"] <= 1
+
+
+def test_rnd_bonus_shrinks_on_states_the_predictor_has_seen():
+    from curripo_core.ppo import RND
+
+    rnd = RND(obs_dim=5, hidden=64, features=16, lr=1e-3, seed=0)
+    rng = np.random.default_rng(0)
+    seen = rng.normal(size=(512, 5))
+    novel = rng.normal(loc=4.0, size=(512, 5))
+    rnd.bonus(seen)  # fixes the observation statistics on the seen states
+    before = rnd.prediction_error(seen).mean()
+    for _ in range(30):
+        rnd.train(seen)
+    after_seen, after_novel = rnd.prediction_error(seen).mean(), rnd.prediction_error(novel).mean()
+    assert after_seen < 0.5 * before
+    assert after_novel > 2 * after_seen
+
+
+def test_ppo_with_rnd_adds_a_logged_bonus():
+    cfg = PPOConfig(n_steps=32, rnd_coef=1.0)
+    ppo = PPO(HC, target_speed_reward(1.0), cfg, seed=0)
+    ppo.learn(2 * cfg.batch_size)
+    assert all(log["rnd_bonus"] > 0 for log in ppo.logs)
+    ro = ppo.collect_rollouts()
+    ppo.compute_rewards(ro)
+    assert not np.allclose(ro.rewards, ro.extrinsic)
