@@ -397,7 +397,12 @@ class PPO:
             self.logs.append(log)
             if bar is not None:
                 bar.update(self.cfg.batch_size)
-                bar.set_postfix(v=f"{log['mean_velocity']:.2f}", kl=f"{log['approx_kl']:.3f}", r=f"{log['mean_reward']:.2f}")
+                post = {"v": f"{log['mean_velocity']:.2f}", "r": f"{log['mean_reward']:.2f}",
+                        "akl": f"{log['approx_kl']:.3f}", "clip": f"{log['clipfrac']:.2f}",
+                        "ev": f"{log['explained_variance']:.2f}"}  # fmt: skip
+                if "kl_ref" in log:
+                    post["kl_ref"] = f"{log['kl_ref']:.3f}"
+                bar.set_postfix(post)
             elif callable(progress):
                 progress(log)
         if bar is not None:
