@@ -145,6 +145,56 @@ def bench_kl_cmd(task: str = TaskOpt, steps: int = typer.Option(400_000, help="e
     _emit(out, as_json, "\n".join(lines))
 
 
+def _parse_overrides(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set wants field=value (e.g. c_lo=0.5), got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--set {k}: {v!r} is not a number or true/false") from e
+    return out
+
+
+@app.command("run")
+def run_cmd(task: str = TaskOpt, users: int = typer.Option(12, help="population size N"),
+            feedback: str = typer.Option("oracle", help="oracle | noisy"),
+            method: str = typer.Option("curripo", help="curripo | chain | no-reuse | no-kl | rm | rm-rnd"),
+            seed: int = typer.Option(0), profile: str = typer.Option("quick", "--profile", help="quick | paper | tiny"),
+            out: Path = typer.Option(Path("runs"), "--out", help="results directory"),
+            data_dir: Optional[Path] = DataOpt,
+            set_: list[str] = typer.Option([], "--set", help="traversal field=value (c_lo, beta, q, ...), repeatable"),
+            tag: str = typer.Option("", help="suffix of the method name in results (e.g. -clo0.5)"),
+            as_json: bool = JsonOpt):  # fmt: skip
+    """Run one setting end to end and write its results JSON (resumes a killed run in the same --out)."""
+    from .experiments import run_setting
+
+    if users < 1:
+        _fail("--users must be >= 1")
+    try:
+        res = run_setting(task, users, feedback, method, seed, profile, out, data_dir, _parse_overrides(set_), tag)
+    except ValueError as e:
+        _fail(str(e))
+    _emit(res, as_json, f"{res['method']} {res['task']} N={users} {feedback} seed {seed}: W_util {res['W_util']:.3f} "
+                        f"W_nash {res['W_nash']:.3f} W_egal {res['W_egal']:.3f}, {res['env_steps']:,} env steps, "
+                        f"{res['wall_time_s']:.0f} s")  # fmt: skip
+
+
+@app.command("report")
+def report_cmd(directory: Path = typer.Argument(..., help="directory of results JSONs (curripo run --out)"),
+               as_json: bool = JsonOpt):  # fmt: skip
+    """Tables (paper's Tables 1, 2, 7 and welfare) in report.md and PNG figures, from the results present."""
+    from .report import write_report
+
+    try:
+        res = write_report(directory)
+    except ValueError as e:
+        _fail(str(e))
+    _emit(res, as_json, f"wrote {res['report']} ({res['runs']} runs, {len(res['figures'])} figures)")
+
+
 @app.command("demo")
 def demo(task: str = TaskOpt, users: int = typer.Option(12), data_dir: Optional[Path] = DataOpt,
          as_json: bool = JsonOpt):  # fmt: skip

@@ -73,11 +73,13 @@ def welfare(G: np.ndarray) -> dict[str, float]:
     return {"W_util": float(g.mean()), "W_nash": nash, "W_egal": float(g.min())}
 
 
-def rollout_episodes(task, act_fn, episodes: int, horizon: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def rollout_episodes(task, act_fn, episodes: int, horizon: int, seed: int,
+                     record: bool = False) -> tuple[np.ndarray, ...]:  # fmt: skip
     """Run ``episodes`` fresh episodes of ``horizon`` steps at once; ``act_fn(obs (E, D)) -> (E, A)``.
 
     Returns the task's features (E, T, F) and ``alive`` (E, T): False from the step after a
     termination on (the env is not restarted for evaluation purposes; those steps count 0).
+    With ``record`` also the observations (E, T, D) and applied actions (E, T, A), float32.
     """
     from curripo_core.vecenv import VecEnv
 
@@ -86,13 +88,22 @@ def rollout_episodes(task, act_fn, episodes: int, horizon: int, seed: int) -> tu
     idx = list(task.feature_index)
     feats = np.zeros((episodes, horizon, task.n_features))
     alive = np.zeros((episodes, horizon), dtype=bool)
+    if record:
+        obs_buf = np.zeros((episodes, horizon, env.obs_dim), np.float32)
+        act_buf = np.zeros((episodes, horizon, env.act_dim), np.float32)
     living = np.ones(episodes, dtype=bool)
     for t in range(horizon):
-        res = env.step(act_fn(obs))
+        act = np.clip(act_fn(obs), -1.0, 1.0)
+        if record:
+            obs_buf[:, t], act_buf[:, t] = obs, act
+        res = env.step(act)
         alive[:, t] = living
         feats[:, t] = res.features[:, idx]
         living &= ~res.terminated
         obs = res.obs
+    env.close()
+    if record:
+        return feats, alive, obs_buf, act_buf
     return feats, alive
 
 

@@ -5,6 +5,7 @@ Used by ``curripo bank fit`` and the demo; the traversal runner builds on it.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import replace
@@ -27,11 +28,12 @@ def population_for(pool: Pool, n_users: int, seed: int) -> Population:
 def fit_population_bank(task_name: str, n_users: int, feedback: str, seed: int, profile: str = "quick",
                         data_dir: Path | str | None = None, pairs: int | None = None,
                         progress: Callable[[float, str], None] | None = None,
-                        cfg: BankConfig | None = None) -> dict:  # fmt: skip
+                        cfg: BankConfig | None = None, use_cache: bool = False) -> dict:  # fmt: skip
     """Fit the bank of ``n_users`` scripted users of ``task_name``; write it beside the pool.
 
     Returns a JSON-ready summary: ``users``, ``accuracy`` (per-user held-out accuracy against oracle
     labels), ``below_90`` (count under the target), ``seconds`` (labelling + fit), ``path``.
+    With ``use_cache`` an existing bank of the same setting, pool and config is returned as it is.
     """
     if feedback not in FEEDBACK:
         raise ValueError(f"unknown feedback {feedback!r}; choose one of {', '.join(FEEDBACK)}")
@@ -40,6 +42,11 @@ def fit_population_bank(task_name: str, n_users: int, feedback: str, seed: int, 
     if pairs:
         cfg = replace(cfg, pairs_per_user=pairs)
     pool = build_pool(task, profile, data_dir, progress=progress)
+    out_dir = pool.path.parent.parent / "banks"
+    cfg_key = hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:8]
+    path = out_dir / f"{task.name}-n{n_users}-{feedback}-s{seed}-{pool.info['key']}-{cfg_key}.safetensors"
+    if use_cache and path.exists() and path.with_suffix(".json").exists():
+        return json.loads(path.with_suffix(".json").read_text())
     t0 = time.perf_counter()
     pop = population_for(pool, n_users, seed)
     prefs = make_preferences(pop, pool.segments, cfg.pairs_per_user, feedback, seed, TeacherConfig())
@@ -51,9 +58,7 @@ def fit_population_bank(task_name: str, n_users: int, feedback: str, seed: int, 
     fit = fit_bank(pool.segments, prefs, cfg, seed, progress=fit_progress)
     stats = compute_stats(fit.bank, pool.segments)
     seconds = time.perf_counter() - t0
-    out_dir = pool.path.parent.parent / "banks"
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{task.name}-n{n_users}-{feedback}-s{seed}-{pool.info['key']}.safetensors"
     meta = {"task": task.name, "feedback": feedback, "seed": seed, "pool": str(pool.path),
             "population": pop.to_dict(), "config": to_dict(cfg)}  # fmt: skip
     save_bank(path, fit.bank, stats, meta)

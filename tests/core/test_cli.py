@@ -68,3 +68,54 @@ def test_bad_input_is_a_clear_error(data_dir, args, needle):
     assert p.returncode == 2
     assert needle in p.stderr
     assert p.stdout == ""
+
+
+RESULT_KEYS = {"config", "method", "task", "users", "feedback", "seed", "W_util", "W_nash", "W_egal", "per_user",
+               "env_steps", "wall_time_s"}
+
+
+def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
+    out = tmp_path / "runs"
+    p = run(["run", "--task", "hc-1d", "--users", "3", "--method", "curripo", "--profile", "tiny", "--out", str(out),
+             "--set", "c_lo=0.0", "--json"], data_dir)
+    res = json.loads(p.stdout)
+    assert set(res) >= RESULT_KEYS | {"wake", "stop_reason"}
+    assert res["method"] == "curripo" and res["stop_reason"] == "budget" and res["config"]["traversal"]["c_lo"] == 0.0
+    assert len(res["per_user"]) == 3 and all(set(u) >= {"target", "G"} for u in res["per_user"])
+    assert res["wake"][0]["parent"] is None and all(w["parent"] < w["checkpoint"] for w in res["wake"][1:])
+    assert {w["checkpoint"] for w in res["wake"]} >= {u["checkpoint"] for u in res["per_user"]}
+    assert res["env_steps"] >= res["config"]["traversal"]["budget_steps"]
+    on_disk = json.loads((out / "hc-1d-n3-oracle-curripo-s0-tiny.json").read_text())
+    assert on_disk["W_util"] == res["W_util"]
+    # the same command again resumes the finished traversal: same wake, nothing retrained
+    again = json.loads(run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(out),
+                            "--set", "c_lo=0.0", "--json"], data_dir).stdout)
+    assert again["wake"] == res["wake"]
+    rm = json.loads(run(["run", "--task", "hc-1d", "--users", "3", "--method", "rm", "--profile", "tiny",
+                         "--out", str(out), "--json"], data_dir).stdout)
+    assert set(rm) >= RESULT_KEYS and "served_from_pool" in rm and "wake" not in rm
+    assert rm["env_steps"] == 3 * 2048
+    rep = json.loads(run(["report", str(out), "--json"], data_dir).stdout)
+    text = (out / "report.md").read_text()
+    assert rep["runs"] == 2 and "CurriPO" in text and "RM" in text and "W_nash" in text
+    assert all(os.path.getsize(f) > 1000 for f in rep["figures"]) and len(rep["figures"]) == 2
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--method", "dpo"], "unknown method"),
+    (["--feedback", "loud"], "unknown feedback"),
+    (["--profile", "huge"], "unknown profile"),
+    (["--set", "c_low=0.5"], "unknown traversal field"),
+    (["--set", "c_lo"], "field=value"),
+    (["--method", "rm", "--set", "q=1"], "traversal methods only"),
+])
+def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
+    p = run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(tmp_path)] + args,
+            data_dir, check=False)
+    assert p.returncode == 2 and msg in p.stderr
+    assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_report_of_an_empty_directory_fails(data_dir, tmp_path):
+    p = run(["report", str(tmp_path)], data_dir, check=False)
+    assert p.returncode == 2 and "no results JSON" in p.stderr

@@ -43,3 +43,63 @@ def test_ppo_on_a_reward_model_and_ground_truth_evaluation(setting):
     assert G.shape == (3,) and np.all((0 <= G) & (G <= 1)) and np.all(se >= 0)
     assert set(welfare(G)) == {"W_util", "W_nash", "W_egal"}
     assert info["alive_fraction"] == 1.0  # HalfCheetah never terminates
+
+
+# ---------------------------------------------------------------------- the traversal on real MuJoCo + PPO
+def _traversal(setting, out_dir=None, callback=None):
+    from curripo_core.experiments import make_pi0
+    from curripo_core.traversal import Traversal, TraversalConfig, ppo_stage, probe_competence
+
+    pool, pop, fit, stats = setting
+    ppo_cfg = PPOConfig(n_steps=64)
+    cfg = TraversalConfig(c_lo=0.0, stage_steps=512, budget_steps=1536, probe_episodes=2, probe_steps=100)
+    pi0 = make_pi0(fit.bank.obs_dim, fit.bank.act_dim, ppo_cfg, seed=0)
+    return Traversal(cfg, pop.n_users, pi0, ppo_stage(pool.task, fit.bank, stats, ppo_cfg, cfg, seed=0),
+                     probe_competence(pool.task, fit.bank, stats, cfg, 0, pool.segments.length),
+                     out_dir=out_dir, callback=callback)
+
+
+def test_real_traversal_resumes_after_a_kill_with_the_same_result(setting, tmp_path):
+    from curripo_core.traversal import wake_is_tree
+
+    full = _traversal(setting).run()
+    assert full.state.stop_reason == "budget" and len(full.wake) == 4 and wake_is_tree(full.wake)
+    comp = full.state.comp_array
+    assert comp.shape == (4, 3) and np.all((comp >= 0) & (comp <= 1))
+    assert all(n.kl_ref is not None and n.kl_ref >= 0 for n in full.wake[1:])
+
+    class Killed(Exception):
+        pass
+
+    def kill(ev):
+        if ev["event"] == "stage_start" and ev["stage"] == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        _traversal(setting, tmp_path, kill).run()
+    resumed = _traversal(setting, tmp_path).run()
+    assert [(n.parent, n.user) for n in resumed.wake] == [(n.parent, n.user) for n in full.wake]
+    assert np.allclose(resumed.state.comp_array, comp)
+    obs = np.random.default_rng(0).standard_normal((5, fit_obs_dim(setting)))
+    for a, b in zip(resumed.policies, full.policies):
+        assert np.array_equal(a.act(obs, deterministic=True), b.act(obs, deterministic=True))
+
+
+def fit_obs_dim(setting):
+    return setting[2].bank.obs_dim
+
+
+def test_probe_counts_segments_after_a_fall_as_zero():
+    from curripo_core.policy import ActorCritic
+    from curripo_core.tasks import get_task
+    from curripo_core.traversal import probe_segments
+
+    task = get_task("h-1d")
+    pol = ActorCritic(11, 3, 64, seed=0, init_log_std=0.5)  # a random policy: Hopper falls within 1000 steps
+    obs, act, alive = probe_segments(task, pol, episodes=2, steps=1000, seed=0, segment_len=5)
+    assert obs.shape == (400, 5, 11) and act.shape == (400, 5, 3)
+    assert alive[0] and not alive.all()
+    # per episode: alive segments form a prefix (once fallen, never alive again)
+    for ep in alive.reshape(2, 200):
+        k = int(ep.sum())
+        assert ep[:k].all() and not ep[k:].any()

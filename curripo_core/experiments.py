@@ -1,0 +1,274 @@
+"""`curripo run`: one setting end to end (pool -> users -> bank -> method -> ground-truth satisfaction).
+
+Methods: ``curripo`` and its ablations ``chain``, ``no-reuse``, ``no-kl`` (and any c_lo through
+``overrides``), the baselines ``rm`` and ``rm-rnd`` (per-user PPO from pi_0, each also "served from
+its own pool" by Eq. serve over its policies). New methods register in ``METHODS``.
+
+Every run writes ``<out>/<name>.json`` (the results) and keeps its checkpoints and resumable state in
+``<out>/<name>/``; a killed run started again with the same arguments picks up where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .config import BankConfig, EvalConfig, PPOConfig
+from .metrics import evaluate_policy, welfare
+from .pipeline import fit_population_bank, population_for
+from .policy import ActorCritic, load_checkpoint, save_checkpoint
+from .pool import build_pool
+from .reward_bank import load_bank, user_reward
+from .tasks import get_task
+from .traversal import Traversal, TraversalConfig, probe_competence, ppo_stage, serve, wake_is_tree
+from .users import FEEDBACK, Population
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class RunProfile:
+    """Budgets of one experiment profile."""
+
+    pool: str
+    """pool profile (pool.POOL_PROFILES)."""
+    stage_steps: int
+    """CurriPO env steps per stage."""
+    budget_steps: int
+    """CurriPO budget B."""
+    rm_steps: int
+    """RM / RM+RND env steps per user."""
+    probe_episodes: int = 6
+    probe_steps: int = 1000
+    eval_episodes: int = 10
+    eval_horizon: int = 1000
+    bank_pairs: int | None = None
+    """pairs per user (None: BankConfig's default)."""
+    bank_max_steps: int | None = None
+
+
+PROFILES: dict[str, RunProfile] = {
+    # the paper's budgets (Implementation Details, Appendix Baselines)
+    "paper": RunProfile(pool="paper", stage_steps=400_000, budget_steps=9_600_000, rm_steps=1_200_000),
+    # HC-1D N=12 in about 20 minutes per method on 2 cores: half of B, the paper's stage and RM budgets
+    "quick": RunProfile(pool="paper", stage_steps=400_000, budget_steps=4_800_000, rm_steps=1_200_000),
+    # seconds: wiring checks only (tests), nothing to read into the numbers
+    "tiny": RunProfile(pool="tiny", stage_steps=2048, budget_steps=6144, rm_steps=2048, probe_episodes=2,
+                       probe_steps=100, eval_episodes=2, eval_horizon=100, bank_pairs=300, bank_max_steps=100),
+}
+
+TRAVERSAL_METHODS = {
+    "curripo": {},
+    "chain": {"branch": False},
+    "no-reuse": {"q": 1},
+    "no-kl": {"beta": 0.0},
+}
+BASELINE_METHODS = {"rm": 0.0, "rm-rnd": 1.0}
+METHODS = tuple(TRAVERSAL_METHODS) + tuple(BASELINE_METHODS)
+
+
+def run_name(task: str, users: int, feedback: str, method: str, seed: int, profile: str, tag: str = "") -> str:
+    return f"{task}-n{users}-{feedback}-{method}{tag}-s{seed}-{profile}"
+
+
+def make_pi0(obs_dim: int, act_dim: int, ppo_cfg: PPOConfig, seed: int) -> ActorCritic:
+    """pi_0: a randomly initialised policy, fixed per run (the same for every method of a seed)."""
+    return ActorCritic(obs_dim, act_dim, ppo_cfg.hidden, seed=10_007 * (seed + 1),
+                       init_log_std=ppo_cfg.init_log_std, norm_obs=ppo_cfg.norm_obs, obs_clip=ppo_cfg.obs_clip)  # fmt: skip
+
+
+def _evaluate_nodes(task, policies: list[ActorCritic], pop: Population, ev: EvalConfig,
+                    seed: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """G_u of every user under every policy, each policy's rollouts shared by all users: (P, N) G and se."""
+    G = np.zeros((len(policies), pop.n_users))
+    se = np.zeros_like(G)
+    for w, pol in enumerate(policies):
+        G[w], se[w], _ = evaluate_policy(task, pol, pop, ev.episodes, ev.horizon, seed=seed * 977 + w,
+                                         deterministic=ev.deterministic)  # fmt: skip
+    return G, se
+
+
+def _per_user(pop: Population, G: np.ndarray, se: np.ndarray, assignment: np.ndarray,
+              comp: np.ndarray | None = None) -> list[dict]:  # fmt: skip
+    out = []
+    for u in range(pop.n_users):
+        row = {"target": [float(x) for x in pop.targets[u]], "G": float(G[u]), "G_se": float(se[u]),
+               "checkpoint": int(assignment[u])}  # fmt: skip
+        if len(row["target"]) == 1:
+            row["target"] = row["target"][0]
+        if comp is not None:
+            row["competence"] = float(comp[assignment[u], u])
+        out.append(row)
+    return out
+
+
+def run_traversal_method(task, bank, stats, pop, method: str, seed: int, prof: RunProfile, work: Path,
+                         overrides: dict, ev: EvalConfig, log: Log, ppo_cfg: PPOConfig,
+                         segment_len: int) -> dict:  # fmt: skip
+    fields = {"stage_steps": prof.stage_steps, "budget_steps": prof.budget_steps,
+              "probe_episodes": prof.probe_episodes, "probe_steps": prof.probe_steps}  # fmt: skip
+    fields.update(TRAVERSAL_METHODS[method])
+    fields.update(overrides)
+    tcfg = TraversalConfig(**fields)
+    targets = pop.targets[:, 0]
+
+    def callback(ev_: dict) -> None:
+        if ev_["event"] == "stage_start":
+            log(f"stage {ev_['stage']}: user {ev_['user']} (target {targets[ev_['user']]:.2f}) from checkpoint "
+                f"{ev_['start']}{' (reuse)' if ev_['reuse'] else ''}; {ev_['steps_used']:,}/{tcfg.budget_steps:,} steps, "
+                f"min coverage {ev_['min_coverage']:.2f}")  # fmt: skip
+        elif ev_["event"] == "stage_done":
+            log(f"  done: comp gain {ev_['comp_gain']:+.3f}, mean coverage {ev_['mean_coverage']:.3f}")
+
+    t0 = time.perf_counter()
+    trav = Traversal(tcfg, pop.n_users, make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed), ppo_stage(task, bank, stats, ppo_cfg, tcfg, seed),
+                     probe_competence(task, bank, stats, tcfg, seed, segment_len), out_dir=work, callback=callback)  # fmt: skip
+    res = trav.run()
+    train_s = time.perf_counter() - t0
+    assert wake_is_tree(res.wake)
+    comp = res.state.comp_array
+    # G of every user at every wake node (for the wake figure and diagnosis), then the served G
+    G_nodes, se_nodes = _evaluate_nodes(task, res.policies, pop, ev, seed)
+    idx = np.arange(pop.n_users)
+    G, se = G_nodes[res.assignment, idx], se_nodes[res.assignment, idx]
+    out = {
+        "config": {"traversal": asdict(tcfg), "ppo": asdict(replace(ppo_cfg, kl_beta=tcfg.beta))},
+        "per_user": _per_user(pop, G, se, res.assignment, comp),
+        "env_steps": int(res.state.steps_used),
+        "train_time_s": round(train_s, 1),
+        "stop_reason": res.state.stop_reason,
+        "coverage": [float(x) for x in res.coverage],
+        "wake": [{"checkpoint": n.index, "parent": n.parent, "user": n.user, "stage": n.stage, "steps": n.steps,
+                  "kl_ref": n.kl_ref, "wall_time_s": round(n.wall_time_s, 1),
+                  "target": None if n.user is None else float(targets[n.user]),
+                  "mean_velocity": n.info.get("mean_velocity"),
+                  "G_user": None if n.user is None else float(G_nodes[n.index, n.user]),
+                  "G_user_at_parent": None if n.user is None else float(G_nodes[n.parent, n.user])}
+                 for n in res.wake],  # fmt: skip
+        "comp": comp.tolist(),
+        "G_nodes": G_nodes.tolist(),
+        "mean_kl_ref": float(np.mean([n.kl_ref for n in res.wake[1:] if n.kl_ref is not None] or [0.0])),
+    }
+    return out
+
+
+def run_baseline_method(task, bank, stats, pop, method: str, seed: int, prof: RunProfile, work: Path,
+                        ev: EvalConfig, log: Log, ppo_cfg: PPOConfig, segment_len: int) -> dict:  # fmt: skip
+    """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model. Each
+    user's policy is saved as soon as it is trained, so a killed run resumes at the next user."""
+    from .ppo import train_ppo
+
+    cfg = replace(ppo_cfg, rnd_coef=BASELINE_METHODS[method], kl_beta=0.0)
+    pi0 = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed)
+    work.mkdir(parents=True, exist_ok=True)
+    policies: list[ActorCritic] = []
+    t0 = time.perf_counter()
+    velocities = []
+    for u in range(pop.n_users):
+        path = work / f"user_{u:03d}.safetensors"
+        if path.exists():
+            pol, meta = load_checkpoint(path)
+        else:
+            t1 = time.perf_counter()
+            res = train_ppo(task, user_reward(bank, stats, u), prof.rm_steps, cfg, seed=seed * 1000 + 500 + u,
+                            init=pi0)  # fmt: skip
+            pol = res.policy
+            meta = {"user": u, "steps": res.steps, "mean_velocity": float(np.mean([x["mean_velocity"]
+                                                                                    for x in res.logs[-5:]]))}  # fmt: skip
+            tmp = path.with_name(path.name + ".tmp")
+            save_checkpoint(tmp, pol, meta)
+            os.replace(tmp, path)
+            log(f"user {u} (target {pop.targets[u, 0]:.2f}): {res.steps:,} steps in {time.perf_counter() - t1:.0f}s, "
+                f"rollout velocity {meta['mean_velocity']:.2f}")  # fmt: skip
+        velocities.append(meta.get("mean_velocity"))
+        policies.append(pol)
+    train_s = time.perf_counter() - t0
+    own = np.arange(pop.n_users)
+    # the "served from own pool" variant (Tables 3/4): Eq. serve over the method's own policies
+    tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
+    probe = probe_competence(task, bank, stats, tcfg, seed, segment_len)
+    comp = np.stack([probe(p, i) for i, p in enumerate(policies)])
+    pooled = serve(comp)
+    G_table, se_table = _evaluate_nodes(task, policies, pop, ev, seed)
+    G, G_pool = G_table[own, own], G_table[pooled, own]
+    return {
+        "config": {"ppo": asdict(cfg), "rm_steps": prof.rm_steps},
+        "per_user": _per_user(pop, G, se_table[own, own], own, comp),
+        "env_steps": int(prof.rm_steps * pop.n_users),
+        "train_time_s": round(train_s, 1),
+        "served_from_pool": {**welfare(G_pool), "per_user": _per_user(pop, G_pool, se_table[pooled, own], pooled, comp)},
+        "comp": comp.tolist(),
+        "G_nodes": G_table.tolist(),
+        "rollout_velocity": velocities,
+    }
+
+
+def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0, profile: str = "quick",
+                out: str | os.PathLike = "runs", data_dir=None, overrides: dict | None = None, tag: str = "",
+                log: Log | None = None) -> dict:  # fmt: skip
+    """One results JSON: see the module docstring; returns the same object it writes."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if feedback not in FEEDBACK:
+        raise ValueError(f"unknown feedback {feedback!r}; choose one of {', '.join(FEEDBACK)}")
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; choose one of {', '.join(PROFILES)}")
+    overrides = dict(overrides or {})
+    if overrides and method not in TRAVERSAL_METHODS:
+        raise ValueError(f"traversal overrides {sorted(overrides)} apply to traversal methods only, not {method}")
+    bad = sorted(set(overrides) - set(TraversalConfig.__dataclass_fields__))
+    if bad:
+        raise ValueError(f"unknown traversal field(s) {bad}; valid: {sorted(TraversalConfig.__dataclass_fields__)}")
+    TraversalConfig(**overrides)  # values checked before any work starts
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    t_all = time.perf_counter()
+    prof = PROFILES[profile]
+    t = get_task(task)
+    out = Path(out)
+    name = run_name(t.name, users, feedback, method, seed, profile, tag)
+    work = out / name
+    bank_cfg = BankConfig()
+    if prof.bank_max_steps:
+        bank_cfg = replace(bank_cfg, max_steps=prof.bank_max_steps)
+    if prof.bank_pairs:
+        bank_cfg = replace(bank_cfg, pairs_per_user=prof.bank_pairs)
+    log(f"[{name}] pool ({prof.pool}) and bank ...")
+    summary = fit_population_bank(t.name, users, feedback, seed, prof.pool, data_dir, cfg=bank_cfg, use_cache=True)
+    bank, stats, meta = load_bank(summary["path"])
+    pool = build_pool(t, prof.pool, data_dir)
+    pop = Population.from_dict(meta["population"])
+    assert pop == population_for(pool, users, seed)
+    log(f"[{name}] bank: mean held-out accuracy {np.mean(summary['accuracy']):.3f}, "
+        f"{summary['below_90']} of {users} below 0.9")  # fmt: skip
+    ev = EvalConfig(episodes=prof.eval_episodes, horizon=prof.eval_horizon)
+    ppo_cfg = PPOConfig()
+    L = pool.segments.length
+    if method in TRAVERSAL_METHODS:
+        body = run_traversal_method(t, bank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L)
+    else:
+        body = run_baseline_method(t, bank, stats, pop, method, seed, prof, work, ev, log, ppo_cfg, L)
+    G = np.array([r["G"] for r in body["per_user"]])
+    result = {
+        "method": method + tag, "task": t.name, "users": users, "feedback": feedback, "seed": seed,
+        "profile": profile, **welfare(G), **body,
+        "bank": {"accuracy": summary["accuracy"], "below_90": summary["below_90"], "path": summary["path"]},
+        "pool": {"path": str(pool.path), "segments": len(pool.segments), "velocity": pool.velocity_summary()},
+        "wall_time_s": round(time.perf_counter() - t_all, 1),
+    }  # fmt: skip
+    result["config"] = {**result["config"], "profile": asdict(prof), "eval": asdict(ev), "bank": asdict(bank_cfg),
+                        "overrides": overrides}  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{name}.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, path)
+    log(f"[{name}] W_util {result['W_util']:.3f}  W_nash {result['W_nash']:.3f}  W_egal {result['W_egal']:.3f}  "
+        f"({result['wall_time_s']:.0f}s) -> {path}")  # fmt: skip
+    return result

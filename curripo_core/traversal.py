@@ -1,0 +1,396 @@
+"""CurriPO: probe-driven reward traversal (paper, Method, "CurriPO: Probe-Driven Reward Traversal").
+
+The pieces, in the paper's names:
+
+* the wake W_k: a tree of checkpoints (:class:`WakeNode`), pi_0 at its root;
+* ``comp[w, u]`` (Eq. comp): pool percentile of checkpoint w's probe segments under user u's model;
+* ``coverage(comp)`` (Eq. coverage): C_k(u) = max over the wake;
+* :func:`select_next` (Eq. pick + the reuse rule + the Chain ablation);
+* a stage (Eq. stage): PPO from pi_{w_k} on r̂_{u_k} (Eq. zscore) with beta * KL to the frozen pi_{w_k};
+* :func:`serve` (Eq. serve): each user's argmax over the whole wake.
+
+:class:`Traversal` runs the loop and saves its state after every stage (atomically) so that a killed
+run resumes from its last finished stage and ends with the result an unbroken run would have had:
+every random draw is seeded from (run seed, stage index) or (run seed, checkpoint index), so the
+state needs no RNG object. The stage and probe are injected callables; :func:`ppo_stage` and
+:func:`probe_competence` are the real ones.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .config import PPOConfig, _check
+from .policy import ActorCritic, load_checkpoint, save_checkpoint
+
+STATE_VERSION = 1
+STOP_REASONS = ("coverage", "budget", "no_candidate")
+
+
+@dataclass(frozen=True)
+class TraversalConfig:
+    """CurriPO's hyperparameters (paper, Implementation Details). The service passes these names through."""
+
+    c_lo: float = 0.6
+    """admissibility threshold: users with C_k(u) >= c_lo may be selected."""
+    c_stop: float = 0.9
+    """stop once min_u C_k(u) >= c_stop."""
+    beta: float = 0.01
+    """weight of the KL penalty to the stage's frozen start (Eq. stage); 0 = the No KL ablation."""
+    q: int = 2
+    """times in all one reward model may be optimised (1 = the No reuse ablation)."""
+    stage_steps: int = 400_000
+    """PPO env steps per stage."""
+    budget_steps: int = 9_600_000
+    """interaction budget B: env steps of all stages together (probes not counted, as the paper)."""
+    probe_episodes: int = 6
+    """stochastic probe episodes per checkpoint."""
+    probe_steps: int = 1000
+    """steps per probe episode, cut into pool-length segments."""
+    branch: bool = True
+    """False = the Chain ablation: always continue from the newest checkpoint, no reuse."""
+
+    def __post_init__(self) -> None:
+        _check(0.0 <= self.c_lo <= 1.0 and 0.0 <= self.c_stop <= 1.0, "c_lo and c_stop must be in [0, 1]")
+        _check(self.beta >= 0, "beta must be >= 0")
+        _check(self.q >= 1, "q must be >= 1 (1 = no reuse)")
+        _check(self.stage_steps >= 1 and self.budget_steps >= 1, "stage_steps and budget_steps must be positive")
+        _check(self.probe_episodes >= 1 and self.probe_steps >= 1, "probe_episodes and probe_steps must be >= 1")
+
+
+@dataclass
+class WakeNode:
+    """One checkpoint of the wake."""
+
+    index: int
+    """position in creation order (0 = pi_0)."""
+    parent: int | None
+    """index of the checkpoint the stage started from (None for pi_0)."""
+    user: int | None
+    """user whose reward model the stage optimised (None for pi_0)."""
+    stage: int
+    """stage that produced it (0 for pi_0; stage k produces node k)."""
+    steps: int
+    """env steps of that stage."""
+    wall_time_s: float
+    """seconds of that stage (training and probe)."""
+    kl_ref: float | None = None
+    """mean KL(pi || pi_parent) per step over the stage's rollouts."""
+    checkpoint: str = ""
+    """file name of the checkpoint inside the traversal directory."""
+    info: dict = field(default_factory=dict)
+    """what the stage reported besides kl_ref (e.g. mean_velocity of its last rollouts)."""
+
+
+@dataclass
+class Selection:
+    user: int
+    start: int
+    reuse: bool
+
+
+@dataclass
+class TraversalState:
+    """Everything a resumed run needs: the wake, the comp table, reuse book-keeping, budget used."""
+
+    n_users: int
+    wake: list[WakeNode] = field(default_factory=list)
+    comp: list[list[float]] = field(default_factory=list)
+    """comp[w][u], one row per wake node."""
+    uses: list[int] = field(default_factory=list)
+    """stages that optimised user u so far."""
+    last_start: list[int | None] = field(default_factory=list)
+    """checkpoint user u's most recent stage started from."""
+    last_stage: list[int | None] = field(default_factory=list)
+    """wake index of the checkpoint user u's most recent stage produced."""
+    steps_used: int = 0
+    stop_reason: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.uses:
+            self.uses = [0] * self.n_users
+            self.last_start = [None] * self.n_users
+            self.last_stage = [None] * self.n_users
+
+    @property
+    def comp_array(self) -> np.ndarray:
+        return np.asarray(self.comp, dtype=np.float64).reshape(len(self.comp), self.n_users)
+
+    def to_dict(self) -> dict:
+        return {"version": STATE_VERSION, "n_users": self.n_users, "wake": [asdict(n) for n in self.wake],
+                "comp": self.comp, "uses": self.uses, "last_start": self.last_start,
+                "last_stage": self.last_stage, "steps_used": self.steps_used, "stop_reason": self.stop_reason}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TraversalState:
+        if d.get("version") != STATE_VERSION:
+            raise ValueError(f"traversal state version {d.get('version')!r}, this code reads {STATE_VERSION}")
+        return cls(n_users=d["n_users"], wake=[WakeNode(**n) for n in d["wake"]], comp=d["comp"], uses=d["uses"],
+                   last_start=d["last_start"], last_stage=d["last_stage"], steps_used=d["steps_used"],
+                   stop_reason=d["stop_reason"])  # fmt: skip
+
+
+# ====================================================================== the rules (pure functions)
+def coverage(comp: np.ndarray) -> np.ndarray:
+    """C_k(u) = max_w comp_w(u) (Eq. coverage): comp (W, N) -> (N,)."""
+    return np.asarray(comp, dtype=np.float64).max(axis=0)
+
+
+def best_checkpoint(comp: np.ndarray, user: int) -> int:
+    """argmax_w comp_w(u), ties broken toward the most recently added checkpoint (Eq. pick)."""
+    col = np.asarray(comp, dtype=np.float64)[:, user]
+    return int(len(col) - 1 - np.argmax(col[::-1]))
+
+
+def serve(comp: np.ndarray) -> np.ndarray:
+    """pi_u = argmax over the whole wake of comp(pi, u) (Eq. serve), ties toward the most recent: (N,) ints."""
+    c = np.asarray(comp, dtype=np.float64)
+    return np.array([best_checkpoint(c, u) for u in range(c.shape[1])], dtype=np.int64)
+
+
+def reuse_triggered(state: TraversalState, user: int) -> bool:
+    """The reuse rule (docs/decisions.md): user u, already optimised, may be selected again iff it has
+    been optimised fewer than q times and a checkpoint added after its most recent stage, by a stage
+    of another user, scores higher under u than the checkpoint u's most recent stage started from."""
+    last, start = state.last_stage[user], state.last_start[user]
+    if last is None or start is None:
+        return False
+    comp = state.comp_array
+    base = comp[start, user]
+    for node in state.wake[last + 1:]:
+        if node.user != user and comp[node.index, user] > base:
+            return True
+    return False
+
+
+def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None:
+    """(u_k, w_k) by Eq. pick, or None when no admissible user can be selected.
+
+    Candidates: admissible (C_k(u) >= c_lo), not yet at c_stop, and either never optimised or
+    reuse-triggered with fewer than q uses (Chain: never optimised only). u_k is the least-covered
+    candidate (ties: lowest user index); w_k the checkpoint serving it best (ties: most recent);
+    Chain always starts from the newest checkpoint.
+    """
+    comp = state.comp_array
+    cov = coverage(comp)
+    q = cfg.q if cfg.branch else 1
+    cands = []
+    for u in range(state.n_users):
+        if cov[u] < cfg.c_lo or cov[u] >= cfg.c_stop:
+            continue
+        if state.uses[u] == 0 or (state.uses[u] < q and reuse_triggered(state, u)):
+            cands.append(u)
+    if not cands:
+        return None
+    u = min(cands, key=lambda i: (cov[i], i))
+    w = best_checkpoint(comp, u) if cfg.branch else len(state.wake) - 1
+    return Selection(user=u, start=w, reuse=state.uses[u] > 0)
+
+
+def stop_reason(state: TraversalState, cfg: TraversalConfig) -> str | None:
+    """'coverage' when min_u C_k(u) >= c_stop, 'budget' once the stages have used B env steps, else None.
+    (A stage runs whole rollouts, so it may end a rollout past stage_steps and the last one past B.)"""
+    if coverage(state.comp_array).min() >= cfg.c_stop:
+        return "coverage"
+    if state.steps_used >= cfg.budget_steps:
+        return "budget"
+    return None
+
+
+def wake_is_tree(wake: list[WakeNode]) -> bool:
+    """Every node's index is its position, pi_0 alone has no parent, every parent was added before."""
+    for i, n in enumerate(wake):
+        if n.index != i:
+            return False
+        if (n.parent is None) != (i == 0) or (n.parent is not None and not 0 <= n.parent < i):
+            return False
+    return True
+
+
+# ====================================================================== the loop
+StageFn = Callable[[ActorCritic, int, int], tuple[ActorCritic, int, dict]]
+"""(start policy, user, stage index) -> (new policy, env steps used, info with optional 'kl_ref')."""
+ProbeFn = Callable[[ActorCritic, int], np.ndarray]
+"""(policy, wake index) -> comp row (N,) in [0, 1]."""
+Callback = Callable[[dict], None]
+
+
+@dataclass
+class TraversalResult:
+    state: TraversalState
+    policies: list[ActorCritic]
+    assignment: np.ndarray
+    """(N,) wake index served to each user (Eq. serve)."""
+
+    @property
+    def wake(self) -> list[WakeNode]:
+        return self.state.wake
+
+    @property
+    def coverage(self) -> np.ndarray:
+        return coverage(self.state.comp_array)
+
+
+class Traversal:
+    """The CurriPO loop. With ``out_dir`` its state and every checkpoint are saved after each stage,
+    and a new Traversal over the same directory resumes where the last finished stage left off."""
+
+    def __init__(self, cfg: TraversalConfig, n_users: int, pi0: ActorCritic, stage_fn: StageFn, probe_fn: ProbeFn,
+                 out_dir: str | os.PathLike | None = None, callback: Callback | None = None):  # fmt: skip
+        self.cfg, self.n_users, self.pi0 = cfg, n_users, pi0
+        self.stage_fn, self.probe_fn, self.callback = stage_fn, probe_fn, callback
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.state = TraversalState(n_users=n_users)
+        self.policies: list[ActorCritic] = []
+        if self.out_dir is not None and (self.out_dir / "state.json").exists():
+            self._load()
+
+    # -- persistence ---------------------------------------------------------------------------
+    def _ckpt_name(self, index: int) -> str:
+        return f"ckpt_{index:04d}.safetensors"
+
+    def _save(self) -> None:
+        if self.out_dir is None:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        doc = {"config": asdict(self.cfg), "state": self.state.to_dict()}
+        tmp = self.out_dir / "state.json.tmp"
+        tmp.write_text(json.dumps(doc, indent=1))
+        os.replace(tmp, self.out_dir / "state.json")
+
+    def _save_policy(self, index: int, policy: ActorCritic) -> str:
+        name = self._ckpt_name(index)
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            tmp = self.out_dir / (name + ".tmp")
+            save_checkpoint(tmp, policy, {"wake_index": index})
+            os.replace(tmp, self.out_dir / name)
+        return name
+
+    def _load(self) -> None:
+        doc = json.loads((self.out_dir / "state.json").read_text())
+        saved = TraversalConfig(**doc["config"])
+        if saved != self.cfg:
+            raise ValueError(f"{self.out_dir} holds a traversal with config {saved}, not {self.cfg}; "
+                             "use a fresh directory or the same config to resume")  # fmt: skip
+        st = TraversalState.from_dict(doc["state"])
+        if st.n_users != self.n_users:
+            raise ValueError(f"{self.out_dir} holds a traversal of {st.n_users} users, not {self.n_users}")
+        self.state = st
+        self.policies = [load_checkpoint(self.out_dir / n.checkpoint)[0] for n in st.wake]
+
+    # -- steps ---------------------------------------------------------------------------------
+    def _emit(self, event: str, **kw) -> None:
+        if self.callback is not None:
+            cov = coverage(self.state.comp_array) if self.state.comp else np.zeros(self.n_users)
+            self.callback({"event": event, "stage": len(self.state.wake) - 1, "steps_used": self.state.steps_used,
+                           "budget_steps": self.cfg.budget_steps, "min_coverage": float(cov.min()),
+                           "mean_coverage": float(cov.mean()), **kw})  # fmt: skip
+
+    def _add(self, policy: ActorCritic, node: WakeNode) -> None:
+        row = np.asarray(self.probe_fn(policy, node.index), dtype=np.float64)
+        if row.shape != (self.n_users,) or not np.all(np.isfinite(row)):
+            raise ValueError(f"probe returned comp row of shape {row.shape} (want ({self.n_users},), finite)")
+        node.checkpoint = self._save_policy(node.index, policy)
+        self.state.wake.append(node)
+        self.state.comp.append([float(x) for x in row])
+        self.policies.append(policy)
+
+    def run(self) -> TraversalResult:
+        st, cfg = self.state, self.cfg
+        if not st.wake:
+            t0 = time.perf_counter()
+            self._add(self.pi0, WakeNode(index=0, parent=None, user=None, stage=0, steps=0, wall_time_s=0.0))
+            st.wake[0].wall_time_s = time.perf_counter() - t0
+            self._save()
+            self._emit("probed", user=None)
+        while st.stop_reason is None:
+            reason = stop_reason(st, cfg)
+            sel = None if reason else select_next(st, cfg)
+            if reason is None and sel is None:
+                reason = "no_candidate"
+            if reason is not None:
+                st.stop_reason = reason
+                self._save()
+                break
+            k = len(st.wake)
+            self._emit("stage_start", stage=k, user=sel.user, start=sel.start, reuse=sel.reuse)
+            t0 = time.perf_counter()
+            policy, steps, info = self.stage_fn(self.policies[sel.start], sel.user, k)
+            kl = info.get("kl_ref")
+            node = WakeNode(index=k, parent=sel.start, user=sel.user, stage=k, steps=int(steps), wall_time_s=0.0,
+                            kl_ref=None if kl is None else float(kl),
+                            info={k_: v for k_, v in info.items() if k_ != "kl_ref"})  # fmt: skip
+            self._add(policy, node)
+            node.wall_time_s = time.perf_counter() - t0
+            st.uses[sel.user] += 1
+            st.last_start[sel.user] = sel.start
+            st.last_stage[sel.user] = k
+            st.steps_used += int(steps)
+            self._save()
+            self._emit("stage_done", user=sel.user, start=sel.start, comp_gain=float(
+                st.comp[k][sel.user] - st.comp[sel.start][sel.user]))
+        self._emit("done", stop_reason=st.stop_reason)
+        return TraversalResult(st, self.policies, serve(st.comp_array))
+
+
+# ====================================================================== the real stage and probe
+def ppo_stage(task, bank, stats, ppo_cfg: PPOConfig, cfg: TraversalConfig, seed: int,
+              progress: Callable[[dict], None] | None = None) -> StageFn:  # fmt: skip
+    """Eq. stage: PPO from pi_{w_k} on r̂_{u_k}, beta * KL to the frozen pi_{w_k} (ppo_cfg.kl_mode's form),
+    cfg.stage_steps env steps, seeded by (seed, stage)."""
+    from .ppo import train_ppo
+    from .reward_bank import user_reward
+
+    pcfg = replace(ppo_cfg, kl_beta=cfg.beta)
+
+    def stage(start: ActorCritic, user: int, k: int) -> tuple[ActorCritic, int, dict]:
+        res = train_ppo(task, user_reward(bank, stats, user), cfg.stage_steps, pcfg, seed=seed * 1000 + k,
+                        init=start, ref=start, progress=progress or False)  # fmt: skip
+        kls = [x["kl_ref"] for x in res.logs if "kl_ref" in x]
+        vel = [x["mean_velocity"] for x in res.logs[-5:]]
+        return res.policy, res.steps, {"kl_ref": float(np.mean(kls)) if kls else None,
+                                       "mean_velocity": float(np.mean(vel)) if vel else None}  # fmt: skip
+
+    return stage
+
+
+def probe_segments(task, policy: ActorCritic, episodes: int, steps: int, seed: int, segment_len: int):
+    """Probe rollouts cut into ``segment_len``-step segments: obs (K, L, D), act (K, L, A), alive (K,).
+
+    A segment is alive only if every one of its steps is before the episode's termination."""
+    from .metrics import rollout_episodes
+
+    rng = np.random.default_rng(seed + 54321)
+    _, alive, obs, act = rollout_episodes(task, lambda o: policy.act(o, rng), episodes, steps, seed, record=True)
+    n_seg = steps // segment_len
+    if n_seg == 0:
+        raise ValueError(f"probe_steps {steps} is shorter than one segment ({segment_len} steps)")
+    T = n_seg * segment_len
+    L = segment_len
+    obs = obs[:, :T].reshape(episodes * n_seg, L, -1)
+    act = act[:, :T].reshape(episodes * n_seg, L, -1)
+    seg_alive = alive[:, :T].reshape(episodes * n_seg, L).all(axis=1)
+    return obs, act, seg_alive
+
+
+def probe_competence(task, bank, stats, cfg: TraversalConfig, seed: int, segment_len: int) -> ProbeFn:
+    """Eq. comp for every user at once: the probe's segments scored by every reward model in one batched
+    call, mapped through each user's pool ECDF; segments after a fall count percentile 0."""
+    from .reward_bank import ecdf
+
+    def probe(policy: ActorCritic, index: int) -> np.ndarray:
+        obs, act, seg_alive = probe_segments(task, policy, cfg.probe_episodes, cfg.probe_steps,
+                                             seed * 7919 + index, segment_len)  # fmt: skip
+        scores = bank.segment_scores(obs, act)  # (N, K)
+        pct = ecdf(stats, scores) * seg_alive[None, :]
+        return pct.mean(axis=1)
+
+    return probe

@@ -1,0 +1,196 @@
+"""The traversal's rules on hand-built comp tables, and its loop in a cheap 1-D world (no PPO).
+
+The world: a policy's "speed" is stored in its log-std vector (so it survives a checkpoint round
+trip); a stage for user u moves the speed at most 1 toward u's target; comp = exp(-(s - c_u)^2).
+"""
+
+import numpy as np
+import pytest
+
+from curripo_core.policy import ActorCritic
+from curripo_core.traversal import (
+    Traversal,
+    TraversalConfig,
+    TraversalState,
+    WakeNode,
+    best_checkpoint,
+    coverage,
+    reuse_triggered,
+    select_next,
+    serve,
+    stop_reason,
+    wake_is_tree,
+)
+
+
+def state_from(comp, users=None, parents=None, uses=None, last_start=None, last_stage=None, steps_used=0):
+    comp = np.asarray(comp, dtype=float)
+    W, N = comp.shape
+    users = users or [None] + [0] * (W - 1)
+    parents = parents or [None] + list(range(W - 1))
+    wake = [WakeNode(index=i, parent=parents[i], user=users[i], stage=i, steps=0 if i == 0 else 10, wall_time_s=0.0)
+            for i in range(W)]
+    st = TraversalState(n_users=N, wake=wake, comp=comp.tolist(), steps_used=steps_used)
+    if uses is not None:
+        st.uses, st.last_start, st.last_stage = list(uses), list(last_start), list(last_stage)
+    return st
+
+
+CFG = TraversalConfig(c_lo=0.6, c_stop=0.9, q=2, stage_steps=10, budget_steps=1000)
+
+
+def test_admissible_least_covered_pick():
+    # user 0 covered .95 (>= c_stop: served), user 1 .7, user 2 .65, user 3 .3 (not admissible)
+    st = state_from([[0.95, 0.7, 0.65, 0.3]], users=[None])
+    sel = select_next(st, CFG)
+    assert (sel.user, sel.start, sel.reuse) == (2, 0, False)
+
+
+def test_ties_toward_most_recent_checkpoint():
+    comp = np.array([[0.7, 0.1], [0.7, 0.2], [0.5, 0.2]])
+    assert best_checkpoint(comp, 0) == 1
+    assert best_checkpoint(comp, 1) == 2
+    st = state_from(comp, users=[None, 1, 1], uses=[0, 2], last_start=[None, 1], last_stage=[None, 2])
+    sel = select_next(st, CFG)
+    assert (sel.user, sel.start) == (0, 1)
+
+
+def test_branches_from_an_older_checkpoint():
+    # node 2 (the newest) is worse for user 1 than node 1: CurriPO starts there, Chain from the newest.
+    comp = [[0.6, 0.2, 0.0], [0.9, 0.7, 0.1], [0.95, 0.3, 0.65]]
+    st = state_from(comp, users=[None, 0, 2], parents=[None, 0, 1], uses=[1, 0, 1], last_start=[0, None, 1],
+                    last_stage=[1, None, 2])
+    sel = select_next(st, CFG)
+    # user 2's last stage produced the newest node, so nothing newer can trigger its reuse.
+    assert not reuse_triggered(st, 2)
+    assert (sel.user, sel.start) == (1, 1)
+    chain = select_next(st, TraversalConfig(c_lo=0.6, c_stop=0.9, branch=False, stage_steps=10, budget_steps=1000))
+    assert (chain.user, chain.start) == (1, 2)
+
+
+def test_reuse_trigger_and_cap():
+    # user 1 was optimised from node 0 (comp .62) producing node 1 (.64); node 2 from user 0's stage scores .8
+    comp = [[0.95, 0.62], [0.95, 0.64], [0.97, 0.8]]
+    base = dict(users=[None, 1, 0], parents=[None, 0, 0])
+    st = state_from(comp, **base, uses=[1, 1], last_start=[0, 0], last_stage=[2, 1])
+    assert reuse_triggered(st, 1)
+    sel = select_next(st, CFG)
+    assert (sel.user, sel.start, sel.reuse) == (1, 2, True)
+    # q = 1 (No reuse) or uses already at q: not selectable -> no candidate
+    assert select_next(st, TraversalConfig(q=1, stage_steps=10, budget_steps=1000)) is None
+    st2 = state_from(comp, **base, uses=[1, 2], last_start=[0, 0], last_stage=[2, 1])
+    assert select_next(st2, CFG) is None
+    # the user's own new checkpoint does not trigger reuse, nor does a newer one that is not better
+    st3 = state_from([[0.95, 0.62], [0.95, 0.64], [0.97, 0.6]], **base, uses=[1, 1], last_start=[0, 0],
+                     last_stage=[2, 1])
+    assert not reuse_triggered(st3, 1)
+
+
+def test_stop_conditions():
+    assert stop_reason(state_from([[0.9, 0.95]]), CFG) == "coverage"
+    assert stop_reason(state_from([[0.5, 0.95]], steps_used=1000), CFG) == "budget"
+    assert stop_reason(state_from([[0.5, 0.95]], steps_used=990), CFG) is None
+    assert select_next(state_from([[0.5, 0.95]]), CFG) is None  # only user 0 is below c_stop, not admissible
+
+
+def test_serve_is_argmax_with_recent_ties():
+    comp = np.array([[0.1, 0.9, 0.3], [0.8, 0.9, 0.2], [0.8, 0.1, 0.25]])
+    assert serve(comp).tolist() == [2, 1, 0]
+    assert np.allclose(coverage(comp), [0.8, 0.9, 0.3])
+
+
+# ---------------------------------------------------------------------- the loop in a toy world
+TARGETS = np.array([0.0, 0.7, 1.4, 2.1, 2.8, 3.5, 6.5])  # neighbours 0.7 apart: comp exp(-0.49) = 0.61 >= c_lo
+
+
+def speed(p: ActorCritic) -> float:
+    return float(p.p["log_std"][0])
+
+
+def toy_stage(start: ActorCritic, user: int, k: int):
+    s = speed(start)
+    new = start.copy()
+    new.p["log_std"][0] = s + float(np.clip(TARGETS[user] - s, -1.0, 1.0))
+    return new, 10, {"kl_ref": abs(speed(new) - s)}
+
+
+def toy_probe(policy: ActorCritic, index: int) -> np.ndarray:
+    return np.exp(-((speed(policy) - TARGETS) ** 2))
+
+
+def pi0() -> ActorCritic:
+    p = ActorCritic(3, 1, hidden=4, seed=0)
+    p.p["log_std"][0] = 0.0
+    return p
+
+
+def test_toy_traversal_climbs_and_wake_is_tree(tmp_path):
+    cfg = TraversalConfig(c_lo=0.6, c_stop=0.9, q=2, stage_steps=10, budget_steps=400)
+    events = []
+    res = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=tmp_path, callback=events.append).run()
+    assert wake_is_tree(res.wake)
+    assert res.state.stop_reason == "no_candidate"  # user 6 (6.5) is 2.5 beyond the last stepping stone
+    cov = res.coverage
+    assert np.all(cov[:6] >= 0.9) and cov[6] < 0.6
+    # stepping stones: each user's served checkpoint descends from those of slower users
+    served = res.assignment
+    assert [speed(res.policies[w]) for w in served[:6]] == pytest.approx(TARGETS[:6], abs=1e-6)
+    ancestors = set()
+    w = served[5]
+    while w is not None:
+        ancestors.add(int(w))
+        w = res.wake[w].parent
+    assert {int(served[u]) for u in range(1, 5)} <= ancestors
+    assert [e["event"] for e in events][-1] == "done"
+    assert all(n.kl_ref is not None for n in res.wake[1:])
+
+
+def test_budget_stop_and_chain(tmp_path):
+    cfg = TraversalConfig(stage_steps=10, budget_steps=30)
+    res = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe).run()
+    assert res.state.stop_reason == "budget" and len(res.wake) == 4 and res.state.steps_used == 30
+    chain = Traversal(TraversalConfig(stage_steps=10, budget_steps=400, branch=False), len(TARGETS), pi0(),
+                      toy_stage, toy_probe).run()
+    assert all(n.parent == n.index - 1 for n in chain.wake[1:])
+    assert max(chain.state.uses) == 1
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_after_kill_gives_same_wake(tmp_path):
+    cfg = TraversalConfig(c_lo=0.6, c_stop=0.9, q=2, stage_steps=10, budget_steps=400)
+    full = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe).run()
+
+    def kill_at_stage_3(ev):
+        if ev["event"] == "stage_start" and ev["stage"] == 3:
+            raise Killed
+
+    d = tmp_path / "run"
+    with pytest.raises(Killed):
+        Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=d, callback=kill_at_stage_3).run()
+    partial = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=d)
+    assert len(partial.state.wake) == 3 and partial.state.stop_reason is None
+    resumed = partial.run()
+    key = lambda r: [(n.parent, n.user, n.stage, n.steps) for n in r.wake]  # noqa: E731
+    assert key(resumed) == key(full)
+    assert resumed.assignment.tolist() == full.assignment.tolist()
+    assert resumed.state.comp == full.state.comp
+    # a finished run re-opened does nothing more
+    again = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=d).run()
+    assert key(again) == key(full)
+    with pytest.raises(ValueError, match="config"):
+        Traversal(TraversalConfig(c_lo=0.5), len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=d)
+
+
+def test_bad_probe_row_fails_loudly():
+    with pytest.raises(ValueError, match="comp row"):
+        Traversal(CFG, 3, pi0(), toy_stage, lambda p, i: np.array([0.5, np.nan, 0.1])).run()
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="q must"):
+        TraversalConfig(q=0)
+    with pytest.raises(ValueError, match="c_lo"):
+        TraversalConfig(c_lo=1.5)
