@@ -177,6 +177,11 @@ def run_cmd(task: str = TaskOpt, users: int = typer.Option(12, help="population 
         res = run_setting(task, users, feedback, method, seed, profile, out, data_dir, _parse_overrides(set_), tag)
     except ValueError as e:
         _fail(str(e))
+    if "targets" in res:  # random-order
+        _emit(res, as_json, "\n".join(f"user {r['user']} target {r['target']:.2f}: order {r['order']} "
+                                      f"G {r['G_random_order']:.3f} (CurriPO {r['curriculum']}: {r['G_curripo']:.3f})"
+                                      for r in res["targets"]))  # fmt: skip
+        return
     _emit(res, as_json, f"{res['method']} {res['task']} N={users} {feedback} seed {seed}: W_util {res['W_util']:.3f} "
                         f"W_nash {res['W_nash']:.3f} W_egal {res['W_egal']:.3f}, {res['env_steps']:,} env steps, "
                         f"{res['wall_time_s']:.0f} s")  # fmt: skip

@@ -57,8 +57,9 @@ class RunProfile:
 PROFILES: dict[str, RunProfile] = {
     # the paper's budgets (Implementation Details, Appendix Baselines)
     "paper": RunProfile(pool="paper", stage_steps=400_000, budget_steps=9_600_000, rm_steps=1_200_000),
-    # HC-1D N=12 in about 20 minutes per method on 2 cores: half of B, the paper's stage and RM budgets
-    "quick": RunProfile(pool="paper", stage_steps=400_000, budget_steps=4_800_000, rm_steps=1_200_000),
+    # HC-1D N=12 in about 20 minutes per method on 2 cores (~5K PPO steps/s): half of B at the paper's
+    # stage budget, and RM / RM+RND at the same total (12 x 400K = 4.8M; the paper's 1.2M per user is `paper`)
+    "quick": RunProfile(pool="paper", stage_steps=400_000, budget_steps=4_800_000, rm_steps=400_000),
     # seconds: wiring checks only (tests), nothing to read into the numbers
     "tiny": RunProfile(pool="tiny", stage_steps=2048, budget_steps=6144, rm_steps=2048, probe_episodes=2,
                        probe_steps=100, eval_episodes=2, eval_horizon=100, bank_pairs=300, bank_max_steps=100),
@@ -71,7 +72,7 @@ TRAVERSAL_METHODS = {
     "no-kl": {"beta": 0.0},
 }
 BASELINE_METHODS = {"rm": 0.0, "rm-rnd": 1.0}
-METHODS = tuple(TRAVERSAL_METHODS) + tuple(BASELINE_METHODS)
+METHODS = tuple(TRAVERSAL_METHODS) + tuple(BASELINE_METHODS) + ("random-order",)
 
 
 def run_name(task: str, users: int, feedback: str, method: str, seed: int, profile: str, tag: str = "") -> str:
@@ -210,6 +211,64 @@ def run_baseline_method(task, bank, stats, pop, method: str, seed: int, prof: Ru
     }
 
 
+def curriculum_of(wake: list[dict], checkpoint: int) -> list[int]:
+    """The users of the stages on the wake path from pi_0 to ``checkpoint``, in order."""
+    users = []
+    w = checkpoint
+    while wake[w]["parent"] is not None:
+        users.append(wake[w]["user"])
+        w = wake[w]["parent"]
+    return users[::-1]
+
+
+def run_random_order(task, bank, stats, pop, seed: int, prof: RunProfile, work: Path, curripo: dict, ev: EvalConfig,
+                     log: Log, ppo_cfg: PPOConfig, n_targets: int = 3) -> dict:  # fmt: skip
+    """Random Order (Appendix, Analysis on Ordering): for the hardest users CurriPO served through a
+    curriculum of at least two stages, permute the curriculum's intermediate reward models (the final
+    stage's stays last), run the same number of KL-anchored stages of the same budget, each from the
+    preceding checkpoint, and measure the target user's G at the end against CurriPO's."""
+    tcfg = TraversalConfig(**curripo["config"]["traversal"])
+    stage = ppo_stage(task, bank, stats, ppo_cfg, tcfg, seed + 7777)
+    wake = curripo["wake"]
+    cands = []
+    for u, row in enumerate(curripo["per_user"]):
+        cur = curriculum_of(wake, row["checkpoint"])
+        if len(cur) >= 3:  # at least two intermediate stages, so a permutation can differ
+            cands.append((float(pop.targets[u, 0]), u, cur))
+    chosen = sorted(cands, reverse=True)[:n_targets]
+    if not chosen:
+        raise ValueError("CurriPO served no user through a curriculum of 3 or more stages; nothing to permute")
+    rng = np.random.default_rng(seed + 4242)
+    work.mkdir(parents=True, exist_ok=True)
+    rows, steps_all = [], 0
+    for target, u, cur in chosen:
+        inter = list(cur[:-1])
+        perm = list(inter)
+        for _ in range(100):  # a permutation that differs from CurriPO's order
+            rng.shuffle(perm)
+            if perm != inter:
+                break
+        order = perm + [cur[-1]]
+        path = work / f"user_{u:03d}.safetensors"
+        if path.exists():
+            pol, _ = load_checkpoint(path)
+        else:
+            pol = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed)
+            for k, v in enumerate(order, start=1):
+                pol, steps, _ = stage(pol, v, 1000 * (u + 1) + k)
+                steps_all += steps
+                log(f"random order for user {u} ({target:.2f}): stage {k}/{len(order)} on user {v} "
+                    f"({pop.targets[v, 0]:.2f})")  # fmt: skip
+            tmp = path.with_name(path.name + ".tmp")
+            save_checkpoint(tmp, pol, {"user": u, "order": order})
+            os.replace(tmp, path)
+        G, se, _ = evaluate_policy(task, pol, pop, ev.episodes, ev.horizon, seed=seed * 977 + 5000 + u)
+        rows.append({"user": u, "target": target, "curriculum": cur, "order": order, "G_random_order": float(G[u]),
+                     "G_se": float(se[u]), "G_curripo": float(curripo["per_user"][u]["G"])})  # fmt: skip
+    return {"config": {"traversal": asdict(tcfg), "curripo_run": curripo.get("_file")}, "targets": rows,
+            "env_steps": int(steps_all)}  # fmt: skip
+
+
 def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0, profile: str = "quick",
                 out: str | os.PathLike = "runs", data_dir=None, overrides: dict | None = None, tag: str = "",
                 log: Log | None = None) -> dict:  # fmt: skip
@@ -250,6 +309,16 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
     ev = EvalConfig(episodes=prof.eval_episodes, horizon=prof.eval_horizon)
     ppo_cfg = PPOConfig()
     L = pool.segments.length
+    if method == "random-order":
+        src = out / f"{run_name(t.name, users, feedback, 'curripo', seed, profile)}.json"
+        if not src.exists():
+            raise ValueError(f"random-order permutes CurriPO's curriculum: run --method curripo first ({src} is missing)")
+        curripo = json.loads(src.read_text())
+        curripo["_file"] = src.name
+        body = run_random_order(t, bank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg)
+        result = {"method": "random-order" + tag, "task": t.name, "users": users, "feedback": feedback, "seed": seed,
+                  "profile": profile, **body, "wall_time_s": round(time.perf_counter() - t_all, 1)}  # fmt: skip
+        return _write_result(out, name, result, log)
     if method in TRAVERSAL_METHODS:
         body = run_traversal_method(t, bank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L)
     else:
@@ -264,11 +333,15 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
     }  # fmt: skip
     result["config"] = {**result["config"], "profile": asdict(prof), "eval": asdict(ev), "bank": asdict(bank_cfg),
                         "overrides": overrides}  # fmt: skip
+    log(f"[{name}] W_util {result['W_util']:.3f}  W_nash {result['W_nash']:.3f}  W_egal {result['W_egal']:.3f}")
+    return _write_result(out, name, result, log)
+
+
+def _write_result(out: Path, name: str, result: dict, log: Log) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.json"
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(result, indent=1))
     os.replace(tmp, path)
-    log(f"[{name}] W_util {result['W_util']:.3f}  W_nash {result['W_nash']:.3f}  W_egal {result['W_egal']:.3f}  "
-        f"({result['wall_time_s']:.0f}s) -> {path}")  # fmt: skip
+    log(f"[{name}] {result['wall_time_s']:.0f}s -> {path}")
     return result

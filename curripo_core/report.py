@@ -24,8 +24,9 @@ LABEL = {"rm": "RM", "rm-rnd": "RM+RND", "vpl": "VPL", "cpl": "CPL", "ipl": "IPL
 REQUIRED = ("method", "task", "users", "feedback", "seed", "W_util", "W_nash", "W_egal", "per_user", "wall_time_s")
 
 
-def load_results(directory: str | Path) -> list[dict]:
-    """Every results JSON directly in ``directory`` (the state sub-directories are skipped)."""
+def load_results(directory: str | Path, random_order: list | None = None) -> list[dict]:
+    """Every results JSON directly in ``directory`` (the state sub-directories are skipped); the
+    random-order runs go to ``random_order`` when given."""
     d = Path(directory)
     if not d.is_dir():
         raise ValueError(f"{d} is not a directory of results (curripo run --out DIR)")
@@ -35,6 +36,10 @@ def load_results(directory: str | Path) -> list[dict]:
             r = json.loads(p.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"{p} is not valid JSON: {e}") from e
+        if isinstance(r, dict) and "targets" in r and random_order is not None:
+            r["_file"] = p.name
+            random_order.append(r)
+            continue
         if not isinstance(r, dict) or any(k not in r for k in REQUIRED):
             continue
         r["_file"] = p.name
@@ -171,7 +176,8 @@ def _wake_tree(r: dict, path: Path) -> None:
 def write_report(directory: str | Path) -> dict:
     """Write ``report.md`` and figures into ``directory``; returns {report, runs, figures}."""
     d = Path(directory)
-    runs = load_results(d)
+    ro: list[dict] = []
+    runs = load_results(d, ro)
     groups = _group(runs)
     fig_dir = d / "figures"
     fig_dir.mkdir(exist_ok=True)
@@ -189,6 +195,16 @@ def write_report(directory: str | Path) -> dict:
     if pool:
         md += ["## Baselines served from their own pool (Tables 3/4 shape; Eq. serve over the method's policies)", ""]
         md += pool + [""]
+    if ro:
+        md += ["## Random Order (Appendix, Analysis on Ordering): the target user's G_u", "",
+               "| setting | user | target | CurriPO curriculum (users) | permuted order | CurriPO G | Random Order G |",
+               "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in ro:
+            for t in r["targets"]:
+                md.append(f"| {r['task'].upper()} N={r['users']} {r['feedback']} s{r['seed']} | {t['user']} | "
+                          f"{t['target']:.2f} | {t['curriculum']} | {t['order']} | {t['G_curripo']:.3f} | "
+                          f"{t['G_random_order']:.3f} |")  # fmt: skip
+        md.append("")
     figures = []
     for (task, n, f, seed), rs in sorted(_settings(runs).items()):
         stem = f"{task}-n{n}-{f}-s{seed}"
