@@ -293,6 +293,12 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
     out = Path(out)
     name = run_name(t.name, users, feedback, method, seed, profile, tag)
     work = out / name
+    if method == "random-order":
+        src = out / f"{run_name(t.name, users, feedback, 'curripo', seed, profile)}.json"
+        if not src.exists():
+            raise ValueError(f"random-order permutes CurriPO's curriculum: run --method curripo first ({src} is missing)")
+        curripo = json.loads(src.read_text())
+        curripo["_file"] = src.name
     bank_cfg = BankConfig()
     if prof.bank_max_steps:
         bank_cfg = replace(bank_cfg, max_steps=prof.bank_max_steps)
@@ -310,11 +316,6 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
     ppo_cfg = PPOConfig()
     L = pool.segments.length
     if method == "random-order":
-        src = out / f"{run_name(t.name, users, feedback, 'curripo', seed, profile)}.json"
-        if not src.exists():
-            raise ValueError(f"random-order permutes CurriPO's curriculum: run --method curripo first ({src} is missing)")
-        curripo = json.loads(src.read_text())
-        curripo["_file"] = src.name
         body = run_random_order(t, bank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg)
         result = {"method": "random-order" + tag, "task": t.name, "users": users, "feedback": feedback, "seed": seed,
                   "profile": profile, **body, "wall_time_s": round(time.perf_counter() - t_all, 1)}  # fmt: skip

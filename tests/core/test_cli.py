@@ -108,6 +108,8 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     (["--set", "c_low=0.5"], "unknown traversal field"),
     (["--set", "c_lo"], "field=value"),
     (["--method", "rm", "--set", "q=1"], "traversal methods only"),
+    (["--set", "q=0"], "q must be"),
+    (["--method", "random-order"], "run --method curripo first"),
 ])
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
     p = run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(tmp_path)] + args,
@@ -119,3 +121,13 @@ def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
 def test_report_of_an_empty_directory_fails(data_dir, tmp_path):
     p = run(["report", str(tmp_path)], data_dir, check=False)
     assert p.returncode == 2 and "no results JSON" in p.stderr
+
+
+def test_curriculum_of_follows_parents():
+    from curripo_core.experiments import curriculum_of
+
+    wake = [{"parent": None, "user": None}, {"parent": 0, "user": 4}, {"parent": 1, "user": 2},
+            {"parent": 0, "user": 7}, {"parent": 2, "user": 9}]
+    assert curriculum_of(wake, 4) == [4, 2, 9]
+    assert curriculum_of(wake, 3) == [7]
+    assert curriculum_of(wake, 0) == []
