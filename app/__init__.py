@@ -1,1 +1,3 @@
-"""The curripo web service (FastAPI). Built on curripo_core; see ../DESIGN in shared/ for the plan."""
+"""The curripo web service (FastAPI + SQLModel + Alembic) over curripo_core."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,86 @@
+"""Annotated dependencies: the database session, the caller (admin or a user), the runtime."""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from dataclasses import dataclass
+from typing import Annotated, Iterator
+
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlmodel import Session, select
+
+from ..models import User
+
+bearer = HTTPBearer(auto_error=False)
+
+
+def hash_token(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    with Session(request.app.state.engine, expire_on_commit=False) as s:
+        yield s
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+@dataclass
+class Caller:
+    admin: bool
+    user: User | None = None
+
+    def may_act_as(self, user_id: int) -> bool:
+        return self.user is not None and self.user.id == user_id
+
+
+def get_caller(request: Request, session: SessionDep,
+               cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Caller:  # fmt: skip
+    if cred is None or cred.scheme.lower() != "bearer" or not cred.credentials:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer token (Authorization: Bearer <token>)",
+                            headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
+    if secrets.compare_digest(cred.credentials, request.app.state.admin_token):
+        return Caller(admin=True)
+    user = session.exec(select(User).where(User.token_hash == hash_token(cred.credentials))).first()
+    if user is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid token", headers={"WWW-Authenticate": "Bearer"})
+    return Caller(admin=False, user=user)
+
+
+CallerDep = Annotated[Caller, Depends(get_caller)]
+
+
+def require_admin(caller: CallerDep) -> Caller:
+    if not caller.admin:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs the admin token")
+    return caller
+
+
+AdminDep = Annotated[Caller, Depends(require_admin)]
+
+
+def not_found(what: str, ident: int) -> HTTPException:
+    return HTTPException(status.HTTP_404_NOT_FOUND, f"{what} {ident} not found")
+
+
+def user_or_admin(caller: Caller, session: Session, user_id: int) -> User:
+    """The user ``user_id`` if the caller is that user or the admin; another user's id reads as 404,
+    exactly like an unknown id, so ids of others cannot be probed."""
+    if not (caller.admin or caller.may_act_as(user_id)):
+        raise not_found("user", user_id)
+    user = session.get(User, user_id)
+    if user is None:
+        raise not_found("user", user_id)
+    return user
+
+
+def self_only(caller: Caller, session: Session, user_id: int) -> User:
+    """Only the user itself (queries, preferences, actions); anyone else: 404 (admin: 403)."""
+    if caller.admin:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "only the user itself may do this (use its token)")
+    if not caller.may_act_as(user_id):
+        raise not_found("user", user_id)
+    return caller.user

@@ -1,0 +1,75 @@
+"""Each user's served policy (Eq. serve): its reference, its weights, and actions from it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, ConfigDict, Field
+from sqlmodel import select
+
+from ...models import Assignment, Checkpoint
+from ..deps import CallerDep, SessionDep, not_found, self_only, user_or_admin
+
+router = APIRouter(tags=["policies"])
+
+
+class ActBody(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    observation: list[float] | None = None
+    observations: list[list[float]] | None = None
+    deterministic: bool = True
+
+
+def _assigned(session, user_id: int) -> tuple[Assignment, Checkpoint]:
+    asg = session.get(Assignment, user_id)
+    if asg is None:
+        raise HTTPException(404, f"user {user_id} has no policy yet: a traversal must finish first")
+    return asg, session.get(Checkpoint, asg.checkpoint_id)
+
+
+@router.get("/users/{user_id}/policy")
+def get_policy(user_id: int, session: SessionDep, caller: CallerDep) -> dict:
+    user_or_admin(caller, session, user_id)
+    asg, ck = _assigned(session, user_id)
+    return {"checkpoint_id": ck.id, "competence": asg.competence, "traversal_id": asg.traversal_id,
+            "obs_dim": ck.obs_dim, "act_dim": ck.act_dim}  # fmt: skip
+
+
+@router.get("/checkpoints/{checkpoint_id}/weights")
+def get_weights(checkpoint_id: int, session: SessionDep, caller: CallerDep):
+    ck = session.get(Checkpoint, checkpoint_id)
+    if ck is not None and not caller.admin:
+        asg = session.get(Assignment, caller.user.id)
+        if asg is None or asg.checkpoint_id != checkpoint_id:
+            ck = None  # not assigned to this user: the same answer as an unknown id
+    if ck is None:
+        raise not_found("checkpoint", checkpoint_id)
+    return FileResponse(ck.path, media_type="application/octet-stream", filename=f"checkpoint-{ck.id}.safetensors")
+
+
+@router.post("/users/{user_id}/act")
+def act(user_id: int, body: ActBody, request: Request, session: SessionDep, caller: CallerDep) -> dict:
+    self_only(caller, session, user_id)
+    if (body.observation is None) == (body.observations is None):
+        raise HTTPException(422, "send exactly one of observation (a list) or observations (a list of lists)")
+    asg, ck = _assigned(session, user_id)
+    batch = body.observations if body.observations is not None else [body.observation]
+    limit = request.app.state.settings.max_batch
+    if not batch:
+        raise HTTPException(422, "observations is empty")
+    if len(batch) > limit:
+        raise HTTPException(413, f"at most {limit} observations per request, got {len(batch)}")
+    for i, o in enumerate(batch):
+        if len(o) != ck.obs_dim:
+            raise HTTPException(422, f"observation {i} has {len(o)} entries, this policy takes {ck.obs_dim}")
+        if not all(math.isfinite(x) for x in o):
+            raise HTTPException(422, f"observation {i} holds NaN or infinity")
+    pol = request.app.state.policies.get(ck.id, ck.path)
+    obs = np.asarray(batch, dtype=np.float64)
+    a = pol.act(obs, request.app.state.rng, deterministic=body.deterministic)
+    if body.observations is None:
+        return {"action": a[0].tolist()}
+    return {"actions": a.tolist()}

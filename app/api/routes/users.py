@@ -1,0 +1,129 @@
+"""Users, their queries and preferences, and the link a person labels through."""
+
+from __future__ import annotations
+
+import secrets
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Request, Response, status
+from sqlalchemy import func
+from sqlalchemy.exc import IntegrityError
+from sqlmodel import select
+
+from ...models import (Assignment, Preference, PreferenceBody, PreferenceItem, PolicyRef, Query, QueryPublic,
+                       RewardModel, RewardModelPublic, Segment, User, UserCreate, UserCreated, UserPublic)  # fmt: skip
+from ..deps import AdminDep, CallerDep, SessionDep, hash_token, self_only, user_or_admin
+
+router = APIRouter(tags=["users"])
+
+
+@router.post("/users", status_code=201, response_model=UserCreated)
+def create_user(body: UserCreate, session: SessionDep, _: AdminDep) -> UserCreated:
+    token = secrets.token_urlsafe(24)
+    user = User(name=body.name, token_hash=hash_token(token))
+    session.add(user)
+    session.commit()
+    session.refresh(user)
+    return UserCreated(id=user.id, name=user.name, token=token)
+
+
+def label_count(session, user_id: int) -> int:
+    return session.exec(select(func.count()).select_from(Preference)
+                        .where(Preference.user_id == user_id, Preference.choice != "skip")).one()  # fmt: skip
+
+
+@router.get("/users/{user_id}", response_model=UserPublic)
+def get_user(user_id: int, session: SessionDep, caller: CallerDep) -> UserPublic:
+    user = user_or_admin(caller, session, user_id)
+    rm = session.exec(select(RewardModel).where(RewardModel.user_id == user_id)
+                      .order_by(RewardModel.version.desc())).first()  # fmt: skip
+    asg = session.get(Assignment, user_id)
+    return UserPublic(
+        id=user.id, name=user.name, label_count=label_count(session, user_id),
+        reward_model=None if rm is None else RewardModelPublic(version=rm.version, accuracy=rm.accuracy,
+                                                               label_count=rm.label_count),
+        policy=None if asg is None else PolicyRef(checkpoint_id=asg.checkpoint_id, competence=asg.competence,
+                                                  traversal_id=asg.traversal_id),
+    )  # fmt: skip
+
+
+@router.get("/users/{user_id}/queries/next", response_model=QueryPublic)
+def next_query(user_id: int, request: Request, session: SessionDep, caller: CallerDep) -> QueryPublic:
+    """A uniform random pair of pool segments this user has not been asked yet."""
+    self_only(caller, session, user_id)
+    pool_state = request.app.state.pool
+    pool = pool_state.get()
+    if pool is None:
+        info = request.app.state.pool_info(session)
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+                            f"the behaviour pool is still being built ({100 * info.progress:.0f}%: {info.message}); "
+                            "try again when GET /health says pool.ready",
+                            headers={"Retry-After": "30"})  # fmt: skip
+    pool_state.register_segments(session)
+    ids = session.exec(select(Segment.id).where(Segment.pool_key == pool_state.key).order_by(Segment.pool_index)).all()
+    rng = np.random.default_rng()
+    for _ in range(20):
+        a, b = rng.choice(len(ids), size=2, replace=False)
+        q = Query(user_id=user_id, seg_a=ids[int(a)], seg_b=ids[int(b)])
+        session.add(q)
+        try:
+            session.commit()
+        except IntegrityError:  # asked before: draw again
+            session.rollback()
+            continue
+        session.refresh(q)
+        return QueryPublic(query_id=q.id, segments=[q.seg_a, q.seg_b])
+    raise HTTPException(status.HTTP_409_CONFLICT, "could not find a pair this user has not been asked")
+
+
+@router.post("/users/{user_id}/preferences", status_code=201)
+def post_preferences(user_id: int, body: PreferenceBody, request: Request, response: Response, session: SessionDep,
+                     caller: CallerDep) -> dict:  # fmt: skip
+    """One answer ``{query_id, choice}`` or a batch ``{items: [...]}``; all or nothing. A query answers
+    once: the same answer again is idempotent (200), a different one 409."""
+    self_only(caller, session, user_id)
+    if body.items is not None:
+        if body.query_id is not None or body.choice is not None:
+            raise HTTPException(422, "send either {query_id, choice} or {items: [...]}, not both")
+        items = body.items
+    else:
+        if body.query_id is None or body.choice is None:
+            raise HTTPException(422, "a preference needs query_id and choice (a | b | equal | skip), or items")
+        items = [PreferenceItem(query_id=body.query_id, choice=body.choice)]
+    limit = request.app.state.settings.max_batch
+    if not items:
+        raise HTTPException(422, "items is empty")
+    if len(items) > limit:
+        raise HTTPException(413, f"at most {limit} preferences per request, got {len(items)}")
+    ids = [it.query_id for it in items]
+    if len(set(ids)) != len(ids):
+        raise HTTPException(422, "a query_id appears twice in one batch")
+    queries = {q.id: q for q in session.exec(select(Query).where(Query.id.in_(ids))).all()}
+    existing = {p.query_id: p for p in session.exec(select(Preference).where(Preference.query_id.in_(ids))).all()}
+    new = []
+    for it in items:
+        q = queries.get(it.query_id)
+        if q is None or q.user_id != user_id:
+            raise HTTPException(404, f"query {it.query_id} not found")
+        old = existing.get(it.query_id)
+        if old is not None:
+            if old.choice != it.choice:
+                raise HTTPException(409, f"query {it.query_id} was already answered {old.choice!r}")
+            continue
+        new.append(Preference(query_id=it.query_id, user_id=user_id, choice=it.choice))
+    session.add_all(new)
+    try:
+        session.commit()
+    except IntegrityError:  # a concurrent answer to the same query
+        session.rollback()
+        raise HTTPException(409, "a query in this request was answered concurrently; fetch and retry")
+    if not new:
+        response.status_code = 200
+    return {"stored": len(new), "already": len(items) - len(new), "label_count": label_count(session, user_id)}
+
+
+@router.get("/users/{user_id}/label-link")
+def label_link(user_id: int, request: Request, session: SessionDep, _: AdminDep) -> dict:
+    if session.get(User, user_id) is None:
+        raise HTTPException(404, f"user {user_id} not found")
+    return {"url": str(request.base_url).rstrip("/") + f"/label?user={user_id}"}

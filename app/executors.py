@@ -1,0 +1,187 @@
+"""What the worker runs: database rows -> core objects -> core call -> rows and artifacts.
+
+* ``pool_build``: build (or load) the configured pool and register its segments.
+* ``train_reward_models``: the users' labels -> ``Preferences`` -> one batched bank; a new
+  ``RewardModel`` version per user with its held-out accuracy (against its own labels).
+* ``traversal``: CurriPO over the bank of the latest training job; the wake, competences and
+  assignments (Eq. serve) written as rows. Its state lives in the artifact directory, so a job
+  taken up again after its worker died resumes from the last finished stage.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import func
+from sqlmodel import Session, select
+
+from curripo_core.config import BankConfig, PPOConfig
+from curripo_core.data import Preferences
+from curripo_core.experiments import make_pi0
+from curripo_core.pool import build_pool
+from curripo_core.reward_bank import compute_stats, fit_bank, load_bank, save_bank
+from curripo_core.traversal import Traversal as CoreTraversal
+from curripo_core.traversal import TraversalConfig, ppo_stage, probe_competence, serve
+
+from .jobs import Reporter
+from .models import Assignment, Checkpoint, Competence, Job, Preference, Query, RewardModel, Segment, Traversal, utcnow
+from .pool_state import PoolState
+from .settings import Settings
+
+LABEL = {"a": 1.0, "b": 0.0, "equal": 0.5}  # y = 1: the first segment (a) preferred (idx1 = a)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class Executors:
+    def __init__(self, settings: Settings, engine, pool: PoolState):
+        self.settings, self.engine, self.pool = settings, engine, pool
+
+    def table(self) -> dict:
+        return {"pool_build": self.pool_build, "train_reward_models": self.train_reward_models,
+                "traversal": self.traversal}  # fmt: skip
+
+    # ------------------------------------------------------------------ pool
+    def pool_build(self, job: Job, rep: Reporter) -> dict:
+        st = self.settings
+        p = build_pool(st.task, st.pool_profile, st.data_dir, progress=lambda f, m: rep(0.95 * f, m))
+        with Session(self.engine) as s:
+            n = self.pool.register_segments(s)
+        return {"segments": n, "path": str(p.path), "velocity": p.velocity_summary()}
+
+    # ------------------------------------------------------------------ bank
+    def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int]]:
+        pool = self.pool.get()
+        index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
+        rows = s.exec(select(Preference.user_id, Preference.choice, Query.seg_a, Query.seg_b)
+                      .join(Query, Query.id == Preference.query_id)
+                      .where(Preference.user_id.in_(users)).order_by(Preference.id)).all()  # fmt: skip
+        per: dict[int, list] = {u: [] for u in users}
+        for uid, choice, a, b in rows:
+            per[uid].append((index[b], index[a], LABEL.get(choice, np.nan)))
+        counts = [sum(1 for x in per[u] if np.isfinite(x[2])) for u in users]
+        P = max(2, max(len(v) for v in per.values()))
+        idx0 = np.zeros((len(users), P), np.int64)
+        idx1 = np.ones((len(users), P), np.int64) % max(len(pool.segments), 1)
+        y = np.full((len(users), P), np.nan, np.float32)
+        for i, u in enumerate(users):
+            for j, (i0, i1, lab) in enumerate(per[u]):
+                idx0[i, j], idx1[i, j], y[i, j] = i0, i1, lab
+        return Preferences(idx0, idx1, y, y.copy()), counts
+
+    def train_reward_models(self, job: Job, rep: Reporter) -> dict:
+        pool = self.pool.get()
+        if pool is None:
+            raise RuntimeError("the pool is not built yet; its build job must finish first")
+        users = [int(u) for u in job.params["user_ids"]]
+        with Session(self.engine) as s:
+            prefs, counts = self._labels(s, users)
+        cfg = BankConfig()
+        rep(0.0, f"fitting {len(users)} reward models", force=True)
+        fit = fit_bank(pool.segments, prefs, cfg, seed=int(job.id),
+                       progress=lambda step, mx, acc: rep(0.9 * step / mx, f"step {step}, held-out accuracy {acc:.3f}"))  # fmt: skip
+        stats = compute_stats(fit.bank, pool.segments)
+        out = self.settings.artifacts / "banks"
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"bank-job{job.id}.safetensors"
+        save_bank(path, fit.bank, stats, {"user_ids": users, "pool": str(pool.path), "job_id": job.id,
+                                          "config": asdict(cfg)})  # fmt: skip
+        with Session(self.engine) as s:
+            for i, u in enumerate(users):
+                prev = s.exec(select(func.max(RewardModel.version)).where(RewardModel.user_id == u)).one() or 0
+                acc = float(fit.accuracy[i])
+                s.add(RewardModel(user_id=u, version=prev + 1, accuracy=None if not np.isfinite(acc) else acc,
+                                  label_count=counts[i], bank_path=str(path), bank_index=i, job_id=job.id))  # fmt: skip
+            s.commit()
+        return {"bank_path": str(path), "users": users, "accuracy": [float(a) for a in fit.accuracy],
+                "steps": fit.steps}  # fmt: skip
+
+    # ------------------------------------------------------------------ traversal
+    def traversal(self, job: Job, rep: Reporter) -> dict:
+        pool = self.pool.get()
+        if pool is None:
+            raise RuntimeError("the pool is not built yet")
+        tid = int(job.params["traversal_id"])
+        with Session(self.engine) as s:
+            trav = s.get(Traversal, tid)
+            trav.status = "running"
+            s.add(trav)
+            s.commit()
+            bank_path, users = trav.bank_path, list(trav.user_ids)
+            params = dict(trav.params)
+        bank, stats, meta = load_bank(bank_path)
+        cfg = TraversalConfig(**params)
+        ppo_cfg = PPOConfig()
+
+        seed = tid
+        work = self.settings.artifacts / "traversals" / f"t{tid}"
+
+        def callback(ev: dict) -> None:
+            frac = min(ev["steps_used"] / cfg.budget_steps, 1.0)
+            if ev["event"] == "stage_start":
+                rep(frac, f"stage {ev['stage']}: user {users[ev['user']]}, {ev['steps_used']:,} steps", force=True)
+            elif ev["event"] == "stage_done":
+                self._record_wake(tid, core, users)
+                rep(frac, f"stage {ev['stage']} done; min coverage {ev['min_coverage']:.2f}", force=True)
+            else:
+                rep.check_cancel()
+
+        def stage_progress(log: dict) -> None:  # every PPO rollout: progress, heartbeat, cancel
+            rep(min(core.state.steps_used / cfg.budget_steps, 1.0), f"PPO {log['steps']:,} steps in this stage")
+
+        core = CoreTraversal(cfg, len(users), make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
+                             ppo_stage(pool.task, bank, stats, ppo_cfg, cfg, seed, progress=stage_progress),
+                             probe_competence(pool.task, bank, stats, cfg, seed, pool.segments.length),
+                             out_dir=work, callback=callback)  # fmt: skip
+        res = core.run()
+        self._record_wake(tid, core, users)
+        assignment = serve(res.state.comp_array)
+        with Session(self.engine) as s:
+            ck = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
+            comp = res.state.comp_array
+            for i, u in enumerate(users):
+                w = int(assignment[i])
+                row = s.get(Assignment, u) or Assignment(user_id=u, checkpoint_id=ck[w].id, traversal_id=tid,
+                                                         competence=0.0)  # fmt: skip
+                row.checkpoint_id, row.traversal_id, row.competence, row.updated_at = ck[w].id, tid, float(comp[w, i]), utcnow()
+                s.add(row)
+            trav = s.get(Traversal, tid)
+            trav.status, trav.stop_reason = "succeeded", res.state.stop_reason
+            trav.stage_count, trav.env_steps, trav.finished_at = len(res.wake) - 1, res.state.steps_used, utcnow()
+            s.add(trav)
+            s.commit()
+        return {"traversal_id": tid, "stop_reason": res.state.stop_reason, "stages": len(res.wake) - 1,
+                "env_steps": res.state.steps_used}  # fmt: skip
+
+    def _record_wake(self, tid: int, core: CoreTraversal, users: list[int]) -> None:
+        """Rows for every wake node not yet recorded (idempotent: a resumed job re-runs it safely)."""
+        st = core.state
+        with Session(self.engine) as s:
+            have = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
+            for node in st.wake:
+                if node.index in have:
+                    continue
+                path = core.out_dir / node.checkpoint
+                pol = core.policies[node.index]
+                c = Checkpoint(traversal_id=tid, wake_index=node.index,
+                               parent_id=None if node.parent is None else have[node.parent].id,
+                               user_id=None if node.user is None else users[node.user], stage=node.stage,
+                               path=str(path), sha256=sha256_file(path), obs_dim=pol.obs_dim, act_dim=pol.act_dim)  # fmt: skip
+                s.add(c)
+                s.flush()
+                have[node.index] = c
+                s.add_all([Competence(checkpoint_id=c.id, user_id=users[i], value=float(v))
+                           for i, v in enumerate(st.comp[node.index])])  # fmt: skip
+            trav = s.get(Traversal, tid)
+            trav.stage_count, trav.env_steps = len(st.wake) - 1, st.steps_used
+            s.add(trav)
+            s.commit()

@@ -1,0 +1,202 @@
+"""Durable jobs: rows in the ``job`` table, claimed atomically by worker processes.
+
+* ``enqueue`` writes a queued row; the API never runs heavy work itself.
+* ``claim`` takes the oldest queued job in ONE atomic statement (PostgreSQL: a ``FOR UPDATE SKIP
+  LOCKED`` sub-select; SQLite: the UPDATE holds the database write lock), so no job runs twice even
+  with several workers.
+* A running job heartbeats; ``requeue_stale`` gives a job whose worker stopped heartbeating back to
+  the queue (its executor resumes from what it saved), up to ``MAX_ATTEMPTS``, then fails it with
+  the reason.
+* ``Reporter`` is the executor's handle: progress (throttled writes) and the cancel flag.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+import traceback
+from datetime import datetime, timedelta, timezone
+from typing import Callable
+
+from sqlalchemy import DateTime, bindparam, text
+from sqlalchemy.engine import Engine
+from sqlmodel import Session, select
+
+from .models import Job, utcnow
+
+log = logging.getLogger("curripo.jobs")
+MAX_ATTEMPTS = 3
+HEARTBEAT_S = 2.0
+STALE_S = 20.0
+
+
+class Cancelled(Exception):
+    """Raised inside an executor when its job's cancel flag is set."""
+
+
+def enqueue(session: Session, kind: str, params: dict | None = None) -> Job:
+    job = Job(kind=kind, params=params or {})
+    session.add(job)
+    session.commit()
+    session.refresh(job)
+    return job
+
+
+def claim(engine: Engine, worker_id: str, kinds: tuple[str, ...] | None = None) -> int | None:
+    """Atomically mark the oldest queued job running for ``worker_id``; its id, or None."""
+    now = utcnow()
+    kind_sql = ""
+    params: dict = {"w": worker_id, "now": now}
+    if kinds:
+        kind_sql = " AND kind IN (" + ", ".join(f":k{i}" for i in range(len(kinds))) + ")"
+        params.update({f"k{i}": k for i, k in enumerate(kinds)})
+    lock = " FOR UPDATE SKIP LOCKED" if engine.dialect.name == "postgresql" else ""
+    sql = text(
+        "UPDATE job SET status = 'running', worker_id = :w, started_at = COALESCE(started_at, :now), "
+        "heartbeat_at = :now, attempts = attempts + 1 "
+        f"WHERE id = (SELECT id FROM job WHERE status = 'queued'{kind_sql} ORDER BY id LIMIT 1{lock}) "
+        "AND status = 'queued' RETURNING id"
+    )
+    sql = sql.bindparams(bindparam("now", type_=DateTime(timezone=True)))
+    with engine.begin() as conn:
+        row = conn.execute(sql, params).first()
+    return None if row is None else int(row[0])
+
+
+def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
+    """Jobs running without a heartbeat for ``stale_s``: back to queued, or failed after MAX_ATTEMPTS."""
+    cutoff = utcnow() - timedelta(seconds=stale_s)
+    out = []
+    with Session(engine) as s:
+        for job in s.exec(select(Job).where(Job.status == "running", Job.heartbeat_at < cutoff)).all():
+            if job.cancel_requested:
+                job.status, job.finished_at, job.error = "cancelled", utcnow(), "cancelled (its worker had died)"
+            elif job.attempts >= MAX_ATTEMPTS:
+                job.status, job.finished_at = "failed", utcnow()
+                job.error = f"its worker stopped heartbeating {job.attempts} times (worker {job.worker_id}); giving up"
+            else:
+                job.status, job.worker_id = "queued", None
+                job.message = f"re-queued: worker stopped heartbeating (attempt {job.attempts})"
+            s.add(job)
+            out.append(job.id)
+        s.commit()
+    return out
+
+
+class Reporter:
+    """Progress and cancel for one running job (thread-safe; DB writes at most every 0.5 s)."""
+
+    def __init__(self, engine: Engine, job_id: int):
+        self.engine, self.job_id = engine, job_id
+        self._last = 0.0
+        self._lock = threading.Lock()
+        self.cancelled = False
+
+    def __call__(self, frac: float, message: str = "", force: bool = False) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if not force and now - self._last < 0.5:
+                self.check_cancel()
+                return
+            self._last = now
+            with Session(self.engine) as s:
+                job = s.get(Job, self.job_id)
+                job.progress = float(min(max(frac, 0.0), 1.0))
+                job.message = message[:500]
+                job.heartbeat_at = utcnow()
+                self.cancelled = job.cancel_requested
+                s.add(job)
+                s.commit()
+        self.check_cancel()
+
+    def check_cancel(self) -> None:
+        if self.cancelled:
+            raise Cancelled()
+
+    def heartbeat(self) -> None:
+        with Session(self.engine) as s:
+            job = s.get(Job, self.job_id)
+            if job is None or job.status != "running":
+                return
+            job.heartbeat_at = utcnow()
+            self.cancelled = self.cancelled or job.cancel_requested
+            s.add(job)
+            s.commit()
+
+
+Executor = Callable[[Job, Reporter], dict]
+
+
+def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
+    """Run a claimed job to its end state; returns that status."""
+    rep = Reporter(engine, job_id)
+    stop = threading.Event()
+
+    def beat() -> None:
+        while not stop.wait(HEARTBEAT_S):
+            try:
+                rep.heartbeat()
+            except Exception:  # a transient DB error must not kill the heartbeat
+                log.exception("heartbeat failed")
+
+    t = threading.Thread(target=beat, daemon=True)
+    t.start()
+    with Session(engine) as s:
+        job = s.get(Job, job_id)
+        s.expunge(job)
+    status, result, error = "succeeded", None, None
+    try:
+        fn = executors.get(job.kind)
+        if fn is None:
+            raise ValueError(f"no executor for job kind {job.kind!r}")
+        result = fn(job, rep)
+    except Cancelled:
+        status, error = "cancelled", "cancelled on request"
+    except Exception as e:  # the job fails loudly, with the reason; the worker goes on
+        status, error = "failed", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
+        log.error("job %s failed: %s", job_id, e)
+    finally:
+        stop.set()
+        t.join(timeout=5)
+    with Session(engine) as s:
+        job = s.get(Job, job_id)
+        job.status, job.finished_at, job.error = status, utcnow(), error
+        if status == "succeeded":
+            job.progress, job.result = 1.0, result
+        s.add(job)
+        s.commit()
+    return status
+
+
+def worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def work_loop(engine: Engine, executors: dict[str, Executor], stop: threading.Event | None = None,
+              poll_s: float = 0.5, once: bool = False) -> None:  # fmt: skip
+    """Claim and run jobs until ``stop`` is set (or the queue is empty, with ``once``)."""
+    wid = worker_id()
+    stop = stop or threading.Event()
+    last_sweep = 0.0
+    while not stop.is_set():
+        if time.monotonic() - last_sweep > 5:
+            requeue_stale(engine)
+            last_sweep = time.monotonic()
+        jid = claim(engine, wid)
+        if jid is None:
+            if once:
+                return
+            stop.wait(poll_s)
+            continue
+        log.info("worker %s runs job %s", wid, jid)
+        run_one(engine, jid, executors)
+
+
+def as_utc(dt: datetime | None) -> datetime | None:
+    """SQLite hands back naive datetimes; they were written in UTC."""
+    if dt is None or dt.tzinfo is not None:
+        return dt
+    return dt.replace(tzinfo=timezone.utc)

@@ -1,0 +1,112 @@
+"""``create_app(settings)``: the FastAPI service. Heavy work never runs here: it is queued as job rows
+for the worker process (``curripo worker``, started beside the API by ``curripo serve``)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
+from sqlmodel import Session, select
+
+from . import __version__
+from .api.routes import health, policies, segments, users, work
+from .db import make_engine, upgrade
+from .jobs import enqueue
+from .models import Job
+from .pool_state import PoolInfo, PoolState
+from .serving import PolicyCache
+from .settings import Settings, get_settings
+
+STATIC = Path(__file__).resolve().parent.parent / "static"
+
+
+class Metrics:
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.counts: dict = defaultdict(int)
+        self.latency: dict = defaultdict(lambda: [0, 0.0])
+
+    def observe(self, route: str, method: str, code: int, seconds: float) -> None:
+        with self.lock:
+            self.counts[(route, method, code)] += 1
+            lat = self.latency[(route, method)]
+            lat[0] += 1
+            lat[1] += seconds
+
+
+def ensure_pool_job(engine, pool: PoolState) -> None:
+    """On first start with no cached pool: queue its build (once)."""
+    if pool.path.exists():
+        return
+    with Session(engine) as s:
+        pending = s.exec(select(Job).where(Job.kind == "pool_build", Job.status.in_(("queued", "running")))).first()
+        if pending is None:
+            enqueue(s, "pool_build", {})
+
+
+def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAPI:
+    settings = settings or get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    if migrate:
+        upgrade(settings.db_url)
+    engine = make_engine(settings.db_url)
+    token, created = settings.ensure_admin_token()
+    pool = PoolState(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        ensure_pool_job(engine, pool)
+        yield
+        engine.dispose()
+
+    app = FastAPI(title="curripo", version=__version__, lifespan=lifespan,
+                  description="Per-user policies from pairwise preferences (CurriPO).")  # fmt: skip
+    app.state.settings, app.state.engine, app.state.pool = settings, engine, pool
+    app.state.admin_token, app.state.admin_token_created = token, created
+    app.state.policies = PolicyCache(settings.policy_cache)
+    app.state.rng = np.random.default_rng()
+    app.state.metrics = Metrics()
+    app.state.worker_status = lambda: getattr(app.state, "worker_proc_status", lambda: "external")()
+
+    def pool_info(session: Session) -> PoolInfo:
+        if pool.path.exists():
+            return PoolInfo(True, 1.0, "ready")
+        job = session.exec(select(Job).where(Job.kind == "pool_build").order_by(Job.id.desc())).first()
+        if job is None:
+            return PoolInfo(False, 0.0, "no build job yet")
+        msg = job.message or job.status
+        if job.status == "failed":
+            msg = f"the pool build failed: {(job.error or '').splitlines()[0] if job.error else 'unknown'}"
+        return PoolInfo(False, float(job.progress), msg)
+
+    app.state.pool_info = pool_info
+
+    @app.middleware("http")
+    async def _metrics(request: Request, call_next):
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        app.state.metrics.observe(path, request.method, response.status_code, time.perf_counter() - t0)
+        return response
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        errs = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+        return JSONResponse(status_code=422, content={"detail": errs})
+
+    for r in (users.router, segments.router, work.router, policies.router, health.router):
+        app.include_router(r)
+
+    @app.get("/label", response_class=HTMLResponse, include_in_schema=False)
+    def label_page() -> str:
+        return (STATIC / "label.html").read_text()
+
+    return app

@@ -1,0 +1,59 @@
+"""The service's behaviour pool: loaded once per process from the core's cache, or reported not ready
+(with the build job's progress) until the worker has built it."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+from sqlalchemy import func
+from sqlmodel import Session, select
+
+from curripo_core.pool import Pool, load_pool, pool_path, resolve_profile
+from curripo_core.tasks import get_task
+
+from .models import Segment
+from .settings import Settings
+
+
+@dataclass
+class PoolInfo:
+    ready: bool
+    progress: float
+    message: str
+
+
+class PoolState:
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.task = get_task(settings.task)
+        name, cfg = resolve_profile(settings.pool_profile)
+        self.path = pool_path(self.task, cfg, settings.data_dir, name)
+        self._pool: Pool | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def key(self) -> str:
+        return self.path.stem
+
+    def get(self) -> Pool | None:
+        """The loaded pool, loading it from disk on first use once it exists; None while not built."""
+        if self._pool is None:
+            with self._lock:
+                if self._pool is None and self.path.exists():
+                    self._pool = load_pool(self.task, self.path)
+        return self._pool
+
+    def register_segments(self, session: Session) -> int:
+        """Make sure every pool segment has its row (id <-> pool index); returns the segment count."""
+        pool = self.get()
+        if pool is None:
+            return 0
+        have = session.exec(select(func.count()).select_from(Segment).where(Segment.pool_key == self.key)).one()
+        n = len(pool.segments)
+        if have < n:
+            known = set(session.exec(select(Segment.pool_index).where(Segment.pool_key == self.key)).all())
+            session.add_all([Segment(task=self.task.name, pool_key=self.key, pool_index=i)
+                             for i in range(n) if i not in known])  # fmt: skip
+            session.commit()
+        return n

@@ -1,0 +1,37 @@
+"""Serving: assigned checkpoints loaded once and kept in an LRU keyed by checkpoint id; numpy inference."""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+import numpy as np
+
+from curripo_core.policy import ActorCritic, load_checkpoint
+
+
+class PolicyCache:
+    def __init__(self, capacity: int = 64):
+        self.capacity = capacity
+        self._items: OrderedDict[int, ActorCritic] = OrderedDict()
+        self._lock = threading.Lock()
+        self.loads = 0
+
+    def get(self, checkpoint_id: int, path: str) -> ActorCritic:
+        with self._lock:
+            pol = self._items.get(checkpoint_id)
+            if pol is not None:
+                self._items.move_to_end(checkpoint_id)
+                return pol
+        pol, _ = load_checkpoint(path)  # outside the lock: a slow disk read never blocks other users
+        with self._lock:
+            self.loads += 1
+            self._items[checkpoint_id] = pol
+            self._items.move_to_end(checkpoint_id)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+        return pol
+
+
+def act(policy: ActorCritic, obs: np.ndarray, deterministic: bool, rng: np.random.Generator) -> np.ndarray:
+    return policy.act(obs, rng, deterministic=deterministic)

@@ -1,0 +1,191 @@
+"""The service through real HTTP handling (TestClient), on a SQLite file and on PostgreSQL."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sqlmodel import Session, func, select
+
+from app.executors import Executors
+from app.jobs import work_loop
+from app.models import Job, Preference, Query, User
+from app.pool_state import PoolState
+
+from conftest import ADMIN, auth
+
+TINY = {"stage_steps": 2048, "budget_steps": 4096, "probe_episodes": 2, "probe_steps": 100, "c_lo": 0.0}
+
+
+def run_worker(client) -> None:
+    app = client.app
+    st = app.state.settings
+    work_loop(app.state.engine, Executors(st, app.state.engine, PoolState(st)).table(), once=True)
+
+
+def make_user(client, name="ann") -> tuple[int, str]:
+    r = client.post("/users", json={"name": name}, headers=auth(ADMIN))
+    assert r.status_code == 201, r.text
+    return r.json()["id"], r.json()["token"]
+
+
+def label(client, uid, token, n, target):
+    """A scripted oracle over HTTP: prefers the segment whose mean velocity is nearer its target."""
+    for _ in range(n):
+        q = client.get(f"/users/{uid}/queries/next", headers=auth(token))
+        assert q.status_code == 200, q.text
+        a, b = q.json()["segments"]
+        va = np.mean([f[0] for f in client.get(f"/segments/{a}", headers=auth(token)).json()["features"]])
+        vb = np.mean([f[0] for f in client.get(f"/segments/{b}", headers=auth(token)).json()["features"]])
+        choice = "a" if abs(va - target) < abs(vb - target) else "b"
+        r = client.post(f"/users/{uid}/preferences", json={"query_id": q.json()["query_id"], "choice": choice},
+                        headers=auth(token))
+        assert r.status_code == 201, r.text
+
+
+def count(client, model) -> int:
+    with Session(client.app.state.engine) as s:
+        return s.exec(select(func.count()).select_from(model)).one()
+
+
+def test_whole_flow(client):
+    h = client.get("/health").json()
+    assert h["db"] == "ok" and h["pool"]["ready"] is True and h["version"]
+    users = [make_user(client, n) for n in ("ann", "bob")]
+    for (uid, tok), target in zip(users, (0.0, 1.0)):
+        label(client, uid, tok, 12, target)
+    uid, tok = users[0]
+    me = client.get(f"/users/{uid}", headers=auth(tok)).json()
+    assert me["label_count"] == 12 and me["reward_model"] is None and me["policy"] is None
+
+    r = client.post("/reward-models/train", json={}, headers=auth(ADMIN))
+    assert r.status_code == 202, r.text
+    job = r.json()["job_id"]
+    assert client.get(f"/jobs/{job}", headers=auth(ADMIN)).json()["status"] == "queued"
+    run_worker(client)
+    j = client.get(f"/jobs/{job}", headers=auth(ADMIN)).json()
+    assert j["status"] == "succeeded" and j["progress"] == 1.0, j
+    me = client.get(f"/users/{uid}", headers=auth(tok)).json()
+    assert me["reward_model"]["version"] == 1 and 0 <= me["reward_model"]["accuracy"] <= 1
+
+    r = client.post("/traversals", json={"params": TINY}, headers=auth(ADMIN))
+    assert r.status_code == 202, r.text
+    tid, job = r.json()["traversal_id"], r.json()["job_id"]
+    run_worker(client)
+    assert client.get(f"/jobs/{job}", headers=auth(ADMIN)).json()["status"] == "succeeded"
+    t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    assert t["stop_reason"] == "budget" and t["stage_count"] == 2 and len(t["wake"]) == 3
+    assert t["wake"][0]["parent_id"] is None
+    seen = set()
+    for node in t["wake"]:  # a tree in creation order
+        assert node["parent_id"] is None or node["parent_id"] in seen
+        seen.add(node["checkpoint_id"])
+    assert set(t["coverage"]) == {str(u) for u, _ in users}
+
+    pol = client.get(f"/users/{uid}/policy", headers=auth(tok)).json()
+    assert pol["traversal_id"] == tid and pol["obs_dim"] == 17 and pol["act_dim"] == 6
+    # served = the argmax of this user's competence over the wake (Eq. serve)
+    assert pol["competence"] == pytest.approx(t["coverage"][str(uid)])
+    obs = np.zeros(17).tolist()
+    a = client.post(f"/users/{uid}/act", json={"observation": obs}, headers=auth(tok))
+    assert a.status_code == 200 and len(a.json()["action"]) == 6
+    b = client.post(f"/users/{uid}/act", json={"observations": [obs, obs]}, headers=auth(tok)).json()
+    assert b["actions"][0] == pytest.approx(a.json()["action"], abs=1e-5)  # deterministic by default
+    w = client.get(f"/checkpoints/{pol['checkpoint_id']}/weights", headers=auth(tok))
+    assert w.status_code == 200 and len(w.content) > 1000
+    m = client.get("/metrics").text
+    assert "curripo_requests_total" in m and 'curripo_jobs{status="succeeded"} 2' in m
+
+
+def test_auth(client):
+    (a, ta), (b, tb) = make_user(client, "a"), make_user(client, "b")
+    assert client.post("/users", json={"name": "x"}).status_code == 401
+    assert client.post("/users", json={"name": "x"}, headers=auth("nope")).status_code == 401
+    assert client.post("/users", json={"name": "x"}, headers=auth(ta)).status_code == 403
+    assert client.get(f"/users/{a}", headers=auth(ta)).status_code == 200
+    assert client.get(f"/users/{a}", headers=auth(ADMIN)).status_code == 200
+    # another user's resources answer exactly like unknown ids
+    other = client.get(f"/users/{a}", headers=auth(tb))
+    unknown = client.get("/users/999999", headers=auth(tb))
+    assert other.status_code == unknown.status_code == 404
+    for path in (f"/users/{a}/queries/next", f"/users/{a}/policy"):
+        assert client.get(path, headers=auth(tb)).status_code == 404
+        assert client.get(path).status_code == 401
+    q = client.get(f"/users/{a}/queries/next", headers=auth(ta)).json()
+    r = client.post(f"/users/{a}/preferences", json={"query_id": q["query_id"], "choice": "a"}, headers=auth(tb))
+    assert r.status_code == 404
+    r = client.post(f"/users/{b}/preferences", json={"query_id": q["query_id"], "choice": "a"}, headers=auth(tb))
+    assert r.status_code == 404  # b cannot answer a's query
+    for path, body in (("/reward-models/train", {}), ("/traversals", {}), ("/jobs/1/cancel", None)):
+        assert client.post(path, json=body, headers=auth(ta)).status_code == 403
+    assert client.get("/jobs/1", headers=auth(ta)).status_code == 403
+    assert client.get(f"/users/{a}/label-link", headers=auth(ta)).status_code == 403
+    assert client.get(f"/users/{a}/label-link", headers=auth(ADMIN)).json()["url"].endswith(f"/label?user={a}")
+    assert client.post(f"/users/{a}/act", json={"observation": [0.0] * 17}, headers=auth(tb)).status_code == 404
+    assert client.get("/health").status_code == 200  # no auth
+
+
+def test_preferences_idempotent_conflict_and_bad_input(client):
+    uid, tok = make_user(client)
+    q1 = client.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()
+    q2 = client.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()
+    url = f"/users/{uid}/preferences"
+    assert client.post(url, json={"query_id": q1["query_id"], "choice": "equal"}, headers=auth(tok)).status_code == 201
+    again = client.post(url, json={"query_id": q1["query_id"], "choice": "equal"}, headers=auth(tok))
+    assert again.status_code == 200 and again.json()["stored"] == 0
+    clash = client.post(url, json={"query_id": q1["query_id"], "choice": "b"}, headers=auth(tok))
+    assert clash.status_code == 409 and "already answered" in clash.json()["detail"]
+    before = count(client, Preference)
+    bad = [
+        {"query_id": q2["query_id"], "choice": "maybe"},
+        {"query_id": "x", "choice": "a"},
+        {"query_id": q2["query_id"]},
+        {"query_id": 999999, "choice": "a"},
+        {"items": []},
+        {"items": [{"query_id": q2["query_id"], "choice": "a"}, {"query_id": 999999, "choice": "a"}]},
+        {"items": [{"query_id": q2["query_id"], "choice": "a"}] * 2},
+        {"items": [{"query_id": q2["query_id"], "choice": "a"}], "query_id": q2["query_id"], "choice": "a"},
+        {"query_id": q2["query_id"], "choice": "a", "extra": 1},
+        {"items": [{"query_id": i, "choice": "a"} for i in range(1, 70)]},
+    ]
+    for body in bad:
+        r = client.post(url, json=body, headers=auth(tok))
+        assert 400 <= r.status_code < 500 and "detail" in r.json(), (body, r.status_code, r.text)
+    r = client.post(url, content=b"{not json", headers={**auth(tok), "Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert count(client, Preference) == before  # nothing written by a rejected request
+    ok = client.post(url, json={"items": [{"query_id": q2["query_id"], "choice": "skip"}]}, headers=auth(tok))
+    assert ok.status_code == 201
+    assert client.get(f"/users/{uid}", headers=auth(tok)).json()["label_count"] == 1  # skip trains on nothing
+    # bad training / traversal requests
+    assert client.post("/reward-models/train", json={"user_ids": [999]}, headers=auth(ADMIN)).status_code == 404
+    assert client.post("/reward-models/train", json={"user_ids": "all"}, headers=auth(ADMIN)).status_code == 422
+    r = client.post("/traversals", json={"params": {"c_low": 0.5}}, headers=auth(ADMIN))
+    assert r.status_code == 422
+    r = client.post("/traversals", json={"params": {"q": 0}}, headers=auth(ADMIN))
+    assert r.status_code == 422
+    assert client.post("/traversals", json={}, headers=auth(ADMIN)).status_code == 409  # no bank yet
+    assert count(client, Job) == 0
+    assert client.get("/segments/999999", headers=auth(tok)).status_code == 404
+    seg = client.get(f"/segments/{q1['segments'][0]}", headers=auth(tok)).json()
+    assert seg["feature_names"] == ["velocity"] and len(seg["features"]) == seg["length"] == 25
+    assert len(seg["qpos"][0]) == 9
+
+
+def test_act_rejects_bad_observations(client):
+    """Act validation on a real assigned checkpoint (tiny traversal)."""
+    uid, tok = make_user(client)
+    label(client, uid, tok, 6, 0.5)
+    client.post("/reward-models/train", json={}, headers=auth(ADMIN))
+    run_worker(client)
+    client.post("/traversals", json={"params": {**TINY, "budget_steps": 2048}}, headers=auth(ADMIN))
+    run_worker(client)
+    url = f"/users/{uid}/act"
+    for body in ({"observation": [0.0] * 16}, {"observation": [0.0] * 18}, {"observation": ["a"] * 17},
+                 {"observations": [[0.0] * 17, [0.0] * 3]}, {}, {"observation": [0.0] * 17, "observations": []},
+                 {"observations": [[0.0] * 17] * 65}, {"observation": [0.0] * 17, "deterministic": "yes"}):
+        r = client.post(url, json=body, headers=auth(tok))
+        assert 400 <= r.status_code < 500 and "detail" in r.json(), (body, r.text)
+    for bad in (b"NaN", b"Infinity", b"-Infinity"):
+        raw = b'{"observation": [' + b", ".join([b"0.0"] * 16 + [bad]) + b"]}"
+        r = client.post(url, content=raw, headers={**auth(tok), "Content-Type": "application/json"})
+        assert r.status_code == 422 and "NaN or infinity" in r.json()["detail"], r.text
