@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 # torch first, pinned: 2.13.0 is the CPU build on this disk; an unpinned torch pulls GBs of CUDA.
 TORCH   := torch==2.13.0
 
-.PHONY: venv demo test test-slow bench clean
+.PHONY: venv serve demo test test-slow bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -17,7 +17,11 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-## main job: build the quick pool, fit a bank of 12 scripted users, print both
+## main job: the service with its embedded defaults (SQLite in ./data, one worker, quick HC-1D pool)
+serve: $(STAMP)
+	$(BIN)/curripo serve
+
+## the core's quick demo: build the quick pool, fit a bank of 12 scripted users, print both
 demo: $(STAMP)
 	$(BIN)/curripo demo --task hc-1d --users 12
 

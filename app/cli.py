@@ -11,7 +11,7 @@ import threading
 
 import typer
 
-from curripo_core.cli import app
+from curripo_core.cli import app, bench_app
 
 __all__ = ["app"]
 
@@ -63,6 +63,63 @@ def worker(once: bool = typer.Option(False, help="exit when the queue is empty")
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     work_loop(engine, Executors(st, engine, PoolState(st)).table(), stop=stop, once=once)
+
+
+@app.command("simulate")
+def simulate_cmd(url: str = typer.Option("http://127.0.0.1:8000", help="the running service"),
+                 task: str = typer.Option("hc-1d"), users: int = typer.Option(12, help="scripted users"),
+                 feedback: str = typer.Option("oracle", help="oracle | noisy"),
+                 labels: int = typer.Option(200, help="labels per user"), seed: int = typer.Option(0),
+                 budget: int = typer.Option(0, help="traversal budget in env steps (0: the service default)"),
+                 stage_steps: int = typer.Option(0, help="env steps per stage (0: the service default)"),
+                 admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
+                 as_json: bool = typer.Option(False, "--json")):  # fmt: skip
+    """Scripted users over HTTP: label, train, traverse, then measure each served policy's satisfaction."""
+    import json
+
+    from .settings import get_settings
+    from .simulate import simulate
+
+    if feedback not in ("oracle", "noisy"):
+        typer.echo("error: --feedback must be oracle or noisy", err=True)
+        raise typer.Exit(2)
+    if users < 1 or labels < 2:
+        typer.echo("error: --users must be >= 1 and --labels >= 2", err=True)
+        raise typer.Exit(2)
+    token = admin_token or get_settings().ensure_admin_token()[0]
+    params = {"stage_steps": stage_steps} if stage_steps else {}
+    try:
+        res = simulate(url, token, task, users, feedback, labels, seed, budget or None, params)
+    except (RuntimeError, ValueError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    if as_json:
+        sys.stdout.write(json.dumps(res) + "\n")
+        return
+    for u in res["per_user"]:
+        typer.echo(f"user {u['user_id']:4d} target {u['target']:.2f}: checkpoint {u['checkpoint_id']} "
+                   f"competence {u['competence']:.3f}  G {u['G']:.3f}")
+    typer.echo(f"W_util {res['W_util']:.3f}  W_nash {res['W_nash']:.3f}  W_egal {res['W_egal']:.3f}  "
+               f"({res['stages']} stages, stop: {res['stop_reason']}, {res['env_steps']:,} env steps, "
+               f"{res['wall_time_s']:.0f} s)")
+
+
+@bench_app.command("serve")
+def bench_serve_cmd(seconds: float = typer.Option(15.0, help="seconds of load per endpoint"),
+                    concurrency: int = typer.Option(32, help="concurrent keep-alive connections"),
+                    as_json: bool = typer.Option(False, "--json")):  # fmt: skip
+    """/act vs /health on loopback with a real assigned checkpoint: requests/s, p50, p99, ratio."""
+    import json
+
+    from .bench_serve import bench_serve
+
+    res = bench_serve(seconds, concurrency, log=lambda m: typer.echo(m, err=True))
+    if as_json:
+        sys.stdout.write(json.dumps(res) + "\n")
+        return
+    typer.echo(f"/act    {res['act_rps']:8.0f} req/s  p50 {res['act_p50_ms']:.2f} ms  p99 {res['act_p99_ms']:.2f} ms")
+    typer.echo(f"/health {res['health_rps']:8.0f} req/s  p50 {res['health_p50_ms']:.2f} ms  p99 {res['health_p99_ms']:.2f} ms")
+    typer.echo(f"ratio act/health {res['ratio']:.2f}; batched /act ({res['batch']} obs) {res['batch_actions_per_s']:.0f} actions/s")
 
 
 def main() -> None:  # pragma: no cover

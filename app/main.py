@@ -41,6 +41,31 @@ class Metrics:
             lat[1] += seconds
 
 
+class MetricsMiddleware:
+    """Pure ASGI (no BaseHTTPMiddleware round trip): request counts and latency by route template."""
+
+    def __init__(self, app, metrics: Metrics):
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        code = 500
+
+        async def send_wrapper(message):
+            nonlocal code
+            if message["type"] == "http.response.start":
+                code = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            route = scope.get("route")
+            self.metrics.observe(getattr(route, "path", "unmatched"), scope["method"], code, time.perf_counter() - t0)
+
+
 def ensure_pool_job(engine, pool: PoolState) -> None:
     """On first start with no cached pool: queue its build (once)."""
     if pool.path.exists():
@@ -71,6 +96,8 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.settings, app.state.engine, app.state.pool = settings, engine, pool
     app.state.admin_token, app.state.admin_token_created = token, created
     app.state.policies = PolicyCache(settings.policy_cache)
+    app.state.token_cache = {}  # token hash -> user id (tokens never change; users are never deleted)
+    app.state.assignment_cache = {}  # user id -> (expiry, checkpoint id, path, obs_dim); the worker may reassign
     app.state.rng = np.random.default_rng()
     app.state.metrics = Metrics()
     app.state.worker_status = lambda: getattr(app.state, "worker_proc_status", lambda: "external")()
@@ -88,14 +115,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
 
     app.state.pool_info = pool_info
 
-    @app.middleware("http")
-    async def _metrics(request: Request, call_next):
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        app.state.metrics.observe(path, request.method, response.status_code, time.perf_counter() - t0)
-        return response
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):

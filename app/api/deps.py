@@ -31,10 +31,10 @@ SessionDep = Annotated[Session, Depends(get_session)]
 @dataclass
 class Caller:
     admin: bool
-    user: User | None = None
+    user_id: int | None = None
 
     def may_act_as(self, user_id: int) -> bool:
-        return self.user is not None and self.user.id == user_id
+        return self.user_id is not None and self.user_id == user_id
 
 
 def get_caller(request: Request, session: SessionDep,
@@ -44,10 +44,16 @@ def get_caller(request: Request, session: SessionDep,
                             headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
     if secrets.compare_digest(cred.credentials, request.app.state.admin_token):
         return Caller(admin=True)
-    user = session.exec(select(User).where(User.token_hash == hash_token(cred.credentials))).first()
+    th = hash_token(cred.credentials)
+    cache = request.app.state.token_cache
+    uid = cache.get(th)
+    if uid is not None:
+        return Caller(admin=False, user_id=uid)
+    user = session.exec(select(User).where(User.token_hash == th)).first()
     if user is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid token", headers={"WWW-Authenticate": "Bearer"})
-    return Caller(admin=False, user=user)
+    cache[th] = user.id
+    return Caller(admin=False, user_id=user.id)
 
 
 CallerDep = Annotated[Caller, Depends(get_caller)]
@@ -77,10 +83,10 @@ def user_or_admin(caller: Caller, session: Session, user_id: int) -> User:
     return user
 
 
-def self_only(caller: Caller, session: Session, user_id: int) -> User:
+def self_only(caller: Caller, session: Session, user_id: int) -> int:
     """Only the user itself (queries, preferences, actions); anyone else: 404 (admin: 403)."""
     if caller.admin:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "only the user itself may do this (use its token)")
     if not caller.may_act_as(user_id):
         raise not_found("user", user_id)
-    return caller.user
+    return user_id

@@ -189,3 +189,26 @@ def test_act_rejects_bad_observations(client):
         raw = b'{"observation": [' + b", ".join([b"0.0"] * 16 + [bad]) + b"]}"
         r = client.post(url, content=raw, headers={**auth(tok), "Content-Type": "application/json"})
         assert r.status_code == 422 and "NaN or infinity" in r.json()["detail"], r.text
+
+
+def test_before_the_pool_is_built_queries_answer_503_and_jobs_cancel(db_url, tmp_path):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    st = Settings(data_dir=tmp_path / "empty", database_url=db_url, pool_profile="quick", admin_token=ADMIN)
+    with TestClient(create_app(st)) as client:
+        h = client.get("/health").json()
+        assert h["pool"]["ready"] is False and h["worker"]["queued_jobs"] == 1
+        uid, tok = make_user(client)
+        r = client.get(f"/users/{uid}/queries/next", headers=auth(tok))
+        assert r.status_code == 503 and "still being built" in r.json()["detail"]
+        assert client.post("/reward-models/train", json={}, headers=auth(ADMIN)).status_code == 503
+        with Session(client.app.state.engine) as s:
+            job = s.exec(select(Job).where(Job.kind == "pool_build")).one()
+        c = client.post(f"/jobs/{job.id}/cancel", headers=auth(ADMIN))
+        assert c.status_code == 200 and c.json()["status"] == "cancelled"
+        assert client.post(f"/jobs/{job.id}/cancel", headers=auth(ADMIN)).status_code == 409
+        assert client.post("/jobs/999999/cancel", headers=auth(ADMIN)).status_code == 404
+        assert count(client, Query) == 0 and count(client, User) == 1

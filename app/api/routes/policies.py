@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Request
@@ -42,7 +43,7 @@ def get_policy(user_id: int, session: SessionDep, caller: CallerDep) -> dict:
 def get_weights(checkpoint_id: int, session: SessionDep, caller: CallerDep):
     ck = session.get(Checkpoint, checkpoint_id)
     if ck is not None and not caller.admin:
-        asg = session.get(Assignment, caller.user.id)
+        asg = session.get(Assignment, caller.user_id)
         if asg is None or asg.checkpoint_id != checkpoint_id:
             ck = None  # not assigned to this user: the same answer as an unknown id
     if ck is None:
@@ -50,12 +51,28 @@ def get_weights(checkpoint_id: int, session: SessionDep, caller: CallerDep):
     return FileResponse(ck.path, media_type="application/octet-stream", filename=f"checkpoint-{ck.id}.safetensors")
 
 
+ASSIGNMENT_TTL_S = 2.0
+
+
+def _assigned_cached(request: Request, session, user_id: int) -> tuple[int, str, int]:
+    """(checkpoint id, path, obs_dim) of the user's assignment, re-read from the DB every 2 s at most
+    (a finishing traversal in the worker process may reassign)."""
+    cache = request.app.state.assignment_cache
+    now = time.monotonic()
+    hit = cache.get(user_id)
+    if hit is not None and hit[0] > now:
+        return hit[1:]
+    _, ck = _assigned(session, user_id)
+    cache[user_id] = (now + ASSIGNMENT_TTL_S, ck.id, ck.path, ck.obs_dim)
+    return ck.id, ck.path, ck.obs_dim
+
+
 @router.post("/users/{user_id}/act")
 def act(user_id: int, body: ActBody, request: Request, session: SessionDep, caller: CallerDep) -> dict:
     self_only(caller, session, user_id)
     if (body.observation is None) == (body.observations is None):
         raise HTTPException(422, "send exactly one of observation (a list) or observations (a list of lists)")
-    asg, ck = _assigned(session, user_id)
+    ck_id, ck_path, obs_dim = _assigned_cached(request, session, user_id)
     batch = body.observations if body.observations is not None else [body.observation]
     limit = request.app.state.settings.max_batch
     if not batch:
@@ -63,11 +80,11 @@ def act(user_id: int, body: ActBody, request: Request, session: SessionDep, call
     if len(batch) > limit:
         raise HTTPException(413, f"at most {limit} observations per request, got {len(batch)}")
     for i, o in enumerate(batch):
-        if len(o) != ck.obs_dim:
-            raise HTTPException(422, f"observation {i} has {len(o)} entries, this policy takes {ck.obs_dim}")
+        if len(o) != obs_dim:
+            raise HTTPException(422, f"observation {i} has {len(o)} entries, this policy takes {obs_dim}")
         if not all(math.isfinite(x) for x in o):
             raise HTTPException(422, f"observation {i} holds NaN or infinity")
-    pol = request.app.state.policies.get(ck.id, ck.path)
+    pol = request.app.state.policies.get(ck_id, ck_path)
     obs = np.asarray(batch, dtype=np.float64)
     a = pol.act(obs, request.app.state.rng, deterministic=body.deterministic)
     if body.observations is None:

@@ -1,0 +1,122 @@
+"""``curripo simulate``: a scripted population driving a running service over HTTP, end to end.
+
+Creates N scripted users, labels K queries each with the oracle or B-Pref teacher (judging from
+``GET /segments/{id}`` alone), trains the bank, runs a traversal, polls the jobs, then downloads each
+user's served checkpoint and measures its ground-truth satisfaction G_u -> W_util / W_nash / W_egal.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from curripo_core.config import TeacherConfig
+from curripo_core.metrics import evaluate_policy, welfare
+from curripo_core.policy import load_checkpoint
+from curripo_core.tasks import get_task
+from curripo_core.users import label_pair, myopic_weights, sample_population, segment_returns
+
+CHOICE = {1.0: "a", 0.0: "b", 0.5: "equal"}  # label_pair: 1.0 = xi^1 better; we pass (b, a) so xi^1 = a
+
+
+class Client:
+    def __init__(self, url: str, admin: str, timeout: float = 60.0):
+        self.http = httpx.Client(base_url=url.rstrip("/"), timeout=timeout)
+        self.admin = admin
+
+    def call(self, method: str, path: str, token: str | None = None, **kw):
+        r = self.http.request(method, path, headers={"Authorization": f"Bearer {token or self.admin}"}, **kw)
+        if r.status_code >= 400:
+            raise RuntimeError(f"{method} {path} -> {r.status_code}: {r.text[:300]}")
+        return r
+
+    def wait_job(self, job_id: int, what: str, log) -> dict:
+        from tqdm import tqdm
+
+        bar = tqdm(total=100, desc=what, file=sys.stderr, leave=True, bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+        try:
+            while True:
+                j = self.call("GET", f"/jobs/{job_id}").json()
+                bar.n = round(100 * j["progress"])
+                bar.set_postfix_str(j["message"][:60])
+                if j["status"] in ("succeeded", "failed", "cancelled"):
+                    break
+                time.sleep(1.0)
+        finally:
+            bar.close()
+        if j["status"] != "succeeded":
+            raise RuntimeError(f"{what} job {job_id} {j['status']}: {j['error']}")
+        return j
+
+
+def simulate(url: str, admin: str, task: str = "hc-1d", users: int = 12, feedback: str = "oracle", labels: int = 200,
+             seed: int = 0, budget: int | None = None, params: dict | None = None, episodes: int = 10,
+             log=lambda m: print(m, file=sys.stderr, flush=True)) -> dict:  # fmt: skip
+    t0 = time.perf_counter()
+    t = get_task(task)
+    if t.n_features > 1:
+        raise ValueError("simulate samples 1-D populations; 2-D users need the pool's feasible region")
+    pop = sample_population(t, users, seed)
+    c = Client(url, admin)
+    health = c.http.get("/health").json()
+    while not health["pool"]["ready"]:
+        log(f"waiting for the pool: {100 * health['pool']['progress']:.0f}% {health['pool']['message']}")
+        time.sleep(5)
+        health = c.http.get("/health").json()
+    rng = np.random.default_rng(seed + 99)
+    cfg = TeacherConfig()
+    seg_cache: dict[int, np.ndarray] = {}
+
+    def feats(sid: int, token: str) -> np.ndarray:
+        if sid not in seg_cache:
+            seg_cache[sid] = np.asarray(c.call("GET", f"/segments/{sid}", token).json()["features"], dtype=np.float64)
+        return seg_cache[sid]
+
+    ids, tokens = [], []
+    for u in range(users):
+        r = c.call("POST", "/users", json={"name": f"scripted-{seed}-{u} (target {pop.targets[u, 0]:.2f})"}).json()
+        ids.append(r["id"])
+        tokens.append(r["token"])
+        queries = [c.call("GET", f"/users/{r['id']}/queries/next", r["token"]).json() for _ in range(labels)]
+        rbar = None
+        if feedback == "noisy":  # the teacher's mean myopic return over the segments it was shown
+            segs = np.stack([feats(s, r["token"]) for q in queries for s in q["segments"]])
+            w = myopic_weights(segs.shape[1], cfg.myopic_gamma)
+            rbar = float(segment_returns(pop.select(u), segs, w).mean())
+        items = []
+        for q in queries:
+            a, b = q["segments"]
+            y = label_pair(pop, u, feats(b, r["token"]), feats(a, r["token"]), feedback, rbar, rng, cfg)
+            items.append({"query_id": q["query_id"], "choice": CHOICE.get(y, "skip")})
+        for i in range(0, len(items), 200):
+            c.call("POST", f"/users/{r['id']}/preferences", r["token"], json={"items": items[i:i + 200]})
+        log(f"user {u}: target {pop.targets[u, 0]:.2f}, {labels} labels")
+    job = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
+    c.wait_job(job, "reward models", log)
+    p = dict(params or {})
+    if budget:
+        p["budget_steps"] = int(budget)
+    r = c.call("POST", "/traversals", json={"params": p}).json()
+    c.wait_job(r["job_id"], "traversal", log)
+    trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()
+    G = np.zeros(users)
+    served = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for u, (uid, tok) in enumerate(zip(ids, tokens)):
+            pol = c.call("GET", f"/users/{uid}/policy", tok).json()
+            path = Path(tmp) / f"{pol['checkpoint_id']}.safetensors"
+            if not path.exists():
+                path.write_bytes(c.call("GET", f"/checkpoints/{pol['checkpoint_id']}/weights", tok).content)
+            policy, _ = load_checkpoint(path)
+            g, _, _ = evaluate_policy(t, policy, pop.select(u), episodes=episodes, seed=seed * 31 + u)
+            G[u] = g[0]
+            served.append({"user_id": uid, "target": float(pop.targets[u, 0]), "checkpoint_id": pol["checkpoint_id"],
+                           "competence": pol["competence"], "G": float(G[u])})  # fmt: skip
+    return {"task": task, "users": users, "feedback": feedback, "labels": labels, **welfare(G),
+            "traversal_id": r["traversal_id"], "stop_reason": trav["stop_reason"], "stages": trav["stage_count"],
+            "env_steps": trav["env_steps"], "per_user": served, "wall_time_s": round(time.perf_counter() - t0, 1)}  # fmt: skip

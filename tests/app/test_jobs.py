@@ -1,0 +1,129 @@
+"""Migrations, the job queue's atomic claim, and a worker killed mid-traversal (real processes)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import inspect
+from sqlmodel import Session, SQLModel, select
+
+import app.models  # noqa: F401
+from app.db import make_engine, upgrade
+from app.jobs import claim, enqueue, requeue_stale
+from app.models import Checkpoint, Job
+from conftest import ADMIN, auth
+from test_api import TINY, label, make_user, run_worker
+
+TABLES = {"user", "segment", "query", "preference", "rewardmodel", "job", "traversal", "checkpoint", "competence",
+          "assignment"}
+
+
+def test_migrations_from_empty_to_head_without_drift(db_url):
+    from alembic import command
+
+    from app.db import alembic_config
+
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    assert TABLES <= set(inspect(eng).get_table_names())
+    with eng.connect() as conn:
+        diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}), SQLModel.metadata)
+    assert diff == [], f"models and migrations disagree: {diff}"
+    command.downgrade(alembic_config(db_url), "base")
+    assert not (TABLES & set(inspect(eng).get_table_names()))
+    upgrade(db_url)  # and back up again
+    assert TABLES <= set(inspect(eng).get_table_names())
+    eng.dispose()
+
+
+def test_two_workers_never_claim_one_job(db_url):
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        ids = [enqueue(s, "noop", {"i": i}).id for i in range(60)]
+    got: dict[str, list[int]] = {"w1": [], "w2": [], "w3": []}
+    barrier = threading.Barrier(3)
+
+    def work(name):
+        barrier.wait()
+        while (jid := claim(eng, name)) is not None:
+            got[name].append(jid)
+
+    threads = [threading.Thread(target=work, args=(n,)) for n in got]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    claimed = sum(got.values(), [])
+    assert sorted(claimed) == ids  # every job once, none twice
+    with Session(eng) as s:
+        jobs = s.exec(select(Job)).all()
+        assert all(j.status == "running" and j.attempts == 1 for j in jobs)
+        assert {j.worker_id for j in jobs} <= set(got)
+    eng.dispose()
+
+
+def test_stale_job_requeued_then_failed_after_max_attempts(db_url):
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        jid = enqueue(s, "noop").id
+    for attempt in (1, 2, 3):
+        assert claim(eng, "w") == jid
+        time.sleep(0.05)
+        assert requeue_stale(eng, stale_s=0.0) == [jid]
+        with Session(eng) as s:
+            job = s.get(Job, jid)
+            assert job.attempts == attempt
+            assert job.status == ("failed" if attempt == 3 else "queued")
+    assert "stopped heartbeating 3 times" in job.error
+    eng.dispose()
+
+
+def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, settings):
+    for name, target in (("a", 0.0), ("b", 0.7), ("c", 1.4)):  # three users: three stages (each used once)
+        uid, tok = make_user(client, name)
+        label(client, uid, tok, 8, target)
+    client.post("/reward-models/train", json={}, headers=auth(ADMIN))
+    run_worker(client)
+    r = client.post("/traversals", json={"params": {**TINY, "budget_steps": 3 * 2048}}, headers=auth(ADMIN)).json()
+    env = dict(os.environ, CURRIPO_DATA_DIR=str(settings.data_dir), CURRIPO_ARTIFACT_DIR=str(settings.artifact_dir),
+               CURRIPO_DATABASE_URL=settings.db_url, CURRIPO_POOL_PROFILE="tiny", CURRIPO_ADMIN_TOKEN=ADMIN)
+    eng = client.app.state.engine
+
+    def stages() -> list[Checkpoint]:
+        with Session(eng) as s:
+            return s.exec(select(Checkpoint).where(Checkpoint.traversal_id == r["traversal_id"])
+                          .order_by(Checkpoint.wake_index)).all()
+
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "worker"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while len(stages()) < 2 and time.time() < deadline:  # pi_0 and stage 1 recorded
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = stages()
+    assert 2 <= len(before) < 4, "the worker finished before it was killed; the test needs a longer traversal"
+    with Session(eng) as s:
+        assert s.get(Job, r["job_id"]).status == "running"  # died holding the job
+    time.sleep(0.05)
+    assert requeue_stale(eng, stale_s=0.0) == [r["job_id"]]
+    run_worker(client)  # a new worker takes it up again
+    job = client.get(f"/jobs/{r['job_id']}", headers=auth(ADMIN)).json()
+    assert job["status"] == "succeeded", job
+    t = client.get(f"/traversals/{r['traversal_id']}", headers=auth(ADMIN)).json()
+    assert t["stage_count"] == 3 and t["stop_reason"] == "budget" and len(t["wake"]) == 4
+    after = stages()
+    # the stages finished before the kill were kept, not redone
+    assert [(c.id, c.sha256) for c in after[: len(before)]] == [(c.id, c.sha256) for c in before]
+    with Session(eng) as s:
+        assert s.get(Job, r["job_id"]).attempts == 2
