@@ -37,8 +37,16 @@ class Caller:
         return self.user_id is not None and self.user_id == user_id
 
 
-def get_caller(request: Request, session: SessionDep,
-               cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Caller:  # fmt: skip
+CredDep = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
+
+
+def get_caller(request: Request, session: SessionDep, cred: CredDep) -> Caller:
+    return resolve_caller(request, cred, session)
+
+
+def resolve_caller(request: Request, cred: HTTPAuthorizationCredentials | None, session: Session | None) -> Caller:
+    """Admin, or the user whose token this is (token hash -> id cached in memory; the DB only on a miss,
+    through ``session``, or a short-lived one when None)."""
     if cred is None or cred.scheme.lower() != "bearer" or not cred.credentials:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer token (Authorization: Bearer <token>)",
                             headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
@@ -49,7 +57,11 @@ def get_caller(request: Request, session: SessionDep,
     uid = cache.get(th)
     if uid is not None:
         return Caller(admin=False, user_id=uid)
-    user = session.exec(select(User).where(User.token_hash == th)).first()
+    if session is None:
+        with Session(request.app.state.engine) as own:
+            user = own.exec(select(User).where(User.token_hash == th)).first()
+    else:
+        user = session.exec(select(User).where(User.token_hash == th)).first()
     if user is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid token", headers={"WWW-Authenticate": "Bearer"})
     cache[th] = user.id

@@ -9,13 +9,12 @@ import sys
 import threading
 import time
 
-import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
 
-import app.models  # noqa: F401
+import app.models  # noqa: F401  (tables on SQLModel.metadata for the drift check)
 from app.db import make_engine, upgrade
 from app.jobs import claim, enqueue, requeue_stale
 from app.models import Checkpoint, Job

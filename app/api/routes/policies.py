@@ -8,11 +8,11 @@ import time
 import numpy as np
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, ConfigDict, Field
-from sqlmodel import select
+from pydantic import BaseModel, ConfigDict
+from sqlmodel import Session
 
 from ...models import Assignment, Checkpoint
-from ..deps import CallerDep, SessionDep, not_found, self_only, user_or_admin
+from ..deps import CallerDep, CredDep, SessionDep, not_found, resolve_caller, self_only, user_or_admin
 
 router = APIRouter(tags=["policies"])
 
@@ -54,7 +54,7 @@ def get_weights(checkpoint_id: int, session: SessionDep, caller: CallerDep):
 ASSIGNMENT_TTL_S = 2.0
 
 
-def _assigned_cached(request: Request, session, user_id: int) -> tuple[int, str, int]:
+def _assigned_cached(request: Request, user_id: int) -> tuple[int, str, int]:
     """(checkpoint id, path, obs_dim) of the user's assignment, re-read from the DB every 2 s at most
     (a finishing traversal in the worker process may reassign)."""
     cache = request.app.state.assignment_cache
@@ -62,17 +62,20 @@ def _assigned_cached(request: Request, session, user_id: int) -> tuple[int, str,
     hit = cache.get(user_id)
     if hit is not None and hit[0] > now:
         return hit[1:]
-    _, ck = _assigned(session, user_id)
+    with Session(request.app.state.engine) as session:
+        _, ck = _assigned(session, user_id)
     cache[user_id] = (now + ASSIGNMENT_TTL_S, ck.id, ck.path, ck.obs_dim)
     return ck.id, ck.path, ck.obs_dim
 
 
 @router.post("/users/{user_id}/act")
-def act(user_id: int, body: ActBody, request: Request, session: SessionDep, caller: CallerDep) -> dict:
-    self_only(caller, session, user_id)
+async def act(user_id: int, body: ActBody, request: Request, cred: CredDep) -> dict:
+    """The hot path: async, no thread hop; a warm call reads no table (token and assignment cached) and
+    runs numpy inference on the cached policy (microseconds for one observation)."""
+    self_only(resolve_caller(request, cred, None), None, user_id)
     if (body.observation is None) == (body.observations is None):
         raise HTTPException(422, "send exactly one of observation (a list) or observations (a list of lists)")
-    ck_id, ck_path, obs_dim = _assigned_cached(request, session, user_id)
+    ck_id, ck_path, obs_dim = _assigned_cached(request, user_id)
     batch = body.observations if body.observations is not None else [body.observation]
     limit = request.app.state.settings.max_batch
     if not batch:

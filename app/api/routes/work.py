@@ -13,7 +13,7 @@ from curripo_core.traversal import TraversalConfig
 
 from ...jobs import as_utc, enqueue
 from ...models import Checkpoint, Competence, Job, JobPublic, Preference, RewardModel, Traversal, User
-from ..deps import AdminDep, CallerDep, SessionDep
+from ..deps import AdminDep, SessionDep
 
 router = APIRouter(tags=["work"])
 
