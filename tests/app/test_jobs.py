@@ -14,10 +14,9 @@ from alembic.migration import MigrationContext
 from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
 
-import app.models  # noqa: F401  (tables on SQLModel.metadata for the drift check)
 from app.db import make_engine, upgrade
 from app.jobs import claim, enqueue, requeue_stale
-from app.models import Checkpoint, Job
+from app.models import Checkpoint, Job  # importing app.models registers every table for the drift check
 from conftest import ADMIN, auth
 from test_api import TINY, label, make_user, run_worker
 
