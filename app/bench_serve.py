@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -79,7 +80,7 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 256, 
         env = dict(os.environ, CURRIPO_DATA_DIR=tmp, CURRIPO_POOL_PROFILE="tiny", CURRIPO_ADMIN_TOKEN=admin,
                    CURRIPO_PORT=str(port), CURRIPO_MAX_BATCH=str(batch))  # fmt: skip
         proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)  # fmt: skip
+                                stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
         try:
             c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
             h = {"Authorization": f"Bearer {admin}"}
@@ -114,12 +115,12 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 256, 
             health = _summary(*asyncio.run(_load(port, health_req, concurrency, seconds)), seconds)
             batch_req = _request("POST", f"/users/{u['id']}/act", u["token"], {"observations": [obs] * batch})
             b = _summary(*asyncio.run(_load(port, batch_req, 4, min(seconds, 5.0))), min(seconds, 5.0))
-        finally:
-            proc.terminate()
+        finally:  # the server and its worker are one process group
+            os.killpg(proc.pid, signal.SIGTERM)
             try:
                 proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
-                proc.kill()
+                os.killpg(proc.pid, signal.SIGKILL)
     return {"act_rps": round(act["rps"], 1), "act_p50_ms": round(act["p50_ms"], 3), "act_p99_ms": round(act["p99_ms"], 3),
             "health_rps": round(health["rps"], 1), "health_p50_ms": round(health["p50_ms"], 3),
             "health_p99_ms": round(health["p99_ms"], 3), "ratio": round(act["rps"] / health["rps"], 3),

@@ -31,7 +31,8 @@ def serve(host: str = typer.Option(None, help="bind address (default CURRIPO_HOS
     if api.state.admin_token_created:
         typer.echo(f"admin token (shown once; also in {st.data_dir / 'admin_token'}, mode 0600): "
                    f"{api.state.admin_token}", err=True)  # fmt: skip
-    procs = [subprocess.Popen([sys.executable, "-m", "app.cli", "worker"]) for _ in range(max(workers, 0))]
+    procs = [subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--die-with-parent"])
+             for _ in range(max(workers, 0))]  # fmt: skip
     api.state.worker_proc_status = lambda: ("running" if procs and all(p.poll() is None for p in procs)
                                             else ("none" if not procs else "exited"))  # fmt: skip
     try:
@@ -47,8 +48,12 @@ def serve(host: str = typer.Option(None, help="bind address (default CURRIPO_HOS
 
 
 @app.command("worker")
-def worker(once: bool = typer.Option(False, help="exit when the queue is empty")):
+def worker(once: bool = typer.Option(False, help="exit when the queue is empty"),
+           die_with_parent: bool = typer.Option(False, help="the kernel kills this worker when its parent exits "
+                                                "(how `serve` starts it; a job it held resumes in the next worker)")):  # fmt: skip
     """Claim and run jobs (pool build, reward-model training, traversals) until stopped."""
+    if die_with_parent:
+        _die_with_parent()
     from .db import make_engine, upgrade
     from .executors import Executors
     from .jobs import work_loop
@@ -120,6 +125,18 @@ def bench_serve_cmd(seconds: float = typer.Option(15.0, help="seconds of load pe
     typer.echo(f"/act    {res['act_rps']:8.0f} req/s  p50 {res['act_p50_ms']:.2f} ms  p99 {res['act_p99_ms']:.2f} ms")
     typer.echo(f"/health {res['health_rps']:8.0f} req/s  p50 {res['health_p50_ms']:.2f} ms  p99 {res['health_p99_ms']:.2f} ms")
     typer.echo(f"ratio act/health {res['ratio']:.2f}; batched /act ({res['batch']} obs) {res['batch_actions_per_s']:.0f} actions/s")
+
+
+def _die_with_parent() -> None:
+    """Linux prctl(PR_SET_PDEATHSIG, SIGKILL): uvicorn re-raises SIGTERM after its graceful shutdown, so
+    `serve`'s own clean-up may never run; the kernel then still takes its workers down."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+    except OSError:  # not Linux: serve's finally block is the only clean-up
+        pass
 
 
 def main() -> None:  # pragma: no cover
