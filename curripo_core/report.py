@@ -64,12 +64,15 @@ def _group(runs: list[dict]) -> dict[tuple, list[dict]]:
     return g
 
 
-def _method_table(groups, methods, n_users: int, key: str = "W_util", with_time: bool = True) -> list[str]:
+def _method_table(groups, methods, n_users: int, key: str = "W_util", with_time: bool = True,
+                  variants: bool = False) -> list[str]:  # fmt: skip
+    """Rows: ``methods`` present (and, with ``variants``, CurriPO runs tagged e.g. ``curripo-clo0.3``)."""
     cols = [(f, t) for f in FEEDBACKS for t in TASKS]
     head = "| Method | " + " | ".join(f"{f} {t.upper()}" for f, t in cols) + (" | Time (h) |" if with_time else " |")
     lines = [head, "|" + "---|" * (len(cols) + 1 + with_time)]
     present = {m for (m, _, n, _) in groups if n == n_users}
-    for m in [m for m in methods if m in present] + sorted(present - set(methods)):
+    extra = sorted(m for m in present - set(methods) if variants and m.startswith("curripo-"))
+    for m in [m for m in methods if m in present] + extra:
         cells, times = [], []
         for f, t in cols:
             rs = groups.get((m, t, n_users, f), [])
@@ -187,9 +190,9 @@ def write_report(directory: str | Path) -> dict:
         if any(k[2] == n for k in groups):
             md += [f"## {title}", ""] + _method_table(groups, MAIN_METHODS, n) + [""]
     for n in sorted({k[2] for k in groups}):
-        if any(k[0] in ABLATIONS[:-1] and k[2] == n for k in groups):
+        if any((k[0] in ABLATIONS[:-1] or k[0].startswith("curripo-")) and k[2] == n for k in groups):
             md += [f"## Ablations (Tables 7/8 shape), N = {n}", ""]
-            md += _method_table(groups, ABLATIONS, n, with_time=False) + [""]
+            md += _method_table(groups, ABLATIONS, n, with_time=False, variants=True) + [""]
     md += ["## Welfare: utilitarian, Nash, egalitarian", ""] + _welfare_table(groups) + [""]
     pool = _pool_table(groups)
     if pool:
