@@ -140,9 +140,6 @@ POOL_PROFILES: dict[str, PoolConfig] = {
     "tiny": PoolConfig(n_policies=2, steps_per_policy=4096, n_checkpoints=2, steps_per_checkpoint=800,
                        random_steps=800),
     "quick": PoolConfig(steps_per_policy=100_000, steps_per_checkpoint=1_000, random_steps=8_000, chain=True),
-    # the paper's budgets, chained: from scratch most fast-target policies stall below 2 m/s (the paper pool's
-    # 90% velocity quantile is 1.96), which saturates pool percentiles for fast users (docs/results.md)
-    "paper-chain": PoolConfig(chain=True),
 }
 
 

@@ -60,8 +60,6 @@ PROFILES: dict[str, RunProfile] = {
     # HC-1D N=12 in about 20 minutes per method on 2 cores (~5K PPO steps/s): half of B at the paper's
     # stage budget, and RM / RM+RND at the same total (12 x 400K = 4.8M; the paper's 1.2M per user is `paper`)
     "quick": RunProfile(pool="paper", stage_steps=400_000, budget_steps=4_800_000, rm_steps=400_000),
-    # the quick budgets on the chained paper-budget pool, whose fast tail reaches further (docs/results.md)
-    "quick-chain": RunProfile(pool="paper-chain", stage_steps=400_000, budget_steps=4_800_000, rm_steps=400_000),
     # seconds: wiring checks only (tests), nothing to read into the numbers
     "tiny": RunProfile(pool="tiny", stage_steps=2048, budget_steps=6144, rm_steps=2048, probe_episodes=2,
                        probe_steps=100, eval_episodes=2, eval_horizon=100, bank_pairs=300, bank_max_steps=100),
