@@ -74,7 +74,7 @@ def _summary(lat: list[float], errors: int, seconds: float) -> dict:
             "requests": int(len(a)), "errors": int(errors)}  # fmt: skip
 
 
-def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 256, log=print) -> dict:
+def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024, log=print) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         port, admin = _free_port(), "bench-admin-token"
         env = dict(os.environ, CURRIPO_DATA_DIR=tmp, CURRIPO_POOL_PROFILE="tiny", CURRIPO_ADMIN_TOKEN=admin,

@@ -25,7 +25,7 @@ class Settings(BaseSettings):
     admin_token: str | None = Field(default=None, description="admin bearer token (generated on first start if unset)")
     host: str = "127.0.0.1"
     port: int = 8000
-    max_batch: int = Field(default=256, description="largest preference or observation batch one request may carry")
+    max_batch: int = Field(default=1024, description="largest preference or observation batch one request may carry")
     policy_cache: int = Field(default=64, description="loaded policies kept in the serving LRU")
 
     @field_validator("task")

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Request
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict
 from sqlmodel import Session
 
@@ -82,14 +81,16 @@ async def act(user_id: int, body: ActBody, request: Request, cred: CredDep) -> d
         raise HTTPException(422, "observations is empty")
     if len(batch) > limit:
         raise HTTPException(413, f"at most {limit} observations per request, got {len(batch)}")
-    for i, o in enumerate(batch):
-        if len(o) != obs_dim:
-            raise HTTPException(422, f"observation {i} has {len(o)} entries, this policy takes {obs_dim}")
-        if not all(math.isfinite(x) for x in o):
-            raise HTTPException(422, f"observation {i} holds NaN or infinity")
-    pol = request.app.state.policies.get(ck_id, ck_path)
+    bad_len = next((i for i, o in enumerate(batch) if len(o) != obs_dim), None)
+    if bad_len is not None:
+        raise HTTPException(422, f"observation {bad_len} has {len(batch[bad_len])} entries, this policy takes {obs_dim}")
     obs = np.asarray(batch, dtype=np.float64)
+    finite = np.isfinite(obs).all(axis=1)
+    if not finite.all():
+        raise HTTPException(422, f"observation {int(np.argmin(finite))} holds NaN or infinity")
+    pol = request.app.state.policies.get(ck_id, ck_path)
     a = pol.act(obs, request.app.state.rng, deterministic=body.deterministic)
+    # plain floats straight to JSON (skips FastAPI's recursive jsonable_encoder on a big batch)
     if body.observations is None:
-        return {"action": a[0].tolist()}
-    return {"actions": a.tolist()}
+        return JSONResponse({"action": a[0].tolist()})
+    return JSONResponse({"actions": a.tolist()})
