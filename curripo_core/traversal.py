@@ -173,17 +173,19 @@ def reuse_triggered(state: TraversalState, user: int) -> bool:
 def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None:
     """(u_k, w_k) by Eq. pick, or None when no admissible user can be selected.
 
-    Candidates: admissible (C_k(u) >= c_lo), not yet at c_stop, and either never optimised or
-    reuse-triggered with fewer than q uses (Chain: never optimised only). u_k is the least-covered
-    candidate (ties: lowest user index); w_k the checkpoint serving it best (ties: most recent);
-    Chain always starts from the newest checkpoint.
+    Candidates: admissible (C_k(u) >= c_lo) and either never optimised or reuse-triggered with fewer
+    than q uses (Chain: never optimised only). Users already at c_stop stay candidates, as in the
+    paper's U_k: a user "covered" by the pool-percentile measure may still be far from its target, and
+    optimising it is what moves the frontier (docs/decisions.md). u_k is the least-covered candidate
+    (ties: lowest user index); w_k the checkpoint serving it best (ties: most recent); Chain always
+    starts from the newest checkpoint.
     """
     comp = state.comp_array
     cov = coverage(comp)
     q = cfg.q if cfg.branch else 1
     cands = []
     for u in range(state.n_users):
-        if cov[u] < cfg.c_lo or cov[u] >= cfg.c_stop:
+        if cov[u] < cfg.c_lo:
             continue
         if state.uses[u] == 0 or (state.uses[u] < q and reuse_triggered(state, u)):
             cands.append(u)

@@ -40,7 +40,7 @@ CFG = TraversalConfig(c_lo=0.6, c_stop=0.9, q=2, stage_steps=10, budget_steps=10
 
 
 def test_admissible_least_covered_pick():
-    # user 0 covered .95 (>= c_stop: served), user 1 .7, user 2 .65, user 3 .3 (not admissible)
+    # user 0 covered .95, user 1 .7, user 2 .65, user 3 .3 (not admissible): the least-covered admissible
     st = state_from([[0.95, 0.7, 0.65, 0.3]], users=[None])
     sel = select_next(st, CFG)
     assert (sel.user, sel.start, sel.reuse) == (2, 0, False)
@@ -90,7 +90,8 @@ def test_stop_conditions():
     assert stop_reason(state_from([[0.9, 0.95]]), CFG) == "coverage"
     assert stop_reason(state_from([[0.5, 0.95]], steps_used=1000), CFG) == "budget"
     assert stop_reason(state_from([[0.5, 0.95]], steps_used=990), CFG) is None
-    assert select_next(state_from([[0.5, 0.95]]), CFG) is None  # only user 0 is below c_stop, not admissible
+    # user 1 is above c_stop but never optimised: still a candidate (the paper's U_k); user 0 is not admissible
+    assert select_next(state_from([[0.5, 0.95]]), CFG).user == 1
 
 
 def test_serve_is_argmax_with_recent_ties():
@@ -135,12 +136,12 @@ def test_toy_traversal_climbs_and_wake_is_tree(tmp_path):
     # stepping stones: each user's served checkpoint descends from those of slower users
     served = res.assignment
     assert [speed(res.policies[w]) for w in served[:6]] == pytest.approx(TARGETS[:6], abs=1e-6)
-    ancestors = set()
-    w = served[5]
-    while w is not None:
-        ancestors.add(int(w))
+    # stepping stones: the path from pi_0 to user 5's checkpoint optimised 0.7, 1.4, 2.1, 2.8, then 3.5
+    path, w = [], served[5]
+    while res.wake[w].parent is not None:
+        path.append(res.wake[w].user)
         w = res.wake[w].parent
-    assert {int(served[u]) for u in range(1, 5)} <= ancestors
+    assert [TARGETS[u] for u in path[::-1]] == pytest.approx([0.7, 1.4, 2.1, 2.8, 3.5])
     assert [e["event"] for e in events][-1] == "done"
     assert all(n.kl_ref is not None for n in res.wake[1:])
 
