@@ -60,7 +60,6 @@ class Executors:
 
     # ------------------------------------------------------------------ bank
     def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int]]:
-        pool = self.pool.get()
         index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
         rows = s.exec(select(Preference.user_id, Preference.choice, Query.seg_a, Query.seg_b)
                       .join(Query, Query.id == Preference.query_id)
@@ -70,8 +69,8 @@ class Executors:
             per[uid].append((index[b], index[a], LABEL.get(choice, np.nan)))
         counts = [sum(1 for x in per[u] if np.isfinite(x[2])) for u in users]
         P = max(2, max(len(v) for v in per.values()))
-        idx0 = np.zeros((len(users), P), np.int64)
-        idx1 = np.ones((len(users), P), np.int64) % max(len(pool.segments), 1)
+        idx0 = np.zeros((len(users), P), np.int64)  # padding of shorter rows: NaN labels train on nothing
+        idx1 = np.zeros((len(users), P), np.int64)
         y = np.full((len(users), P), np.nan, np.float32)
         for i, u in enumerate(users):
             for j, (i0, i1, lab) in enumerate(per[u]):

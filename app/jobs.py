@@ -45,19 +45,14 @@ def enqueue(session: Session, kind: str, params: dict | None = None) -> Job:
     return job
 
 
-def claim(engine: Engine, worker_id: str, kinds: tuple[str, ...] | None = None) -> int | None:
+def claim(engine: Engine, worker_id: str) -> int | None:
     """Atomically mark the oldest queued job running for ``worker_id``; its id, or None."""
-    now = utcnow()
-    kind_sql = ""
-    params: dict = {"w": worker_id, "now": now}
-    if kinds:
-        kind_sql = " AND kind IN (" + ", ".join(f":k{i}" for i in range(len(kinds))) + ")"
-        params.update({f"k{i}": k for i, k in enumerate(kinds)})
+    params: dict = {"w": worker_id, "now": utcnow()}
     lock = " FOR UPDATE SKIP LOCKED" if engine.dialect.name == "postgresql" else ""
     sql = text(
         "UPDATE job SET status = 'running', worker_id = :w, started_at = COALESCE(started_at, :now), "
         "heartbeat_at = :now, attempts = attempts + 1 "
-        f"WHERE id = (SELECT id FROM job WHERE status = 'queued'{kind_sql} ORDER BY id LIMIT 1{lock}) "
+        f"WHERE id = (SELECT id FROM job WHERE status = 'queued' ORDER BY id LIMIT 1{lock}) "
         "AND status = 'queued' RETURNING id"
     )
     sql = sql.bindparams(bindparam("now", type_=DateTime(timezone=True)))

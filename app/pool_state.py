@@ -7,6 +7,7 @@ import threading
 from dataclasses import dataclass
 
 from sqlalchemy import func
+from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, select
 
 from curripo_core.pool import Pool, load_pool, pool_path, resolve_profile
@@ -31,6 +32,7 @@ class PoolState:
         self.path = pool_path(self.task, cfg, settings.data_dir, name)
         self._pool: Pool | None = None
         self._lock = threading.Lock()
+        self._segment_ids: list[int] | None = None
 
     @property
     def key(self) -> str:
@@ -44,16 +46,29 @@ class PoolState:
                     self._pool = load_pool(self.task, self.path)
         return self._pool
 
+    def segment_ids(self, session: Session) -> list[int]:
+        """Segment row ids in pool order, registering the pool's rows on first use; cached per process
+        (the pool file never changes under a key), so a query draws without reading the table."""
+        if self._segment_ids is None:
+            pool = self.get()
+            if pool is None:
+                return []
+            n = len(pool.segments)
+            have = session.exec(select(func.count()).select_from(Segment).where(Segment.pool_key == self.key)).one()
+            if have < n:
+                known = set(session.exec(select(Segment.pool_index).where(Segment.pool_key == self.key)).all())
+                session.add_all([Segment(task=self.task.name, pool_key=self.key, pool_index=i)
+                                 for i in range(n) if i not in known])  # fmt: skip
+                try:
+                    session.commit()
+                except IntegrityError:  # another process registered them first
+                    session.rollback()
+            ids = session.exec(select(Segment.id).where(Segment.pool_key == self.key).order_by(Segment.pool_index)).all()
+            if len(ids) != n:
+                raise RuntimeError(f"pool {self.key} has {n} segments but {len(ids)} rows")
+            self._segment_ids = list(ids)
+        return self._segment_ids
+
     def register_segments(self, session: Session) -> int:
         """Make sure every pool segment has its row (id <-> pool index); returns the segment count."""
-        pool = self.get()
-        if pool is None:
-            return 0
-        have = session.exec(select(func.count()).select_from(Segment).where(Segment.pool_key == self.key)).one()
-        n = len(pool.segments)
-        if have < n:
-            known = set(session.exec(select(Segment.pool_index).where(Segment.pool_key == self.key)).all())
-            session.add_all([Segment(task=self.task.name, pool_key=self.key, pool_index=i)
-                             for i in range(n) if i not in known])  # fmt: skip
-            session.commit()
-        return n
+        return len(self.segment_ids(session))

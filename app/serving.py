@@ -5,8 +5,6 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
-import numpy as np
-
 from curripo_core.policy import ActorCritic, load_checkpoint
 
 
@@ -32,6 +30,3 @@ class PolicyCache:
                 self._items.popitem(last=False)
         return pol
 
-
-def act(policy: ActorCritic, obs: np.ndarray, deterministic: bool, rng: np.random.Generator) -> np.ndarray:
-    return policy.act(obs, rng, deterministic=deterministic)

@@ -95,7 +95,7 @@ def user_or_admin(caller: Caller, session: Session, user_id: int) -> User:
     return user
 
 
-def self_only(caller: Caller, session: Session, user_id: int) -> int:
+def self_only(caller: Caller, user_id: int) -> int:
     """Only the user itself (queries, preferences, actions); anyone else: 404 (admin: 403)."""
     if caller.admin:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "only the user itself may do this (use its token)")

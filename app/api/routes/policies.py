@@ -71,7 +71,7 @@ def _assigned_cached(request: Request, user_id: int) -> tuple[int, str, int]:
 async def act(user_id: int, body: ActBody, request: Request, cred: CredDep) -> dict:
     """The hot path: async, no thread hop; a warm call reads no table (token and assignment cached) and
     runs numpy inference on the cached policy (microseconds for one observation)."""
-    self_only(resolve_caller(request, cred, None), None, user_id)
+    self_only(resolve_caller(request, cred, None), user_id)
     if (body.observation is None) == (body.observations is None):
         raise HTTPException(422, "send exactly one of observation (a list) or observations (a list of lists)")
     ck_id, ck_path, obs_dim = _assigned_cached(request, user_id)

@@ -11,7 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlmodel import select
 
 from ...models import (Assignment, Preference, PreferenceBody, PreferenceItem, PolicyRef, Query, QueryPublic,
-                       RewardModel, RewardModelPublic, Segment, User, UserCreate, UserCreated, UserPublic)  # fmt: skip
+                       RewardModel, RewardModelPublic, User, UserCreate, UserCreated, UserPublic)  # fmt: skip
 from ..deps import AdminDep, CallerDep, SessionDep, hash_token, self_only, user_or_admin
 
 router = APIRouter(tags=["users"])
@@ -50,7 +50,7 @@ def get_user(user_id: int, session: SessionDep, caller: CallerDep) -> UserPublic
 @router.get("/users/{user_id}/queries/next", response_model=QueryPublic)
 def next_query(user_id: int, request: Request, session: SessionDep, caller: CallerDep) -> QueryPublic:
     """A uniform random pair of pool segments this user has not been asked yet."""
-    self_only(caller, session, user_id)
+    self_only(caller, user_id)
     pool_state = request.app.state.pool
     pool = pool_state.get()
     if pool is None:
@@ -59,8 +59,7 @@ def next_query(user_id: int, request: Request, session: SessionDep, caller: Call
                             f"the behaviour pool is still being built ({100 * info.progress:.0f}%: {info.message}); "
                             "try again when GET /health says pool.ready",
                             headers={"Retry-After": "30"})  # fmt: skip
-    pool_state.register_segments(session)
-    ids = session.exec(select(Segment.id).where(Segment.pool_key == pool_state.key).order_by(Segment.pool_index)).all()
+    ids = pool_state.segment_ids(session)
     rng = np.random.default_rng()
     for _ in range(20):
         a, b = rng.choice(len(ids), size=2, replace=False)
@@ -81,7 +80,7 @@ def post_preferences(user_id: int, body: PreferenceBody, request: Request, respo
                      caller: CallerDep) -> dict:  # fmt: skip
     """One answer ``{query_id, choice}`` or a batch ``{items: [...]}``; all or nothing. A query answers
     once: the same answer again is idempotent (200), a different one 409."""
-    self_only(caller, session, user_id)
+    self_only(caller, user_id)
     if body.items is not None:
         if body.query_id is not None or body.choice is not None:
             raise HTTPException(422, "send either {query_id, choice} or {items: [...]}, not both")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
@@ -12,7 +13,7 @@ from sqlmodel import select
 from curripo_core.traversal import TraversalConfig
 
 from ...jobs import as_utc, enqueue
-from ...models import Checkpoint, Competence, Job, JobPublic, Preference, RewardModel, Traversal, User
+from ...models import Checkpoint, Competence, Job, JobPublic, Preference, RewardModel, Traversal, User, utcnow
 from ..deps import AdminDep, SessionDep
 
 router = APIRouter(tags=["work"])
@@ -85,8 +86,6 @@ def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> di
     rows = session.exec(select(RewardModel).where(RewardModel.bank_path == rm.bank_path)
                         .order_by(RewardModel.bank_index)).all()  # fmt: skip
     users = [r.user_id for r in rows]
-    from dataclasses import asdict
-
     job = Job(kind="traversal", params={})
     session.add(job)
     session.flush()
@@ -139,8 +138,6 @@ def cancel_job(job_id: int, session: SessionDep, _: AdminDep) -> JobPublic:
         raise HTTPException(409, f"job {job_id} already {job.status}")
     job.cancel_requested = True
     if job.status == "queued":  # never started: cancelled at once; a running one stops at its next check
-        from ...models import utcnow
-
         job.status, job.finished_at, job.error = "cancelled", utcnow(), "cancelled before it started"
     session.add(job)
     session.commit()
