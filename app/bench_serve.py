@@ -3,8 +3,8 @@ concurrent keep-alive connections on ``POST /users/{id}/act`` and, in the same r
 (its peer: the cheapest authenticated-free route, same server, same client). Prints requests/s,
 p50 and p99 of both, their ratio, and the batched /act throughput in actions/s.
 
-The load generator is a raw asyncio HTTP/1.1 client (no client library in the loop), one process, so
-the numbers include its cost on the same 2 cores; both endpoints pay it alike.
+The load generator is a raw HTTP/1.1 client on asyncio streams over uvloop (no client library in the
+loop), one process, so the numbers include its cost on the same 2 cores; both endpoints pay it alike.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import time
 
 import httpx
 import numpy as np
+import uvloop
 
 
 def _free_port() -> int:
@@ -108,13 +109,13 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
             act_req = _request("POST", f"/users/{u['id']}/act", u["token"], {"observation": obs})
             health_req = _request("GET", "/health")
             for req in (act_req, health_req):  # warm-up: the LRU load, connection set-up
-                asyncio.run(_load(port, req, 4, 1.0))
+                uvloop.run(_load(port, req, 4, 1.0))
             log(f"driving /act with {concurrency} connections for {seconds:.0f} s ...")
-            act = _summary(*asyncio.run(_load(port, act_req, concurrency, seconds)), seconds)
+            act = _summary(*uvloop.run(_load(port, act_req, concurrency, seconds)), seconds)
             log(f"driving /health with {concurrency} connections for {seconds:.0f} s ...")
-            health = _summary(*asyncio.run(_load(port, health_req, concurrency, seconds)), seconds)
+            health = _summary(*uvloop.run(_load(port, health_req, concurrency, seconds)), seconds)
             batch_req = _request("POST", f"/users/{u['id']}/act", u["token"], {"observations": [obs] * batch})
-            b = _summary(*asyncio.run(_load(port, batch_req, 4, min(seconds, 5.0))), min(seconds, 5.0))
+            b = _summary(*uvloop.run(_load(port, batch_req, 4, min(seconds, 5.0))), min(seconds, 5.0))
         finally:  # the server and its worker are one process group
             os.killpg(proc.pid, signal.SIGTERM)
             try:

@@ -36,7 +36,9 @@ def serve(host: str = typer.Option(None, help="bind address (default CURRIPO_HOS
     api.state.worker_proc_status = lambda: ("running" if procs and all(p.poll() is None for p in procs)
                                             else ("none" if not procs else "exited"))  # fmt: skip
     try:
-        uvicorn.run(api, host=host or st.host, port=port or st.port, log_level="warning", access_log=False)
+        # no proxy-header rewriting: nothing here reads the client address, and it costs every request
+        uvicorn.run(api, host=host or st.host, port=port or st.port, log_level="warning", access_log=False,
+                    proxy_headers=False)
     finally:
         for p in procs:
             p.terminate()

@@ -3,6 +3,7 @@ for the worker process (``curripo worker``, started beside the API by ``curripo 
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from collections import defaultdict
@@ -32,6 +33,7 @@ class Metrics:
         self.lock = threading.Lock()
         self.counts: dict = defaultdict(int)
         self.latency: dict = defaultdict(lambda: [0, 0.0])
+        self.act_fast = 0  # /act answers given by ActFastPath (the rest of /act's count went through the route)
 
     def observe(self, route: str, method: str, code: int, seconds: float) -> None:
         with self.lock:
@@ -39,6 +41,11 @@ class Metrics:
             lat = self.latency[(route, method)]
             lat[0] += 1
             lat[1] += seconds
+
+    def observe_fast_act(self, route: str, seconds: float) -> None:
+        with self.lock:
+            self.act_fast += 1
+        self.observe(route, "POST", 200, seconds)
 
 
 class MetricsMiddleware:
@@ -66,6 +73,13 @@ class MetricsMiddleware:
             self.metrics.observe(getattr(route, "path", "unmatched"), scope["method"], code, time.perf_counter() - t0)
 
 
+class CurripoAPI(FastAPI):
+    """FastAPI with the warm /act fast path as the outermost layer of its middleware stack."""
+
+    def build_middleware_stack(self):
+        return policies.ActFastPath(super().build_middleware_stack(), self)
+
+
 def ensure_pool_job(engine, pool: PoolState) -> None:
     """On first start with no cached pool: queue its build (once)."""
     if pool.path.exists():
@@ -88,10 +102,14 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         ensure_pool_job(engine, pool)
+        # everything imported and built so far lives as long as the process: keep it out of the
+        # cyclic GC's generations, so a collection walks only what requests allocate (cuts /act's p99)
+        gc.collect()
+        gc.freeze()
         yield
         engine.dispose()
 
-    app = FastAPI(title="curripo", version=__version__, lifespan=lifespan,
+    app = CurripoAPI(title="curripo", version=__version__, lifespan=lifespan,
                   description="Per-user policies from pairwise preferences (CurriPO).")  # fmt: skip
     app.state.settings, app.state.engine, app.state.pool = settings, engine, pool
     app.state.admin_token, app.state.admin_token_created = token, created

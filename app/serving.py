@@ -5,23 +5,23 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
-from curripo_core.policy import ActorCritic, load_checkpoint
+from curripo_core.policy import ServedPolicy, load_checkpoint
 
 
 class PolicyCache:
     def __init__(self, capacity: int = 64):
         self.capacity = capacity
-        self._items: OrderedDict[int, ActorCritic] = OrderedDict()
+        self._items: OrderedDict[int, ServedPolicy] = OrderedDict()
         self._lock = threading.Lock()
         self.loads = 0
 
-    def get(self, checkpoint_id: int, path: str) -> ActorCritic:
+    def get(self, checkpoint_id: int, path: str) -> ServedPolicy:
         with self._lock:
             pol = self._items.get(checkpoint_id)
             if pol is not None:
                 self._items.move_to_end(checkpoint_id)
                 return pol
-        pol, _ = load_checkpoint(path)  # outside the lock: a slow disk read never blocks other users
+        pol = ServedPolicy(load_checkpoint(path)[0])  # outside the lock: a slow read never blocks others
         with self._lock:
             self.loads += 1
             self._items[checkpoint_id] = pol

@@ -167,6 +167,43 @@ class ActorCritic:
                 "norm_obs": self.norm_obs, "obs_clip": self.obs_clip}  # fmt: skip
 
 
+
+class ServedPolicy:
+    """A frozen, read-only copy of a policy for serving: the normaliser folded into a scale and
+    shift, the actor's weights as contiguous float32 arrays, nothing else. Gives exactly
+    ``ActorCritic.act``'s actions (tested) at about half its per-call cost for one observation."""
+
+    def __init__(self, policy: ActorCritic):
+        self.obs_dim, self.act_dim = policy.obs_dim, policy.act_dim
+        if policy.norm_obs:
+            self.shift = policy.obs_rms.mean.copy()
+            self.scale = 1.0 / np.sqrt(policy.obs_rms.var + 1e-8)
+        else:
+            self.shift, self.scale = np.zeros(policy.obs_dim), np.ones(policy.obs_dim)
+        self.clip = float(policy.obs_clip) if policy.norm_obs else np.inf
+        p = policy.p
+        self.w = [np.array(p[f"actor.{k}"], dtype=np.float32, order="C", copy=True) for k in ("w1", "b1", "w2", "b2", "w3", "b3")]
+        self.std = np.exp(np.asarray(policy.log_std, dtype=np.float32))
+        for a in (self.shift, self.scale, self.std, *self.w):
+            a.setflags(write=False)
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None, deterministic: bool = True) -> np.ndarray:
+        """Actions for raw float64 observations (n, obs_dim), clipped to [-1, 1] (as ActorCritic.act)."""
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"observations must be (n, {self.obs_dim}), got {obs.shape}")
+        z = (obs - self.shift) * self.scale
+        np.minimum(np.maximum(z, -self.clip, out=z), self.clip, out=z)
+        w1, b1, w2, b2, w3, b3 = self.w
+        x = z.astype(np.float32)
+        h = np.tanh(x @ w1 + b1)
+        h = np.tanh(h @ w2 + b2)
+        mu = h @ w3 + b3
+        if not deterministic:
+            if rng is None:
+                raise ValueError("a stochastic action needs an rng (or deterministic=True)")
+            mu = mu + self.std * rng.standard_normal(mu.shape).astype(np.float32)
+        return np.minimum(np.maximum(mu, -1.0, out=mu), 1.0, out=mu)
+
 def gaussian_log_prob(mu: np.ndarray, log_std: np.ndarray, actions: np.ndarray) -> np.ndarray:
     z = (actions - mu) * np.exp(-log_std)
     return -0.5 * np.sum(z * z, axis=1) - np.sum(log_std) - 0.5 * LOG_2PI * mu.shape[1]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from sqlmodel import Session, func, select
@@ -180,6 +182,25 @@ def test_act_rejects_bad_observations(client):
     client.post("/traversals", json={"params": {**TINY, "budget_steps": 2048}}, headers=auth(ADMIN))
     run_worker(client)
     url = f"/users/{uid}/act"
+    state = client.app.state
+
+    # warm calls are answered by the ASGI fast path, with exactly the route's answer
+    obs = np.random.default_rng(0).standard_normal(17).round(3).tolist()
+    for body in ({"observation": obs}, {"observations": [obs, [0] * 17]}, {"observation": [1] * 17}):
+        state.assignment_cache.clear()  # cold: the route answers (and fills the cache)
+        n0 = state.metrics.act_fast
+        ref = client.post(url, json=body, headers=auth(tok))
+        assert ref.status_code == 200 and state.metrics.act_fast == n0
+        warm = client.post(url, json=body, headers=auth(tok))
+        assert state.metrics.act_fast == n0 + 1, "the warm call did not take the fast path"
+        assert warm.status_code == 200 and warm.content == ref.content
+        assert warm.headers["content-type"] == ref.headers["content-type"] == "application/json"
+    noisy = client.post(url, json={"observation": obs, "deterministic": False}, headers=auth(tok)).json()
+    assert len(noisy["action"]) == 6 and noisy["action"] != ref.json()["action"]
+    n_fast = state.metrics.act_fast
+    assert f"curripo_act_fast_path_total {n_fast}" in client.get("/metrics").text
+
+    # every bad input, on warm caches, is still answered by the route (the fast path declines)
     for body in ({"observation": [0.0] * 16}, {"observation": [0.0] * 18}, {"observation": ["a"] * 17},
                  {"observations": [[0.0] * 17, [0.0] * 3]}, {}, {"observation": [0.0] * 17, "observations": []},
                  {"observations": [[0.0] * 17] * 65}, {"observation": [0.0] * 17, "deterministic": "yes"}):
@@ -189,6 +210,13 @@ def test_act_rejects_bad_observations(client):
         raw = b'{"observation": [' + b", ".join([b"0.0"] * 16 + [bad]) + b"]}"
         r = client.post(url, content=raw, headers={**auth(tok), "Content-Type": "application/json"})
         assert r.status_code == 422 and "NaN or infinity" in r.json()["detail"], r.text
+    for raw, ctype in ((b'{"observation": [0.0', "application/json"), (b"[1, 2]", "application/json"),
+                       (json.dumps({"observation": [0.0] * 17}).encode(), "text/plain"),
+                       (json.dumps({"observation": [True] * 17}).encode(), "application/json"),
+                       (json.dumps({"observation": [0.0] * 17, "extra": 1}).encode(), "application/json")):
+        r = client.post(url, content=raw, headers={**auth(tok), "Content-Type": ctype})
+        assert 400 <= r.status_code < 500 and "detail" in r.json(), (raw, r.text)
+    assert state.metrics.act_fast == n_fast
 
 
 def test_before_the_pool_is_built_queries_answer_503_and_jobs_cancel(db_url, tmp_path):

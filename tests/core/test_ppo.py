@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from curripo_core.config import PPOConfig
-from curripo_core.policy import ActorCritic, gaussian_kl, load_checkpoint, save_checkpoint
+from curripo_core.policy import ActorCritic, ServedPolicy, gaussian_kl, load_checkpoint, save_checkpoint
 from curripo_core.ppo import PPO, compute_gae, target_speed_reward, train_ppo
 from curripo_core.tasks import get_task
 
@@ -135,6 +135,23 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     save_file({"x": np.zeros(1)}, str(tmp_path / "bad.safetensors"))
     with pytest.raises(ValueError, match="not a curripo policy"):
         load_checkpoint(tmp_path / "bad.safetensors")
+
+
+def test_served_policy_acts_as_the_policy():
+    """The serving copy (normaliser folded in, float32 weights) gives the policy's own actions, also
+    for observations far outside the normaliser's clip, and the same noise for the same rng."""
+    cfg = PPOConfig(n_steps=32)
+    pol = train_ppo(HC, target_speed_reward(1.0), cfg.batch_size, cfg, seed=2).policy
+    served = ServedPolicy(pol)
+    obs = np.random.default_rng(0).standard_normal((64, 17)) * np.geomspace(0.1, 1e3, 17)
+    np.testing.assert_allclose(served.act(obs), pol.act(obs, deterministic=True), atol=1e-6)
+    np.testing.assert_allclose(served.act(obs, np.random.default_rng(3), deterministic=False),
+                               pol.act(obs, np.random.default_rng(3)), atol=1e-6)  # fmt: skip
+    assert np.abs(served.act(obs)).max() <= 1.0
+    pol.theta[:] = 0  # a frozen copy: later training of the source does not leak into what is served
+    assert not np.allclose(served.act(obs), pol.act(obs, deterministic=True))
+    with pytest.raises(ValueError, match="must be"):
+        served.act(obs[:, :5])
 
 
 def test_warm_start_rejects_wrong_env():

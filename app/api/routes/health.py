@@ -45,6 +45,8 @@ def metrics(request: Request, session: SessionDep) -> str:
     for (route, method), (n, total) in sorted(m.latency.items()):
         lines.append(f'curripo_request_seconds_count{{route="{route}",method="{method}"}} {n}')
         lines.append(f'curripo_request_seconds_sum{{route="{route}",method="{method}"}} {total:.6f}')
+    lines += ["# HELP curripo_act_fast_path_total /act answers given by the ASGI fast path (warm caches)",
+              "# TYPE curripo_act_fast_path_total counter", f"curripo_act_fast_path_total {m.act_fast}"]
     lines += ["# HELP curripo_jobs Jobs by status", "# TYPE curripo_jobs gauge"]
     for status, n in session.exec(select(Job.status, func.count()).group_by(Job.status)).all():
         lines.append(f'curripo_jobs{{status="{status}"}} {n}')

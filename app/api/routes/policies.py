@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -11,7 +12,7 @@ from pydantic import BaseModel, ConfigDict
 from sqlmodel import Session
 
 from ...models import Assignment, Checkpoint
-from ..deps import CallerDep, CredDep, SessionDep, not_found, resolve_caller, self_only, user_or_admin
+from ..deps import CallerDep, CredDep, SessionDep, hash_token, not_found, resolve_caller, self_only, user_or_admin
 
 router = APIRouter(tags=["policies"])
 
@@ -67,16 +68,8 @@ def _assigned_cached(request: Request, user_id: int) -> tuple[int, str, int]:
     return ck.id, ck.path, ck.obs_dim
 
 
-@router.post("/users/{user_id}/act")
-async def act(user_id: int, body: ActBody, request: Request, cred: CredDep) -> dict:
-    """The hot path: async, no thread hop; a warm call reads no table (token and assignment cached) and
-    runs numpy inference on the cached policy (microseconds for one observation)."""
-    self_only(resolve_caller(request, cred, None), user_id)
-    if (body.observation is None) == (body.observations is None):
-        raise HTTPException(422, "send exactly one of observation (a list) or observations (a list of lists)")
-    ck_id, ck_path, obs_dim = _assigned_cached(request, user_id)
-    batch = body.observations if body.observations is not None else [body.observation]
-    limit = request.app.state.settings.max_batch
+def check_batch(batch: list, obs_dim: int, limit: int) -> np.ndarray:
+    """The observations as a float64 array, or the 4xx that says what is wrong with them."""
     if not batch:
         raise HTTPException(422, "observations is empty")
     if len(batch) > limit:
@@ -88,9 +81,119 @@ async def act(user_id: int, body: ActBody, request: Request, cred: CredDep) -> d
     finite = np.isfinite(obs).all(axis=1)
     if not finite.all():
         raise HTTPException(422, f"observation {int(np.argmin(finite))} holds NaN or infinity")
+    return obs
+
+
+@router.post("/users/{user_id}/act")
+async def act(user_id: int, body: ActBody, request: Request, cred: CredDep) -> dict:
+    """Async, no thread hop; a warm call reads no table (token and assignment cached) and runs numpy
+    inference on the cached policy. Warm, well-formed calls are answered by ``ActFastPath`` before
+    they reach this route; this route is the reference for every other case (all the 4xx answers)."""
+    self_only(resolve_caller(request, cred, None), user_id)
+    if (body.observation is None) == (body.observations is None):
+        raise HTTPException(422, "send exactly one of observation (a list) or observations (a list of lists)")
+    ck_id, ck_path, obs_dim = _assigned_cached(request, user_id)
+    batch = body.observations if body.observations is not None else [body.observation]
+    obs = check_batch(batch, obs_dim, request.app.state.settings.max_batch)
     pol = request.app.state.policies.get(ck_id, ck_path)
     a = pol.act(obs, request.app.state.rng, deterministic=body.deterministic)
     # plain floats straight to JSON (skips FastAPI's recursive jsonable_encoder on a big batch)
     if body.observations is None:
         return JSONResponse({"action": a[0].tolist()})
     return JSONResponse({"actions": a.tolist()})
+
+
+def _numbers(row) -> bool:
+    """A JSON array of numbers, as ActBody's strict ``list[float]`` takes it (ints yes, bools no)."""
+    return type(row) is list and all(type(x) is float or type(x) is int for x in row)
+
+
+class ActFastPath:
+    """Pure-ASGI answer to the warm, well-formed ``POST /users/{id}/act``, outermost, in front of
+    Starlette's middleware and FastAPI's routing, dependency solving and body model (measured: those
+    cost ~0.5 ms a request on this machine, 10x the inference); it counts its answers in /metrics. It answers only when every check passes on cached state: a JSON
+    body of exactly ``observation`` or ``observations`` (+ optional bool ``deterministic``), a user
+    token already in the token cache for this very user, an unexpired cached assignment. Anything
+    else -- a cold cache, a bad token, a malformed body, a wrong length, NaN -- is handed, body
+    replayed, to the ``act`` route above, so every error answer comes from one place."""
+
+    def __init__(self, app, fastapi_app):  # the inner stack, and the FastAPI app (its state)
+        self.app, self.fa = app, fastapi_app
+
+    async def __call__(self, scope, receive, send):
+        path = scope.get("path", "")
+        if scope["type"] != "http" or scope["method"] != "POST" or not path.endswith("/act") \
+                or not path.startswith("/users/"):  # fmt: skip
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        chunks, more = [], True
+        while more:
+            msg = await receive()
+            if msg["type"] != "http.request":  # the client went away
+                return
+            chunks.append(msg.get("body", b""))
+            more = msg.get("more_body", False)
+        body = b"".join(chunks)
+        try:
+            out = self._answer(scope, body)
+        except Exception:  # e.g. a checkpoint file gone: the route answers it, with the app's error handling
+            out = None
+        if out is None:
+            sent = False
+
+            async def replay():
+                nonlocal sent
+                if not sent:
+                    sent = True
+                    return {"type": "http.request", "body": body, "more_body": False}
+                return await receive()
+
+            return await self.app(scope, replay, send)
+        await send({"type": "http.response.start", "status": 200,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(out)).encode())]})  # fmt: skip
+        await send({"type": "http.response.body", "body": out})
+        self.fa.state.metrics.observe_fast_act(ACT_ROUTE.path, time.perf_counter() - t0)
+
+    def _answer(self, scope, body: bytes) -> bytes | None:
+        """The response body, or None: let the route answer."""
+        try:
+            user_id = int(scope["path"][len("/users/"):-len("/act")])
+        except ValueError:
+            return None
+        auth = ctype = None
+        for k, v in scope["headers"]:
+            if k == b"authorization":
+                auth = v
+            elif k == b"content-type":
+                ctype = v
+        if auth is None or ctype is None or not ctype.startswith(b"application/json") or not auth[:7].lower() == b"bearer ":
+            return None
+        state = self.fa.state
+        if state.token_cache.get(hash_token(auth[7:].decode("latin-1"))) != user_id:
+            return None  # unknown here (the route looks it up), another user's, or the admin's
+        hit = state.assignment_cache.get(user_id)
+        if hit is None or hit[0] <= time.monotonic():
+            return None
+        _, ck_id, ck_path, obs_dim = hit
+        try:
+            data = json.loads(body)
+        except ValueError:
+            return None
+        if type(data) is not dict or not data.keys() <= {"observation", "observations", "deterministic"}:
+            return None
+        det = data.get("deterministic", True)
+        single = "observation" in data
+        if type(det) is not bool or single == ("observations" in data):
+            return None
+        batch = [data["observation"]] if single else data["observations"]
+        if type(batch) is not list or not all(_numbers(row) for row in batch):
+            return None
+        try:
+            obs = check_batch(batch, obs_dim, state.settings.max_batch)
+        except HTTPException:
+            return None
+        a = state.policies.get(ck_id, ck_path).act(obs, state.rng, deterministic=det)
+        return json.dumps({"action": a[0].tolist()} if single else {"actions": a.tolist()}, separators=(",", ":")).encode()
+
+
+ACT_ROUTE = next(r for r in router.routes if getattr(r, "endpoint", None) is act)  # /metrics labels by it
