@@ -8,6 +8,9 @@
   the queue (its executor resumes from what it saved), up to ``MAX_ATTEMPTS``, then fails it with
   the reason.
 * ``Reporter`` is the executor's handle: progress (throttled writes) and the cancel flag.
+* Fencing: a run owns its job only while the row is running under the same attempt number it was
+  claimed with. A worker presumed dead whose job was re-queued (and maybe claimed again) finds out
+  at its next progress report or heartbeat, stops (``Superseded``) and writes nothing more.
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ STALE_S = 20.0
 
 class Cancelled(Exception):
     """Raised inside an executor when its job's cancel flag is set."""
+
+
+class Superseded(Exception):
+    """Raised inside an executor whose job was taken from it (re-queued as stale, maybe re-claimed)."""
 
 
 def enqueue(session: Session, kind: str, params: dict | None = None) -> Job:
@@ -84,11 +91,16 @@ def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
 class Reporter:
     """Progress and cancel for one running job (thread-safe; DB writes at most every 0.5 s)."""
 
-    def __init__(self, engine: Engine, job_id: int):
-        self.engine, self.job_id = engine, job_id
+    def __init__(self, engine: Engine, job_id: int, attempt: int | None = None):
+        self.engine, self.job_id, self.attempt = engine, job_id, attempt
         self._last = 0.0
         self._lock = threading.Lock()
         self.cancelled = False
+        self.superseded = False
+
+    def owns(self, job: Job | None) -> bool:
+        """Whether ``job`` (a fresh read) is still this run's: running, under this run's attempt."""
+        return job is not None and job.status == "running" and (self.attempt is None or job.attempts == self.attempt)
 
     def __call__(self, frac: float, message: str = "", force: bool = False) -> None:
         now = time.monotonic()
@@ -99,6 +111,9 @@ class Reporter:
             self._last = now
             with Session(self.engine) as s:
                 job = s.get(Job, self.job_id)
+                if not self.owns(job):
+                    self.superseded = True
+                    raise Superseded(f"job {self.job_id} is no longer this run's (attempt {self.attempt})")
                 job.progress = float(min(max(frac, 0.0), 1.0))
                 job.message = message[:500]
                 job.heartbeat_at = utcnow()
@@ -108,13 +123,16 @@ class Reporter:
         self.check_cancel()
 
     def check_cancel(self) -> None:
+        if self.superseded:
+            raise Superseded(f"job {self.job_id} is no longer this run's (attempt {self.attempt})")
         if self.cancelled:
             raise Cancelled()
 
     def heartbeat(self) -> None:
         with Session(self.engine) as s:
             job = s.get(Job, self.job_id)
-            if job is None or job.status != "running":
+            if not self.owns(job):
+                self.superseded = True
                 return
             job.heartbeat_at = utcnow()
             self.cancelled = self.cancelled or job.cancel_requested
@@ -126,8 +144,12 @@ Executor = Callable[[Job, Reporter], dict]
 
 
 def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
-    """Run a claimed job to its end state; returns that status."""
-    rep = Reporter(engine, job_id)
+    """Run a claimed job to its end state; returns that status ("superseded": the job was taken from
+    this run meanwhile, and its row was left to its new owner)."""
+    with Session(engine) as s:
+        job = s.get(Job, job_id)
+        s.expunge(job)
+    rep = Reporter(engine, job_id, attempt=job.attempts)
     stop = threading.Event()
 
     def beat() -> None:
@@ -139,15 +161,15 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
 
     t = threading.Thread(target=beat, daemon=True)
     t.start()
-    with Session(engine) as s:
-        job = s.get(Job, job_id)
-        s.expunge(job)
     status, result, error = "succeeded", None, None
     try:
         fn = executors.get(job.kind)
         if fn is None:
             raise ValueError(f"no executor for job kind {job.kind!r}")
         result = fn(job, rep)
+    except Superseded as e:
+        log.warning("%s: stopping without writing", e)
+        status = "superseded"
     except Cancelled:
         status, error = "cancelled", "cancelled on request"
     except Exception as e:  # the job fails loudly, with the reason; the worker goes on
@@ -158,6 +180,9 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
         t.join(timeout=5)
     with Session(engine) as s:
         job = s.get(Job, job_id)
+        if status == "superseded" or not rep.owns(job):
+            log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
+            return "superseded"
         job.status, job.finished_at, job.error = status, utcnow(), error
         if status == "succeeded":
             job.progress, job.result = 1.0, result

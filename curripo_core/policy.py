@@ -182,7 +182,8 @@ class ServedPolicy:
             self.shift, self.scale = np.zeros(policy.obs_dim), np.ones(policy.obs_dim)
         self.clip = float(policy.obs_clip) if policy.norm_obs else np.inf
         p = policy.p
-        self.w = [np.array(p[f"actor.{k}"], dtype=np.float32, order="C", copy=True) for k in ("w1", "b1", "w2", "b2", "w3", "b3")]
+        self.w = [np.array(p[f"actor.{k}"], dtype=np.float32, order="C", copy=True)
+                  for k in ("w1", "b1", "w2", "b2", "w3", "b3")]
         self.std = np.exp(np.asarray(policy.log_std, dtype=np.float32))
         for a in (self.shift, self.scale, self.std, *self.w):
             a.setflags(write=False)

@@ -15,7 +15,7 @@ from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
 
 from app.db import make_engine, upgrade
-from app.jobs import claim, enqueue, requeue_stale
+from app.jobs import Superseded, claim, enqueue, requeue_stale, run_one
 from app.models import Checkpoint, Job  # importing app.models registers every table for the drift check
 from conftest import ADMIN, auth
 from test_api import TINY, label, make_user, run_worker
@@ -83,6 +83,36 @@ def test_stale_job_requeued_then_failed_after_max_attempts(db_url):
             assert job.attempts == attempt
             assert job.status == ("failed" if attempt == 3 else "queued")
     assert "stopped heartbeating 3 times" in job.error
+    eng.dispose()
+
+
+def test_a_run_presumed_dead_stops_and_writes_nothing_once_its_job_was_taken(db_url):
+    """Fencing: worker A stalls past the stale limit, its job is re-queued and claimed by B. A's next
+    progress report stops it (Superseded) and A's end is never written over B's row."""
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        jid = enqueue(s, "slow").id
+    seen = {}
+
+    def slow(job, rep):
+        rep(0.1, "A started", force=True)
+        time.sleep(0.05)
+        assert requeue_stale(eng, stale_s=0.0) == [jid]  # A looks dead ...
+        assert claim(eng, "B") == jid  # ... and B takes the job (attempt 2)
+        try:
+            rep(0.9, "A again", force=True)
+        except Superseded:
+            seen["stopped"] = True
+            raise
+        return {"A": "finished"}
+
+    assert claim(eng, "A") == jid
+    assert run_one(eng, jid, {"slow": slow}) == "superseded" and seen == {"stopped": True}
+    with Session(eng) as s:
+        job = s.get(Job, jid)
+        assert (job.status, job.worker_id, job.attempts) == ("running", "B", 2)
+        assert job.result is None and job.progress == 0.1 and job.message != "A again"
     eng.dispose()
 
 
