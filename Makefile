@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 # torch first, pinned: 2.13.0 is the CPU build on this disk; an unpinned torch pulls GBs of CUDA.
 TORCH   := torch==2.13.0
 
-.PHONY: venv serve demo test test-slow bench clean
+.PHONY: venv browser serve demo test test-slow bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -25,8 +25,16 @@ serve: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/curripo demo --task hc-1d --users 12
 
+## Debian's Chromium for the browser tests (tests/app/test_pages.py drives it with Playwright); needs
+## root for apt. If it cannot be installed, those tests skip and say why; nothing else depends on it.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { echo "installing Debian's chromium for the browser tests ..."; \
+	  export DEBIAN_FRONTEND=noninteractive; \
+	  apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 && \
+	  apt-get install -y -q chromium >/dev/null 2>&1; } || echo "chromium could not be installed: browser tests will skip"; }
+
 ## the test suite (CI): under 10 minutes on 2 cores
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/python -m pytest -q
 
 ## long checks kept out of CI (minutes each)

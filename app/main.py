@@ -8,12 +8,11 @@ import threading
 import time
 from collections import defaultdict
 from contextlib import asynccontextmanager
-from pathlib import Path
 
 import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import JSONResponse
 from sqlmodel import Session, select
 
 from . import __version__
@@ -23,9 +22,10 @@ from .jobs import enqueue
 from .models import Job
 from .pool_state import PoolInfo, PoolState
 from .serving import PolicyCache
+from .ui import routes as ui_routes
+from .ui.scene import SceneRenderer
 from .settings import Settings, get_settings
 
-STATIC = Path(__file__).resolve().parent.parent / "static"
 
 
 class Metrics:
@@ -107,6 +107,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
         gc.collect()
         gc.freeze()
         yield
+        app.state.scenes.close()
         engine.dispose()
 
     app = CurripoAPI(title="curripo", version=__version__, lifespan=lifespan,
@@ -118,6 +119,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.assignment_cache = {}  # user id -> (expiry, checkpoint id, path, obs_dim); the worker may reassign
     app.state.rng = np.random.default_rng()
     app.state.metrics = Metrics()
+    app.state.scenes = SceneRenderer(settings.artifacts / "scenes")  # the comparison page's pair recordings
     app.state.worker_status = lambda: getattr(app.state, "worker_proc_status", lambda: "external")()
 
     def pool_info(session: Session) -> PoolInfo:
@@ -140,11 +142,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
         errs = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
         return JSONResponse(status_code=422, content={"detail": errs})
 
-    for r in (users.router, segments.router, work.router, policies.router, health.router):
+    for r in (users.router, segments.router, work.router, policies.router, health.router, ui_routes.router):
         app.include_router(r)
-
-    @app.get("/label", response_class=HTMLResponse, include_in_schema=False)
-    def label_page() -> str:
-        return (STATIC / "label.html").read_text()
 
     return app

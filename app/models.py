@@ -26,6 +26,27 @@ class User(SQLModel, table=True):
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 
 
+class LabelLink(SQLModel, table=True):
+    """A labelling link handed to a person: its code (stored hashed) is exchanged for a session."""
+
+    id: int | None = Field(default=None, primary_key=True)
+    user_id: int = Field(foreign_key="user.id", index=True)
+    code_hash: str = Field(max_length=64, unique=True, index=True)
+    created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
+    expires_at: datetime = Field(sa_column=Column(DateTime(timezone=True), nullable=False))
+
+
+class LabelSession(SQLModel, table=True):
+    """A browser's session on the comparison page (the HttpOnly cookie holds its token; stored hashed)."""
+
+    id: int | None = Field(default=None, primary_key=True)
+    user_id: int = Field(foreign_key="user.id", index=True)
+    token_hash: str = Field(max_length=64, unique=True, index=True)
+    link_id: int = Field(foreign_key="labellink.id")
+    created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
+    expires_at: datetime = Field(sa_column=Column(DateTime(timezone=True), nullable=False))
+
+
 class Segment(SQLModel, table=True):
     __table_args__ = (UniqueConstraint("pool_key", "pool_index"),)
     id: int | None = Field(default=None, primary_key=True)

@@ -27,6 +27,9 @@ class Settings(BaseSettings):
     port: int = 8000
     max_batch: int = Field(default=1024, description="largest preference or observation batch one request may carry")
     policy_cache: int = Field(default=64, description="loaded policies kept in the serving LRU")
+    label_link_days: float = Field(default=7.0, gt=0, description="how long a labelling link can be opened")
+    label_session_days: float = Field(default=30.0, gt=0, description="how long a browser's labelling session lasts")
+    public_url: str | None = Field(default=None, description="base URL for labelling links (default: the request's)")
 
     @field_validator("task")
     @classmethod

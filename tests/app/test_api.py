@@ -120,8 +120,14 @@ def test_auth(client):
     for path, body in (("/reward-models/train", {}), ("/traversals", {}), ("/jobs/1/cancel", None)):
         assert client.post(path, json=body, headers=auth(ta)).status_code == 403
     assert client.get("/jobs/1", headers=auth(ta)).status_code == 403
+    for path in ("/users", "/jobs", "/traversals", "/traversals/1"):  # the dashboard's lists: admin only
+        assert client.get(path, headers=auth(ta)).status_code == 403
+        assert client.get(path).status_code == 401
+    listed = client.get("/users", headers=auth(ADMIN)).json()
+    assert [u["id"] for u in listed] == [a, b] and listed[0]["label_count"] == 0
+    assert client.get("/jobs?limit=0", headers=auth(ADMIN)).status_code == 422
     assert client.get(f"/users/{a}/label-link", headers=auth(ta)).status_code == 403
-    assert client.get(f"/users/{a}/label-link", headers=auth(ADMIN)).json()["url"].endswith(f"/label?user={a}")
+    assert "/label#code=" in client.get(f"/users/{a}/label-link", headers=auth(ADMIN)).json()["url"]
     assert client.post(f"/users/{a}/act", json={"observation": [0.0] * 17}, headers=auth(tb)).status_code == 404
     assert client.get("/health").status_code == 200  # no auth
 

@@ -32,9 +32,19 @@ def label_count(session, user_id: int) -> int:
                         .where(Preference.user_id == user_id, Preference.choice != "skip")).one()  # fmt: skip
 
 
+@router.get("/users", response_model=list[UserPublic])
+def list_users(session: SessionDep, _: AdminDep) -> list[UserPublic]:
+    """Every user (admin), with label counts, reward models and policies."""
+    return [user_public(session, u) for u in session.exec(select(User).order_by(User.id)).all()]
+
+
 @router.get("/users/{user_id}", response_model=UserPublic)
 def get_user(user_id: int, session: SessionDep, caller: CallerDep) -> UserPublic:
-    user = user_or_admin(caller, session, user_id)
+    return user_public(session, user_or_admin(caller, session, user_id))
+
+
+def user_public(session, user: User) -> UserPublic:
+    user_id = user.id
     rm = session.exec(select(RewardModel).where(RewardModel.user_id == user_id)
                       .order_by(RewardModel.version.desc())).first()  # fmt: skip
     asg = session.get(Assignment, user_id)
@@ -47,10 +57,9 @@ def get_user(user_id: int, session: SessionDep, caller: CallerDep) -> UserPublic
     )  # fmt: skip
 
 
-@router.get("/users/{user_id}/queries/next", response_model=QueryPublic)
-def next_query(user_id: int, request: Request, session: SessionDep, caller: CallerDep) -> QueryPublic:
-    """A uniform random pair of pool segments this user has not been asked yet."""
-    self_only(caller, user_id)
+def draw_query(request: Request, session, user_id: int) -> Query:
+    """A new uniform random pair of pool segments this user has not been asked yet (503 while the
+    pool is being built)."""
     pool_state = request.app.state.pool
     pool = pool_state.get()
     if pool is None:
@@ -71,8 +80,16 @@ def next_query(user_id: int, request: Request, session: SessionDep, caller: Call
             session.rollback()
             continue
         session.refresh(q)
-        return QueryPublic(query_id=q.id, segments=[q.seg_a, q.seg_b])
+        return q
     raise HTTPException(status.HTTP_409_CONFLICT, "could not find a pair this user has not been asked")
+
+
+@router.get("/users/{user_id}/queries/next", response_model=QueryPublic)
+def next_query(user_id: int, request: Request, session: SessionDep, caller: CallerDep) -> QueryPublic:
+    """A uniform random pair of pool segments this user has not been asked yet."""
+    self_only(caller, user_id)
+    q = draw_query(request, session, user_id)
+    return QueryPublic(query_id=q.id, segments=[q.seg_a, q.seg_b])
 
 
 @router.post("/users/{user_id}/preferences", status_code=201)
@@ -94,6 +111,15 @@ def post_preferences(user_id: int, body: PreferenceBody, request: Request, respo
         raise HTTPException(422, "items is empty")
     if len(items) > limit:
         raise HTTPException(413, f"at most {limit} preferences per request, got {len(items)}")
+    new, already = store_answers(session, user_id, items)
+    if not new:
+        response.status_code = 200
+    return {"stored": new, "already": already, "label_count": label_count(session, user_id)}
+
+
+def store_answers(session, user_id: int, items: list[PreferenceItem]) -> tuple[int, int]:
+    """Store answers to this user's queries, all or nothing: (stored, already answered the same way).
+    Unknown or another user's query: 404; a different answer to an answered query: 409."""
     ids = [it.query_id for it in items]
     if len(set(ids)) != len(ids):
         raise HTTPException(422, "a query_id appears twice in one batch")
@@ -116,13 +142,4 @@ def post_preferences(user_id: int, body: PreferenceBody, request: Request, respo
     except IntegrityError:  # a concurrent answer to the same query
         session.rollback()
         raise HTTPException(409, "a query in this request was answered concurrently; fetch and retry")
-    if not new:
-        response.status_code = 200
-    return {"stored": len(new), "already": len(items) - len(new), "label_count": label_count(session, user_id)}
-
-
-@router.get("/users/{user_id}/label-link")
-def label_link(user_id: int, request: Request, session: SessionDep, _: AdminDep) -> dict:
-    if session.get(User, user_id) is None:
-        raise HTTPException(404, f"user {user_id} not found")
-    return {"url": str(request.base_url).rstrip("/") + f"/label?user={user_id}"}
+    return len(new), len(items) - len(new)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import func
 from sqlmodel import select
@@ -98,6 +98,17 @@ def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> di
     return {"traversal_id": trav.id, "job_id": job.id}
 
 
+@router.get("/traversals")
+def list_traversals(session: SessionDep, _: AdminDep, limit: int = Query(20, ge=1, le=200)) -> list[dict[str, Any]]:
+    """The newest traversals first (id, status, stages, steps, stop reason)."""
+    out = []
+    for trav in session.exec(select(Traversal).order_by(Traversal.id.desc()).limit(limit)).all():
+        job = session.get(Job, trav.job_id)
+        out.append({"id": trav.id, "job_id": trav.job_id, "status": job.status if job else trav.status,
+                    "stage_count": trav.stage_count, "env_steps": trav.env_steps, "stop_reason": trav.stop_reason})  # fmt: skip
+    return out
+
+
 @router.get("/traversals/{traversal_id}")
 def get_traversal(traversal_id: int, session: SessionDep, _: AdminDep) -> dict[str, Any]:
     trav = session.get(Traversal, traversal_id)
@@ -106,19 +117,26 @@ def get_traversal(traversal_id: int, session: SessionDep, _: AdminDep) -> dict[s
     job = session.get(Job, trav.job_id)
     cks = session.exec(select(Checkpoint).where(Checkpoint.traversal_id == traversal_id)
                        .order_by(Checkpoint.wake_index)).all()  # fmt: skip
-    cov = {}
+    cov: dict[str, float] = {}
+    comp: dict[str, dict[str, float]] = {}  # checkpoint id -> user id -> C(w, u), the probe's table
     if cks:
-        rows = session.exec(select(Competence.user_id, func.max(Competence.value))
-                            .where(Competence.checkpoint_id.in_([c.id for c in cks]))
-                            .group_by(Competence.user_id)).all()  # fmt: skip
-        cov = {str(u): float(v) for u, v in rows}
+        for ck_id, u, v in session.exec(select(Competence.checkpoint_id, Competence.user_id, Competence.value)
+                                        .where(Competence.checkpoint_id.in_([c.id for c in cks]))).all():  # fmt: skip
+            comp.setdefault(str(ck_id), {})[str(u)] = float(v)
+            cov[str(u)] = max(cov.get(str(u), 0.0), float(v))
     return {
         "id": trav.id, "status": job.status if job else trav.status, "job_id": trav.job_id, "params": trav.params,
         "user_ids": trav.user_ids, "stage_count": trav.stage_count, "env_steps": trav.env_steps,
-        "stop_reason": trav.stop_reason, "coverage": cov,
+        "stop_reason": trav.stop_reason, "coverage": cov, "competence": comp,
         "wake": [{"checkpoint_id": c.id, "parent_id": c.parent_id, "user_id": c.user_id, "stage": c.stage}
                  for c in cks],
     }  # fmt: skip
+
+
+@router.get("/jobs", response_model=list[JobPublic])
+def list_jobs(session: SessionDep, _: AdminDep, limit: int = Query(50, ge=1, le=500)) -> list[JobPublic]:
+    """The newest jobs first."""
+    return [job_public(j) for j in session.exec(select(Job).order_by(Job.id.desc()).limit(limit)).all()]
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic)

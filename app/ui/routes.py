@@ -1,0 +1,168 @@
+"""The comparison page and the operator's dashboard.
+
+A person gets a link ``<base>/label#code=<code>`` from the operator (``GET /users/{id}/label-link``).
+The code sits in the URL fragment, which browsers never send to a server (so no access log or proxy
+sees it); the page posts it once to ``POST /label/session``, which answers with an HttpOnly,
+SameSite=Strict session cookie, and the page drops the fragment from the address bar before it
+shows anything. Everything the page does after that goes through ``/label/api/*`` on that cookie.
+
+The two segments play in one saved viser scene per pair (``app/ui/scene.py``), fetched by viser's
+own browser client (served here at ``/label/viser/``) from ``/label/scenes/{query_id}.viser``.
+"""
+
+from __future__ import annotations
+
+import secrets
+from datetime import timedelta
+from pathlib import Path
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Cookie, Depends, HTTPException, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, HTMLResponse
+from pydantic import BaseModel, ConfigDict, Field
+from sqlmodel import Session, select
+
+from ..api.deps import AdminDep, SessionDep, hash_token
+from ..api.routes.users import draw_query, label_count, store_answers
+from ..jobs import as_utc
+from ..models import (Assignment, LabelLink, LabelSession, Preference, PreferenceItem, Query, RewardModel, Segment,
+                      User, utcnow)  # fmt: skip
+from .scene import CAMERA, client_index, playback
+
+STATIC = Path(__file__).resolve().parent.parent.parent / "static"
+COOKIE = "curripo_label"
+
+router = APIRouter(include_in_schema=True, tags=["labelling page"])
+
+
+# -- the link and the session ---------------------------------------------------------------------
+@router.get("/users/{user_id}/label-link")
+def label_link(user_id: int, request: Request, session: SessionDep, _: AdminDep) -> dict:
+    """A fresh link a person opens to label as this user (valid ``label_link_days``; it can be
+    opened again in that time, e.g. on a second device). The code is stored hashed."""
+    if session.get(User, user_id) is None:
+        raise HTTPException(404, f"user {user_id} not found")
+    st = request.app.state.settings
+    code = secrets.token_urlsafe(24)
+    link = LabelLink(user_id=user_id, code_hash=hash_token(code), expires_at=utcnow() + timedelta(days=st.label_link_days))
+    session.add(link)
+    session.commit()
+    base = (st.public_url or str(request.base_url)).rstrip("/")
+    return {"url": f"{base}/label#code={code}", "expires_at": link.expires_at.isoformat()}
+
+
+class SessionBody(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    code: str = Field(min_length=8, max_length=200)
+
+
+@router.post("/label/session")
+def open_session(body: SessionBody, request: Request, response: Response, session: SessionDep) -> dict:
+    """Exchange a link's code for a session cookie (HttpOnly: the page's scripts never see it)."""
+    link = session.exec(select(LabelLink).where(LabelLink.code_hash == hash_token(body.code))).first()
+    if link is None or as_utc(link.expires_at) < utcnow():
+        raise HTTPException(401, "this labelling link is unknown or has expired; ask the operator for a new one")
+    st = request.app.state.settings
+    token = secrets.token_urlsafe(32)
+    expires = utcnow() + timedelta(days=st.label_session_days)
+    session.add(LabelSession(user_id=link.user_id, token_hash=hash_token(token), link_id=link.id, expires_at=expires))
+    session.commit()
+    response.set_cookie(COOKIE, token, max_age=int(st.label_session_days * 86400), httponly=True, samesite="strict",
+                        path="/label", secure=request.url.scheme == "https")  # fmt: skip
+    return {"user_id": link.user_id, "name": session.get(User, link.user_id).name}
+
+
+def label_user(session: SessionDep, curripo_label: Annotated[str | None, Cookie()] = None) -> User:
+    if not curripo_label:
+        raise HTTPException(401, "no labelling session: open the link the operator gave you")
+    ls = session.exec(select(LabelSession).where(LabelSession.token_hash == hash_token(curripo_label))).first()
+    if ls is None or as_utc(ls.expires_at) < utcnow():
+        raise HTTPException(401, "this labelling session is unknown or has expired; open your link again")
+    return session.get(User, ls.user_id)
+
+
+LabelUser = Annotated[User, Depends(label_user)]
+
+
+# -- the page's API (cookie) -----------------------------------------------------------------------
+def _status(session: Session, user: User) -> dict:
+    rm = session.exec(select(RewardModel).where(RewardModel.user_id == user.id)
+                      .order_by(RewardModel.version.desc())).first()  # fmt: skip
+    asg = session.get(Assignment, user.id)
+    return {"user": {"id": user.id, "name": user.name}, "answered": label_count(session, user.id),
+            "reward_model": None if rm is None else {"version": rm.version, "accuracy": rm.accuracy},
+            "policy": None if asg is None else {"checkpoint_id": asg.checkpoint_id, "competence": asg.competence}}  # fmt: skip
+
+
+@router.get("/label/api/state")
+def page_state(session: SessionDep, user: LabelUser) -> dict:
+    return _status(session, user)
+
+
+@router.get("/label/api/next")
+def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
+    """This user's oldest unanswered pair, else a new one; with the scene to play and how fast."""
+    answered = select(Preference.query_id).where(Preference.user_id == user.id)
+    q = session.exec(select(Query).where(Query.user_id == user.id, Query.id.not_in(answered))
+                     .order_by(Query.id)).first()  # fmt: skip
+    if q is None:
+        q = draw_query(request, session, user.id)
+    pool = request.app.state.pool.get()
+    task = pool.task
+    renderer = request.app.state.scenes
+    pb = playback(float(renderer.model(task).opt.timestep) * task.env.frame_skip, pool.segments.length)
+    return {"query_id": q.id, "segments": [q.seg_a, q.seg_b], "task": task.name,
+            "scene_url": f"/label/scenes/{q.id}.viser", "slowdown": pb.slowdown, "camera": CAMERA,
+            **_status(session, user)}  # fmt: skip
+
+
+class AnswerBody(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    query_id: int
+    choice: Literal["a", "b", "equal", "skip"]
+
+
+@router.post("/label/api/answer", status_code=201)
+def page_answer(body: AnswerBody, session: SessionDep, user: LabelUser) -> dict:
+    """The person's answer, stored as a preference row like any other (left = a, right = b). Only a
+    JSON body is read (FastAPI refuses others with 422), which a cross-site form cannot send; the
+    cookie is SameSite=Strict besides."""
+    store_answers(session, user.id, [PreferenceItem(query_id=body.query_id, choice=body.choice)])
+    return _status(session, user)
+
+
+@router.get("/label/scenes/{query_id}.viser")
+async def page_scene(query_id: int, request: Request, user: LabelUser) -> FileResponse:
+    """The pair's saved viser scene (rendered on first request, then cached on disk)."""
+    state = request.app.state
+    with Session(state.engine) as session:
+        q = session.get(Query, query_id)
+        if q is None or q.user_id != user.id:
+            raise HTTPException(404, f"query {query_id} not found")
+        segs = [session.get(Segment, q.seg_a), session.get(Segment, q.seg_b)]
+    pool = state.pool.get()
+    if pool is None or pool.segments.qpos is None:
+        raise HTTPException(503, "the behaviour pool is not loaded yet")
+    qa, qb = (pool.segments.qpos[s.pool_index] for s in segs)
+    key = f"{segs[0].pool_key}/{segs[0].pool_index}-{segs[1].pool_index}"
+    path = await run_in_threadpool(state.scenes.pair, pool.task, key, qa, qb)
+    return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
+
+
+@router.get("/label", response_class=HTMLResponse, include_in_schema=False)
+def label_page() -> HTMLResponse:
+    return HTMLResponse((STATIC / "label.html").read_text(), headers={"Referrer-Policy": "no-referrer",
+                                                                       "Cache-Control": "no-store"})  # fmt: skip
+
+
+@router.get("/label/viser/", include_in_schema=False)
+def viser_client() -> FileResponse:
+    """viser's browser client (one self-contained file from the installed viser package)."""
+    return FileResponse(client_index(), media_type="text/html")
+
+
+# -- the dashboard (admin bearer token, kept by the page in sessionStorage) ---------------------------
+@router.get("/dashboard", response_class=HTMLResponse, include_in_schema=False)
+def dashboard_page() -> HTMLResponse:
+    return HTMLResponse((STATIC / "dashboard.html").read_text(), headers={"Cache-Control": "no-store"})

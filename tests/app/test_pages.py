@@ -1,0 +1,272 @@
+"""The comparison page and the dashboard as a person uses them: the real app served by uvicorn on
+loopback (a SQLite file), a real headless Chromium (Debian's ``chromium``) driven by Playwright.
+Screenshots go to docs/screenshots/ (the ones the docs show are from a test run)."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import httpx
+import numpy as np
+import pytest
+from sqlmodel import Session, select
+
+from app.executors import Executors
+from app.jobs import work_loop
+from app.main import create_app
+from app.models import LabelSession, Preference, Query
+from app.pool_state import PoolState
+from app.settings import Settings
+from app.ui.scene import node_names
+from conftest import ADMIN, auth
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
+FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+         "--disable-sync", "--no-first-run"]  # fmt: skip  (software WebGL works with these)
+
+try:
+    import playwright.sync_api  # noqa: F401
+
+    _missing = None if Path(CHROMIUM).exists() else f"no Chromium at {CHROMIUM} (Debian package `chromium`)"
+except ImportError:
+    _missing = "the playwright Python package is not installed"
+pytestmark = pytest.mark.skipif(_missing is not None, reason=f"browser tests skipped: {_missing}; `make test` installs both")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def live(data_dir, tmp_path_factory):
+    import uvicorn
+
+    tmp = tmp_path_factory.mktemp("pages")
+    st = Settings(data_dir=data_dir, artifact_dir=tmp / "artifacts", database_url=f"sqlite:///{tmp / 'curripo.db'}",
+                  task="hc-1d", pool_profile="tiny", admin_token=ADMIN)  # fmt: skip
+    app = create_app(st)
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    for _ in range(200):
+        if server.started:
+            break
+        time.sleep(0.05)
+    url = f"http://127.0.0.1:{port}"
+    with httpx.Client(base_url=url, timeout=60) as client:
+        yield SimpleNamespace(url=url, app=app, client=client, settings=st)
+    server.should_exit = True
+    t.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        yield b
+        b.close()
+
+
+def new_user(live, name: str) -> tuple[int, str, str]:
+    u = live.client.post("/users", json={"name": name}, headers=auth(ADMIN)).json()
+    link = live.client.get(f"/users/{u['id']}/label-link", headers=auth(ADMIN))
+    assert link.status_code == 200 and "#code=" in link.json()["url"], link.text
+    return u["id"], u["token"], link.json()["url"]
+
+
+def open_page(browser, link: str):
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900})
+    page = ctx.new_page()
+    page.goto(link)
+    page.wait_for_selector("body[data-query-id]", timeout=60_000)
+    return ctx, page
+
+
+def scene_frame(page, live):
+    """The viser client's frame, once the scene holds every node the pair recording should have."""
+    page.wait_for_function("() => document.getElementById('scene').src.includes('/label/viser/')")
+    frame = page.frame_locator("#scene").owner.element_handle().content_frame()
+    model = live.app.state.scenes.model(live.app.state.pool.get().task)
+    expected = node_names(model)
+    frame.wait_for_function(
+        """(names) => { const t = window.__viserSceneTree; if (!t) return false;
+                        const s = t.getState(); return names.every((n) => n in s); }""",
+        arg=expected, timeout=90_000,
+    )
+    return frame, expected
+
+
+def prefs(live, user_id: int) -> list[tuple[int, str]]:
+    with Session(live.app.state.engine) as s:
+        return [(p.query_id, p.choice) for p in s.exec(select(Preference).where(Preference.user_id == user_id))]
+
+
+def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
+    uid, _, link = new_user(live, "ann")
+    ctx, page = open_page(browser, link)
+    try:
+        assert "code=" not in page.url  # the link's code left the address bar before anything showed
+        cookie = next(c for c in ctx.cookies() if c["name"] == "curripo_label")
+        assert cookie["httpOnly"] and cookie["sameSite"] == "Strict"
+        assert "curripo_label" not in page.evaluate("document.cookie")
+        qid = int(page.get_attribute("body", "data-query-id"))
+        frame, expected = scene_frame(page, live)
+        # the robot: every geom of the MuJoCo model in both lanes (7 capsules + the floor for HalfCheetah)
+        assert {"/left/torso/torso", "/right/torso/torso", "/right/ffoot/ffoot", "/floor/floor"} <= set(expected)
+        state = frame.evaluate("() => Object.keys(window.__viserSceneTree.getState())")
+        assert set(expected) <= set(state)
+        assert page.inner_text("#answered") == "answered: 0"
+        note = frame.get_by_text("Software WebGL rendering detected")  # headless here: no GPU; not the page's
+        if note.count():
+            frame.locator(".mantine-Notification-root button").first.click()
+        page.wait_for_timeout(700)  # let a few frames play before the picture
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SHOTS / "label-page.png"))
+
+        page.click("#left")
+        page.wait_for_function(f"() => document.body.dataset.queryId && document.body.dataset.queryId !== '{qid}'")
+        assert prefs(live, uid) == [(qid, "a")]  # exactly that preference, for that user
+        assert page.inner_text("#answered") == "answered: 1"
+        nxt = int(page.get_attribute("body", "data-query-id"))
+        with Session(live.app.state.engine) as s:
+            q = s.get(Query, nxt)
+            assert q.user_id == uid and q.id != qid
+        scene_frame(page, live)  # the next pair's scene loads by itself
+        page.keyboard.press("ArrowRight")  # the keyboard works as the buttons do
+        page.wait_for_function(f"() => document.body.dataset.queryId !== '{nxt}'")
+        assert prefs(live, uid) == [(qid, "a"), (nxt, "b")]
+    finally:
+        ctx.close()
+
+
+def test_two_people_label_at_once_under_their_own_users(live, browser):
+    (ua, _, la), (ub, _, lb) = new_user(live, "carla"), new_user(live, "dev")
+    (ca, pa), (cb, pb) = open_page(browser, la), open_page(browser, lb)
+    try:
+        qa, qb = int(pa.get_attribute("body", "data-query-id")), int(pb.get_attribute("body", "data-query-id"))
+        scene_frame(pa, live), scene_frame(pb, live)
+        pa.click("#left")
+        pb.click("#right")
+        pa.wait_for_function(f"() => document.body.dataset.queryId !== '{qa}'")
+        pb.wait_for_function(f"() => document.body.dataset.queryId !== '{qb}'")
+        assert prefs(live, ua) == [(qa, "a")] and prefs(live, ub) == [(qb, "b")]
+    finally:
+        ca.close()
+        cb.close()
+
+
+def test_without_a_valid_session_the_page_shows_an_error_not_a_pair(live, browser):
+    uid, _, link = new_user(live, "eve")
+    with Session(live.app.state.engine) as s:
+        n_sessions = len(s.exec(select(LabelSession)).all())
+    for url in (live.url + "/label", live.url + "/label#code=not-a-real-code-at-all"):
+        ctx = browser.new_context()
+        page = ctx.new_page()
+        page.goto(url)
+        page.wait_for_selector("#error", state="visible", timeout=30_000)
+        text = page.inner_text("#error")
+        assert "labelling session" in text or "unknown or has expired" in text, text
+        assert page.get_attribute("body", "data-query-id") is None
+        assert page.get_attribute("#scene", "src") == "about:blank"
+        ctx.close()
+    with Session(live.app.state.engine) as s:
+        assert len(s.exec(select(LabelSession)).all()) == n_sessions  # a bad code opened nothing
+
+
+def test_label_api_unhappy_paths(live):
+    """Over plain HTTP: each refusal is a 4xx with a reason, and writes nothing."""
+    c = live.client
+    ua, ta, la = new_user(live, "fay")
+    ub, tb, lb = new_user(live, "gus")
+    assert c.get(f"/users/{ua}/label-link", headers=auth(ta)).status_code == 403  # admin only
+    assert c.get("/users/99999/label-link", headers=auth(ADMIN)).status_code == 404
+    for body in ({"code": "x" * 20}, {"code": 5}, {}, {"code": la.split("#code=")[1], "extra": 1}):
+        r = c.post("/label/session", json=body)
+        assert r.status_code in (401, 422) and "detail" in r.json(), (body, r.text)
+    sa, sb = httpx.Client(base_url=live.url), httpx.Client(base_url=live.url)
+    for s, link in ((sa, la), (sb, lb)):
+        r = s.post("/label/session", json={"code": link.split("#code=")[1]})
+        assert r.status_code == 200 and "curripo_label" in s.cookies
+    assert httpx.get(live.url + "/label/api/next").status_code == 401  # no cookie
+    qa = sa.get("/label/api/next").json()["query_id"]
+    assert sb.get(f"/label/scenes/{qa}.viser").status_code == 404  # another user's pair: not found
+    scene = sa.get(f"/label/scenes/{qa}.viser")
+    assert scene.status_code == 200 and len(scene.content) > 1000
+    before = prefs(live, ub)
+    for body, code in (({"query_id": qa, "choice": "a"}, 404), ({"query_id": qa, "choice": "left"}, 422),
+                       ({"query_id": "1", "choice": "a"}, 422)):  # fmt: skip
+        r = sb.post("/label/api/answer", json=body)
+        assert r.status_code == code and "detail" in r.json(), r.text
+    assert sa.post("/label/api/answer", content=b'{"query_id": %d, "choice": "a"}' % qa,
+                   headers={"Content-Type": "text/plain"}).status_code == 422  # a form post's type: refused
+    assert prefs(live, ub) == before and prefs(live, ua) == []
+    assert sa.post("/label/api/answer", json={"query_id": qa, "choice": "equal"}).status_code == 201
+    assert sa.post("/label/api/answer", json={"query_id": qa, "choice": "a"}).status_code == 409
+    assert prefs(live, ua) == [(qa, "equal")]
+    sa.close()
+    sb.close()
+
+
+def test_dashboard_shows_users_jobs_and_the_wake_tree(live, browser):
+    c = live.client
+    users = []
+    for name, target in (("hana", 0.0), ("ivo", 1.0)):
+        uid, tok, _ = new_user(live, name)
+        for _ in range(8):
+            q = c.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()
+            v = [np.mean([f[0] for f in c.get(f"/segments/{s}", headers=auth(tok)).json()["features"]])
+                 for s in q["segments"]]  # fmt: skip
+            choice = "a" if abs(v[0] - target) < abs(v[1] - target) else "b"
+            c.post(f"/users/{uid}/preferences", json={"query_id": q["query_id"], "choice": choice}, headers=auth(tok))
+        users.append(uid)
+    c.post("/reward-models/train", json={"user_ids": users}, headers=auth(ADMIN))
+    st, eng = live.settings, live.app.state.engine
+    work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
+    tiny = {"stage_steps": 2048, "budget_steps": 4096, "probe_episodes": 2, "probe_steps": 100, "c_lo": 0.0}
+    tid = c.post("/traversals", json={"params": tiny}, headers=auth(ADMIN)).json()["traversal_id"]
+    work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
+    trav = c.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    assert trav["status"] == "succeeded" and len(trav["wake"]) == 3
+
+    ctx = browser.new_context(viewport={"width": 1280, "height": 1000})
+    page = ctx.new_page()
+    try:
+        page.goto(live.url + "/dashboard")
+        page.fill("#token", "wrong-token")
+        page.click("#login button")
+        page.wait_for_function("() => document.getElementById('err').textContent.includes('refused')")
+        page.fill("#token", ADMIN)
+        page.click("#login button")
+        page.wait_for_selector("#tree g[data-node]", timeout=30_000)
+        assert page.locator("#tree g[data-node]").count() == len(trav["wake"])
+        for u in users:
+            assert page.locator("#users td", has_text=str(u)).count() >= 1
+        assert page.locator("#jobs tr").count() >= 3  # header + the bank fit + the traversal
+        # the served path of a chosen user: from its assigned checkpoint up to pi_0
+        served = c.get(f"/users/{users[1]}/policy", headers=auth(ADMIN)).json()["checkpoint_id"]
+        byid = {n["checkpoint_id"]: n for n in trav["wake"]}
+        path, node = set(), served
+        while node is not None:
+            path.add(node)
+            node = byid[node]["parent_id"]
+        page.select_option("#pick", str(users[1]))
+        page.wait_for_selector("#tree g.on-path")
+        on = {int(x) for x in page.eval_on_selector_all("#tree g.on-path", "els => els.map(e => e.dataset.node)")}
+        assert on == path
+        assert page.locator("#comp td.served").count() == len(users)  # each user's served cell
+        page.wait_for_timeout(300)
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SHOTS / "dashboard.png"), full_page=True)
+    finally:
+        ctx.close()
