@@ -100,6 +100,7 @@ class Executors:
                 acc = float(fit.accuracy[i])
                 s.add(RewardModel(user_id=u, version=prev + 1, accuracy=None if not np.isfinite(acc) else acc,
                                   label_count=counts[i], bank_path=str(path), bank_index=i, job_id=job.id))  # fmt: skip
+            rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()
         return {"bank_path": str(path), "users": users, "accuracy": [float(a) for a in fit.accuracy],
                 "steps": fit.steps}  # fmt: skip
@@ -129,7 +130,7 @@ class Executors:
             if ev["event"] == "stage_start":
                 rep(frac, f"stage {ev['stage']}: user {users[ev['user']]}, {ev['steps_used']:,} steps", force=True)
             elif ev["event"] == "stage_done":
-                self._record_wake(tid, core, users)
+                self._record_wake(tid, core, users, rep)
                 rep(frac, f"stage {ev['stage']} done; min coverage {ev['min_coverage']:.2f}", force=True)
             else:
                 rep.check_cancel()
@@ -142,7 +143,7 @@ class Executors:
                              probe_competence(pool.task, bank, stats, cfg, seed, pool.segments.length),
                              out_dir=work, callback=callback)  # fmt: skip
         res = core.run()
-        self._record_wake(tid, core, users)
+        self._record_wake(tid, core, users, rep)
         assignment = serve(res.state.comp_array)
         with Session(self.engine) as s:
             ck = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
@@ -157,11 +158,12 @@ class Executors:
             trav.status, trav.stop_reason = "succeeded", res.state.stop_reason
             trav.stage_count, trav.env_steps, trav.finished_at = len(res.wake) - 1, res.state.steps_used, utcnow()
             s.add(trav)
+            rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()
         return {"traversal_id": tid, "stop_reason": res.state.stop_reason, "stages": len(res.wake) - 1,
                 "env_steps": res.state.steps_used}  # fmt: skip
 
-    def _record_wake(self, tid: int, core: CoreTraversal, users: list[int]) -> None:
+    def _record_wake(self, tid: int, core: CoreTraversal, users: list[int], rep: Reporter) -> None:
         """Rows for every wake node not yet recorded (idempotent: a resumed job re-runs it safely)."""
         st = core.state
         with Session(self.engine) as s:
@@ -183,4 +185,5 @@ class Executors:
             trav = s.get(Traversal, tid)
             trav.stage_count, trav.env_steps = len(st.wake) - 1, st.steps_used
             s.add(trav)
+            rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()

@@ -9,8 +9,12 @@
   the reason.
 * ``Reporter`` is the executor's handle: progress (throttled writes) and the cancel flag.
 * Fencing: a run owns its job only while the row is running under the same attempt number it was
-  claimed with. A worker presumed dead whose job was re-queued (and maybe claimed again) finds out
-  at its next progress report or heartbeat, stops (``Superseded``) and writes nothing more.
+  claimed with. Every write a run makes to its job row is one conditional UPDATE on exactly that
+  (so a re-queue in between makes it match nothing), and executors call ``Reporter.fence(session)``
+  inside each transaction that writes results elsewhere: it takes the job row's write lock until
+  that commit, so re-queue and results cannot interleave. A worker presumed dead whose job was
+  re-queued (and maybe claimed again) finds out at its next write, stops (``Superseded``) and writes
+  nothing more.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import traceback
 from datetime import datetime, timedelta, timezone
 from typing import Callable
 
-from sqlalchemy import DateTime, bindparam, text
+from sqlalchemy import DateTime, bindparam, text, update
 from sqlalchemy.engine import Engine
 from sqlmodel import Session, select
 
@@ -69,21 +73,27 @@ def claim(engine: Engine, worker_id: str) -> int | None:
 
 
 def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
-    """Jobs running without a heartbeat for ``stale_s``: back to queued, or failed after MAX_ATTEMPTS."""
+    """Jobs running without a heartbeat for ``stale_s``: back to queued, or failed after MAX_ATTEMPTS.
+    Each change is conditional on the row being as it was read (running, same attempt, still stale),
+    so a run that heartbeats or finishes meanwhile keeps its job."""
     cutoff = utcnow() - timedelta(seconds=stale_s)
     out = []
     with Session(engine) as s:
-        for job in s.exec(select(Job).where(Job.status == "running", Job.heartbeat_at < cutoff)).all():
+        stale = s.exec(select(Job).where(Job.status == "running", Job.heartbeat_at < cutoff)).all()
+        for job in stale:
             if job.cancel_requested:
-                job.status, job.finished_at, job.error = "cancelled", utcnow(), "cancelled (its worker had died)"
+                values = {"status": "cancelled", "finished_at": utcnow(), "error": "cancelled (its worker had died)"}
             elif job.attempts >= MAX_ATTEMPTS:
-                job.status, job.finished_at = "failed", utcnow()
-                job.error = f"its worker stopped heartbeating {job.attempts} times (worker {job.worker_id}); giving up"
+                values = {"status": "failed", "finished_at": utcnow(),
+                          "error": f"its worker stopped heartbeating {job.attempts} times (worker {job.worker_id}); giving up"}  # fmt: skip
             else:
-                job.status, job.worker_id = "queued", None
-                job.message = f"re-queued: worker stopped heartbeating (attempt {job.attempts})"
-            s.add(job)
-            out.append(job.id)
+                values = {"status": "queued", "worker_id": None,
+                          "message": f"re-queued: worker stopped heartbeating (attempt {job.attempts})"}  # fmt: skip
+            r = s.execute(update(Job).where(Job.id == job.id, Job.status == "running", Job.attempts == job.attempts,
+                                            Job.heartbeat_at < cutoff).values(**values)
+                          .execution_options(synchronize_session=False))  # fmt: skip  (SQLite's naive datetimes)
+            if r.rowcount == 1:
+                out.append(job.id)
         s.commit()
     return out
 
@@ -98,9 +108,21 @@ class Reporter:
         self.cancelled = False
         self.superseded = False
 
-    def owns(self, job: Job | None) -> bool:
-        """Whether ``job`` (a fresh read) is still this run's: running, under this run's attempt."""
-        return job is not None and job.status == "running" and (self.attempt is None or job.attempts == self.attempt)
+    def _mine(self):
+        cond = [Job.id == self.job_id, Job.status == "running"]
+        return cond if self.attempt is None else cond + [Job.attempts == self.attempt]
+
+    def _lost(self) -> Superseded:
+        self.superseded = True
+        return Superseded(f"job {self.job_id} is no longer this run's (attempt {self.attempt})")
+
+    def fence(self, session: Session) -> None:
+        """Inside ``session``'s open transaction, before it commits results: confirm the job is still
+        this run's, holding the job row's write lock until that commit; else roll back, Superseded."""
+        r = session.execute(update(Job).where(*self._mine()).values(heartbeat_at=utcnow()))
+        if r.rowcount != 1:
+            session.rollback()
+            raise self._lost()
 
     def __call__(self, frac: float, message: str = "", force: bool = False) -> None:
         now = time.monotonic()
@@ -110,16 +132,12 @@ class Reporter:
                 return
             self._last = now
             with Session(self.engine) as s:
-                job = s.get(Job, self.job_id)
-                if not self.owns(job):
-                    self.superseded = True
-                    raise Superseded(f"job {self.job_id} is no longer this run's (attempt {self.attempt})")
-                job.progress = float(min(max(frac, 0.0), 1.0))
-                job.message = message[:500]
-                job.heartbeat_at = utcnow()
-                self.cancelled = job.cancel_requested
-                s.add(job)
+                r = s.execute(update(Job).where(*self._mine()).values(
+                    progress=float(min(max(frac, 0.0), 1.0)), message=message[:500], heartbeat_at=utcnow()))  # fmt: skip
                 s.commit()
+                if r.rowcount != 1:
+                    raise self._lost()
+                self.cancelled = bool(s.exec(select(Job.cancel_requested).where(Job.id == self.job_id)).one())
         self.check_cancel()
 
     def check_cancel(self) -> None:
@@ -130,14 +148,12 @@ class Reporter:
 
     def heartbeat(self) -> None:
         with Session(self.engine) as s:
-            job = s.get(Job, self.job_id)
-            if not self.owns(job):
+            r = s.execute(update(Job).where(*self._mine()).values(heartbeat_at=utcnow()))
+            s.commit()
+            if r.rowcount != 1:
                 self.superseded = True
                 return
-            job.heartbeat_at = utcnow()
-            self.cancelled = self.cancelled or job.cancel_requested
-            s.add(job)
-            s.commit()
+            self.cancelled = self.cancelled or bool(s.exec(select(Job.cancel_requested).where(Job.id == self.job_id)).one())
 
 
 Executor = Callable[[Job, Reporter], dict]
@@ -178,16 +194,17 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
     finally:
         stop.set()
         t.join(timeout=5)
+    if status == "superseded":
+        return status
+    values = {"status": status, "finished_at": utcnow(), "error": error}
+    if status == "succeeded":
+        values.update(progress=1.0, result=result)
     with Session(engine) as s:
-        job = s.get(Job, job_id)
-        if status == "superseded" or not rep.owns(job):
-            log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
-            return "superseded"
-        job.status, job.finished_at, job.error = status, utcnow(), error
-        if status == "succeeded":
-            job.progress, job.result = 1.0, result
-        s.add(job)
+        r = s.execute(update(Job).where(*rep._mine()).values(**values))
         s.commit()
+    if r.rowcount != 1:
+        log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
+        return "superseded"
     return status
 
 

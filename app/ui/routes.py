@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Cookie, Depends, HTTPException, Request, Response
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, HTMLResponse
 from pydantic import BaseModel, ConfigDict, Field
 from sqlmodel import Session, select
@@ -68,8 +67,11 @@ def open_session(body: SessionBody, request: Request, response: Response, sessio
     expires = utcnow() + timedelta(days=st.label_session_days)
     session.add(LabelSession(user_id=link.user_id, token_hash=hash_token(token), link_id=link.id, expires_at=expires))
     session.commit()
+    # Secure when people reach the service over https: the public URL says so (behind a TLS proxy the
+    # request itself is plain http, and proxy headers are not read)
+    secure = (st.public_url or str(request.base_url)).lower().startswith("https://")
     response.set_cookie(COOKIE, token, max_age=int(st.label_session_days * 86400), httponly=True, samesite="strict",
-                        path="/label", secure=request.url.scheme == "https")  # fmt: skip
+                        path="/label", secure=secure)  # fmt: skip
     return {"user_id": link.user_id, "name": session.get(User, link.user_id).name}
 
 
@@ -133,36 +135,46 @@ def page_answer(body: AnswerBody, session: SessionDep, user: LabelUser) -> dict:
 
 
 @router.get("/label/scenes/{query_id}.viser")
-async def page_scene(query_id: int, request: Request, user: LabelUser) -> FileResponse:
-    """The pair's saved viser scene (rendered on first request, then cached on disk)."""
+def page_scene(query_id: int, request: Request, session: SessionDep, user: LabelUser) -> FileResponse:
+    """The pair's saved viser scene (rendered on first request, then cached on disk). A plain def:
+    FastAPI runs it in its thread pool, so neither the DB nor a render blocks the event loop."""
+    q = session.get(Query, query_id)
+    if q is None or q.user_id != user.id:
+        raise HTTPException(404, f"query {query_id} not found")
+    segs = [session.get(Segment, q.seg_a), session.get(Segment, q.seg_b)]
     state = request.app.state
-    with Session(state.engine) as session:
-        q = session.get(Query, query_id)
-        if q is None or q.user_id != user.id:
-            raise HTTPException(404, f"query {query_id} not found")
-        segs = [session.get(Segment, q.seg_a), session.get(Segment, q.seg_b)]
     pool = state.pool.get()
     if pool is None or pool.segments.qpos is None:
         raise HTTPException(503, "the behaviour pool is not loaded yet")
+    if any(s.pool_key != state.pool.key for s in segs):
+        raise HTTPException(410, f"query {query_id} is from another behaviour pool than the one loaded")
     qa, qb = (pool.segments.qpos[s.pool_index] for s in segs)
-    key = f"{segs[0].pool_key}/{segs[0].pool_index}-{segs[1].pool_index}"
-    path = await run_in_threadpool(state.scenes.pair, pool.task, key, qa, qb)
+    path = state.scenes.pair(pool.task, f"{segs[0].pool_key}/{segs[0].pool_index}-{segs[1].pool_index}", qa, qb)
     return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
+
+
+# Both pages may talk to this origin only: viser's client fetches whatever ?playbackPath= names and
+# renders a recording's HTML elements, so a crafted link could otherwise play a foreign file with
+# script in it on this origin. Inline script, wasm and blob workers are what viser's single-file
+# client needs; nothing may frame the pages but this origin.
+CSP = ("default-src 'self'; connect-src 'self'; script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval' blob:; "
+       "worker-src 'self' blob:; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
+       "font-src 'self' data:; frame-ancestors 'self'; base-uri 'none'; form-action 'none'")
+PAGE_HEADERS = {"Content-Security-Policy": CSP, "Referrer-Policy": "no-referrer", "X-Content-Type-Options": "nosniff"}
 
 
 @router.get("/label", response_class=HTMLResponse, include_in_schema=False)
 def label_page() -> HTMLResponse:
-    return HTMLResponse((STATIC / "label.html").read_text(), headers={"Referrer-Policy": "no-referrer",
-                                                                       "Cache-Control": "no-store"})  # fmt: skip
+    return HTMLResponse((STATIC / "label.html").read_text(), headers={**PAGE_HEADERS, "Cache-Control": "no-store"})
 
 
 @router.get("/label/viser/", include_in_schema=False)
 def viser_client() -> FileResponse:
     """viser's browser client (one self-contained file from the installed viser package)."""
-    return FileResponse(client_index(), media_type="text/html")
+    return FileResponse(client_index(), media_type="text/html", headers=PAGE_HEADERS)
 
 
 # -- the dashboard (admin bearer token, kept by the page in sessionStorage) ---------------------------
 @router.get("/dashboard", response_class=HTMLResponse, include_in_schema=False)
 def dashboard_page() -> HTMLResponse:
-    return HTMLResponse((STATIC / "dashboard.html").read_text(), headers={"Cache-Control": "no-store"})
+    return HTMLResponse((STATIC / "dashboard.html").read_text(), headers={**PAGE_HEADERS, "Cache-Control": "no-store"})

@@ -222,6 +222,16 @@ def test_act_rejects_bad_observations(client):
                        (json.dumps({"observation": [0.0] * 17, "extra": 1}).encode(), "application/json")):
         r = client.post(url, content=raw, headers={**auth(tok), "Content-Type": ctype})
         assert 400 <= r.status_code < 500 and "detail" in r.json(), (raw, r.text)
+    # what the route would refuse, the fast path must not answer: it declines and the route refuses
+    good = json.dumps({"observation": obs}).encode()
+    r = client.post(url, content=good, headers=[("Authorization", "Bearer not-a-token"), ("Authorization", f"Bearer {tok}"),
+                                                ("Content-Type", "application/json")])  # fmt: skip
+    assert r.status_code == 401  # the first Authorization header counts, as in Starlette
+    r = client.post(url, content=good, headers={**auth(tok), "Content-Type": "application/jsonx"})
+    assert r.status_code == 422
+    arabic = "".join(chr(0x0660 + int(d)) for d in str(uid))  # Unicode digits: int() takes them, the route does not
+    r = client.post(f"/users/{arabic}/act", content=good, headers={**auth(tok), "Content-Type": "application/json"})
+    assert r.status_code == 422
     assert state.metrics.act_fast == n_fast
 
 

@@ -113,6 +113,24 @@ def test_a_run_presumed_dead_stops_and_writes_nothing_once_its_job_was_taken(db_
         job = s.get(Job, jid)
         assert (job.status, job.worker_id, job.attempts) == ("running", "B", 2)
         assert job.result is None and job.progress == 0.1 and job.message != "A again"
+
+    # an executor's own results are fenced too: its transaction is rolled back, nothing lands
+    with Session(eng) as s:
+        jid2 = enqueue(s, "results").id
+
+    def results(job, rep):
+        requeue_stale(eng, stale_s=-1.0)  # A looks dead while it computes ...
+        with Session(eng) as s:
+            s.add(Job(kind="side-effect"))  # ... and then writes its results
+            rep.fence(s)
+            s.commit()
+        return {}
+
+    assert claim(eng, "A") == jid2
+    assert run_one(eng, jid2, {"results": results}) == "superseded"
+    with Session(eng) as s:
+        assert s.exec(select(Job).where(Job.kind == "side-effect")).first() is None
+        assert s.get(Job, jid2).status == "queued"  # left for the next worker, untouched by A
     eng.dispose()
 
 

@@ -184,6 +184,22 @@ def test_without_a_valid_session_the_page_shows_an_error_not_a_pair(live, browse
         assert len(s.exec(select(LabelSession)).all()) == n_sessions  # a bad code opened nothing
 
 
+def test_pages_only_talk_to_their_own_origin(live, browser):
+    """viser's client fetches whatever ?playbackPath= names: the CSP keeps a crafted link from playing
+    a foreign recording (with its HTML) on this origin."""
+    for path in ("/label", "/label/viser/", "/dashboard"):
+        csp = live.client.get(path).headers["content-security-policy"]
+        assert "connect-src 'self'" in csp and "frame-ancestors 'self'" in csp
+    ctx = browser.new_context()
+    page = ctx.new_page()
+    blocked = []
+    page.on("console", lambda m: blocked.append(m.text) if "Content Security Policy" in m.text else None)
+    page.goto(live.url + "/label/viser/?playbackPath=" + "http://localhost:9/evil.viser")
+    page.wait_for_timeout(3000)
+    ctx.close()
+    assert any("connect-src" in t and "localhost:9" in t for t in blocked), blocked
+
+
 def test_label_api_unhappy_paths(live):
     """Over plain HTTP: each refusal is a 4xx with a reason, and writes nothing."""
     c = live.client

@@ -156,17 +156,18 @@ class ActFastPath:
 
     def _answer(self, scope, body: bytes) -> bytes | None:
         """The response body, or None: let the route answer."""
-        try:
-            user_id = int(scope["path"][len("/users/"):-len("/act")])
-        except ValueError:
+        uid = scope["path"][len("/users/"):-len("/act")]
+        if not (uid.isascii() and uid.isdigit()):  # what the route's int path parameter takes, no more
             return None
+        user_id = int(uid)
         auth = ctype = None
-        for k, v in scope["headers"]:
-            if k == b"authorization":
+        for k, v in scope["headers"]:  # the first of each, as Starlette's headers.get reads them
+            if k == b"authorization" and auth is None:
                 auth = v
-            elif k == b"content-type":
+            elif k == b"content-type" and ctype is None:
                 ctype = v
-        if auth is None or ctype is None or not ctype.startswith(b"application/json") or not auth[:7].lower() == b"bearer ":
+        if auth is None or ctype is None or ctype.split(b";")[0].strip().lower() != b"application/json" \
+                or auth[:7].lower() != b"bearer ":  # fmt: skip
             return None
         state = self.fa.state
         if state.token_cache.get(hash_token(auth[7:].decode("latin-1"))) != user_id:
@@ -193,7 +194,8 @@ class ActFastPath:
         except HTTPException:
             return None
         a = state.policies.get(ck_id, ck_path).act(obs, state.rng, deterministic=det)
-        return json.dumps({"action": a[0].tolist()} if single else {"actions": a.tolist()}, separators=(",", ":")).encode()
+        out = {"action": a[0].tolist()} if single else {"actions": a.tolist()}
+        return json.dumps(out, separators=(",", ":"), allow_nan=False).encode()  # NaN: ValueError -> the route
 
 
 ACT_ROUTE = next(r for r in router.routes if getattr(r, "endpoint", None) is act)  # /metrics labels by it
