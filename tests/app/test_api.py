@@ -109,7 +109,7 @@ def test_auth(client):
     other = client.get(f"/users/{a}", headers=auth(tb))
     unknown = client.get("/users/999999", headers=auth(tb))
     assert other.status_code == unknown.status_code == 404
-    for path in (f"/users/{a}/queries/next", f"/users/{a}/policy"):
+    for path in (f"/users/{a}/queries/next", f"/users/{a}/policy", f"/users/{a}/preferences"):
         assert client.get(path, headers=auth(tb)).status_code == 404
         assert client.get(path).status_code == 401
     q = client.get(f"/users/{a}/queries/next", headers=auth(ta)).json()
@@ -164,6 +164,10 @@ def test_preferences_idempotent_conflict_and_bad_input(client):
     ok = client.post(url, json={"items": [{"query_id": q2["query_id"], "choice": "skip"}]}, headers=auth(tok))
     assert ok.status_code == 201
     assert client.get(f"/users/{uid}", headers=auth(tok)).json()["label_count"] == 1  # skip trains on nothing
+    listed = client.get(url, headers=auth(tok)).json()  # the user's own answers, oldest first
+    assert [(p["query_id"], p["choice"]) for p in listed] == [(q1["query_id"], "equal"), (q2["query_id"], "skip")]
+    assert listed[0]["segments"] == q1["segments"]
+    assert [p["query_id"] for p in client.get(url + "?offset=1&limit=5", headers=auth(ADMIN)).json()] == [q2["query_id"]]
     # bad training / traversal requests
     assert client.post("/reward-models/train", json={"user_ids": [999]}, headers=auth(ADMIN)).status_code == 404
     assert client.post("/reward-models/train", json={"user_ids": "all"}, headers=auth(ADMIN)).status_code == 422

@@ -19,7 +19,7 @@ from sqlmodel import Session, select
 from app.executors import Executors
 from app.jobs import work_loop
 from app.main import create_app
-from app.models import LabelSession, Preference, Query
+from app.models import LabelSession, Query
 from app.pool_state import PoolState
 from app.settings import Settings
 from app.ui.scene import node_names
@@ -108,8 +108,10 @@ def scene_frame(page, live):
 
 
 def prefs(live, user_id: int) -> list[tuple[int, str]]:
-    with Session(live.app.state.engine) as s:
-        return [(p.query_id, p.choice) for p in s.exec(select(Preference).where(Preference.user_id == user_id))]
+    """What the API says this user has answered (GET /users/{id}/preferences, as the admin)."""
+    r = live.client.get(f"/users/{user_id}/preferences", headers=auth(ADMIN))
+    assert r.status_code == 200, r.text
+    return [(p["query_id"], p["choice"]) for p in r.json()]
 
 
 def test_label_page_renders_the_robot_and_stores_left_better(live, browser):

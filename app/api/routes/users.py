@@ -6,6 +6,7 @@ import secrets
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Request, Response, status
+from fastapi import Query as QueryParam
 from sqlalchemy import func
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import select
@@ -115,6 +116,17 @@ def post_preferences(user_id: int, body: PreferenceBody, request: Request, respo
     if not new:
         response.status_code = 200
     return {"stored": new, "already": already, "label_count": label_count(session, user_id)}
+
+
+@router.get("/users/{user_id}/preferences")
+def list_preferences(user_id: int, session: SessionDep, caller: CallerDep,
+                     limit: int = QueryParam(100, ge=1, le=1000), offset: int = QueryParam(0, ge=0)) -> list[dict]:  # fmt: skip
+    """This user's answers, oldest first (that user or admin): query, its two segments, the choice."""
+    user_or_admin(caller, session, user_id)
+    rows = session.exec(select(Preference, Query).join(Query, Query.id == Preference.query_id)
+                        .where(Preference.user_id == user_id).order_by(Preference.id).offset(offset).limit(limit)).all()  # fmt: skip
+    return [{"query_id": p.query_id, "segments": [q.seg_a, q.seg_b], "choice": p.choice,
+             "created_at": p.created_at.isoformat()} for p, q in rows]  # fmt: skip
 
 
 def store_answers(session, user_id: int, items: list[PreferenceItem]) -> tuple[int, int]:
