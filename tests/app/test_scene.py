@@ -91,6 +91,17 @@ def test_task_models_and_slow_motion_for_hopper(renderer):
     assert playback(0.008, 25).slowdown < 0.2  # Hopper: 25 steps are 0.2 s, played over 1.25 s
 
 
+def test_hopper_pair_records_in_slow_motion(renderer):
+    task = get_task("h-1d")
+    model = renderer.model(task)
+    qa = np.tile(model.qpos0, (25, 1))
+    qa[:, 0] = np.linspace(0, 0.3, 25)  # 0.2 s of hopping forward
+    path = renderer.pair(task, "hop/0-1", qa, qa[::-1].copy())
+    d = decode(path.read_bytes())
+    assert set(node_names(model)) <= set(names_by_type(path.read_bytes()))
+    assert d["durationSeconds"] == pytest.approx(25 * playback(0.008, 25).step_s + HOLD_S)  # 1.25 s, not 0.2 s
+
+
 def test_pair_is_cached_on_disk(renderer):
     task = get_task("hc-1d")
     model = renderer.model(task)
