@@ -142,7 +142,7 @@ class Reporter:
 
     def check_cancel(self) -> None:
         if self.superseded:
-            raise Superseded(f"job {self.job_id} is no longer this run's (attempt {self.attempt})")
+            raise self._lost()
         if self.cancelled:
             raise Cancelled()
 

@@ -22,10 +22,9 @@ from .jobs import enqueue
 from .models import Job
 from .pool_state import PoolInfo, PoolState
 from .serving import PolicyCache
+from .settings import Settings, get_settings
 from .ui import routes as ui_routes
 from .ui.scene import SceneRenderer
-from .settings import Settings, get_settings
-
 
 
 class Metrics:

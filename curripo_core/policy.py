@@ -167,7 +167,6 @@ class ActorCritic:
                 "norm_obs": self.norm_obs, "obs_clip": self.obs_clip}  # fmt: skip
 
 
-
 class ServedPolicy:
     """A frozen, read-only copy of a policy for serving: the normaliser folded into a scale and
     shift, the actor's weights as contiguous float32 arrays, nothing else. Gives exactly
@@ -204,6 +203,7 @@ class ServedPolicy:
                 raise ValueError("a stochastic action needs an rng (or deterministic=True)")
             mu = mu + self.std * rng.standard_normal(mu.shape).astype(np.float32)
         return np.minimum(np.maximum(mu, -1.0, out=mu), 1.0, out=mu)
+
 
 def gaussian_log_prob(mu: np.ndarray, log_std: np.ndarray, actions: np.ndarray) -> np.ndarray:
     z = (actions - mu) * np.exp(-log_std)

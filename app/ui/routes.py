@@ -23,10 +23,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlmodel import Session, select
 
 from ..api.deps import AdminDep, SessionDep, hash_token
-from ..api.routes.users import draw_query, label_count, store_answers
+from ..api.routes.users import draw_query, store_answers, user_public
 from ..jobs import as_utc
-from ..models import (Assignment, LabelLink, LabelSession, Preference, PreferenceItem, Query, RewardModel, Segment,
-                      User, utcnow)  # fmt: skip
+from ..models import LabelLink, LabelSession, Preference, PreferenceItem, Query, Segment, User, utcnow
 from .scene import CAMERA, client_index, playback
 
 STATIC = Path(__file__).resolve().parent.parent.parent / "static"
@@ -89,17 +88,12 @@ LabelUser = Annotated[User, Depends(label_user)]
 
 # -- the page's API (cookie) -----------------------------------------------------------------------
 def _status(session: Session, user: User) -> dict:
-    rm = session.exec(select(RewardModel).where(RewardModel.user_id == user.id)
-                      .order_by(RewardModel.version.desc())).first()  # fmt: skip
-    asg = session.get(Assignment, user.id)
-    return {"user": {"id": user.id, "name": user.name}, "answered": label_count(session, user.id),
+    """Who is labelling, how many pairs they answered, whether their reward model and policy exist."""
+    up = user_public(session, user)
+    rm, pol = up.reward_model, up.policy
+    return {"user": {"id": up.id, "name": up.name}, "answered": up.label_count,
             "reward_model": None if rm is None else {"version": rm.version, "accuracy": rm.accuracy},
-            "policy": None if asg is None else {"checkpoint_id": asg.checkpoint_id, "competence": asg.competence}}  # fmt: skip
-
-
-@router.get("/label/api/state")
-def page_state(session: SessionDep, user: LabelUser) -> dict:
-    return _status(session, user)
+            "policy": None if pol is None else {"checkpoint_id": pol.checkpoint_id, "competence": pol.competence}}  # fmt: skip
 
 
 @router.get("/label/api/next")

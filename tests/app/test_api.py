@@ -125,7 +125,9 @@ def test_auth(client):
         assert client.get(path).status_code == 401
     listed = client.get("/users", headers=auth(ADMIN)).json()
     assert [u["id"] for u in listed] == [a, b] and listed[0]["label_count"] == 0
-    assert client.get("/jobs?limit=0", headers=auth(ADMIN)).status_code == 422
+    for bad in ("/jobs?limit=0", "/traversals?limit=x", f"/users/{a}/preferences?limit=0", f"/users/{a}/preferences?offset=-1"):
+        r = client.get(bad, headers=auth(ADMIN))
+        assert r.status_code == 422 and "detail" in r.json(), (bad, r.text)
     assert client.get(f"/users/{a}/label-link", headers=auth(ta)).status_code == 403
     assert "/label#code=" in client.get(f"/users/{a}/label-link", headers=auth(ADMIN)).json()["url"]
     assert client.post(f"/users/{a}/act", json={"observation": [0.0] * 17}, headers=auth(tb)).status_code == 404

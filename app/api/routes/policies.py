@@ -111,8 +111,8 @@ def _numbers(row) -> bool:
 class ActFastPath:
     """Pure-ASGI answer to the warm, well-formed ``POST /users/{id}/act``, outermost, in front of
     Starlette's middleware and FastAPI's routing, dependency solving and body model (measured: those
-    cost ~0.5 ms a request on this machine, 10x the inference); it counts its answers in /metrics. It answers only when every check passes on cached state: a JSON
-    body of exactly ``observation`` or ``observations`` (+ optional bool ``deterministic``), a user
+    cost ~0.5 ms a request on this machine, 10x the inference); it counts its answers in /metrics.
+    It answers only when every check passes on cached state: a JSON body of exactly ``observation`` or ``observations`` (+ optional bool ``deterministic``), a user
     token already in the token cache for this very user, an unexpired cached assignment. Anything
     else -- a cold cache, a bad token, a malformed body, a wrong length, NaN -- is handed, body
     replayed, to the ``act`` route above, so every error answer comes from one place."""
