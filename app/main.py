@@ -81,7 +81,7 @@ class CurripoAPI(FastAPI):
 
 def ensure_pool_job(engine, pool: PoolState) -> None:
     """On first start with no cached pool: queue its build (once)."""
-    if pool.path.exists():
+    if pool.exists():
         return
     with Session(engine) as s:
         pending = s.exec(select(Job).where(Job.kind == "pool_build", Job.status.in_(("queued", "running")))).first()
@@ -122,7 +122,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.worker_status = lambda: getattr(app.state, "worker_proc_status", lambda: "external")()
 
     def pool_info(session: Session) -> PoolInfo:
-        if pool.path.exists():
+        if pool.exists():
             return PoolInfo(True, 1.0, "ready")
         job = session.exec(select(Job).where(Job.kind == "pool_build").order_by(Job.id.desc())).first()
         if job is None:

@@ -10,7 +10,7 @@ from sqlalchemy import func
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, select
 
-from curripo_core.pool import Pool, load_pool, pool_path, resolve_profile
+from curripo_core.pool import Pool, load_pool, locate_pool, pool_path, resolve_profile
 from curripo_core.tasks import get_task
 
 from .models import Segment
@@ -30,6 +30,7 @@ class PoolState:
         self.task = get_task(settings.task)
         name, cfg = resolve_profile(settings.pool_profile)
         self.path = pool_path(self.task, cfg, settings.data_dir, name)
+        """where this pool lives in the data directory (or would be built); the package may ship it instead"""
         self._pool: Pool | None = None
         self._lock = threading.Lock()
         self._segment_ids: list[int] | None = None
@@ -38,12 +39,21 @@ class PoolState:
     def key(self) -> str:
         return self.path.stem
 
+    def located(self):
+        """The pool's file: the data directory's cache, else the package's shipped copy; None if neither."""
+        return locate_pool(self.task, self.settings.pool_profile, self.settings.data_dir)
+
+    def exists(self) -> bool:
+        """Whether the pool can be served (loads it on the first True, so later calls cost nothing)."""
+        return self.get() is not None
+
     def get(self) -> Pool | None:
         """The loaded pool, loading it from disk on first use once it exists; None while not built."""
         if self._pool is None:
             with self._lock:
-                if self._pool is None and self.path.exists():
-                    self._pool = load_pool(self.task, self.path)
+                found = self.located() if self._pool is None else None
+                if found is not None:
+                    self._pool = load_pool(self.task, found)
         return self._pool
 
     def segment_ids(self, session: Session) -> list[int]:

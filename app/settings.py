@@ -11,6 +11,8 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from curripo_core.config import POOL_PROFILES
+
 TASKS = ("hc-1d", "hc-2d", "h-1d", "h-2d")
 
 
@@ -21,7 +23,7 @@ class Settings(BaseSettings):
     artifact_dir: Path | None = Field(default=None, description="checkpoints and bank files (default data_dir/artifacts)")
     database_url: str | None = Field(default=None, description="SQLAlchemy URL (default sqlite:///data_dir/curripo.db)")
     task: str = Field(default="hc-1d", description="the task this service personalises")
-    pool_profile: str = Field(default="quick", description="behaviour pool profile: quick | paper | tiny")
+    pool_profile: str = Field(default="paper", description="behaviour pool profile: paper (shipped with the package) | tiny (tests)")
     admin_token: str | None = Field(default=None, description="admin bearer token (generated on first start if unset)")
     host: str = "127.0.0.1"
     port: int = 8000
@@ -41,8 +43,8 @@ class Settings(BaseSettings):
     @field_validator("pool_profile")
     @classmethod
     def _profile(cls, v: str) -> str:
-        if v not in ("quick", "paper", "tiny"):
-            raise ValueError(f"CURRIPO_POOL_PROFILE must be quick, paper or tiny, got {v!r}")
+        if v not in POOL_PROFILES:
+            raise ValueError(f"CURRIPO_POOL_PROFILE must be one of {', '.join(POOL_PROFILES)}, got {v!r}")
         return v
 
     @property

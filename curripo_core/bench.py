@@ -125,7 +125,7 @@ def bench_ppo(task: Task, steps: int = 200_000, minibatch_size: int = 64, target
     return out
 
 
-def bench_kl(task: Task, data_dir=None, profile: str = "quick", n_users: int = 12, seed: int = 0,
+def bench_kl(task: Task, data_dir=None, profile: str = "paper", n_users: int = 12, seed: int = 0,
              steps: int = 400_000, betas: tuple[float, ...] = (0.0, 0.01, 0.1, 1.0), episodes: int = 10,
              progress=None) -> dict:  # fmt: skip
     """Does the KL penalty of Eq. (stage) restrain a stage? Both forms, several beta, one warm start.

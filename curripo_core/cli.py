@@ -23,7 +23,7 @@ app.add_typer(bank_app, name="bank")
 app.add_typer(bench_app, name="bench")
 
 TaskOpt = typer.Option("hc-1d", "--task", help="hc-1d | hc-2d | h-1d | h-2d")
-ProfileOpt = typer.Option("quick", "--profile", help="pool profile: quick | paper")
+ProfileOpt = typer.Option("paper", "--profile", help="pool profile: paper (shipped) | tiny")
 DataOpt = typer.Option(None, "--data-dir", help="data directory (default $CURRIPO_DATA_DIR or ./data)")
 JsonOpt = typer.Option(False, "--json", help="print one JSON object on stdout")
 
@@ -54,21 +54,69 @@ def _fail(msg: str) -> None:
 @pool_app.command("build")
 def pool_build(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
                force: bool = typer.Option(False, help="rebuild even if cached"),
-               workers: int = typer.Option(0, help="processes (0 = both cores)"), as_json: bool = JsonOpt):  # fmt: skip
-    """Build (or load from cache) the pool of a task's env and report its velocity range."""
+               workers: int = typer.Option(0, help="processes (0 = both cores)"),
+               compress: bool = typer.Option(False, help="write a compressed .npz"),
+               figure: Optional[Path] = typer.Option(None, help="also draw the velocity histogram (PNG) here"),
+               as_json: bool = JsonOpt):  # fmt: skip
+    """Build (or load from cache) the pool of a task's env; report its velocity range and bin coverage."""
     from .pool import build_pool
 
     try:
         t0 = time.perf_counter()
-        p = build_pool(task, profile, data_dir, workers=workers or None, progress=_progress("pool"), force=force)
+        p = build_pool(task, profile, data_dir, workers=workers or None, progress=_progress("pool"), force=force,
+                       compress=compress)  # fmt: skip
     except ValueError as e:
         _fail(str(e))
+    cov = p.coverage()
+    if figure is not None:
+        from .report import pool_figure
+
+        pool_figure(p, figure)
     out = {"task": p.task.name, "profile": p.info["profile"], "segments": len(p.segments),
-           "velocity": p.velocity_summary(), "seconds": round(time.perf_counter() - t0, 3),
-           "build_seconds": round(p.info["seconds"], 1), "path": str(p.path)}  # fmt: skip
+           "policy_segments": int(cov["total"]), "velocity": p.velocity_summary(), "coverage": cov,
+           "coverage_raw": p.info.get("coverage_raw"), "seconds": round(time.perf_counter() - t0, 3),
+           "build_seconds": round(p.info["seconds"], 1), "key": p.info["key"], "path": str(p.path)}  # fmt: skip
     v = out["velocity"]
+    bins = " ".join(f"{b}:{c}" for b, c in zip(cov["bins"], cov["counts"]))
     _emit(out, as_json, f"pool {out['path']}: {out['segments']} segments, segment velocity "
-                        f"min {v['min']:.2f} / median {v['median']:.2f} / max {v['max']:.2f} m/s")  # fmt: skip
+                        f"min {v['min']:.2f} / median {v['median']:.2f} / max {v['max']:.2f} m/s\n"
+                        f"policy segments per bin (below {cov['below']}, above {cov['above']}): {bins}\n"
+                        f"coverage rule (>= {cov['min_share']:.0%} and >= {cov['min_count']} per bin): "
+                        f"{'holds' if cov['ok'] else 'FAILS in ' + ', '.join(cov['failing'])}")  # fmt: skip
+
+
+@pool_app.command("ship")
+def pool_ship(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
+              as_json: bool = JsonOpt):  # fmt: skip
+    """Write the (built) pool's compact copy into the package (curripo_core/pools) and record its
+    sha256, the command that built it and its coverage in pools/MANIFEST.json."""
+    import platform
+
+    import mujoco
+    import numpy
+
+    from . import pool as pool_mod
+
+    try:
+        p = pool_mod.build_pool(task, profile, data_dir, progress=_progress("pool"))
+        name, cfg = pool_mod.resolve_profile(profile)
+        dest = pool_mod.write_compact(p, pool_mod.SHIPPED_DIR / pool_mod.pool_path(p.task, cfg, ".", name).name)
+    except ValueError as e:
+        _fail(str(e))
+    manifest = pool_mod.shipped_manifest()
+    entry = {"sha256": pool_mod.file_sha256(dest), "bytes": dest.stat().st_size, "env": p.info["env"],
+             "profile": name, "key": p.info["key"], "segments": len(p.segments),
+             "command": f"curripo pool build --task {p.task.name} --profile {name} --force && "
+                        f"curripo pool ship --task {p.task.name} --profile {name}",
+             "build_seconds": round(p.info["seconds"], 1), "coverage": p.coverage(),
+             "built_with": {"mujoco": mujoco.__version__, "numpy": numpy.__version__,
+                            "python": platform.python_version(), "machine": platform.machine()}}  # fmt: skip
+    manifest[dest.name] = entry
+    manifest_path = pool_mod.SHIPPED_DIR / "MANIFEST.json"
+    tmp = manifest_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(dict(sorted(manifest.items())), indent=1) + "\n")
+    tmp.replace(manifest_path)
+    _emit({"path": str(dest), **entry}, as_json, f"shipped {dest} ({entry['bytes'] / 1e6:.1f} MB, sha256 {entry['sha256'][:12]})")
 
 
 @bank_app.command("fit")
@@ -77,20 +125,20 @@ def bank_fit(task: str = TaskOpt, users: int = typer.Option(12, help="population
              profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
              pairs: int = typer.Option(0, help="labelled pairs per user (0 = BankConfig default)"),
              max_steps: int = typer.Option(0, help="cap on gradient steps (0 = BankConfig default)"),
+             bank: list[str] = typer.Option([], "--bank", help="BankConfig field=value (stop=plateau, ...), repeatable"),
              as_json: bool = JsonOpt):  # fmt: skip
     """Sample N scripted users, label pool pairs with a teacher, fit the batched Bradley-Terry bank."""
     from .pipeline import fit_population_bank
 
     from dataclasses import replace
 
-    from .config import BankConfig
-
     if users < 1:
         _fail("--users must be >= 1")
     if pairs < 0 or max_steps < 0:
         _fail("--pairs and --max-steps must be >= 0")
     try:
-        cfg = replace(BankConfig(), max_steps=max_steps) if max_steps else BankConfig()
+        cfg = _bank_config(bank)
+        cfg = replace(cfg, max_steps=max_steps) if max_steps else cfg
         res = fit_population_bank(task, users, feedback, seed, profile, data_dir, pairs or None,
                                   progress=_progress("bank"), cfg=cfg)  # fmt: skip
     except ValueError as e:
@@ -145,27 +193,43 @@ def bench_kl_cmd(task: str = TaskOpt, steps: int = typer.Option(400_000, help="e
     _emit(out, as_json, "\n".join(lines))
 
 
-def _parse_overrides(items: list[str]) -> dict:
+def _parse_overrides(items: list[str], option: str = "--set") -> dict:
+    """field=value pairs; a value is JSON (number, true/false, null) or else a plain string."""
     out = {}
     for item in items:
         if "=" not in item:
-            raise ValueError(f"--set wants field=value (e.g. c_lo=0.5), got {item!r}")
+            raise ValueError(f"{option} wants field=value (e.g. c_lo=0.5), got {item!r}")
         k, v = item.split("=", 1)
         try:
             out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"--set {k}: {v!r} is not a number or true/false") from e
+        except json.JSONDecodeError:
+            out[k.strip()] = v.strip()
     return out
+
+
+def _bank_config(items: list[str]):
+    """BankConfig with ``--bank field=value`` overrides (unknown fields name the valid ones)."""
+    from dataclasses import fields, replace
+
+    from .config import BankConfig
+
+    over = _parse_overrides(items, "--bank")
+    names = {f.name for f in fields(BankConfig)}
+    bad = sorted(set(over) - names)
+    if bad:
+        raise ValueError(f"unknown --bank field(s) {bad}; valid: {sorted(names)}")
+    return replace(BankConfig(), **over)
 
 
 @app.command("run")
 def run_cmd(task: str = TaskOpt, users: int = typer.Option(12, help="population size N"),
             feedback: str = typer.Option("oracle", help="oracle | noisy"),
-            method: str = typer.Option("curripo", help="curripo | chain | no-reuse | no-kl | rm | rm-rnd"),
+            method: str = typer.Option("curripo", help="curripo | chain | no-reuse | no-kl | rm | rm-rnd | random-order"),
             seed: int = typer.Option(0), profile: str = typer.Option("quick", "--profile", help="quick | paper | tiny"),
             out: Path = typer.Option(Path("runs"), "--out", help="results directory"),
             data_dir: Optional[Path] = DataOpt,
             set_: list[str] = typer.Option([], "--set", help="traversal field=value (c_lo, beta, q, ...), repeatable"),
+            bank: list[str] = typer.Option([], "--bank", help="BankConfig field=value (stop=plateau, ...), repeatable"),
             tag: str = typer.Option("", help="suffix of the method name in results (e.g. -clo0.5)"),
             as_json: bool = JsonOpt):  # fmt: skip
     """Run one setting end to end and write its results JSON (resumes a killed run in the same --out)."""
@@ -174,7 +238,8 @@ def run_cmd(task: str = TaskOpt, users: int = typer.Option(12, help="population 
     if users < 1:
         _fail("--users must be >= 1")
     try:
-        res = run_setting(task, users, feedback, method, seed, profile, out, data_dir, _parse_overrides(set_), tag)
+        res = run_setting(task, users, feedback, method, seed, profile, out, data_dir, _parse_overrides(set_), tag,
+                          bank=_parse_overrides(bank, "--bank"))  # fmt: skip
     except ValueError as e:
         _fail(str(e))
     if "targets" in res:  # random-order
@@ -203,13 +268,13 @@ def report_cmd(directory: Path = typer.Argument(..., help="directory of results 
 @app.command("demo")
 def demo(task: str = TaskOpt, users: int = typer.Option(12), data_dir: Optional[Path] = DataOpt,
          as_json: bool = JsonOpt):  # fmt: skip
-    """Build the quick pool, fit a bank of scripted users on oracle labels, and print both."""
+    """Load the paper pool (shipped with the package), fit a bank of scripted users on oracle labels, and print both."""
     from .pipeline import fit_population_bank
     from .pool import build_pool
 
     try:
-        p = build_pool(task, "quick", data_dir, progress=_progress("pool"))
-        res = fit_population_bank(task, users, "oracle", 0, "quick", data_dir, progress=_progress("bank"))
+        p = build_pool(task, "paper", data_dir, progress=_progress("pool"))
+        res = fit_population_bank(task, users, "oracle", 0, "paper", data_dir, progress=_progress("bank"))
     except ValueError as e:
         _fail(str(e))
     out = {"pool": {"path": str(p.path), "segments": len(p.segments), "velocity": p.velocity_summary()}, "bank": res}

@@ -105,6 +105,13 @@ class PPOConfig:
         return self.n_envs * self.n_steps
 
 
+POOL_PPO = PPOConfig(init_log_std=-2.0, gamma=0.98, gae_lambda=0.92, clip_range=0.1, learning_rate=1e-4,
+                     n_epochs=20)
+"""PPO of the pool policies (paper silent): a small initial std (e^-2), shorter horizon, smaller steps
+and more epochs, as rl-zoo's tuned HalfCheetah PPO. Measured (docs/decisions.md): with r = v it reaches
+4.3 m/s median segment velocity in 600K steps, where the shared PPOConfig() stalls near 1.8 m/s."""
+
+
 @dataclass(frozen=True)
 class PoolConfig:
     """The behaviour pool D (paper, Datasets)."""
@@ -126,20 +133,30 @@ class PoolConfig:
     chain: bool = False
     """warm-start policy i from policy i-1's final weights (targets in increasing order), so a short
     per-policy budget still reaches fast gaits; False = each policy from scratch (paper)."""
+    ppo: PPOConfig = POOL_PPO
+    """PPO settings of the pool policies (part of the cache key)."""
+    episode_steps: int = 1000
+    """steps each collection env runs from its reset: whole 1000-step episodes (gymnasium's limit), so a
+    checkpoint's segments show its steady gait, not only the start-up transient after a reset."""
+    bin_cap: int | None = None
+    """after the build, keep at most this many policy segments per coverage bin (seeded draw; the bins of
+    pool.coverage_edges plus one below and one above); None keeps every segment."""
+    min_bin_segments: int = 0
+    """the coverage rule's floor on the segments of every bin (pool.coverage); the share floor is fixed."""
 
     def __post_init__(self) -> None:
         _check(self.n_policies >= 1 and self.n_checkpoints >= 1, "need at least one policy and checkpoint")
         _check(self.segment_len >= 1, "segment_len must be positive")
         _check(self.steps_per_policy >= 2048, "steps_per_policy must be at least one rollout (2048)")
+        _check(self.episode_steps >= self.segment_len, "episode_steps must hold at least one segment")
+        _check(self.bin_cap is None or self.bin_cap >= 1, "bin_cap must be positive or None")
 
 
 POOL_PROFILES: dict[str, PoolConfig] = {
-    "paper": PoolConfig(),
-    # minutes on 2 cores: same structure, a sixth of the PPO budget, chained so it still spans speeds.
+    "paper": PoolConfig(steps_per_checkpoint=4_000, bin_cap=550, min_bin_segments=100),
     # seconds: two short policies, for smoke tests of the whole pipeline (not for experiments).
     "tiny": PoolConfig(n_policies=2, steps_per_policy=4096, n_checkpoints=2, steps_per_checkpoint=800,
-                       random_steps=800),
-    "quick": PoolConfig(steps_per_policy=100_000, steps_per_checkpoint=1_000, random_steps=8_000, chain=True),
+                       random_steps=800, episode_steps=100),
 }
 
 
@@ -183,9 +200,17 @@ class BankConfig:
     """steps between held-out evaluations."""
     target_accuracy: float = 0.9
     """held-out accuracy against oracle labels every user should reach (paper assumption)."""
+    stop: str = "target"
+    """'target': freeze a user at the first evaluation that reaches target_accuracy (the paper's rule);
+    'plateau': train each user until its held-out accuracy has not improved for ``patience``
+    evaluations and keep its best evaluation's weights (docs/decisions.md)."""
+    patience: int = 5
+    """evaluations without a held-out improvement before a user is frozen under stop='plateau'."""
 
     def __post_init__(self) -> None:
         _check(0 < self.held_out < 1, "held_out must be in (0, 1)")
+        _check(self.stop in ("target", "plateau"), "stop must be 'target' or 'plateau'")
+        _check(self.patience >= 1, "patience must be at least 1")
         _check(self.hidden > 0 and self.n_layers > 0, "hidden and n_layers must be positive")
 
 

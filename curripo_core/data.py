@@ -26,6 +26,9 @@ class Segments:
     """(M, L, nv) float32 MuJoCo qvel of s_t."""
     source: np.ndarray | None = None
     """(M, 2) int32: (pool policy index, checkpoint index); (-1, -1) for the random policy."""
+    start: np.ndarray | None = None
+    """(M, nq + 2 nv) float64 exact MuJoCo state at each segment's first step: qpos, qvel and the
+    solver's qacc_warmstart, so the segment replays bit for bit from its actions (pool.expand_pool)."""
 
     def __post_init__(self) -> None:
         m, length = self.obs.shape[:2]
@@ -33,6 +36,10 @@ class Segments:
             a = getattr(self, name)
             if a is not None and a.shape[:2] != (m, length):
                 raise ValueError(f"Segments.{name} has shape {a.shape}, expected ({m}, {length}, ...)")
+        for name in ("source", "start"):
+            a = getattr(self, name)
+            if a is not None and a.shape[0] != m:
+                raise ValueError(f"Segments.{name} has {a.shape[0]} rows, expected {m}")
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
@@ -40,6 +47,12 @@ class Segments:
     @property
     def length(self) -> int:
         return int(self.obs.shape[1])
+
+    def take(self, idx: np.ndarray) -> Segments:
+        """The segments at ``idx``, in that order (copies)."""
+        pick = [None if getattr(self, f) is None else getattr(self, f)[idx]
+                for f in ("obs", "act", "features", "qpos", "qvel", "source", "start")]  # fmt: skip
+        return Segments(*pick)
 
 
 @dataclass

@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from .config import BankConfig, EvalConfig, PPOConfig
-from .metrics import evaluate_policy, welfare
+from .metrics import evaluate_policy, policy_agreement, welfare
 from .pipeline import fit_population_bank, population_for
 from .policy import ActorCritic, load_checkpoint, save_checkpoint
 from .pool import build_pool
@@ -271,8 +271,9 @@ def run_random_order(task, bank, stats, pop, seed: int, prof: RunProfile, work: 
 
 def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0, profile: str = "quick",
                 out: str | os.PathLike = "runs", data_dir=None, overrides: dict | None = None, tag: str = "",
-                log: Log | None = None) -> dict:  # fmt: skip
-    """One results JSON: see the module docstring; returns the same object it writes."""
+                log: Log | None = None, bank: dict | None = None) -> dict:  # fmt: skip
+    """One results JSON: see the module docstring; returns the same object it writes. ``bank``:
+    BankConfig field overrides (e.g. {"stop": "plateau"}) on top of the profile's."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if feedback not in FEEDBACK:
@@ -299,7 +300,10 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
             raise ValueError(f"random-order permutes CurriPO's curriculum: run --method curripo first ({src} is missing)")
         curripo = json.loads(src.read_text())
         curripo["_file"] = src.name
-    bank_cfg = BankConfig()
+    bad_bank = sorted(set(bank or {}) - set(BankConfig.__dataclass_fields__))
+    if bad_bank:
+        raise ValueError(f"unknown bank field(s) {bad_bank}; valid: {sorted(BankConfig.__dataclass_fields__)}")
+    bank_cfg = replace(BankConfig(), **(bank or {}))
     if prof.bank_max_steps:
         bank_cfg = replace(bank_cfg, max_steps=prof.bank_max_steps)
     if prof.bank_pairs:
@@ -315,6 +319,8 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
     ev = EvalConfig(episodes=prof.eval_episodes, horizon=prof.eval_horizon)
     ppo_cfg = PPOConfig()
     L = pool.segments.length
+    _claim_work_dir(work, {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides,
+                           "profile": asdict(prof)})  # fmt: skip
     if method == "random-order":
         body = run_random_order(t, bank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg)
         result = {"method": "random-order" + tag, "task": t.name, "users": users, "feedback": feedback, "seed": seed,
@@ -328,14 +334,32 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
     result = {
         "method": method + tag, "task": t.name, "users": users, "feedback": feedback, "seed": seed,
         "profile": profile, **welfare(G), **body,
+        "agreement": policy_agreement(np.array(body["comp"]), np.array(body["G_nodes"])),
         "bank": {"accuracy": summary["accuracy"], "below_90": summary["below_90"], "path": summary["path"]},
         "pool": {"path": str(pool.path), "segments": len(pool.segments), "velocity": pool.velocity_summary()},
         "wall_time_s": round(time.perf_counter() - t_all, 1),
     }  # fmt: skip
     result["config"] = {**result["config"], "profile": asdict(prof), "eval": asdict(ev), "bank": asdict(bank_cfg),
                         "overrides": overrides}  # fmt: skip
-    log(f"[{name}] W_util {result['W_util']:.3f}  W_nash {result['W_nash']:.3f}  W_egal {result['W_egal']:.3f}")
+    agr = result["agreement"]
+    log(f"[{name}] W_util {result['W_util']:.3f}  W_nash {result['W_nash']:.3f}  W_egal {result['W_egal']:.3f}  "
+        f"agreement mean {agr['mean']} worst {agr['worst']} (user {agr['worst_user']})")
     return _write_result(out, name, result, log)
+
+
+def _claim_work_dir(work: Path, setting: dict) -> None:
+    """Record what a run's work directory belongs to; a later run may resume it only with the same
+    setting (same bank file, pool, overrides, profile), so no run continues another one's checkpoints."""
+    work.mkdir(parents=True, exist_ok=True)
+    path = work / "setting.json"
+    if path.exists():
+        have = json.loads(path.read_text())
+        if have != json.loads(json.dumps(setting)):
+            diff = sorted(k for k in set(have) | set(setting) if have.get(k) != json.loads(json.dumps(setting)).get(k))
+            raise ValueError(f"{work} holds a run of another setting (differs in {', '.join(diff)}); "
+                             "use another --out or --tag")  # fmt: skip
+        return
+    path.write_text(json.dumps(setting, indent=1))
 
 
 def _write_result(out: Path, name: str, result: dict, log: Log) -> dict:

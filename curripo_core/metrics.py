@@ -3,12 +3,16 @@
 * G_u(pi) (paper, Evaluation Metrics): the temporal average of g_u(d_t) (Eq. per-step-utility)
   over fresh rollouts; here over the full horizon T, with steps after a termination counting 0.
 * W_util, W_nash, W_egal (Appendix, Metrics, Eq. welfare).
+* Policy-level agreement of the bank with G over a run's checkpoints (``policy_agreement``).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from curripo_core.traversal import serve
 from curripo_core.users import Population
 
 
@@ -120,3 +124,56 @@ def evaluate_policy(task, policy, pop: Population, episodes: int = 10, horizon: 
     v = feats[..., 0][alive]
     info = {"mean_velocity": float(v.mean()) if v.size else 0.0, "alive_fraction": float(alive.mean())}
     return G, se, info
+
+
+def rank(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of a 1-D array, ties sharing their average rank (as scipy.stats.rankdata)."""
+    x = np.asarray(x, np.float64)
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(1, len(x) + 1)
+    _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
+    sums = np.bincount(inv, weights=ranks)
+    return sums[inv] / counts[inv]
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation of two 1-D arrays; NaN when either is constant or shorter than 2."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if len(a) != len(b):
+        raise ValueError(f"spearman needs arrays of one length, got {len(a)} and {len(b)}")
+    if len(a) < 2:
+        return float("nan")
+    ra, rb = rank(a) - (len(a) + 1) / 2, rank(b) - (len(b) + 1) / 2
+    den = math.sqrt(float(ra @ ra) * float(rb @ rb))
+    return float(ra @ rb) / den if den > 0 else float("nan")
+
+
+def policy_agreement(comp: np.ndarray, G: np.ndarray) -> dict:
+    """Policy-level agreement of the bank with the truth over a run's checkpoints (P, N tables).
+
+    Per user u: Spearman's rho across the P checkpoints between comp[:, u] (what u's reward model
+    believes) and G[:, u] (u's ground-truth satisfaction), NaN where either column is constant (e.g.
+    G = 0 on every checkpoint). Also the serving regret max_w G[w, u] - G[argmax_w comp[w, u], u]:
+    what serving by the bank (Eq. serve, ties to the most recent) loses against serving by the truth.
+    ``mean`` / ``worst`` are over the users with a defined rho (``defined`` counts them).
+    """
+    comp, G = np.asarray(comp, np.float64), np.asarray(G, np.float64)
+    if comp.shape != G.shape or comp.ndim != 2:
+        raise ValueError(f"comp and G must be (checkpoints, users) tables of one shape, got {comp.shape}, {G.shape}")
+    p, n = comp.shape
+    rho = np.array([spearman(comp[:, u], G[:, u]) for u in range(n)])
+    served = serve(comp)
+    regret = G.max(axis=0) - G[served, np.arange(n)]
+    ok = np.isfinite(rho)
+    worst = int(np.flatnonzero(ok)[np.argmin(rho[ok])]) if ok.any() else None
+    return {
+        "per_user": [None if not np.isfinite(r) else round(float(r), 4) for r in rho],
+        "mean": round(float(rho[ok].mean()), 4) if ok.any() else None,
+        "worst": None if worst is None else round(float(rho[worst]), 4),
+        "worst_user": worst,
+        "defined": int(ok.sum()),
+        "checkpoints": int(p),
+        "serve_regret": [round(float(r), 4) for r in regret],
+        "mean_serve_regret": round(float(regret.mean()), 4),
+    }

@@ -25,7 +25,7 @@ def population_for(pool: Pool, n_users: int, seed: int) -> Population:
     return sample_population(pool.task, n_users, seed, pool_features=feats)
 
 
-def fit_population_bank(task_name: str, n_users: int, feedback: str, seed: int, profile: str = "quick",
+def fit_population_bank(task_name: str, n_users: int, feedback: str, seed: int, profile: str = "paper",
                         data_dir: Path | str | None = None, pairs: int | None = None,
                         progress: Callable[[float, str], None] | None = None,
                         cfg: BankConfig | None = None, use_cache: bool = False) -> dict:  # fmt: skip

@@ -14,6 +14,7 @@ hash of (env, config, builder version); loading takes tens of milliseconds.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -31,8 +32,71 @@ from .ppo import PPO, target_speed_reward
 from .tasks import TASKS, Task, get_task
 from .vecenv import VecEnv
 
-BUILDER_VERSION = 1
+BUILDER_VERSION = 3
+"""bumped whenever the builder's code changes what a pool holds (2: whole episodes, pool PPO, bin cap;
+3: float32 random actions and each segment's exact start state)."""
+POOL_REWARD = "alive + 1 - |v - c| / max(c, 1)"
+"""the pool policies' reward (ppo.target_speed_reward); part of the cache key."""
+COVERAGE_MIN_SHARE = 0.06
+"""coverage rule: every bin of the user velocity range holds at least this share of the policy segments."""
+COVERAGE_BINS = 10
+"""coverage rule: the user velocity range is cut into this many equal bins (HC 0.5 m/s, Hopper 0.25 m/s)."""
 Progress = Callable[[float, str], None]
+COMPACT_FORMAT = "curripo-compact-pool-1"
+SHIPPED_DIR = Path(__file__).parent / "pools"
+"""pools built once and shipped with the package (MANIFEST.json: command, sha256); see docs/pool.md."""
+
+
+def coverage_edges(task: Task) -> np.ndarray:
+    """The coverage bins' edges: the task's user velocity range cut into ``COVERAGE_BINS`` equal bins."""
+    lo, hi = task.user_ranges[0]
+    return np.linspace(lo, hi, COVERAGE_BINS + 1)
+
+
+def segment_velocity(features: np.ndarray) -> np.ndarray:
+    """Segment-mean forward velocity (M,) of (M, L, F) features, velocity first."""
+    return features[:, :, 0].mean(axis=1)
+
+
+def bin_counts(velocity: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Counts over [below edges[0]] + the bins [edges[i], edges[i+1]) + [at or above edges[-1]]."""
+    idx = np.searchsorted(edges, np.asarray(velocity, np.float64), side="right")
+    return np.bincount(idx, minlength=len(edges) + 1)
+
+
+def coverage(counts: np.ndarray | list[int], edges: np.ndarray | list[float], min_share: float = COVERAGE_MIN_SHARE,
+             min_count: int = 0) -> dict:  # fmt: skip
+    """The coverage rule on a histogram of policy segments (``bin_counts`` layout: below, bins, above).
+
+    Every inner bin must hold at least ``min_share`` of all policy segments and at least ``min_count``
+    segments. Returns the JSON-ready report: edges, counts, shares, the bins that fail, ``ok``.
+    """
+    counts = np.asarray(counts, np.int64)
+    edges = np.asarray(edges, np.float64)
+    if counts.shape != (len(edges) + 1,):
+        raise ValueError(f"counts must have {len(edges) + 1} entries (below, {len(edges) - 1} bins, above)")
+    total = int(counts.sum())
+    inner = counts[1:-1]
+    shares = inner / total if total else np.zeros(len(inner))
+    failing = [i for i in range(len(inner)) if not (shares[i] >= min_share and inner[i] >= min_count)]
+    labels = [f"{edges[i]:g}-{edges[i + 1]:g}" for i in range(len(inner))]
+    return {"edges": [float(e) for e in edges], "bins": labels, "below": int(counts[0]), "counts": inner.tolist(),
+            "above": int(counts[-1]), "total": total, "shares": [round(float(x), 4) for x in shares],
+            "min_share": min_share, "min_count": int(min_count), "failing": [labels[i] for i in failing],
+            "ok": total > 0 and not failing}  # fmt: skip
+
+
+def stratify(velocity: np.ndarray, edges: np.ndarray, cap: int, seed: int) -> np.ndarray:
+    """Sorted indices keeping at most ``cap`` segments of every ``bin_counts`` bin (a seeded uniform draw)."""
+    idx = np.searchsorted(edges, np.asarray(velocity, np.float64), side="right")
+    rng = np.random.default_rng(seed)
+    keep = []
+    for b in range(len(edges) + 1):
+        members = np.flatnonzero(idx == b)
+        if len(members) > cap:
+            members = rng.choice(members, cap, replace=False)
+        keep.append(members)
+    return np.sort(np.concatenate(keep))
 
 
 def default_data_dir() -> Path:
@@ -44,27 +108,37 @@ def collect_segments(task: Task, policy: ActorCritic | None, n_steps: int, seed:
                      n_envs: int = 8, deterministic: bool = False) -> Segments:  # fmt: skip
     """Roll ``policy`` (None = uniform random actions) for ``n_steps`` env steps and cut segments.
 
-    A segment is ``segment_len`` consecutive steps of one episode; the partial tail of an episode
-    (termination or time limit) is dropped. Features are the full (velocity, energy, height).
+    ``n_envs`` envs each run ``ceil(n_steps / n_envs)`` steps from their reset (so ``n_envs =
+    n_steps / 1000`` gives whole HalfCheetah episodes). A segment is ``segment_len`` consecutive
+    steps of one episode; the partial tail of an episode (termination or time limit) is dropped.
+    Features are the full (velocity, energy, height).
     """
-    env = VecEnv(task, n_envs, seed=seed, threads=2)
+    env = VecEnv(task, n_envs, seed=seed, threads=min(2, n_envs))
     rng = np.random.default_rng(seed + 7)
     obs = env.reset()
     L = segment_len
     bufs = [[] for _ in range(n_envs)]
     out: list[tuple] = []
     per_env = -(-n_steps // n_envs)
+    starts: list[np.ndarray] = []
+    begun: list[np.ndarray | None] = [None] * n_envs
     for _ in range(per_env):
         qpos, qvel = env.qpos(), env.qvel()
+        if any(not b for b in bufs):
+            state = np.concatenate([qpos, qvel, env.warmstart()], axis=1)
         if policy is None:
             act = rng.uniform(-1.0, 1.0, size=(n_envs, env.act_dim))
         else:
             act = policy.act(obs, rng, deterministic=deterministic)
+        act = np.asarray(act, np.float32)  # what is stored is exactly what was applied
         res = env.step(act)
         for i in range(n_envs):
+            if not bufs[i]:
+                begun[i] = state[i]
             bufs[i].append((obs[i], act[i], res.features[i], qpos[i], qvel[i]))
             if len(bufs[i]) == L:
                 out.append(tuple(np.stack(col) for col in zip(*bufs[i])))
+                starts.append(begun[i])
                 bufs[i] = []
             if res.terminated[i] or res.truncated[i]:
                 bufs[i] = []
@@ -72,26 +146,28 @@ def collect_segments(task: Task, policy: ActorCritic | None, n_steps: int, seed:
     if not out:
         empty = np.zeros((0, L, 1), np.float32)
         return Segments(np.zeros((0, L, env.obs_dim), np.float32), np.zeros((0, L, env.act_dim), np.float32),
-                        np.zeros((0, L, 3), np.float32), empty, empty)  # fmt: skip
+                        np.zeros((0, L, 3), np.float32), empty, empty,
+                        start=np.zeros((0, env.nq + 2 * env.nv)))  # fmt: skip
     cols = [np.stack(c).astype(np.float32) for c in zip(*out)]
-    return Segments(*cols)
+    return Segments(*cols, start=np.stack(starts))
 
 
 def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
     """Train pool policy i (from ``init`` if given) and return its checkpoints' segments and the final policy."""
     task_name, cfg_dict, i, init = args
     task = get_task(task_name)
-    cfg = PoolConfig(**cfg_dict)
+    cfg = PoolConfig(**{**cfg_dict, "ppo": PPOConfig(**cfg_dict["ppo"])})
     target = task.pool_targets[i % len(task.pool_targets)]
     alive = 1.0 if task.env.terminates else 0.0
     seed = cfg.seed + i
-    ppo = PPO(task, target_speed_reward(target, alive_bonus=alive), PPOConfig(), seed=seed, init=init)
+    ppo = PPO(task, target_speed_reward(target, alive_bonus=alive), cfg.ppo, seed=seed, init=init)
     per_ckpt = max(1, cfg.steps_per_policy // cfg.n_checkpoints)
+    n_envs = max(1, -(-cfg.steps_per_checkpoint // cfg.episode_steps))
     segs = []
     for k in range(cfg.n_checkpoints):
         ppo.learn(per_ckpt)
         s = collect_segments(task, ppo.policy, cfg.steps_per_checkpoint, seed=10_000 * (i + 1) + k,
-                             segment_len=cfg.segment_len)  # fmt: skip
+                             segment_len=cfg.segment_len, n_envs=n_envs)  # fmt: skip
         s.source = np.tile(np.array([[i, k]], np.int32), (len(s), 1))
         segs.append(s)
     return segs, ppo.policy
@@ -102,11 +178,15 @@ def concat(parts: list[Segments]) -> Segments:
     return Segments(
         *(np.concatenate([getattr(p, f) for p in parts]) for f in ("obs", "act", "features", "qpos", "qvel")),
         source=np.concatenate([p.source for p in parts]),
+        start=np.concatenate([p.start for p in parts]),
     )
 
 
 def pool_key(task: Task, cfg: PoolConfig) -> str:
-    blob = json.dumps({"env": task.env.env_id, "cfg": to_dict(cfg), "targets": task.pool_targets,
+    """Content key of a pool: everything that changes what a build holds (env and its stepping, the
+    pool config with its PPO settings, targets, reward, coverage bins, builder version)."""
+    blob = json.dumps({"env": dataclasses.asdict(task.env), "cfg": to_dict(cfg), "targets": task.pool_targets,
+                       "reward": POOL_REWARD, "edges": coverage_edges(task).tolist(),
                        "builder": BUILDER_VERSION}, sort_keys=True)  # fmt: skip
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -116,7 +196,10 @@ def pool_path(task: Task, cfg: PoolConfig, data_dir: Path | str | None = None, p
     return Path(data_dir or default_data_dir()) / "pools" / f"{env_name}-{profile}-{pool_key(task, cfg)}.npz"
 
 
-def resolve_profile(profile: str | PoolConfig) -> tuple[str, PoolConfig]:
+def resolve_profile(profile: str | PoolConfig | tuple[str, PoolConfig]) -> tuple[str, PoolConfig]:
+    """(name, config) of a profile name, a config ("custom"), or a (name, config) pair."""
+    if isinstance(profile, tuple):
+        return profile
     if isinstance(profile, PoolConfig):
         return "custom", profile
     if profile not in POOL_PROFILES:
@@ -137,19 +220,179 @@ class Pool:
     info: dict
 
     def velocity_summary(self) -> dict:
-        v = self.segments.features[:, :, 0].mean(axis=1)
+        v = segment_velocity(self.segments.features)
         return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
 
+    def coverage(self) -> dict:
+        """The coverage rule's report over this pool's policy segments (random-policy segments excluded)."""
+        policy = self.segments.source[:, 0] >= 0
+        edges = coverage_edges(self.task)
+        counts = bin_counts(segment_velocity(self.segments.features[policy]), edges)
+        return coverage(counts, edges, min_count=self.info.get("config", {}).get("min_bin_segments", 0))
 
-def build_pool(task: Task | str, profile: str | PoolConfig = "quick", data_dir: Path | str | None = None,
-               workers: int | None = None, progress: Progress | None = None, force: bool = False) -> Pool:  # fmt: skip
-    """Build (or load from cache) the pool of ``task``'s env under ``profile``."""
+
+def shipped_path(task: Task, cfg: PoolConfig, profile: str) -> Path:
+    """Where the package ships this pool, if it does (same file name as in the data directory)."""
+    return SHIPPED_DIR / pool_path(task, cfg, ".", profile).name
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def shipped_manifest() -> dict:
+    """``pools/MANIFEST.json``: per shipped file, its sha256, the command that built it and its coverage."""
+    path = SHIPPED_DIR / "MANIFEST.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def write_compact(pool: Pool, path: Path | str) -> Path:
+    """Write ``pool`` in its compact, shippable form: each segment's exact start state, its actions and
+    source, the per-segment mean velocity (a check) and the info, compressed. ``expand_compact``
+    replays it into the full pool bit for bit (tests/core/test_pool.py)."""
+    seg = pool.segments
+    if seg.start is None:
+        raise ValueError(f"pool {pool.path} has no start states (built before builder version 3); rebuild it")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez_compressed(tmp, start=seg.start, act=seg.act, source=seg.source,
+                        velocity=segment_velocity(pool.full_features).astype(np.float32),
+                        info=np.array(json.dumps({**pool.info, "compact": COMPACT_FORMAT})))  # fmt: skip
+    os.replace(tmp, path)
+    return path
+
+
+def expand_compact(task: Task, compact: Path | str, out: Path | str) -> Path:
+    """Replay a compact pool (``write_compact``) with MuJoCo into the full pool file ``out``: every step's
+    observation, qpos, qvel and features follow from the start state and the actions, as the builder
+    stepped them. Refuses (ValueError) if the replayed velocities differ from the recorded ones."""
+    import mujoco
+
+    from .tasks import load_model, step_features
+
+    with np.load(compact) as z:
+        start, act, source, vel = z["start"], z["act"], z["source"], z["velocity"]
+        info = json.loads(str(z["info"]))
+    if info.get("compact") != COMPACT_FORMAT or info.get("env") != task.env.env_id:
+        raise ValueError(f"{compact} is not a compact {task.env.env_id} pool")
+    model = load_model(task.env)
+    d = mujoco.MjData(model)
+    nq, nv, fs = model.nq, model.nv, task.env.frame_skip
+    dt = float(model.opt.timestep) * fs
+    m, length, _ = act.shape
+    qpos = np.empty((m, length, nq))
+    qvel = np.empty((m, length, nv))
+    after = np.empty((length, nq))
+    feats = np.empty((m, length, 3))
+    clip = task.env.obs_qvel_clip
+    for i in range(m):
+        mujoco.mj_resetData(model, d)
+        d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = start[i, :nq], start[i, nq:nq + nv], start[i, nq + nv:]
+        x_before = np.empty(length)
+        for t in range(length):
+            qpos[i, t], qvel[i, t] = d.qpos, d.qvel
+            x_before[t] = d.qpos[0]
+            d.ctrl[:] = act[i, t].astype(np.float64)
+            mujoco.mj_step(model, d, nstep=fs)
+            after[t] = d.qpos
+        feats[i] = step_features(x_before, after, act[i].astype(np.float64), dt)
+    shown_qvel = np.clip(qvel, -clip, clip) if clip is not None else qvel
+    obs = np.concatenate([qpos[..., 1:], shown_qvel], axis=-1).astype(np.float32)
+    feats32 = feats.astype(np.float32)
+    drift = float(np.abs(segment_velocity(feats32) - vel).max()) if m else 0.0
+    if drift > 1e-4:
+        raise ValueError(f"{compact} does not replay on this MuJoCo build (segment velocity off by up to "
+                         f"{drift:.3g} m/s); rebuild the pool with `curripo pool build --force`")  # fmt: skip
+    info = {k: v for k, v in info.items() if k != "compact"}
+    info["expanded_from"] = Path(compact).name
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f"{out.stem}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, obs=obs, act=act, features=feats32, qpos=qpos.astype(np.float32), qvel=qvel.astype(np.float32),
+             source=source, start=start, info=np.array(json.dumps(info)))  # fmt: skip
+    os.replace(tmp, out)
+    return out
+
+
+def locate_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir: Path | str | None = None) -> Path | None:
+    """The file of this pool in the data directory's cache; if only the package ships it, its compact
+    copy is checked against the manifest's sha256 and replayed into the cache first (seconds, once).
+    None if neither exists (the pool must be built)."""
     task = get_task(task) if isinstance(task, str) else task
     name, cfg = resolve_profile(profile)
     path = pool_path(task, cfg, data_dir, name)
-    if path.exists() and not force:
-        return load_pool(task, path)
+    if path.exists():
+        return path
+    shipped = shipped_path(task, cfg, name)
+    if shipped.exists():
+        want = shipped_manifest().get(shipped.name, {}).get("sha256")
+        got = file_sha256(shipped)
+        if want != got:
+            raise ValueError(f"shipped pool {shipped} has sha256 {got}, its manifest says {want}: "
+                             "the file is damaged; reinstall the package or rebuild with `curripo pool build --force`")
+        return expand_compact(task, shipped, path)
+    return None
+
+
+def build_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir: Path | str | None = None,
+               workers: int | None = None, progress: Progress | None = None, force: bool = False,
+               compress: bool = False) -> Pool:  # fmt: skip
+    """Build (or load: the cache, then the package's shipped copy) the pool of ``task``'s env under ``profile``.
+
+    With ``cfg.bin_cap`` set, the pool is a seeded selection of at most ``bin_cap`` policy segments
+    per coverage bin out of the *raw* build (the same config with no cap, cached on its own as
+    ``<env>-<profile>-raw-<key>.npz``, so choosing a cap never retrains); the random policy's
+    segments are always kept. ``info["coverage_raw"]`` / ``info["coverage"]`` hold the coverage
+    rule's report before and after the selection.
+    """
+    task = get_task(task) if isinstance(task, str) else task
+    name, cfg = resolve_profile(profile)
+    path = pool_path(task, cfg, data_dir, name)
+    if not force:
+        found = locate_pool(task, profile, data_dir)
+        if found is not None:
+            return load_pool(task, found)
     t0 = time.perf_counter()
+    edges = coverage_edges(task)
+    if cfg.bin_cap is None:
+        policy_segs = _train_policies(task, cfg, workers, progress)
+        rnd = collect_segments(task, None, cfg.random_steps, seed=cfg.seed + 99_991, segment_len=cfg.segment_len)
+        rnd.source = np.full((len(rnd), 2), -1, np.int32)
+        raw_cov = None
+    else:
+        raw = build_pool(task, (f"{name}-raw", dataclasses.replace(cfg, bin_cap=None)), data_dir, workers, progress)
+        is_policy = raw.segments.source[:, 0] >= 0
+        all_segs = Segments(raw.segments.obs, raw.segments.act, raw.full_features, raw.segments.qpos,
+                            raw.segments.qvel, raw.segments.source, raw.segments.start)  # fmt: skip
+        policy_segs, rnd = all_segs.take(np.flatnonzero(is_policy)), all_segs.take(np.flatnonzero(~is_policy))
+        raw_cov = raw.info["coverage"]
+        policy_segs = policy_segs.take(stratify(segment_velocity(policy_segs.features), edges, cfg.bin_cap,
+                                                seed=cfg.seed + 31_337))  # fmt: skip
+    kept = coverage(bin_counts(segment_velocity(policy_segs.features), edges), edges, min_count=cfg.min_bin_segments)
+    seg = concat([policy_segs, rnd])
+    seconds = time.perf_counter() - t0
+    info = {"env": task.env.env_id, "profile": name, "config": to_dict(cfg), "key": pool_key(task, cfg),
+            "targets": list(task.pool_targets), "segments": len(seg), "policy_segments": len(policy_segs),
+            "random_segments": len(rnd), "seconds": seconds, "builder_version": BUILDER_VERSION,
+            "reward": POOL_REWARD, "coverage_raw": raw_cov or kept, "coverage": kept}  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    save = np.savez_compressed if compress else np.savez
+    save(tmp, obs=seg.obs, act=seg.act, features=seg.features, qpos=seg.qpos, qvel=seg.qvel,
+         source=seg.source, start=seg.start, info=np.array(json.dumps(info)))  # fmt: skip
+    os.replace(tmp, path)
+    if progress:
+        progress(1.0, f"pool written: {len(seg)} segments")
+    return load_pool(task, path)
+
+
+def _train_policies(task: Task, cfg: PoolConfig, workers: int | None, progress: Progress | None) -> Segments:
+    """Train the pool's policies (in parallel unless chained) and return their checkpoints' segments."""
     parts: list[Segments] = []
 
     def report(done: int) -> None:
@@ -162,38 +405,23 @@ def build_pool(task: Task | str, profile: str | PoolConfig = "quick", data_dir: 
             segs, prev = _train_pool_policy((task.name, to_dict(cfg), i, prev))
             parts.extend(segs)
             report(i + 1)
-    else:
-        jobs = [(task.name, to_dict(cfg), i, None) for i in range(cfg.n_policies)]
-        workers = workers or min(2, os.cpu_count() or 1)
-        if workers > 1:
-            import multiprocessing as mp
+        return concat(parts)
+    jobs = [(task.name, to_dict(cfg), i, None) for i in range(cfg.n_policies)]
+    workers = workers or min(2, os.cpu_count() or 1)
+    if workers > 1:
+        import multiprocessing as mp
 
-            os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-            os.environ.setdefault("OMP_NUM_THREADS", "1")
-            with mp.get_context("spawn").Pool(workers) as ex:
-                for done, (segs, _) in enumerate(ex.imap(_train_pool_policy, jobs), 1):
-                    parts.extend(segs)
-                    report(done)
-        else:
-            for done, job in enumerate(jobs, 1):
-                parts.extend(_train_pool_policy(job)[0])
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        with mp.get_context("spawn").Pool(workers) as ex:
+            for done, (segs, _) in enumerate(ex.imap(_train_pool_policy, jobs), 1):
+                parts.extend(segs)
                 report(done)
-    rnd = collect_segments(task, None, cfg.random_steps, seed=cfg.seed + 99_991, segment_len=cfg.segment_len)
-    rnd.source = np.full((len(rnd), 2), -1, np.int32)
-    parts.append(rnd)
-    seg = concat(parts)
-    seconds = time.perf_counter() - t0
-    info = {"env": task.env.env_id, "profile": name, "config": to_dict(cfg), "key": pool_key(task, cfg),
-            "targets": list(task.pool_targets), "segments": len(seg), "seconds": seconds,
-            "builder_version": BUILDER_VERSION}  # fmt: skip
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, obs=seg.obs, act=seg.act, features=seg.features, qpos=seg.qpos, qvel=seg.qvel,
-             source=seg.source, info=np.array(json.dumps(info)))  # fmt: skip
-    os.replace(tmp, path)
-    if progress:
-        progress(1.0, f"pool written: {len(seg)} segments")
-    return load_pool(task, path)
+    else:
+        for done, job in enumerate(jobs, 1):
+            parts.extend(_train_pool_policy(job)[0])
+            report(done)
+    return concat(parts)
 
 
 def load_pool(task: Task | str, path: Path | str) -> Pool:
@@ -205,8 +433,10 @@ def load_pool(task: Task | str, path: Path | str) -> Pool:
         if info.get("env") != task.env.env_id:
             raise ValueError(f"pool {path} is for {info.get('env')}, task {task.name} needs {task.env.env_id}")
         full = z["features"]
-        seg = Segments(z["obs"], z["act"], full[:, :, list(task.feature_index)], z["qpos"], z["qvel"], z["source"])
+        seg = Segments(z["obs"], z["act"], full[:, :, list(task.feature_index)], z["qpos"], z["qvel"], z["source"],
+                       z["start"] if "start" in z.files else None)  # fmt: skip
     return Pool(task, seg, full, path, info)
 
 
-__all__ = ["Pool", "build_pool", "load_pool", "collect_segments", "pool_path", "TASKS"]
+__all__ = ["Pool", "build_pool", "load_pool", "locate_pool", "collect_segments", "pool_path", "coverage",
+           "bin_counts", "coverage_edges", "stratify", "TASKS"]

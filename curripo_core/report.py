@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .metrics import policy_agreement
+
 TASKS = ("hc-1d", "hc-2d", "h-1d", "h-2d")
 FEEDBACKS = ("oracle", "noisy")
 MAIN_METHODS = ("rm", "rm-rnd", "vpl", "cpl", "ipl", "curripo")
@@ -83,12 +85,28 @@ def _method_table(groups, methods, n_users: int, key: str = "W_util", with_time:
     return lines
 
 
+def agreement_of(r: dict) -> dict | None:
+    """A run's policy-level agreement: as written, or computed from its comp and G tables (older runs)."""
+    if r.get("agreement"):
+        return r["agreement"]
+    if "comp" in r and "G_nodes" in r:
+        return policy_agreement(np.array(r["comp"]), np.array(r["G_nodes"]))
+    return None
+
+
+def _agr_cell(rs: list[dict], key: str) -> str:
+    vals = [a[key] for a in map(agreement_of, rs) if a and a.get(key) is not None]
+    return _cell(vals, 2) if vals else "—"
+
+
 def _welfare_table(groups) -> list[str]:
-    lines = ["| Setting | Method | seeds | W_util | W_nash | W_egal | env steps | wall time (min) |",
-             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| Setting | Method | seeds | W_util | W_nash | W_egal | agreement mean | agreement worst | "
+             "serve regret | env steps | wall time (min) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for (m, t, n, f), rs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][2], kv[0][3], kv[0][0])):
         lines.append(f"| {t.upper()} N={n} {f} | {LABEL.get(m, m)} | {len(rs)} | {_cell([r['W_util'] for r in rs])} | "
                      f"{_cell([r['W_nash'] for r in rs])} | {_cell([r['W_egal'] for r in rs])} | "
+                     f"{_agr_cell(rs, 'mean')} | {_agr_cell(rs, 'worst')} | {_agr_cell(rs, 'mean_serve_regret')} | "
                      f"{_cell([r.get('env_steps', 0) / 1e6 for r in rs], 1)}M | "
                      f"{_cell([r['wall_time_s'] / 60 for r in rs], 1)} |")  # fmt: skip
     return lines
@@ -193,7 +211,11 @@ def write_report(directory: str | Path) -> dict:
         if any((k[0] in ABLATIONS[:-1] or k[0].startswith("curripo-")) and k[2] == n for k in groups):
             md += [f"## Ablations (Tables 7/8 shape), N = {n}", ""]
             md += _method_table(groups, ABLATIONS, n, with_time=False, variants=True) + [""]
-    md += ["## Welfare: utilitarian, Nash, egalitarian", ""] + _welfare_table(groups) + [""]
+    md += ["## Welfare: utilitarian, Nash, egalitarian; policy-level agreement", "",
+           "Agreement: per user, Spearman's rho across the run's checkpoints between competence (the bank's "
+           "belief) and G (the truth); mean over users and the worst user. Serve regret: mean over users of "
+           "max_w G - G of the checkpoint Eq. serve picks.", ""]  # fmt: skip
+    md += _welfare_table(groups) + [""]
     pool = _pool_table(groups)
     if pool:
         md += ["## Baselines served from their own pool (Tables 3/4 shape; Eq. serve over the method's policies)", ""]
@@ -228,3 +250,36 @@ def write_report(directory: str | Path) -> dict:
     out = d / "report.md"
     out.write_text("\n".join(md) + "\n")
     return {"report": str(out), "runs": len(runs), "figures": [str(p) for p in figures]}
+
+
+def pool_figure(pool, path: str | Path) -> Path:
+    """Histogram of a pool's segment-mean velocities: the raw build and the selection kept (policy
+    segments per coverage bin, with the coverage rule's share line), and the random policy's segments."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cov, raw = pool.coverage(), pool.info.get("coverage_raw") or pool.coverage()
+    labels = ["<" + cov["bins"][0].split("-")[0]] + cov["bins"] + [">=" + cov["bins"][-1].split("-")[1]]
+    kept = [cov["below"]] + cov["counts"] + [cov["above"]]
+    before = [raw["below"]] + raw["counts"] + [raw["above"]]
+    x = np.arange(len(labels))
+    fig, ax = plt.subplots(figsize=(8, 3.4))
+    ax.bar(x - 0.2, before, 0.4, color="#bbbbbb", label=f"raw build ({raw['total']} policy segments)")
+    ax.bar(x + 0.2, kept, 0.4, color="#1f77b4", label=f"pool ({cov['total']} policy segments)")
+    ax.axhline(cov["min_share"] * cov["total"], color="#d62728", lw=1, ls="--",
+               label=f"{cov['min_share']:.0%} of the pool's policy segments")  # fmt: skip
+    n_rand = int((pool.segments.source[:, 0] < 0).sum())
+    ax.set_xticks(x, labels, rotation=35, fontsize=8)
+    ax.set_xlabel("segment-mean forward velocity (m/s)")
+    ax.set_ylabel("segments")
+    ax.set_title(f"{pool.info['env']} {pool.info['profile']} pool: coverage rule "
+                 f"{'holds' if cov['ok'] else 'fails'}; + {n_rand} random-policy segments", fontsize=9)  # fmt: skip
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

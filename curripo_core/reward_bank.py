@@ -316,9 +316,12 @@ def fit_bank(pool: Segments, prefs: Preferences, cfg: BankConfig, seed: int,
       sum_u mean_batch BCE(logit = f̄(ξ1) - f̄(ξ0), soft y); users' parameters are disjoint and Adam
       is elementwise, so this equals fitting each user separately.
     * Every ``cfg.eval_every`` steps (and after the last step) held-out accuracy is evaluated.
-      A user that has reached ``cfg.target_accuracy`` is FROZEN: its weights are kept as they were
-      at that evaluation (its reported accuracy is the one it reached). The fit stops once every
-      user with training pairs is frozen, else after ``cfg.max_steps``.
+      ``cfg.stop == "target"`` (the paper's rule): a user that has reached ``cfg.target_accuracy``
+      is FROZEN: its weights are kept as they were at that evaluation (its reported accuracy is the
+      one it reached). ``"plateau"``: a user is frozen once ``cfg.patience`` evaluations in a row
+      have not beaten its best held-out accuracy, with its best evaluation's weights (and at
+      ``max_steps`` every user gets its best). The fit stops once every user with training pairs
+      is frozen, else after ``cfg.max_steps``.
     * ``init`` warm-starts from a copy of that bank (its architecture and input stats are kept;
       ``init`` itself is not modified); otherwise a fresh ``RewardBank(..., cfg.hidden,
       cfg.n_layers, seed)`` gets its input stats from the pool.
@@ -386,16 +389,37 @@ def fit_bank(pool: Segments, prefs: Preferences, cfg: BankConfig, seed: int,
     bsz = int(cfg.batch_pairs)
     eval_every = max(1, int(cfg.eval_every))
 
+    best = np.full(n, -np.inf)  # stop == "plateau": best held-out accuracy so far, and evaluations since
+    stale = np.zeros(n, dtype=np.int64)
+    plateau = cfg.stop == "plateau"
+    best_snap = [q.detach().clone() for q in params] if plateau else []
+
     def evaluate(step: int) -> bool:
         nonlocal accuracy
         acc = _agreement(_pair_diffs(bank, pool_t, h0, h1), hy)
-        acc[frozen.numpy()] = accuracy[frozen.numpy()]  # frozen users keep the accuracy they reached
+        fz = frozen.numpy()
+        acc[fz] = accuracy[fz]  # frozen users keep the accuracy they were frozen with
+        if plateau:
+            score = np.nan_to_num(acc, nan=-1.0)
+            better = (~fz) & (score > best)
+            if better.any():
+                bt = torch.from_numpy(better)
+                for q, snap in zip(params, best_snap):
+                    snap[bt] = q.detach()[bt]
+                best[better] = score[better]
+            stale[better] = 0
+            stale[(~fz) & ~better] += 1
+            newly = (~frozen) & trainable & torch.from_numpy(stale >= cfg.patience)
+            src = best_snap
+            acc = np.where(fz | newly.numpy(), np.where(best > -np.inf, best, acc), acc)
+        else:
+            newly = (~frozen) & trainable & torch.from_numpy(np.nan_to_num(acc, nan=-1.0) >= cfg.target_accuracy)
+            src = [q.detach() for q in params]
         accuracy = acc
-        newly = (~frozen) & trainable & torch.from_numpy(np.nan_to_num(acc, nan=-1.0) >= cfg.target_accuracy)
         if newly.any():
             reached_at[newly.numpy()] = step
-            for q, snap in zip(params, snapshot):
-                snap[newly] = q.detach()[newly]
+            for q, snap, s_ in zip(params, snapshot, src):
+                snap[newly] = s_[newly]
             frozen[newly] = True
         mean_acc = float(np.nanmean(acc)) if np.isfinite(acc).any() else float("nan")
         min_acc = float(np.nanmin(acc)) if np.isfinite(acc).any() else float("nan")
@@ -429,6 +453,15 @@ def fit_bank(pool: Segments, prefs: Preferences, cfg: BankConfig, seed: int,
                 done = evaluate(step)
         if not history:  # max_steps == 0
             evaluate(0)
+        with torch.no_grad():
+            if frozen.any():  # users frozen at the last evaluation: their frozen weights, not the last step's
+                for q, snap in zip(params, snapshot):
+                    q[frozen] = snap[frozen]
+            rest = (~frozen) & trainable & torch.from_numpy(best > -np.inf)
+            if plateau and rest.any():  # users still training at max_steps keep their best evaluation's weights
+                for q, snap in zip(params, best_snap):
+                    q[rest] = snap[rest]
+                accuracy[rest.numpy()] = best[rest.numpy()]
         train_acc = _agreement(_pair_diffs(bank, pool_t, t0, t1), t_y_raw)
 
     bank.requires_grad_(False)

@@ -31,6 +31,8 @@ from .config import PPOConfig, _check
 from .policy import ActorCritic, load_checkpoint, save_checkpoint
 
 STATE_VERSION = 1
+MAX_BETA = 100.0
+"""largest KL weight accepted: beyond it the penalty dwarfs any z-scored reward (and infinity makes NaN)."""
 STOP_REASONS = ("coverage", "budget", "no_candidate")
 
 
@@ -59,7 +61,7 @@ class TraversalConfig:
 
     def __post_init__(self) -> None:
         _check(0.0 <= self.c_lo <= 1.0 and 0.0 <= self.c_stop <= 1.0, "c_lo and c_stop must be in [0, 1]")
-        _check(self.beta >= 0, "beta must be >= 0")
+        _check(0.0 <= self.beta <= MAX_BETA, f"beta must be a finite number in [0, {MAX_BETA:g}]")
         _check(self.q >= 1, "q must be >= 1 (1 = no reuse)")
         _check(self.stage_steps >= 1 and self.budget_steps >= 1, "stage_steps and budget_steps must be positive")
         _check(self.probe_episodes >= 1 and self.probe_steps >= 1, "probe_episodes and probe_steps must be >= 1")
@@ -356,6 +358,10 @@ def ppo_stage(task, bank, stats, ppo_cfg: PPOConfig, cfg: TraversalConfig, seed:
     def stage(start: ActorCritic, user: int, k: int) -> tuple[ActorCritic, int, dict]:
         res = train_ppo(task, user_reward(bank, stats, user), cfg.stage_steps, pcfg, seed=seed * 1000 + k,
                         init=start, ref=start, progress=progress or False)  # fmt: skip
+        rms = res.policy.obs_rms
+        if not (np.isfinite(res.policy.theta).all() and np.isfinite(rms.mean).all() and np.isfinite(rms.var).all()):
+            raise FloatingPointError(f"stage {k} (user {user}) produced non-finite policy weights; "
+                                     "the checkpoint is not published")  # fmt: skip
         kls = [x["kl_ref"] for x in res.logs if "kl_ref" in x]
         vel = [x["mean_velocity"] for x in res.logs[-5:]]
         return res.policy, res.steps, {"kl_ref": float(np.mean(kls)) if kls else None,

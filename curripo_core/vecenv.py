@@ -153,6 +153,11 @@ class VecEnv:
         """(n, nv) current qvel of every env."""
         return np.stack([d.qvel.copy() for d in self.datas])
 
+    def warmstart(self) -> np.ndarray:
+        """(n, nv) the constraint solver's warm start (qacc_warmstart): with qpos and qvel, all the
+        state mj_step reads for these models, so a trajectory replays exactly from it."""
+        return np.stack([d.qacc_warmstart.copy() for d in self.datas])
+
     # -- stepping -----------------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> StepResult:
         """Apply (n, act_dim) actions (already clipped to the action box) for frame_skip physics steps."""

@@ -247,7 +247,7 @@ def test_before_the_pool_is_built_queries_answer_503_and_jobs_cancel(db_url, tmp
     from app.main import create_app
     from app.settings import Settings
 
-    st = Settings(data_dir=tmp_path / "empty", database_url=db_url, pool_profile="quick", admin_token=ADMIN)
+    st = Settings(data_dir=tmp_path / "empty", database_url=db_url, pool_profile="tiny", admin_token=ADMIN)
     with TestClient(create_app(st)) as client:
         h = client.get("/health").json()
         assert h["pool"]["ready"] is False and h["worker"]["queued_jobs"] == 1

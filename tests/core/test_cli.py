@@ -31,6 +31,9 @@ def test_pool_build_json(data_dir):
     assert out["velocity"]["min"] <= out["velocity"]["median"] <= out["velocity"]["max"]
     assert os.path.exists(out["path"]) and out["path"].startswith(str(data_dir))
     assert "%" in p.stderr  # progress went to stderr
+    cov = out["coverage"]  # per-bin counts of policy segments, Hopper's 0.25 m/s bins over [0, 2.5)
+    assert cov["bins"][0] == "0-0.25" and len(cov["counts"]) == 10
+    assert cov["below"] + sum(cov["counts"]) + cov["above"] == cov["total"] == out["policy_segments"]
 
 
 def test_bank_fit_json(data_dir):
@@ -87,6 +90,13 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     assert res["env_steps"] >= res["config"]["traversal"]["budget_steps"]
     on_disk = json.loads((out / "hc-1d-n3-oracle-curripo-s0-tiny.json").read_text())
     assert on_disk["W_util"] == res["W_util"]
+    agr = res["agreement"]  # policy-level agreement over the wake's checkpoints
+    assert len(agr["per_user"]) == 3 and agr["checkpoints"] == len(res["wake"])
+    assert len(agr["serve_regret"]) == 3 and all(r >= 0 for r in agr["serve_regret"])
+    # the same out and name with another bank would resume this run's checkpoints: refused
+    clash = run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(out),
+                 "--set", "c_lo=0.0", "--bank", "stop=plateau"], data_dir, check=False)
+    assert clash.returncode == 2 and "another setting" in clash.stderr
     # the same command again resumes the finished traversal: same wake, nothing retrained
     again = json.loads(run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(out),
                             "--set", "c_lo=0.0", "--json"], data_dir).stdout)
@@ -110,6 +120,8 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     (["--method", "rm", "--set", "q=1"], "traversal methods only"),
     (["--set", "q=0"], "q must be"),
     (["--method", "random-order"], "run --method curripo first"),
+    (["--bank", "widht=3"], "unknown bank field"),
+    (["--bank", "stop=early"], "stop must be"),
 ])
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
     p = run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(tmp_path)] + args,

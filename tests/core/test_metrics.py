@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from curripo_core.metrics import satisfaction, welfare
+from curripo_core.metrics import policy_agreement, rank, satisfaction, spearman, welfare
 from curripo_core.users import Population
 
 
@@ -93,3 +93,33 @@ def test_welfare_bad_input():
     for bad in (np.array([]), np.array([0.5, -0.1]), np.array([np.nan]), np.ones((2, 2))):
         with pytest.raises(ValueError):
             welfare(bad)
+
+
+def test_spearman_matches_known_values_and_handles_ties():
+    assert spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # scipy.stats.spearmanr([1, 2, 2, 3], [1, 3, 2, 4]) = 0.9486832980505138
+    assert spearman([1, 2, 2, 3], [1, 3, 2, 4]) == pytest.approx(0.9486832980505138)
+    assert np.isnan(spearman([1, 1, 1], [1, 2, 3])) and np.isnan(spearman([1.0], [2.0]))
+    np.testing.assert_allclose(rank([3, 1, 1, 2]), [4, 1.5, 1.5, 3])
+
+
+def test_policy_agreement_finds_the_user_whose_model_ranks_checkpoints_wrongly():
+    # seed 3's 1.18 m/s user in miniature: the bank prefers checkpoint 2, the truth checkpoint 1
+    comp = np.array([[0.1, 0.2], [0.5, 0.83], [0.9, 0.95]])
+    G = np.array([[0.0, 0.1], [0.4, 0.83], [0.8, 0.56]])
+    agr = policy_agreement(comp, G)
+    assert agr["per_user"][0] == pytest.approx(1.0)
+    assert agr["per_user"][1] == pytest.approx(0.5)
+    assert agr["worst_user"] == 1 and agr["worst"] == pytest.approx(0.5)
+    assert agr["serve_regret"] == pytest.approx([0.0, 0.83 - 0.56])
+    assert agr["mean"] == pytest.approx(0.75) and agr["defined"] == 2 and agr["checkpoints"] == 3
+
+
+def test_policy_agreement_leaves_a_user_with_constant_truth_undefined():
+    comp = np.array([[0.1, 0.3], [0.6, 0.9]])
+    G = np.array([[0.0, 0.2], [0.0, 0.7]])
+    agr = policy_agreement(comp, G)
+    assert agr["per_user"][0] is None and agr["defined"] == 1 and agr["worst_user"] == 1
+    with pytest.raises(ValueError, match="shape"):
+        policy_agreement(comp, G[:1])

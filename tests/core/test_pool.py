@@ -1,12 +1,14 @@
 """The behaviour pool: real MuJoCo rollouts of real PPO checkpoints, cut, cached and reloaded."""
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from curripo_core.config import POOL_PROFILES
-from curripo_core.pool import build_pool, collect_segments, load_pool, pool_path
+from curripo_core.pool import (bin_counts, build_pool, collect_segments, coverage, coverage_edges, load_pool,
+                               locate_pool, pool_key, pool_path, segment_velocity, stratify)
 from curripo_core.tasks import get_task
 
 
@@ -64,3 +66,119 @@ def test_hopper_segments_never_cross_a_fall():
     # inside a segment every state is healthy enough to continue: no reset jump in x
     dx = np.abs(np.diff(seg.qpos[:, :, 0], axis=1))
     assert dx.max() < 0.1
+
+
+# ---------------------------------------------------------------- the coverage rule, on hand-made histograms
+EDGES = np.linspace(0.0, 5.0, 11)
+
+
+def test_coverage_holds_when_every_bin_has_its_share_and_floor():
+    counts = [50] + [100] * 10 + [30]  # 1080 policy segments, each bin 9.3 %
+    rep = coverage(counts, EDGES, min_count=100)
+    assert rep["ok"] and rep["failing"] == [] and rep["total"] == 1080
+    assert rep["bins"][0] == "0-0.5" and rep["bins"][-1] == "4.5-5"
+
+
+def test_coverage_fails_a_bin_below_the_share_even_with_many_segments():
+    counts = [0] + [2000] * 9 + [120] + [0]  # the fast bin: 120 of 18120 = 0.66 %
+    rep = coverage(counts, EDGES, min_count=100)
+    assert not rep["ok"] and rep["failing"] == ["4.5-5"]
+
+
+def test_coverage_fails_a_bin_below_the_count_floor_even_with_its_share():
+    counts = [0] + [90] * 10 + [0]  # every bin 10 %, but under 100 segments
+    assert coverage(counts, EDGES, min_count=0)["ok"]
+    rep = coverage(counts, EDGES, min_count=100)
+    assert not rep["ok"] and len(rep["failing"]) == 10
+
+
+def test_coverage_counts_segments_outside_the_range_in_the_total():
+    # 10 bins of 60 = 600 inside; 400 below 0 m/s: 6 % of 1000 holds, 400 more below breaks it
+    assert coverage([400] + [60] * 10 + [0], EDGES)["ok"]
+    assert not coverage([800] + [60] * 10 + [0], EDGES)["ok"]
+
+
+def test_coverage_of_an_empty_histogram_fails_and_shape_is_checked():
+    assert not coverage([0] * 12, EDGES)["ok"]
+    with pytest.raises(ValueError, match="entries"):
+        coverage([1] * 10, EDGES)
+
+
+def test_bin_counts_puts_an_edge_into_the_bin_it_starts():
+    v = np.array([-0.1, 0.0, 0.49, 0.5, 4.99, 5.0, 7.0])
+    c = bin_counts(v, EDGES)
+    assert c[0] == 1 and c[1] == 2 and c[2] == 1 and c[10] == 1 and c[11] == 2 and c.sum() == 7
+
+
+def test_stratify_caps_every_bin_and_keeps_small_bins_whole():
+    rng = np.random.default_rng(0)
+    v = np.concatenate([rng.uniform(0, 0.5, 500), rng.uniform(4.5, 5, 20), rng.uniform(-1, 0, 300)])
+    keep = stratify(v, EDGES, cap=100, seed=1)
+    c = bin_counts(v[keep], EDGES)
+    assert c[1] == 100 and c[10] == 20 and c[0] == 100
+    assert np.all(np.diff(keep) > 0)
+    np.testing.assert_array_equal(keep, stratify(v, EDGES, cap=100, seed=1))  # seeded
+    assert not np.array_equal(keep, stratify(v, EDGES, cap=100, seed=2))
+
+
+# ---------------------------------------------------------------- reproducibility and the cache key
+def test_the_tiny_pool_builds_identically_twice(tmp_path):
+    a = build_pool("hc-1d", "tiny", tmp_path / "a", workers=1)
+    b = build_pool("hc-1d", "tiny", tmp_path / "b", workers=2)
+    assert a.path.name == b.path.name
+    for f in ("obs", "act", "features", "qpos", "qvel", "source"):
+        np.testing.assert_array_equal(getattr(a.segments, f), getattr(b.segments, f), err_msg=f)
+
+
+def test_the_pool_key_covers_ppo_settings_reward_targets_and_selection():
+    task, cfg = get_task("hc-1d"), POOL_PROFILES["tiny"]
+    base = pool_key(task, cfg)
+    assert pool_key(get_task("hc-2d"), cfg) == base  # one pool per env
+    assert pool_key(task, replace(cfg, ppo=replace(cfg.ppo, learning_rate=3e-4))) != base
+    assert pool_key(task, replace(cfg, episode_steps=200)) != base
+    assert pool_key(task, replace(cfg, bin_cap=50)) != base
+    assert pool_key(replace(task, pool_targets=(1.0, 2.0)), cfg) != base
+    assert pool_key(get_task("h-1d"), cfg) != base
+
+
+def test_a_capped_pool_is_a_seeded_selection_of_its_raw_build(tmp_path):
+    cfg = replace(POOL_PROFILES["tiny"], bin_cap=10)
+    capped = build_pool("hc-1d", ("tiny", cfg), tmp_path, workers=1)
+    raw = build_pool("hc-1d", ("tiny-raw", replace(cfg, bin_cap=None)), tmp_path, workers=1)
+    policy = capped.segments.source[:, 0] >= 0
+    c = bin_counts(segment_velocity(capped.segments.features[policy]), coverage_edges(capped.task))
+    assert c.max() <= 10
+    assert capped.info["coverage_raw"] == raw.info["coverage"]
+    assert capped.coverage()["counts"] == capped.info["coverage"]["counts"]
+    # every kept segment is a raw segment, and every random-policy segment is kept
+    raw_rows = {r.tobytes() for r in raw.segments.obs.reshape(len(raw.segments), -1)}
+    assert all(r.tobytes() in raw_rows for r in capped.segments.obs.reshape(len(capped.segments), -1))
+    assert (capped.segments.source[:, 0] < 0).sum() == (raw.segments.source[:, 0] < 0).sum()
+
+
+@pytest.mark.parametrize("task", ["hc-1d", "h-1d"])
+def test_a_shipped_pool_is_found_checked_and_refused_when_damaged(task, tmp_path, monkeypatch):
+    import json
+
+    import curripo_core.pool as pool_mod
+
+    built = build_pool(task, "tiny", tmp_path / "build", workers=1)
+    ship = tmp_path / "shipped"
+    compact = pool_mod.write_compact(built, ship / built.path.name)
+    assert compact.stat().st_size < built.path.stat().st_size / 3
+    (ship / "MANIFEST.json").write_text(json.dumps({compact.name: {"sha256": pool_mod.file_sha256(compact)}}))
+    monkeypatch.setattr(pool_mod, "SHIPPED_DIR", ship)
+    fresh = tmp_path / "fresh"
+    t0 = time.perf_counter()
+    loaded = build_pool(task, "tiny", fresh)  # replayed from the package, no policy trained
+    assert time.perf_counter() - t0 < 10
+    assert loaded.path == pool_path(get_task(task), POOL_PROFILES["tiny"], fresh, "tiny")
+    for f in ("obs", "act", "features", "qpos", "qvel", "source", "start"):  # bit for bit
+        np.testing.assert_array_equal(getattr(loaded.segments, f), getattr(built.segments, f), err_msg=f)
+    np.testing.assert_array_equal(loaded.full_features, built.full_features)
+    assert loaded.info["coverage"] == built.info["coverage"] and loaded.info["key"] == built.info["key"]
+    damaged = bytearray(compact.read_bytes())
+    damaged[len(damaged) // 2] ^= 0xFF
+    compact.write_bytes(bytes(damaged))
+    with pytest.raises(ValueError, match="damaged"):
+        locate_pool(task, "tiny", tmp_path / "other")

@@ -18,6 +18,8 @@ def result(method, seed, W, task="hc-1d", users=12, wake=False):
         r["stop_reason"], r["mean_kl_ref"] = "budget", 0.5
     if method == "rm":
         r["served_from_pool"] = {"W_util": W + 0.1}
+        # the bank ranks user 1's two policies the wrong way round: rho -1 for user 1, +1 for user 0
+        r["comp"], r["G_nodes"] = [[0.2, 0.9], [0.8, 0.1]], [[0.1, 0.3], [0.6, 0.7]]
     return r
 
 
@@ -42,6 +44,8 @@ def test_report_tables_and_figures(tmp_path):
     ablations = text.split("## Ablations")[1].split("##")[0]
     assert "| No KL | 0.250 |" in ablations and "| curripo-clo0.3 | 0.400 |" in ablations
     assert "| 0.200 | 0.300 |" in text  # RM served from its own pool
+    # RM's agreement, computed from its comp and G tables: rho +1 and -1, regret 0 and 0.4
+    assert "| RM | 1 | 0.200 | 0.100 | 0.050 | 0.00 | -1.00 | 0.20 |" in text
     assert "| 1 | 3.00 | [0, 2, 1] | [2, 0, 1] | 0.500 | 0.100 |" in text
     assert len(rep["figures"]) == 2 + 4  # landscapes of seeds 0 and 1, wakes of the 4 traversal runs
     assert all((tmp_path / "figures").joinpath(f.split("/")[-1]).stat().st_size > 1000 for f in rep["figures"])

@@ -313,3 +313,35 @@ def test_save_load_round_trip(tmp_path, linear_fit):
                                res.bank.segment_scores(pool.obs, pool.act)[1], rtol=1e-5, atol=1e-5)
     with pytest.raises(TypeError):
         save_bank(tmp_path / "x.safetensors", res.bank, meta={"bad": object()})
+
+
+def _held_out_accuracy(bank: RewardBank, pool: Segments, prefs: Preferences, cfg: BankConfig, seed: int) -> np.ndarray:
+    """Recompute fit_bank's held-out accuracy from the returned bank (same seeded split)."""
+    n, p = prefs.idx0.shape
+    s_split, _ = np.random.SeedSequence([int(seed), 0x5EED]).generate_state(2)
+    perm = np.argsort(np.random.default_rng(int(s_split)).random((n, p)), axis=1)
+    hold = perm[:, : min(max(int(round(cfg.held_out * p)), 1), p - 1)]
+    sc = bank.segment_scores(pool.obs, pool.act)
+    rows = np.arange(n)[:, None]
+    d = sc[rows, np.take_along_axis(prefs.idx1, hold, 1)] - sc[rows, np.take_along_axis(prefs.idx0, hold, 1)]
+    y = np.take_along_axis(prefs.y_oracle, hold, 1)
+    return (((d > 0) & (y > 0.5)) | ((d < 0) & (y < 0.5))).mean(axis=1)
+
+
+def test_plateau_stop_trains_past_the_bar_and_keeps_each_users_best_weights():
+    pool = _pool()
+    w = _true_w(3)
+    prefs = _prefs(pool, w, p=600)
+    bar = dataclasses.replace(CFG, max_steps=1500, eval_every=50, target_accuracy=0.8)
+    plat = dataclasses.replace(bar, stop="plateau", patience=4)
+    at_bar, at_plateau = fit_bank(pool, prefs, bar, seed=0), fit_bank(pool, prefs, plat, seed=0)
+    assert at_plateau.steps > at_bar.steps  # it did not stop at the first 0.8
+    assert (at_plateau.accuracy >= at_bar.accuracy).all() and at_plateau.accuracy.mean() > at_bar.accuracy.mean()
+    # the reported accuracy is that of the weights returned (the best evaluation), not of the last step
+    np.testing.assert_allclose(_held_out_accuracy(at_plateau.bank, pool, prefs, plat, 0), at_plateau.accuracy)
+    assert (at_plateau.reached_at > 0).all() and at_plateau.below_target == []
+
+
+def test_bank_config_refuses_an_unknown_stop_rule():
+    with pytest.raises(ValueError, match="stop"):
+        BankConfig(stop="early")

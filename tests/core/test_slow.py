@@ -14,8 +14,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.mark.parametrize("feedback", ["oracle"])
-def test_bank_of_100_users_on_the_quick_pool_reaches_90_percent(tmp_path, feedback):
-    out = fit_population_bank("hc-1d", 100, feedback, 0, "quick", tmp_path)
+def test_bank_of_100_users_on_the_paper_pool_reaches_90_percent(tmp_path, feedback):
+    out = fit_population_bank("hc-1d", 100, feedback, 0, "paper", tmp_path)
     assert len(out["accuracy"]) == 100
     assert out["below_90"] <= 5, out["below_users"]
 

@@ -195,3 +195,10 @@ def test_config_validation():
         TraversalConfig(q=0)
     with pytest.raises(ValueError, match="c_lo"):
         TraversalConfig(c_lo=1.5)
+
+
+@pytest.mark.parametrize("field, value", [("beta", float("inf")), ("beta", float("nan")), ("beta", 1e999),
+                                          ("beta", 101.0), ("c_lo", float("nan")), ("c_stop", float("inf"))])
+def test_traversal_config_refuses_non_finite_and_huge_floats(field, value):
+    with pytest.raises(ValueError, match=field):
+        TraversalConfig(**{field: value})
