@@ -103,12 +103,22 @@ def simulate_cmd(url: str = typer.Option("http://127.0.0.1:8000", help="the runn
     if as_json:
         sys.stdout.write(json.dumps(res) + "\n")
         return
-    for u in res["per_user"]:
+
+    def num(x) -> str:
+        return "   -  " if x is None else f"{x:6.3f}"
+
+    for u in res["per_user"]:  # rho: the service's agreement of C and G over the checkpoints (policy level)
         typer.echo(f"user {u['user_id']:4d} target {u['target']:.2f}: checkpoint {u['checkpoint_id']} "
-                   f"competence {u['competence']:.3f}  G {u['G']:.3f}")
+                   f"competence {u['competence']:.3f}  G {u['G']:.3f}  rho {num(u.get('rho'))}  "
+                   f"serve regret {num(u.get('serve_regret'))}")  # fmt: skip
     typer.echo(f"W_util {res['W_util']:.3f}  W_nash {res['W_nash']:.3f}  W_egal {res['W_egal']:.3f}  "
                f"({res['stages']} stages, stop: {res['stop_reason']}, {res['env_steps']:,} env steps, "
                f"{res['wall_time_s']:.0f} s)")
+    ag = res.get("agreement")
+    if ag:
+        typer.echo(f"agreement of C with G over {ag['checkpoints']} checkpoints: mean rho {num(ag['mean'])}, "
+                   f"worst rho {num(ag['worst'])} (user {ag['worst_user']}), {ag['defined']} of "
+                   f"{len(ag['user_ids'])} defined; mean serve regret {num(ag['mean_serve_regret'])}")  # fmt: skip
 
 
 @bench_app.command("serve")

@@ -4,8 +4,9 @@
 * ``train_reward_models``: the users' labels -> ``Preferences`` -> one batched bank; a new
   ``RewardModel`` version per user with its held-out accuracy (against its own labels).
 * ``traversal``: CurriPO over the bank of the latest training job; the wake, competences and
-  assignments (Eq. serve) written as rows. Its state lives in the artifact directory, so a job
-  taken up again after its worker died resumes from the last finished stage.
+  assignments (Eq. serve) written as rows, and for its scripted users the ground truth G of every
+  checkpoint (``competence.g``). Its state lives in the artifact directory, so a job taken up
+  again after its worker died resumes from the last finished stage.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import asdict
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from sqlalchemy import func
@@ -21,13 +23,16 @@ from sqlmodel import Session, select
 from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
 from curripo_core.experiments import make_pi0
+from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool
 from curripo_core.reward_bank import compute_stats, fit_bank, load_bank, save_bank
 from curripo_core.traversal import Traversal as CoreTraversal
 from curripo_core.traversal import TraversalConfig, ppo_stage, probe_competence, serve
 
+from .ground_truth import checkpoint_g, scripted_population
 from .jobs import Reporter
-from .models import Assignment, Checkpoint, Competence, Job, Preference, Query, RewardModel, Segment, Traversal, utcnow
+from .models import (Assignment, Checkpoint, Competence, Job, Preference, Query, RewardModel, Segment, Traversal, User,
+                     utcnow)  # fmt: skip
 from .pool_state import PoolState
 from .settings import Settings
 
@@ -86,7 +91,7 @@ class Executors:
             prefs, counts = self._labels(s, users)
         cfg = BankConfig()
         rep(0.0, f"fitting {len(users)} reward models", force=True)
-        fit = fit_bank(pool.segments, prefs, cfg, seed=int(job.id),
+        fit = fit_bank(pool.segments, prefs, cfg, seed=int(job.id), threads=1,
                        progress=lambda step, mx, acc: rep(0.9 * step / mx, f"step {step}, held-out accuracy {acc:.3f}"))  # fmt: skip
         stats = compute_stats(fit.bank, pool.segments)
         out = self.settings.artifacts / "banks"
@@ -118,9 +123,11 @@ class Executors:
             s.commit()
             bank_path, users = trav.bank_path, list(trav.user_ids)
             params = dict(trav.params)
+            profiles = dict(s.exec(select(User.id, User.scripted).where(User.id.in_(users))).all())
         bank, stats, meta = load_bank(bank_path)
         cfg = TraversalConfig(**params)
         ppo_cfg = PPOConfig()
+        measure = self._ground_truth(pool.task, tid, users, profiles, cfg.probe_steps)
 
         seed = tid
         work = self.settings.artifacts / "traversals" / f"t{tid}"
@@ -130,7 +137,7 @@ class Executors:
             if ev["event"] == "stage_start":
                 rep(frac, f"stage {ev['stage']}: user {users[ev['user']]}, {ev['steps_used']:,} steps", force=True)
             elif ev["event"] == "stage_done":
-                self._record_wake(tid, core, users, rep)
+                self._record_wake(tid, core, users, rep, measure)
                 rep(frac, f"stage {ev['stage']} done; min coverage {ev['min_coverage']:.2f}", force=True)
             else:
                 rep.check_cancel()
@@ -143,7 +150,7 @@ class Executors:
                              probe_competence(pool.task, bank, stats, cfg, seed, pool.segments.length),
                              out_dir=work, callback=callback)  # fmt: skip
         res = core.run()
-        self._record_wake(tid, core, users, rep)
+        self._record_wake(tid, core, users, rep, measure)
         assignment = serve(res.state.comp_array)
         with Session(self.engine) as s:
             ck = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
@@ -163,9 +170,36 @@ class Executors:
         return {"traversal_id": tid, "stop_reason": res.state.stop_reason, "stages": len(res.wake) - 1,
                 "env_steps": res.state.steps_used}  # fmt: skip
 
-    def _record_wake(self, tid: int, core: CoreTraversal, users: list[int], rep: Reporter) -> None:
-        """Rows for every wake node not yet recorded (idempotent: a resumed job re-runs it safely)."""
+    @staticmethod
+    def _ground_truth(task, tid: int, users: list[int], profiles: dict[int, dict | None],
+                      horizon: int) -> Callable[[int, Path], dict[int, float]] | None:  # fmt: skip
+        """For the traversal's scripted users: checkpoint (wake index, file) -> {user column: G(w, u)}.
+        None when every user is a person (no ground truth to measure)."""
+        cols = [i for i, u in enumerate(users)
+                if profiles.get(u) is not None and len(profiles[u]["target"]) == task.n_features]  # fmt: skip
+        if not cols:
+            return None
+        pop = scripted_population(task, [profiles[users[i]] for i in cols])
+
+        def measure(wake_index: int, path: Path) -> dict[int, float]:
+            policy, _ = load_checkpoint(path)  # the file that is served, not the trainer's live copy
+            G = checkpoint_g(task, policy, pop, horizon, tid, wake_index)
+            return {i: float(g) for i, g in zip(cols, G)}
+
+        return measure
+
+    def _record_wake(self, tid: int, core: CoreTraversal, users: list[int], rep: Reporter,
+                     measure: Callable[[int, Path], dict[int, float]] | None = None) -> None:  # fmt: skip
+        """Rows for every wake node not yet recorded (idempotent: a resumed job re-runs it safely), with
+        the scripted users' G measured first, outside the transaction that writes the rows."""
         st = core.state
+        with Session(self.engine) as s:
+            known = set(s.exec(select(Checkpoint.wake_index).where(Checkpoint.traversal_id == tid)).all())
+        G: dict[int, dict[int, float]] = {}
+        if measure is not None:
+            for node in st.wake:
+                if node.index not in known:
+                    G[node.index] = measure(node.index, core.out_dir / node.checkpoint)
         with Session(self.engine) as s:
             have = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
             for node in st.wake:
@@ -180,7 +214,8 @@ class Executors:
                 s.add(c)
                 s.flush()
                 have[node.index] = c
-                s.add_all([Competence(checkpoint_id=c.id, user_id=users[i], value=float(v))
+                g = G.get(node.index, {})
+                s.add_all([Competence(checkpoint_id=c.id, user_id=users[i], value=float(v), g=g.get(i))
                            for i, v in enumerate(st.comp[node.index])])  # fmt: skip
             trav = s.get(Traversal, tid)
             trav.stage_count, trav.env_steps = len(st.wake) - 1, st.steps_used

@@ -8,7 +8,7 @@ banks are paths under the artifact directory.
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field as PField
 from sqlalchemy import JSON, Column, DateTime, UniqueConstraint
@@ -24,6 +24,8 @@ class User(SQLModel, table=True):
     name: str = Field(max_length=200)
     token_hash: str = Field(max_length=64, unique=True, index=True)
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
+    scripted: dict | None = Field(default=None, sa_column=Column(JSON(none_as_null=True), nullable=True))
+    """A scripted user's ground truth {target, eta, bandwidth} (ScriptedProfile); None for a person."""
 
 
 class LabelLink(SQLModel, table=True):
@@ -141,6 +143,8 @@ class Competence(SQLModel, table=True):
     checkpoint_id: int = Field(foreign_key="checkpoint.id", index=True)
     user_id: int = Field(foreign_key="user.id", index=True)
     value: float
+    g: float | None = None
+    """Ground-truth satisfaction G(w, u) of a scripted user (None for a person, who has none)."""
 
 
 class Assignment(SQLModel, table=True):
@@ -156,8 +160,22 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
 
+Target = Annotated[float, PField(ge=-100, le=100, allow_inf_nan=False)]
+Eta = Annotated[float, PField(gt=0, le=100, allow_inf_nan=False)]
+
+
+class ScriptedProfile(Strict):
+    """A scripted user's ground truth (Eq. per-step-utility): g(d) = exp(-||(d - target) / eta||^2 / bandwidth).
+    ``target`` and ``eta`` have one entry per feature of the service's task."""
+
+    target: list[Target] = PField(min_length=1, max_length=16)
+    eta: list[Eta] = PField(min_length=1, max_length=16)
+    bandwidth: float = PField(gt=0, le=100, allow_inf_nan=False)
+
+
 class UserCreate(Strict):
     name: str = PField(min_length=1, max_length=200)
+    scripted: ScriptedProfile | None = None
 
 
 class UserCreated(BaseModel):
@@ -184,6 +202,10 @@ class UserPublic(BaseModel):
     label_count: int
     reward_model: RewardModelPublic | None
     policy: PolicyRef | None
+    scripted: bool = False
+    """True for a scripted user (one with a ground truth), False for a person."""
+    profile: ScriptedProfile | None = None
+    """The scripted user's ground truth (shown to the admin only)."""
 
 
 Choice = Literal["a", "b", "equal", "skip"]

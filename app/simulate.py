@@ -1,8 +1,10 @@
 """``curripo simulate``: a scripted population driving a running service over HTTP, end to end.
 
-Creates N scripted users, labels K queries each with the oracle or B-Pref teacher (judging from
-``GET /segments/{id}`` alone), trains the bank, runs a traversal, polls the jobs, then downloads each
-user's served checkpoint and measures its ground-truth satisfaction G_u -> W_util / W_nash / W_egal.
+Creates N scripted users (each with its ground truth in ``scripted``, so the service measures G of
+every checkpoint and reports the policy-level agreement of each reward model with it), labels K
+queries each with the oracle or B-Pref teacher (judging from ``GET /segments/{id}`` alone), trains
+the bank, runs a traversal, polls the jobs, then downloads each user's served checkpoint and
+measures its ground-truth satisfaction G_u -> W_util / W_nash / W_egal.
 """
 
 from __future__ import annotations
@@ -79,7 +81,9 @@ def simulate(url: str, admin: str, task: str = "hc-1d", users: int = 12, feedbac
 
     ids, tokens = [], []
     for u in range(users):
-        r = c.call("POST", "/users", json={"name": f"scripted-{seed}-{u} (target {pop.targets[u, 0]:.2f})"}).json()
+        profile = {"target": pop.targets[u].tolist(), "eta": pop.eta[u].tolist(), "bandwidth": float(pop.b[u])}
+        r = c.call("POST", "/users", json={"name": f"scripted-{seed}-{u} (target {pop.targets[u, 0]:.2f})",
+                                           "scripted": profile}).json()  # fmt: skip
         ids.append(r["id"])
         tokens.append(r["token"])
         queries = [c.call("GET", f"/users/{r['id']}/queries/next", r["token"]).json() for _ in range(labels)]
@@ -104,6 +108,7 @@ def simulate(url: str, admin: str, task: str = "hc-1d", users: int = 12, feedbac
     r = c.call("POST", "/traversals", json={"params": p}).json()
     c.wait_job(r["job_id"], "traversal", log)
     trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()
+    agree = trav.get("agreement") or {}  # the service's policy-level agreement (its own G per checkpoint)
     G = np.zeros(users)
     served = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -116,7 +121,10 @@ def simulate(url: str, admin: str, task: str = "hc-1d", users: int = 12, feedbac
             g, _, _ = evaluate_policy(t, policy, pop.select(u), episodes=episodes, seed=seed * 31 + u)
             G[u] = g[0]
             served.append({"user_id": uid, "target": float(pop.targets[u, 0]), "checkpoint_id": pol["checkpoint_id"],
-                           "competence": pol["competence"], "G": float(G[u])})  # fmt: skip
+                           "competence": pol["competence"], "G": float(G[u]),
+                           "rho": agree.get("per_user", {}).get(str(uid)),
+                           "serve_regret": agree.get("serve_regret", {}).get(str(uid))})  # fmt: skip
     return {"task": task, "users": users, "feedback": feedback, "labels": labels, **welfare(G),
             "traversal_id": r["traversal_id"], "stop_reason": trav["stop_reason"], "stages": trav["stage_count"],
-            "env_steps": trav["env_steps"], "per_user": served, "wall_time_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+            "env_steps": trav["env_steps"], "per_user": served, "agreement": trav.get("agreement"),
+            "wall_time_s": round(time.perf_counter() - t0, 1)}  # fmt: skip

@@ -24,8 +24,9 @@ def run_worker(client) -> None:
     work_loop(app.state.engine, Executors(st, app.state.engine, PoolState(st)).table(), once=True)
 
 
-def make_user(client, name="ann") -> tuple[int, str]:
-    r = client.post("/users", json={"name": name}, headers=auth(ADMIN))
+def make_user(client, name="ann", scripted: dict | None = None) -> tuple[int, str]:
+    r = client.post("/users", json={"name": name} if scripted is None else {"name": name, "scripted": scripted},
+                    headers=auth(ADMIN))  # fmt: skip
     assert r.status_code == 201, r.text
     return r.json()["id"], r.json()["token"]
 
@@ -262,3 +263,137 @@ def test_before_the_pool_is_built_queries_answer_503_and_jobs_cancel(db_url, tmp
         assert client.post(f"/jobs/{job.id}/cancel", headers=auth(ADMIN)).status_code == 409
         assert client.post("/jobs/999999/cancel", headers=auth(ADMIN)).status_code == 404
         assert count(client, Query) == 0 and count(client, User) == 1
+
+
+PROFILE = {"target": [1.0], "eta": [0.5], "bandwidth": 1.0}  # hc-1d: one feature (velocity)
+
+
+def test_scripted_user_with_a_bad_profile_answers_422_and_writes_nothing(client):
+    bad = [
+        {"target": [1.0, 2.0], "eta": [0.5, 0.5], "bandwidth": 1.0},  # hc-1d has one feature
+        {"target": [1.0], "eta": [0.5, 0.5], "bandwidth": 1.0},
+        {"target": [], "eta": [], "bandwidth": 1.0},
+        {"target": [101.0], "eta": [0.5], "bandwidth": 1.0},
+        {"target": [-101.0], "eta": [0.5], "bandwidth": 1.0},
+        {"target": [1.0], "eta": [0.0], "bandwidth": 1.0},
+        {"target": [1.0], "eta": [-0.5], "bandwidth": 1.0},
+        {"target": [1.0], "eta": [101.0], "bandwidth": 1.0},
+        {"target": [1.0], "eta": [0.5], "bandwidth": 0.0},
+        {"target": [1.0], "eta": [0.5], "bandwidth": 101.0},
+        {"target": ["1.0"], "eta": [0.5], "bandwidth": 1.0},
+        {"target": [True], "eta": [0.5], "bandwidth": 1.0},
+        {"target": [1.0], "eta": [0.5], "bandwidth": "1"},
+        {"target": 1.0, "eta": [0.5], "bandwidth": 1.0},
+        {"target": [1.0], "eta": [0.5]},
+        {"target": [1.0], "eta": [0.5], "bandwidth": 1.0, "extra": 1},
+        {"target": [1.0] * 17, "eta": [0.5] * 17, "bandwidth": 1.0},
+        "oracle",
+        [1.0],
+    ]
+    for prof in bad:
+        r = client.post("/users", json={"name": "bot", "scripted": prof}, headers=auth(ADMIN))
+        assert r.status_code == 422 and "detail" in r.json(), (prof, r.text)
+    for x in ("NaN", "Infinity", "-Infinity"):  # JSON's extensions that Python's parser accepts
+        for t, e, b in ((x, "0.5", "1.0"), ("1.0", x, "1.0"), ("1.0", "0.5", x)):
+            raw = f'{{"name": "bot", "scripted": {{"target": [{t}], "eta": [{e}], "bandwidth": {b}}}}}'
+            r = client.post("/users", content=raw.encode(), headers={**auth(ADMIN), "Content-Type": "application/json"})
+            assert r.status_code == 422, (raw, r.text)
+    r = client.post("/users", json={"name": "bot", "scripted": {**PROFILE, "target": [1.0, 2.0], "eta": [0.5, 1]}},
+                    headers=auth(ADMIN))  # fmt: skip
+    assert "1 value(s) each" in r.json()["detail"] and "velocity" in r.json()["detail"], r.text
+    assert count(client, User) == 0  # nothing written by a rejected request
+    _, tok = make_user(client, "ann")  # a user may not create users, scripted or not
+    assert client.post("/users", json={"name": "x", "scripted": PROFILE}, headers=auth(tok)).status_code == 403
+    assert count(client, User) == 1
+
+
+def test_a_scripted_user_shows_as_scripted_and_its_profile_only_to_the_admin(client):
+    bot, tok = make_user(client, "bot", {"target": [2], "eta": [0.5], "bandwidth": 1})  # JSON integers are numbers too
+    person, _ = make_user(client, "ann")
+    admin_view = client.get(f"/users/{bot}", headers=auth(ADMIN)).json()
+    assert admin_view["scripted"] is True
+    assert admin_view["profile"] == {"target": [2.0], "eta": [0.5], "bandwidth": 1.0}
+    own = client.get(f"/users/{bot}", headers=auth(tok)).json()
+    assert own["scripted"] is True and own["profile"] is None
+    listed = {u["id"]: u for u in client.get("/users", headers=auth(ADMIN)).json()}
+    assert listed[bot]["profile"] == admin_view["profile"]
+    assert listed[person]["scripted"] is False and listed[person]["profile"] is None
+    with Session(client.app.state.engine) as s:  # a person's profile is SQL NULL, not a JSON null
+        assert s.exec(select(User.id).where(User.scripted.is_(None))).all() == [person]
+
+
+def stored_tables(client, tid: int) -> tuple[list[int], list[int], np.ndarray, np.ndarray]:
+    """(checkpoint ids in wake order, user ids, comp, g) as the competence table stores them (NaN: no g)."""
+    from app.models import Checkpoint, Competence, Traversal
+
+    with Session(client.app.state.engine) as s:
+        users = list(s.get(Traversal, tid).user_ids)
+        cks = [c.id for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)
+                                    .order_by(Checkpoint.wake_index)).all()]  # fmt: skip
+        comp, g = np.full((len(cks), len(users)), np.nan), np.full((len(cks), len(users)), np.nan)
+        for row in s.exec(select(Competence).where(Competence.checkpoint_id.in_(cks))).all():
+            w, u = cks.index(row.checkpoint_id), users.index(row.user_id)
+            comp[w, u], g[w, u] = row.value, np.nan if row.g is None else row.g
+    return cks, users, comp, g
+
+
+def test_traversal_over_scripted_users_stores_g_of_every_checkpoint_and_reports_their_agreement(client):
+    from curripo_core.metrics import policy_agreement
+    from curripo_core.policy import load_checkpoint
+    from curripo_core.tasks import get_task
+    from curripo_core.users import Population
+
+    from app.ground_truth import checkpoint_g
+    from app.models import Checkpoint
+
+    bots = []
+    for name, target in (("bot0", 0.0), ("bot1", 1.0)):
+        uid, tok = make_user(client, name, {"target": [target], "eta": [0.5], "bandwidth": 1.0})
+        bots.append((uid, tok, target))
+    person, ptok = make_user(client, "ann")
+    for uid, tok, target in bots + [(person, ptok, 0.5)]:
+        label(client, uid, tok, 6, target)
+    client.post("/reward-models/train", json={}, headers=auth(ADMIN))
+    run_worker(client)
+    tid = client.post("/traversals", json={"params": TINY}, headers=auth(ADMIN)).json()["traversal_id"]
+    run_worker(client)
+    t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    assert t["status"] == "succeeded" and len(t["wake"]) >= 2
+
+    cks, users, comp, g = stored_tables(client, tid)
+    cols = [users.index(b[0]) for b in bots]
+    assert np.isfinite(g[:, cols]).all() and ((g[:, cols] >= 0) & (g[:, cols] <= 1)).all()  # every checkpoint
+    assert np.isnan(g[:, users.index(person)]).all()  # a person has no ground truth
+    for w, ck in enumerate(cks):  # the API's cells are the stored rows
+        for u, uid in enumerate(users):
+            cell = t["competence"][str(ck)][str(uid)]
+            assert cell["c"] == comp[w, u] and (cell["g"] is None if np.isnan(g[w, u]) else cell["g"] == g[w, u])
+    want = policy_agreement(comp[:, cols], g[:, cols])
+    ag = t["agreement"]
+    assert ag["user_ids"] == [b[0] for b in bots] and ag["checkpoint_ids"] == cks and ag["checkpoints"] == len(cks)
+    assert ag["per_user"] == {str(b[0]): r for b, r in zip(bots, want["per_user"])}
+    assert ag["serve_regret"] == {str(b[0]): r for b, r in zip(bots, want["serve_regret"])}
+    assert (ag["mean"], ag["worst"], ag["defined"]) == (want["mean"], want["worst"], want["defined"])
+    assert ag["worst_user"] == (None if want["worst_user"] is None else bots[want["worst_user"]][0])
+
+    # G is the served file's, from a seed fixed by the traversal and the checkpoint: measured again, the same
+    with Session(client.app.state.engine) as s:
+        last = s.get(Checkpoint, cks[-1])
+    policy, _ = load_checkpoint(last.path)
+    pop = Population(targets=[[0.0], [1.0]], eta=[[0.5], [0.5]], b=[1.0, 1.0], task="hc-1d")
+    again = checkpoint_g(get_task("hc-1d"), policy, pop, TINY["probe_steps"], tid, last.wake_index)
+    np.testing.assert_array_equal(again, g[cks.index(last.id), cols])
+
+
+def test_traversal_of_people_only_reports_no_agreement_and_no_g(client):
+    uid, tok = make_user(client)
+    label(client, uid, tok, 6, 0.5)
+    client.post("/reward-models/train", json={}, headers=auth(ADMIN))
+    run_worker(client)
+    r = client.post("/traversals", json={"params": {**TINY, "budget_steps": 2048}}, headers=auth(ADMIN))
+    tid = r.json()["traversal_id"]
+    run_worker(client)
+    t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    assert t["status"] == "succeeded" and t["agreement"] is None
+    cells = [cell for per in t["competence"].values() for cell in per.values()]
+    assert len(cells) == len(t["wake"]) >= 1 and all(cell["g"] is None and 0 <= cell["c"] <= 1 for cell in cells)

@@ -16,7 +16,7 @@ from sqlmodel import Session, SQLModel, select
 
 from app.db import make_engine, upgrade
 from app.jobs import Superseded, claim, enqueue, requeue_stale, run_one
-from app.models import Checkpoint, Job  # importing app.models registers every table for the drift check
+from app.models import Checkpoint, Competence, Job  # importing app.models registers every table for the drift check
 from conftest import ADMIN, auth
 from test_api import TINY, label, make_user, run_worker
 
@@ -39,6 +39,36 @@ def test_migrations_from_empty_to_head_without_drift(db_url):
     assert not (TABLES & set(inspect(eng).get_table_names()))
     upgrade(db_url)  # and back up again
     assert TABLES <= set(inspect(eng).get_table_names())
+    eng.dispose()
+
+
+def columns(eng, table: str) -> set[str]:
+    return {c["name"] for c in inspect(eng).get_columns(table)}
+
+
+def test_migration_0003_adds_ground_truth_columns_keeps_rows_and_round_trips(db_url):
+    """0002 -> head adds user.scripted and competence.g (nullable: existing rows are people, G unknown);
+    head -> 0002 drops exactly those and keeps the rows; and up again."""
+    import sqlalchemy as sa
+    from alembic import command
+
+    from app.db import alembic_config
+
+    upgrade(db_url, "0002")
+    eng = make_engine(db_url)
+    assert "scripted" not in columns(eng, "user") and "g" not in columns(eng, "competence")
+    with eng.begin() as c:
+        c.execute(sa.text("INSERT INTO \"user\" (name, token_hash, created_at) VALUES ('ann', 'h', CURRENT_TIMESTAMP)"))
+    upgrade(db_url)
+    assert "scripted" in columns(eng, "user") and "g" in columns(eng, "competence")
+    with eng.connect() as c:
+        assert c.execute(sa.text('SELECT name, scripted FROM "user"')).all() == [("ann", None)]
+    command.downgrade(alembic_config(db_url), "0002")
+    assert "scripted" not in columns(eng, "user") and "g" not in columns(eng, "competence")
+    with eng.connect() as c:
+        assert c.execute(sa.text('SELECT name FROM "user"')).all() == [("ann",)]
+    upgrade(db_url)
+    assert "scripted" in columns(eng, "user") and "g" in columns(eng, "competence")
     eng.dispose()
 
 
@@ -135,9 +165,12 @@ def test_a_run_presumed_dead_stops_and_writes_nothing_once_its_job_was_taken(db_
 
 
 def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, settings):
+    scripted = {"target": [0.0], "eta": [0.5], "bandwidth": 1.0}  # "a" has a ground truth: G of every checkpoint
+    ids = {}
     for name, target in (("a", 0.0), ("b", 0.7), ("c", 1.4)):  # three users: three stages (each used once)
-        uid, tok = make_user(client, name)
-        label(client, uid, tok, 8, target)
+        ids[name], tok = make_user(client, name, scripted if name == "a" else None)
+        label(client, ids[name], tok, 8, target)
+    a_id = ids["a"]
     client.post("/reward-models/train", json={}, headers=auth(ADMIN))
     run_worker(client)
     r = client.post("/traversals", json={"params": {**TINY, "budget_steps": 3 * 2048}}, headers=auth(ADMIN)).json()
@@ -150,6 +183,10 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
             return s.exec(select(Checkpoint).where(Checkpoint.traversal_id == r["traversal_id"])
                           .order_by(Checkpoint.wake_index)).all()
 
+    def g_of_a() -> dict[int, float | None]:
+        with Session(eng) as s:
+            return dict(s.exec(select(Competence.checkpoint_id, Competence.g).where(Competence.user_id == a_id)).all())
+
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "worker"], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
@@ -157,7 +194,7 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    before = stages()
+    before, g_before = stages(), g_of_a()
     assert 2 <= len(before) < 4, "the worker finished before it was killed; the test needs a longer traversal"
     with Session(eng) as s:
         assert s.get(Job, r["job_id"]).status == "running"  # died holding the job
@@ -171,5 +208,9 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
     after = stages()
     # the stages finished before the kill were kept, not redone
     assert [(c.id, c.sha256) for c in after[: len(before)]] == [(c.id, c.sha256) for c in before]
+    g_after = g_of_a()  # G of every checkpoint, each measured once: the ones before the kill kept as they were
+    assert set(g_after) == {c.id for c in after} and all(g is not None for g in g_after.values())
+    assert {c.id: g_after[c.id] for c in before} == {c.id: g_before[c.id] for c in before}
+    assert t["agreement"]["user_ids"] == [a_id] and t["agreement"]["checkpoints"] == 4
     with Session(eng) as s:
         assert s.get(Job, r["job_id"]).attempts == 2

@@ -4,6 +4,7 @@ Screenshots go to docs/screenshots/ (the ones the docs show are from a test run)
 
 from __future__ import annotations
 
+import re
 import shutil
 import socket
 import threading
@@ -78,8 +79,9 @@ def browser():
         b.close()
 
 
-def new_user(live, name: str) -> tuple[int, str, str]:
-    u = live.client.post("/users", json={"name": name}, headers=auth(ADMIN)).json()
+def new_user(live, name: str, scripted: dict | None = None) -> tuple[int, str, str]:
+    body = {"name": name} if scripted is None else {"name": name, "scripted": scripted}
+    u = live.client.post("/users", json=body, headers=auth(ADMIN)).json()
     link = live.client.get(f"/users/{u['id']}/label-link", headers=auth(ADMIN))
     assert link.status_code == 200 and "#code=" in link.json()["url"], link.text
     return u["id"], u["token"], link.json()["url"]
@@ -236,11 +238,16 @@ def test_label_api_unhappy_paths(live):
     sb.close()
 
 
-def test_dashboard_shows_users_jobs_and_the_wake_tree(live, browser):
+def cell_numbers(text: str) -> dict[str, float]:
+    """'C 0.93 / G 0.56' -> {'C': 0.93, 'G': 0.56}; 'ρ 0.50' -> {'ρ': 0.5}."""
+    return {k: float(v) for k, v in re.findall(r"(C|G|ρ) (-?\d+\.\d+)", text)}
+
+
+def test_dashboard_shows_users_jobs_the_wake_tree_and_g_beside_c_for_scripted_users(live, browser):
     c = live.client
     users = []
-    for name, target in (("hana", 0.0), ("ivo", 1.0)):
-        uid, tok, _ = new_user(live, name)
+    for name, target, scripted in (("hana", 0.0, True), ("ivo", 1.0, False)):  # a scripted user and a person
+        uid, tok, _ = new_user(live, name, {"target": [target], "eta": [0.5], "bandwidth": 1.0} if scripted else None)
         for _ in range(8):
             q = c.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()
             v = [np.mean([f[0] for f in c.get(f"/segments/{s}", headers=auth(tok)).json()["features"]])
@@ -283,6 +290,36 @@ def test_dashboard_shows_users_jobs_and_the_wake_tree(live, browser):
         on = {int(x) for x in page.eval_on_selector_all("#tree g.on-path", "els => els.map(e => e.dataset.node)")}
         assert on == path
         assert page.locator("#comp td.served").count() == len(users)  # each user's served cell
+        # the scripted user: C and G in every cell, its agreement rho; the person: C only, no ground truth
+        hana, ivo = users
+        ag = trav["agreement"]
+        assert ag["user_ids"] == [hana]
+        for uid in users:
+            cells = page.locator(f'#comp tr[data-user="{uid}"] td.num').all_inner_texts()[:len(trav["wake"])]
+            for ck, text in zip(trav["wake"], cells):
+                want = trav["competence"][str(ck["checkpoint_id"])][str(uid)]
+                got = cell_numbers(text)
+                assert got["C"] == pytest.approx(want["c"], abs=0.006), text
+                if uid == hana:
+                    assert want["g"] is not None and got["G"] == pytest.approx(want["g"], abs=0.006), text
+                else:
+                    assert want["g"] is None and "G" not in got, text
+        rho = page.inner_text(f'#comp tr[data-user="{hana}"] td.agree')
+        if ag["per_user"][str(hana)] is None:
+            assert "undefined" in rho
+        else:
+            assert cell_numbers(rho)["ρ"] == pytest.approx(ag["per_user"][str(hana)], abs=0.006), rho
+        assert page.inner_text(f'#comp tr[data-user="{ivo}"] td.agree') == "no ground truth (person)"
+        summary = page.inner_text("#comp #agreement")
+        assert "1 scripted user(s)" in summary and f"{len(trav['wake'])} checkpoint(s) with G" in summary, summary
+        if ag["mean"] is None:
+            assert "mean ρ undefined" in summary, summary
+        else:
+            mean, worst = (float(re.search(rf"{k} ρ (-?\d+\.\d+)", summary).group(1)) for k in ("mean", "worst"))
+            assert (mean, worst) == (pytest.approx(ag["mean"], abs=0.006), pytest.approx(ag["worst"], abs=0.006))
+            assert f"(user {hana} hana)" in summary, summary
+        kind = {u: page.inner_text(f'#users tr[data-user="{u}"] td:nth-child(3)') for u in users}
+        assert kind == {hana: "scripted, target 0.00", ivo: "person"}
         page.wait_for_timeout(300)
         SHOTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(SHOTS / "dashboard.png"), full_page=True)

@@ -35,8 +35,9 @@ def test_pool_segments_are_consistent_replayable_steps(hc_pool):
     # every policy and checkpoint contributes; the random policy is marked (-1, -1)
     src = {tuple(s) for s in seg.source}
     assert {(0, 0), (0, 1), (1, 0), (1, 1), (-1, -1)} <= src
-    # a 1000-step HalfCheetah episode gives 40 segments: steps_per_checkpoint 800 on 8 envs -> 100 steps each
-    per_ckpt = (cfg.steps_per_checkpoint // 8 // L) * 8
+    # steps_per_checkpoint 800 on 8 envs -> 100 steps each = 4 segments each, plus one 100-step episode
+    # (4 segments) per exploration noise level
+    per_ckpt = (cfg.steps_per_checkpoint // 8 // L) * 8 + len(cfg.noise_stds) * (cfg.episode_steps // L)
     assert np.sum(np.all(seg.source == [0, 0], axis=1)) == per_ckpt
 
 
@@ -58,6 +59,17 @@ def test_pool_refuses_the_wrong_env_and_unknown_profiles(hc_pool):
     with pytest.raises(ValueError, match="unknown pool profile"):
         build_pool("hc-1d", "huge", hc_pool.path.parent.parent)
     assert pool_path(get_task("h-1d"), POOL_PROFILES["tiny"], "x", "tiny") != hc_pool.path
+
+
+def test_exploration_noise_episodes_spend_more_effort_than_the_policys_own():
+    from curripo_core.policy import ActorCritic
+
+    task = get_task("hc-2d")
+    pol = ActorCritic(17, 6, 64, seed=0, init_log_std=-2.0)
+    own = collect_segments(task, pol, 400, seed=0, n_envs=1)
+    noisy = collect_segments(task, pol, 400, seed=0, n_envs=1, noise_std=1.0)
+    assert noisy.features[..., 1].mean() > 3 * own.features[..., 1].mean()  # energy = sum of squared actions
+    assert np.abs(noisy.act).max() <= 1.0
 
 
 def test_hopper_segments_never_cross_a_fall():

@@ -56,7 +56,7 @@ def _prefs(pool: Segments, w: np.ndarray, p: int = 400, seed: int = 2) -> Prefer
 
 
 CFG = BankConfig(hidden=32, n_layers=2, held_out=0.25, batch_pairs=32, learning_rate=3e-3, max_steps=800,
-                 eval_every=100, target_accuracy=0.9)
+                 eval_every=100, target_accuracy=0.9, stop="target")  # the paper's rule; plateau tested apart
 
 
 @pytest.fixture(scope="module")

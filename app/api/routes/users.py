@@ -11,17 +11,31 @@ from sqlalchemy import func
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import select
 
+from curripo_core.tasks import get_task
+
 from ...models import (Assignment, Preference, PreferenceBody, PreferenceItem, PolicyRef, Query, QueryPublic,
-                       RewardModel, RewardModelPublic, User, UserCreate, UserCreated, UserPublic)  # fmt: skip
+                       RewardModel, RewardModelPublic, ScriptedProfile, User, UserCreate, UserCreated,
+                       UserPublic)  # fmt: skip
 from ..deps import AdminDep, CallerDep, SessionDep, hash_token, self_only, user_or_admin
 
 router = APIRouter(tags=["users"])
 
 
 @router.post("/users", status_code=201, response_model=UserCreated)
-def create_user(body: UserCreate, session: SessionDep, _: AdminDep) -> UserCreated:
+def create_user(body: UserCreate, request: Request, session: SessionDep, _: AdminDep) -> UserCreated:
+    """A person, or with ``scripted`` a scripted user whose ground truth is known: the service then
+    measures G of every checkpoint of its traversals (a person has no ground truth)."""
+    scripted = None
+    if body.scripted is not None:
+        task = get_task(request.app.state.settings.task)
+        f, sp = task.n_features, body.scripted
+        if len(sp.target) != f or len(sp.eta) != f:
+            raise HTTPException(422, f"scripted.target and scripted.eta need {f} value(s) each, one per feature "
+                                     f"of {task.name} ({', '.join(task.features)}); "
+                                     f"got {len(sp.target)} and {len(sp.eta)}")  # fmt: skip
+        scripted = sp.model_dump()
     token = secrets.token_urlsafe(24)
-    user = User(name=body.name, token_hash=hash_token(token))
+    user = User(name=body.name, token_hash=hash_token(token), scripted=scripted)
     session.add(user)
     session.commit()
     session.refresh(user)
@@ -36,15 +50,16 @@ def label_count(session, user_id: int) -> int:
 @router.get("/users", response_model=list[UserPublic])
 def list_users(session: SessionDep, _: AdminDep) -> list[UserPublic]:
     """Every user (admin), with label counts, reward models and policies."""
-    return [user_public(session, u) for u in session.exec(select(User).order_by(User.id)).all()]
+    return [user_public(session, u, admin=True) for u in session.exec(select(User).order_by(User.id)).all()]
 
 
 @router.get("/users/{user_id}", response_model=UserPublic)
 def get_user(user_id: int, session: SessionDep, caller: CallerDep) -> UserPublic:
-    return user_public(session, user_or_admin(caller, session, user_id))
+    return user_public(session, user_or_admin(caller, session, user_id), admin=caller.admin)
 
 
-def user_public(session, user: User) -> UserPublic:
+def user_public(session, user: User, admin: bool = False) -> UserPublic:
+    """The user's public shape; the scripted profile (its ground truth) only for the admin."""
     user_id = user.id
     rm = session.exec(select(RewardModel).where(RewardModel.user_id == user_id)
                       .order_by(RewardModel.version.desc())).first()  # fmt: skip
@@ -55,6 +70,8 @@ def user_public(session, user: User) -> UserPublic:
                                                                label_count=rm.label_count),
         policy=None if asg is None else PolicyRef(checkpoint_id=asg.checkpoint_id, competence=asg.competence,
                                                   traversal_id=asg.traversal_id),
+        scripted=user.scripted is not None,
+        profile=ScriptedProfile(**user.scripted) if admin and user.scripted is not None else None,
     )  # fmt: skip
 
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Any
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
 from sqlmodel import select
 
 from curripo_core.traversal import TraversalConfig
 
+from ...ground_truth import agreement
 from ...jobs import as_utc, enqueue
 from ...models import Checkpoint, Competence, Job, JobPublic, Preference, RewardModel, Traversal, User, utcnow
 from ..deps import AdminDep, SessionDep
@@ -117,19 +119,37 @@ def get_traversal(traversal_id: int, session: SessionDep, _: AdminDep) -> dict[s
     cks = session.exec(select(Checkpoint).where(Checkpoint.traversal_id == traversal_id)
                        .order_by(Checkpoint.wake_index)).all()  # fmt: skip
     cov: dict[str, float] = {}
-    comp: dict[str, dict[str, float]] = {}  # checkpoint id -> user id -> C(w, u), the probe's table
+    comp: dict[str, dict[str, dict]] = {}  # checkpoint id -> user id -> {c: C(w, u) (the probe's), g: G(w, u) | None}
     if cks:
-        for ck_id, u, v in session.exec(select(Competence.checkpoint_id, Competence.user_id, Competence.value)
-                                        .where(Competence.checkpoint_id.in_([c.id for c in cks]))).all():  # fmt: skip
-            comp.setdefault(str(ck_id), {})[str(u)] = float(v)
+        rows = session.exec(select(Competence.checkpoint_id, Competence.user_id, Competence.value, Competence.g)
+                            .where(Competence.checkpoint_id.in_([c.id for c in cks]))).all()  # fmt: skip
+        for ck_id, u, v, g in rows:
+            comp.setdefault(str(ck_id), {})[str(u)] = {"c": float(v), "g": None if g is None else float(g)}
             cov[str(u)] = max(cov.get(str(u), 0.0), float(v))
     return {
         "id": trav.id, "status": job.status if job else trav.status, "job_id": trav.job_id, "params": trav.params,
         "user_ids": trav.user_ids, "stage_count": trav.stage_count, "env_steps": trav.env_steps,
         "stop_reason": trav.stop_reason, "coverage": cov, "competence": comp,
+        "agreement": traversal_agreement(session, trav.user_ids, [c.id for c in cks], comp),
         "wake": [{"checkpoint_id": c.id, "parent_id": c.parent_id, "user_id": c.user_id, "stage": c.stage}
                  for c in cks],
     }  # fmt: skip
+
+
+def traversal_agreement(session, user_ids: list[int], checkpoint_ids: list[int],
+                        comp: dict[str, dict[str, dict]]) -> dict[str, Any] | None:  # fmt: skip
+    """Policy-level agreement over the traversal's scripted users (curripo_core.metrics.policy_agreement):
+    rows are the checkpoints where every one of them has G, in wake order. None when none is scripted."""
+    scripted = {u for u, p in session.exec(select(User.id, User.scripted).where(User.id.in_(user_ids))).all()
+                if p is not None}  # fmt: skip
+    users = [u for u in user_ids if u in scripted]
+    if not users:
+        return None
+    rows = [ck for ck in checkpoint_ids
+            if all(comp.get(str(ck), {}).get(str(u), {}).get("g") is not None for u in users)]  # fmt: skip
+    C = np.array([[comp[str(ck)][str(u)]["c"] for u in users] for ck in rows]).reshape(len(rows), len(users))
+    G = np.array([[comp[str(ck)][str(u)]["g"] for u in users] for ck in rows]).reshape(len(rows), len(users))
+    return agreement(users, rows, C, G)
 
 
 @router.get("/jobs", response_model=list[JobPublic])
