@@ -138,6 +138,9 @@ class PoolConfig:
     episode_steps: int = 1000
     """steps each collection env runs from its reset: whole 1000-step episodes (gymnasium's limit), so a
     checkpoint's segments show its steady gait, not only the start-up transient after a reset."""
+    noise_stds: tuple[float, ...] = ()
+    """per checkpoint, one more whole episode for each of these action-noise stds (the policy's mean plus
+    N(0, std) noise, clipped): the high-effort actions PPO from pi_0 takes, so reward models see them."""
     bin_cap: int | None = None
     """after the build, keep at most this many policy segments per coverage bin (seeded draw; the bins of
     pool.coverage_edges plus one below and one above); None keeps every segment."""
@@ -150,13 +153,15 @@ class PoolConfig:
         _check(self.steps_per_policy >= 2048, "steps_per_policy must be at least one rollout (2048)")
         _check(self.episode_steps >= self.segment_len, "episode_steps must hold at least one segment")
         _check(self.bin_cap is None or self.bin_cap >= 1, "bin_cap must be positive or None")
+        _check(all(x > 0 for x in self.noise_stds), "noise_stds must be positive")
 
 
 POOL_PROFILES: dict[str, PoolConfig] = {
-    "paper": PoolConfig(steps_per_checkpoint=4_000, bin_cap=550, min_bin_segments=100),
+    "paper": PoolConfig(steps_per_checkpoint=4_000, noise_stds=(0.5, 1.0, 1.5, 2.0), bin_cap=550,
+                        min_bin_segments=100),
     # seconds: two short policies, for smoke tests of the whole pipeline (not for experiments).
     "tiny": PoolConfig(n_policies=2, steps_per_policy=4096, n_checkpoints=2, steps_per_checkpoint=800,
-                       random_steps=800, episode_steps=100),
+                       random_steps=800, episode_steps=100, noise_stds=(1.0,)),
 }
 
 
@@ -200,10 +205,10 @@ class BankConfig:
     """steps between held-out evaluations."""
     target_accuracy: float = 0.9
     """held-out accuracy against oracle labels every user should reach (paper assumption)."""
-    stop: str = "target"
-    """'target': freeze a user at the first evaluation that reaches target_accuracy (the paper's rule);
-    'plateau': train each user until its held-out accuracy has not improved for ``patience``
-    evaluations and keep its best evaluation's weights (docs/decisions.md)."""
+    stop: str = "plateau"
+    """'plateau': train each user until its held-out accuracy has not improved for ``patience``
+    evaluations and keep its best evaluation's weights (docs/decisions.md: measured better at policy
+    level); 'target': freeze a user at the first evaluation that reaches target_accuracy (the paper's rule)."""
     patience: int = 5
     """evaluations without a held-out improvement before a user is frozen under stop='plateau'."""
 

@@ -32,9 +32,9 @@ from .ppo import PPO, target_speed_reward
 from .tasks import TASKS, Task, get_task
 from .vecenv import VecEnv
 
-BUILDER_VERSION = 3
+BUILDER_VERSION = 4
 """bumped whenever the builder's code changes what a pool holds (2: whole episodes, pool PPO, bin cap;
-3: float32 random actions and each segment's exact start state)."""
+3: float32 random actions and each segment's exact start state; 4: exploration-noise episodes)."""
 POOL_REWARD = "alive + 1 - |v - c| / max(c, 1)"
 """the pool policies' reward (ppo.target_speed_reward); part of the cache key."""
 COVERAGE_MIN_SHARE = 0.06
@@ -105,8 +105,11 @@ def default_data_dir() -> Path:
 
 
 def collect_segments(task: Task, policy: ActorCritic | None, n_steps: int, seed: int, segment_len: int = 25,
-                     n_envs: int = 8, deterministic: bool = False) -> Segments:  # fmt: skip
+                     n_envs: int = 8, deterministic: bool = False, noise_std: float | None = None) -> Segments:  # fmt: skip
     """Roll ``policy`` (None = uniform random actions) for ``n_steps`` env steps and cut segments.
+
+    ``noise_std``: sample actions as the policy's mean plus Gaussian noise of this std instead of the
+    policy's own std (the pool's exploration episodes: the action magnitudes PPO from pi_0 produces).
 
     ``n_envs`` envs each run ``ceil(n_steps / n_envs)`` steps from their reset (so ``n_envs =
     n_steps / 1000`` gives whole HalfCheetah episodes). A segment is ``segment_len`` consecutive
@@ -129,7 +132,11 @@ def collect_segments(task: Task, policy: ActorCritic | None, n_steps: int, seed:
         if policy is None:
             act = rng.uniform(-1.0, 1.0, size=(n_envs, env.act_dim))
         else:
-            act = policy.act(obs, rng, deterministic=deterministic)
+            if noise_std is not None:
+                mu = policy.actor(policy.normalize(obs)).mu
+                act = np.clip(mu + noise_std * rng.standard_normal(mu.shape).astype(np.float32), -1.0, 1.0)
+            else:
+                act = policy.act(obs, rng, deterministic=deterministic)
         act = np.asarray(act, np.float32)  # what is stored is exactly what was applied
         res = env.step(act)
         for i in range(n_envs):
@@ -170,6 +177,11 @@ def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
                              segment_len=cfg.segment_len, n_envs=n_envs)  # fmt: skip
         s.source = np.tile(np.array([[i, k]], np.int32), (len(s), 1))
         segs.append(s)
+        for j, std in enumerate(cfg.noise_stds):  # one whole episode per exploration noise level
+            s = collect_segments(task, ppo.policy, cfg.episode_steps, seed=10_000 * (i + 1) + 100 * (j + 1) + k,
+                                 segment_len=cfg.segment_len, n_envs=1, noise_std=std)  # fmt: skip
+            s.source = np.tile(np.array([[i, k]], np.int32), (len(s), 1))
+            segs.append(s)
     return segs, ppo.policy
 
 
