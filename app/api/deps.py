@@ -17,7 +17,7 @@ bearer = HTTPBearer(auto_error=False)
 
 
 def hash_token(token: str) -> str:
-    return hashlib.sha256(token.encode()).hexdigest()
+    return hashlib.sha256(token.encode("utf-8", "surrogateescape")).hexdigest()
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -50,7 +50,8 @@ def resolve_caller(request: Request, cred: HTTPAuthorizationCredentials | None, 
     if cred is None or cred.scheme.lower() != "bearer" or not cred.credentials:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer token (Authorization: Bearer <token>)",
                             headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
-    if secrets.compare_digest(cred.credentials, request.app.state.admin_token):
+    # bytes, not str: compare_digest refuses non-ASCII str (a TypeError, i.e. a 500 for "Bearer é")
+    if secrets.compare_digest(cred.credentials.encode("utf-8", "surrogateescape"), request.app.state.admin_token.encode()):
         return Caller(admin=True)
     th = hash_token(cred.credentials)
     cache = request.app.state.token_cache

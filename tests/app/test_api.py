@@ -99,6 +99,16 @@ def test_whole_flow(client):
     assert "curripo_requests_total" in m and 'curripo_jobs{status="succeeded"} 2' in m
 
 
+def test_a_non_ascii_bearer_token_is_refused_with_401_not_500(client):
+    for token in ("é", "tök€n", "\u00ff" * 40):
+        for path in ("/users", "/jobs"):
+            r = client.get(path, headers={"Authorization": f"Bearer {token}".encode()})
+            assert r.status_code == 401, (token, path, r.text)
+    uid, _ = make_user(client)
+    r = client.post(f"/users/{uid}/act", json={"observation": [0.0] * 17}, headers={"Authorization": "Bearer é".encode()})
+    assert r.status_code == 401
+
+
 def test_auth(client):
     (a, ta), (b, tb) = make_user(client, "a"), make_user(client, "b")
     assert client.post("/users", json={"name": "x"}).status_code == 401
@@ -178,6 +188,10 @@ def test_preferences_idempotent_conflict_and_bad_input(client):
     assert r.status_code == 422
     r = client.post("/traversals", json={"params": {"q": 0}}, headers=auth(ADMIN))
     assert r.status_code == 422
+    for huge in ("Infinity", "1e999", "NaN", "101.0"):  # a KL weight the maths cannot hold: 422, no job
+        r = client.post("/traversals", content=f'{{"params": {{"beta": {huge}}}}}',
+                        headers={**auth(ADMIN), "Content-Type": "application/json"})  # fmt: skip
+        assert r.status_code == 422, (huge, r.text)
     assert client.post("/traversals", json={}, headers=auth(ADMIN)).status_code == 409  # no bank yet
     assert count(client, Job) == 0
     assert client.get("/segments/999999", headers=auth(tok)).status_code == 404
