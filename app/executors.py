@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
@@ -24,7 +23,7 @@ from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
 from curripo_core.experiments import make_pi0
 from curripo_core.policy import load_checkpoint
-from curripo_core.pool import build_pool
+from curripo_core.pool import build_pool, file_sha256
 from curripo_core.reward_bank import compute_stats, fit_bank, load_bank, save_bank
 from curripo_core.traversal import Traversal as CoreTraversal
 from curripo_core.traversal import TraversalConfig, ppo_stage, probe_competence, serve
@@ -37,14 +36,6 @@ from .pool_state import PoolState
 from .settings import Settings
 
 LABEL = {"a": 1.0, "b": 0.0, "equal": 0.5}  # y = 1: the first segment (a) preferred (idx1 = a)
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 class Executors:
@@ -210,7 +201,7 @@ class Executors:
                 c = Checkpoint(traversal_id=tid, wake_index=node.index,
                                parent_id=None if node.parent is None else have[node.parent].id,
                                user_id=None if node.user is None else users[node.user], stage=node.stage,
-                               path=str(path), sha256=sha256_file(path), obs_dim=pol.obs_dim, act_dim=pol.act_dim)  # fmt: skip
+                               path=str(path), sha256=file_sha256(path), obs_dim=pol.obs_dim, act_dim=pol.act_dim)  # fmt: skip
                 s.add(c)
                 s.flush()
                 have[node.index] = c
