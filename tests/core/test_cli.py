@@ -95,7 +95,7 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     assert len(agr["serve_regret"]) == 3 and all(r >= 0 for r in agr["serve_regret"])
     # the same out and name with another bank would resume this run's checkpoints: refused
     clash = run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(out),
-                 "--set", "c_lo=0.0", "--bank", "stop=plateau"], data_dir, check=False)
+                 "--set", "c_lo=0.0", "--bank", "stop=target"], data_dir, check=False)
     assert clash.returncode == 2 and "another setting" in clash.stderr
     # the same command again resumes the finished traversal: same wake, nothing retrained
     again = json.loads(run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(out),
