@@ -8,7 +8,10 @@ bzC (pool reward at target C, pool PPO), zsS (pool reward at 6.5, pool PPO with 
 Every 200K steps it prints the rollout velocity and, over 8,000 fresh stochastic steps, the median and
 max segment velocity, the policy's std and the median segment energy. Seed 1, one env thread.
 """
-import sys, time, json, numpy as np
+import sys
+import time
+
+import numpy as np
 from curripo_core.tasks import get_task
 from curripo_core.config import PPOConfig
 from curripo_core.ppo import PPO, target_speed_reward
@@ -38,4 +41,4 @@ for k in range(steps // 200_000):
     s = collect_segments(task, ppo.policy, 8000, seed=5, n_envs=8)
     v = s.features[:, :, 0].mean(1)
     e = s.features[:, :, 1].mean(1) if s.features.shape[-1] > 1 else None
-    print(variant, ppo.steps, f"t={time.time()-t0:.0f}s roll_v={ppo.logs[-1]['mean_velocity']:.2f} seg_v med={np.median(v):.2f} max={v.max():.2f} std={np.exp(ppo.policy.log_std).mean():.2f} energy med={np.median(e):.2f}", flush=True)
+    print(variant, ppo.steps, f"t={time.time()-t0:.0f}s roll_v={ppo.logs[-1]['mean_velocity']:.2f} seg_v med={np.median(v):.2f} max={v.max():.2f} std={np.exp(ppo.policy.log_std).mean():.2f} energy med={np.median(e) if e is not None else float('nan'):.2f}", flush=True)
