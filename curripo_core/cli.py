@@ -55,7 +55,6 @@ def _fail(msg: str) -> None:
 def pool_build(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
                force: bool = typer.Option(False, help="rebuild even if cached"),
                workers: int = typer.Option(0, help="processes (0 = both cores)"),
-               compress: bool = typer.Option(False, help="write a compressed .npz"),
                figure: Optional[Path] = typer.Option(None, help="also draw the velocity histogram (PNG) here"),
                as_json: bool = JsonOpt):  # fmt: skip
     """Build (or load from cache) the pool of a task's env; report its velocity range and bin coverage."""
@@ -63,8 +62,7 @@ def pool_build(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optiona
 
     try:
         t0 = time.perf_counter()
-        p = build_pool(task, profile, data_dir, workers=workers or None, progress=_progress("pool"), force=force,
-                       compress=compress)  # fmt: skip
+        p = build_pool(task, profile, data_dir, workers=workers or None, progress=_progress("pool"), force=force)
     except ValueError as e:
         _fail(str(e))
     cov = p.coverage()
@@ -209,16 +207,9 @@ def _parse_overrides(items: list[str], option: str = "--set") -> dict:
 
 def _bank_config(items: list[str]):
     """BankConfig with ``--bank field=value`` overrides (unknown fields name the valid ones)."""
-    from dataclasses import fields, replace
+    from .config import BankConfig, from_dict
 
-    from .config import BankConfig
-
-    over = _parse_overrides(items, "--bank")
-    names = {f.name for f in fields(BankConfig)}
-    bad = sorted(set(over) - names)
-    if bad:
-        raise ValueError(f"unknown --bank field(s) {bad}; valid: {sorted(names)}")
-    return replace(BankConfig(), **over)
+    return from_dict(BankConfig, _parse_overrides(items, "--bank"))
 
 
 @app.command("run")

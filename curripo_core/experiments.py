@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from .config import BankConfig, EvalConfig, PPOConfig
+from .config import BankConfig, EvalConfig, PPOConfig, from_dict
 from .metrics import evaluate_policy, policy_agreement, welfare
 from .pipeline import fit_population_bank, population_for
 from .policy import ActorCritic, load_checkpoint, save_checkpoint
@@ -300,10 +300,7 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
             raise ValueError(f"random-order permutes CurriPO's curriculum: run --method curripo first ({src} is missing)")
         curripo = json.loads(src.read_text())
         curripo["_file"] = src.name
-    bad_bank = sorted(set(bank or {}) - set(BankConfig.__dataclass_fields__))
-    if bad_bank:
-        raise ValueError(f"unknown bank field(s) {bad_bank}; valid: {sorted(BankConfig.__dataclass_fields__)}")
-    bank_cfg = replace(BankConfig(), **(bank or {}))
+    bank_cfg = from_dict(BankConfig, bank or {})  # unknown fields: a ValueError naming the valid ones
     if prof.bank_max_steps:
         bank_cfg = replace(bank_cfg, max_steps=prof.bank_max_steps)
     if prof.bank_pairs:
@@ -352,10 +349,11 @@ def _claim_work_dir(work: Path, setting: dict) -> None:
     setting (same bank file, pool, overrides, profile), so no run continues another one's checkpoints."""
     work.mkdir(parents=True, exist_ok=True)
     path = work / "setting.json"
+    setting = json.loads(json.dumps(setting))  # as it reads back from the file (tuples become lists)
     if path.exists():
         have = json.loads(path.read_text())
-        if have != json.loads(json.dumps(setting)):
-            diff = sorted(k for k in set(have) | set(setting) if have.get(k) != json.loads(json.dumps(setting)).get(k))
+        if have != setting:
+            diff = sorted(k for k in set(have) | set(setting) if have.get(k) != setting.get(k))
             raise ValueError(f"{work} holds a run of another setting (differs in {', '.join(diff)}); "
                              "use another --out or --tag")  # fmt: skip
         return

@@ -3,13 +3,16 @@
 Per env (HalfCheetah, Hopper; the 1-D and 2-D task of an env share one pool): ``n_policies`` PPO
 policies with different seeds, each on a target-speed reward for one of the task's
 ``pool_targets``; trajectories from ``n_checkpoints`` snapshots evenly spaced along each policy's
-training (the stochastic policy), cut into non-overlapping ``segment_len``-step segments that lie
-inside one episode, plus segments of a uniform random policy. Per segment we keep observations,
-applied actions, the full feature vector (velocity, energy, height) and the MuJoCo qpos/qvel of
-each step, to replay it on screen.
+training (whole episodes at the policy's own std and at exploration-noise stds), cut into
+non-overlapping ``segment_len``-step segments that lie inside one episode, plus segments of a
+uniform random policy; then at most ``bin_cap`` policy segments per coverage bin. Per segment we
+keep observations, applied actions, the full feature vector (velocity, energy, height), the MuJoCo
+qpos/qvel of each step (to replay it on screen) and its exact start state.
 
 Built once and cached under ``<data_dir>/pools/`` as an uncompressed ``.npz`` keyed by a content
-hash of (env, config, builder version); loading takes tens of milliseconds.
+hash of everything that changes a build (``pool_key``); loading takes tens of milliseconds. The
+paper pools also ship with the package in compact form (start states and actions, ``SHIPPED_DIR``),
+replayed into the cache on first use (``locate_pool``).
 """
 
 from __future__ import annotations
@@ -58,10 +61,14 @@ def segment_velocity(features: np.ndarray) -> np.ndarray:
     return features[:, :, 0].mean(axis=1)
 
 
+def bin_index(velocity: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Bin of each velocity: 0 below edges[0], i + 1 in [edges[i], edges[i+1]), len(edges) at or above edges[-1]."""
+    return np.searchsorted(edges, np.asarray(velocity, np.float64), side="right")
+
+
 def bin_counts(velocity: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Counts over [below edges[0]] + the bins [edges[i], edges[i+1]) + [at or above edges[-1]]."""
-    idx = np.searchsorted(edges, np.asarray(velocity, np.float64), side="right")
-    return np.bincount(idx, minlength=len(edges) + 1)
+    """Counts per ``bin_index`` bin: below, the len(edges) - 1 bins, above."""
+    return np.bincount(bin_index(velocity, edges), minlength=len(edges) + 1)
 
 
 def coverage(counts: np.ndarray | list[int], edges: np.ndarray | list[float], min_share: float = COVERAGE_MIN_SHARE,
@@ -87,8 +94,8 @@ def coverage(counts: np.ndarray | list[int], edges: np.ndarray | list[float], mi
 
 
 def stratify(velocity: np.ndarray, edges: np.ndarray, cap: int, seed: int) -> np.ndarray:
-    """Sorted indices keeping at most ``cap`` segments of every ``bin_counts`` bin (a seeded uniform draw)."""
-    idx = np.searchsorted(edges, np.asarray(velocity, np.float64), side="right")
+    """Sorted indices keeping at most ``cap`` segments of every ``bin_index`` bin (a seeded uniform draw)."""
+    idx = bin_index(velocity, edges)
     rng = np.random.default_rng(seed)
     keep = []
     for b in range(len(edges) + 1):
@@ -279,44 +286,35 @@ def write_compact(pool: Pool, path: Path | str) -> Path:
     return path
 
 
-def expand_compact(task: Task, compact: Path | str, out: Path | str) -> Path:
-    """Replay a compact pool (``write_compact``) with MuJoCo into the full pool file ``out``: every step's
-    observation, qpos, qvel and features follow from the start state and the actions, as the builder
-    stepped them. Refuses (ValueError) if the replayed velocities differ from the recorded ones."""
-    import mujoco
-
-    from .tasks import load_model, step_features
-
+def expand_compact(task: Task, compact: Path | str, out: Path | str, chunk: int = 256) -> Path:
+    """Replay a compact pool (``write_compact``) into the full pool file ``out``: each segment's envs
+    are put in its start state and stepped with its actions by the same ``VecEnv`` that collected
+    them, so observations, qpos, qvel and features come out as the builder stored them. Refuses
+    (ValueError) if the replayed velocities differ from the recorded ones."""
     with np.load(compact) as z:
         start, act, source, vel = z["start"], z["act"], z["source"], z["velocity"]
         info = json.loads(str(z["info"]))
     if info.get("compact") != COMPACT_FORMAT or info.get("env") != task.env.env_id:
         raise ValueError(f"{compact} is not a compact {task.env.env_id} pool")
-    model = load_model(task.env)
-    d = mujoco.MjData(model)
-    nq, nv, fs = model.nq, model.nv, task.env.frame_skip
-    dt = float(model.opt.timestep) * fs
     m, length, _ = act.shape
-    qpos = np.empty((m, length, nq))
-    qvel = np.empty((m, length, nv))
-    after = np.empty((length, nq))
-    feats = np.empty((m, length, 3))
-    clip = task.env.obs_qvel_clip
-    for i in range(m):
-        mujoco.mj_resetData(model, d)
-        d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = start[i, :nq], start[i, nq:nq + nv], start[i, nq + nv:]
-        x_before = np.empty(length)
+    cols: dict[str, list[np.ndarray]] = {"obs": [], "features": [], "qpos": [], "qvel": []}
+    for lo in range(0, m, chunk):
+        hi = min(m, lo + chunk)
+        env = VecEnv(task, hi - lo, seed=0, threads=min(2, hi - lo))
+        obs = env.set_states(start[lo:hi])
+        steps: dict[str, list[np.ndarray]] = {k: [] for k in cols}
         for t in range(length):
-            qpos[i, t], qvel[i, t] = d.qpos, d.qvel
-            x_before[t] = d.qpos[0]
-            d.ctrl[:] = act[i, t].astype(np.float64)
-            mujoco.mj_step(model, d, nstep=fs)
-            after[t] = d.qpos
-        feats[i] = step_features(x_before, after, act[i].astype(np.float64), dt)
-    shown_qvel = np.clip(qvel, -clip, clip) if clip is not None else qvel
-    obs = np.concatenate([qpos[..., 1:], shown_qvel], axis=-1).astype(np.float32)
-    feats32 = feats.astype(np.float32)
-    drift = float(np.abs(segment_velocity(feats32) - vel).max()) if m else 0.0
+            steps["obs"].append(obs)
+            steps["qpos"].append(env.qpos())
+            steps["qvel"].append(env.qvel())
+            res = env.step(act[lo:hi, t])
+            steps["features"].append(res.features)
+            obs = res.obs
+        env.close()
+        for k, v in steps.items():
+            cols[k].append(np.stack(v, axis=1).astype(np.float32))
+    full = {k: np.concatenate(v) if v else np.zeros((0, length, 0), np.float32) for k, v in cols.items()}
+    drift = float(np.abs(segment_velocity(full["features"]) - vel).max()) if m else 0.0
     if drift > 1e-4:
         raise ValueError(f"{compact} does not replay on this MuJoCo build (segment velocity off by up to "
                          f"{drift:.3g} m/s); rebuild the pool with `curripo pool build --force`")  # fmt: skip
@@ -325,8 +323,7 @@ def expand_compact(task: Task, compact: Path | str, out: Path | str) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f"{out.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, obs=obs, act=act, features=feats32, qpos=qpos.astype(np.float32), qvel=qvel.astype(np.float32),
-             source=source, start=start, info=np.array(json.dumps(info)))  # fmt: skip
+    np.savez(tmp, act=act, source=source, start=start, info=np.array(json.dumps(info)), **full)
     os.replace(tmp, out)
     return out
 
@@ -352,8 +349,7 @@ def locate_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir:
 
 
 def build_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir: Path | str | None = None,
-               workers: int | None = None, progress: Progress | None = None, force: bool = False,
-               compress: bool = False) -> Pool:  # fmt: skip
+               workers: int | None = None, progress: Progress | None = None, force: bool = False) -> Pool:  # fmt: skip
     """Build (or load: the cache, then the package's shipped copy) the pool of ``task``'s env under ``profile``.
 
     With ``cfg.bin_cap`` set, the pool is a seeded selection of at most ``bin_cap`` policy segments
@@ -394,9 +390,8 @@ def build_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir: 
             "reward": POOL_REWARD, "coverage_raw": raw_cov or kept, "coverage": kept}  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    save = np.savez_compressed if compress else np.savez
-    save(tmp, obs=seg.obs, act=seg.act, features=seg.features, qpos=seg.qpos, qvel=seg.qvel,
-         source=seg.source, start=seg.start, info=np.array(json.dumps(info)))  # fmt: skip
+    np.savez(tmp, obs=seg.obs, act=seg.act, features=seg.features, qpos=seg.qpos, qvel=seg.qvel,
+             source=seg.source, start=seg.start, info=np.array(json.dumps(info)))  # fmt: skip
     os.replace(tmp, path)
     if progress:
         progress(1.0, f"pool written: {len(seg)} segments")

@@ -153,6 +153,21 @@ class VecEnv:
         """(n, nv) current qvel of every env."""
         return np.stack([d.qvel.copy() for d in self.datas])
 
+    def set_states(self, states: np.ndarray) -> np.ndarray:
+        """Put every env in an exact state (n, nq + 2 nv): qpos, qvel and qacc_warmstart, as ``qpos()``,
+        ``qvel()`` and ``warmstart()`` read them; a fresh episode clock. Returns the (n, obs_dim)
+        observations. With the same actions, ``step`` then repeats the trajectory bit for bit."""
+        states = np.asarray(states, dtype=np.float64)
+        if states.shape != (self.n_envs, self.nq + 2 * self.nv):
+            raise ValueError(f"states must be ({self.n_envs}, {self.nq + 2 * self.nv}), got {states.shape}")
+        nq, nv = self.nq, self.nv
+        for i, d in enumerate(self.datas):
+            mujoco.mj_resetData(self.model, d)
+            d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = states[i, :nq], states[i, nq:nq + nv], states[i, nq + nv:]
+            self._obs[i] = self._get_obs(d)
+        self.elapsed[:] = 0
+        return self._obs.copy()
+
     def warmstart(self) -> np.ndarray:
         """(n, nv) the constraint solver's warm start (qacc_warmstart): with qpos and qvel, all the
         state mj_step reads for these models, so a trajectory replays exactly from it."""

@@ -120,7 +120,7 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     (["--method", "rm", "--set", "q=1"], "traversal methods only"),
     (["--set", "q=0"], "q must be"),
     (["--method", "random-order"], "run --method curripo first"),
-    (["--bank", "widht=3"], "unknown bank field"),
+    (["--bank", "widht=3"], "unknown BankConfig field"),
     (["--bank", "stop=early"], "stop must be"),
 ])
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):

@@ -89,3 +89,19 @@ def test_threaded_stepping_gives_identical_results(spec):
             obs.append(np.concatenate([r.obs, r.final_obs, r.features, r.terminated[:, None]], axis=1))
         outs.append(np.stack(obs[1:]))
     np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_set_states_repeats_a_trajectory_bit_for_bit_and_checks_its_shape():
+    task = get_task("hc-1d")
+    env = VecEnv(task, 2, seed=3)
+    env.reset()
+    env.step(np.full((2, 6), 0.3, np.float32))
+    state = np.concatenate([env.qpos(), env.qvel(), env.warmstart()], axis=1)
+    acts = np.random.default_rng(0).uniform(-1, 1, size=(5, 2, 6)).astype(np.float32)
+    first = [env.step(a).obs for a in acts]
+    again = VecEnv(task, 2, seed=99)
+    again.set_states(state)
+    for a, want in zip(acts, first):
+        np.testing.assert_array_equal(again.step(a).obs, want)
+    with pytest.raises(ValueError, match="states must be"):
+        again.set_states(state[:, :-1])
