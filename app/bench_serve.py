@@ -71,17 +71,33 @@ def _request(method: str, path: str, token: str | None = None, body: dict | None
 
 def _summary(lat: list[float], errors: int, seconds: float) -> dict:
     a = np.asarray(lat) * 1000
-    return {"rps": len(a) / seconds, "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "requests": int(len(a)), "errors": int(errors)}  # fmt: skip
+    return {
+        "rps": len(a) / seconds,
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "requests": int(len(a)),
+        "errors": int(errors),
+    }
 
 
 def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024, log=print) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         port, admin = _free_port(), "bench-admin-token"
-        env = dict(os.environ, CURRIPO_DATA_DIR=tmp, CURRIPO_POOL_PROFILE="tiny", CURRIPO_ADMIN_TOKEN=admin,
-                   CURRIPO_PORT=str(port), CURRIPO_MAX_BATCH=str(batch))  # fmt: skip
-        proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+        env = dict(
+            os.environ,
+            CURRIPO_DATA_DIR=tmp,
+            CURRIPO_POOL_PROFILE="tiny",
+            CURRIPO_ADMIN_TOKEN=admin,
+            CURRIPO_PORT=str(port),
+            CURRIPO_MAX_BATCH=str(batch),
+        )
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "serve"],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
         try:
             c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
             h = {"Authorization": f"Bearer {admin}"}
@@ -97,12 +113,24 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
             ut = {"Authorization": f"Bearer {u['token']}"}
             for i in range(10):
                 q = c.get(f"/users/{u['id']}/queries/next", headers=ut).json()
-                c.post(f"/users/{u['id']}/preferences", json={"query_id": q["query_id"], "choice": "ab"[i % 2]}, headers=ut)
+                c.post(
+                    f"/users/{u['id']}/preferences", json={"query_id": q["query_id"], "choice": "ab"[i % 2]}, headers=ut
+                )
             job = c.post("/reward-models/train", json={}, headers=h).json()["job_id"]
             _wait(c, job, h)
-            job = c.post("/traversals", json={"params": {"stage_steps": 2048, "budget_steps": 2048, "c_lo": 0.0,
-                                                         "probe_episodes": 1, "probe_steps": 50}},
-                         headers=h).json()["job_id"]  # fmt: skip
+            job = c.post(
+                "/traversals",
+                json={
+                    "params": {
+                        "stage_steps": 2048,
+                        "budget_steps": 2048,
+                        "c_lo": 0.0,
+                        "probe_episodes": 1,
+                        "probe_steps": 50,
+                    }
+                },
+                headers=h,
+            ).json()["job_id"]
             _wait(c, job, h)
             pol = c.get(f"/users/{u['id']}/policy", headers=ut).json()
             obs = np.random.default_rng(0).standard_normal(pol["obs_dim"]).round(4).tolist()
@@ -122,11 +150,20 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
                 proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
-    return {"act_rps": round(act["rps"], 1), "act_p50_ms": round(act["p50_ms"], 3), "act_p99_ms": round(act["p99_ms"], 3),
-            "health_rps": round(health["rps"], 1), "health_p50_ms": round(health["p50_ms"], 3),
-            "health_p99_ms": round(health["p99_ms"], 3), "ratio": round(act["rps"] / health["rps"], 3),
-            "batch_actions_per_s": round(b["rps"] * batch, 1), "batch": batch, "concurrency": concurrency,
-            "seconds": seconds, "errors": act["errors"] + health["errors"] + b["errors"]}  # fmt: skip
+    return {
+        "act_rps": round(act["rps"], 1),
+        "act_p50_ms": round(act["p50_ms"], 3),
+        "act_p99_ms": round(act["p99_ms"], 3),
+        "health_rps": round(health["rps"], 1),
+        "health_p50_ms": round(health["p50_ms"], 3),
+        "health_p99_ms": round(health["p99_ms"], 3),
+        "ratio": round(act["rps"] / health["rps"], 3),
+        "batch_actions_per_s": round(b["rps"] * batch, 1),
+        "batch": batch,
+        "concurrency": concurrency,
+        "seconds": seconds,
+        "errors": act["errors"] + health["errors"] + b["errors"],
+    }
 
 
 def _wait(c: httpx.Client, job: int, h: dict) -> None:

@@ -17,9 +17,11 @@ __all__ = ["app"]
 
 
 @app.command("serve")
-def serve(host: str = typer.Option(None, help="bind address (default CURRIPO_HOST, 127.0.0.1)"),
-          port: int = typer.Option(None, help="port (default CURRIPO_PORT, 8000)"),
-          workers: int = typer.Option(1, help="worker processes started beside the API (0: none)")):  # fmt: skip
+def serve(
+    host: str = typer.Option(None, help="bind address (default CURRIPO_HOST, 127.0.0.1)"),
+    port: int = typer.Option(None, help="port (default CURRIPO_PORT, 8000)"),
+    workers: int = typer.Option(1, help="worker processes started beside the API (0: none)"),
+):
     """Start the API (uvicorn) and its worker process(es); migrations run first."""
     import uvicorn
 
@@ -29,16 +31,22 @@ def serve(host: str = typer.Option(None, help="bind address (default CURRIPO_HOS
     st = get_settings()
     api = create_app(st)
     if api.state.admin_token_created:
-        typer.echo(f"admin token (shown once; also in {st.data_dir / 'admin_token'}, mode 0600): "
-                   f"{api.state.admin_token}", err=True)  # fmt: skip
-    procs = [subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--die-with-parent"])
-             for _ in range(max(workers, 0))]  # fmt: skip
-    api.state.worker_proc_status = lambda: ("running" if procs and all(p.poll() is None for p in procs)
-                                            else ("none" if not procs else "exited"))  # fmt: skip
+        typer.echo(
+            f"admin token (shown once; also in {st.data_dir / 'admin_token'}, mode 0600): {api.state.admin_token}",
+            err=True,
+        )
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--die-with-parent"])
+        for _ in range(max(workers, 0))
+    ]
+    api.state.worker_proc_status = lambda: (
+        "running" if procs and all(p.poll() is None for p in procs) else ("none" if not procs else "exited")
+    )
     try:
         # no proxy-header rewriting: nothing here reads the client address, and it costs every request
-        uvicorn.run(api, host=host or st.host, port=port or st.port, log_level="warning", access_log=False,
-                    proxy_headers=False)
+        uvicorn.run(
+            api, host=host or st.host, port=port or st.port, log_level="warning", access_log=False, proxy_headers=False
+        )
     finally:
         for p in procs:
             p.terminate()
@@ -50,9 +58,14 @@ def serve(host: str = typer.Option(None, help="bind address (default CURRIPO_HOS
 
 
 @app.command("worker")
-def worker(once: bool = typer.Option(False, help="exit when the queue is empty"),
-           die_with_parent: bool = typer.Option(False, help="the kernel kills this worker when its parent exits "
-                                                "(how `serve` starts it; a job it held resumes in the next worker)")):  # fmt: skip
+def worker(
+    once: bool = typer.Option(False, help="exit when the queue is empty"),
+    die_with_parent: bool = typer.Option(
+        False,
+        help="the kernel kills this worker when its parent exits "
+        "(how `serve` starts it; a job it held resumes in the next worker)",
+    ),
+):
     """Claim and run jobs (pool build, reward-model training, traversals) until stopped."""
     if die_with_parent:
         _die_with_parent()
@@ -73,14 +86,18 @@ def worker(once: bool = typer.Option(False, help="exit when the queue is empty")
 
 
 @app.command("simulate")
-def simulate_cmd(url: str = typer.Option("http://127.0.0.1:8000", help="the running service"),
-                 task: str = typer.Option("hc-1d"), users: int = typer.Option(12, help="scripted users"),
-                 feedback: str = typer.Option("oracle", help="oracle | noisy"),
-                 labels: int = typer.Option(200, help="labels per user"), seed: int = typer.Option(0),
-                 budget: int = typer.Option(0, help="traversal budget in env steps (0: the service default)"),
-                 stage_steps: int = typer.Option(0, help="env steps per stage (0: the service default)"),
-                 admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
-                 as_json: bool = typer.Option(False, "--json")):  # fmt: skip
+def simulate_cmd(
+    url: str = typer.Option("http://127.0.0.1:8000", help="the running service"),
+    task: str = typer.Option("hc-1d"),
+    users: int = typer.Option(12, help="scripted users"),
+    feedback: str = typer.Option("oracle", help="oracle | noisy"),
+    labels: int = typer.Option(200, help="labels per user"),
+    seed: int = typer.Option(0),
+    budget: int = typer.Option(0, help="traversal budget in env steps (0: the service default)"),
+    stage_steps: int = typer.Option(0, help="env steps per stage (0: the service default)"),
+    admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
+    as_json: bool = typer.Option(False, "--json"),
+):
     """Scripted users over HTTP: label, train, traverse, then measure each served policy's satisfaction."""
     import json
 
@@ -99,7 +116,7 @@ def simulate_cmd(url: str = typer.Option("http://127.0.0.1:8000", help="the runn
         res = simulate(url, token, task, users, feedback, labels, seed, budget or None, params)
     except (RuntimeError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from e
     if as_json:
         sys.stdout.write(json.dumps(res) + "\n")
         return
@@ -108,23 +125,31 @@ def simulate_cmd(url: str = typer.Option("http://127.0.0.1:8000", help="the runn
         return "   -  " if x is None else f"{x:6.3f}"
 
     for u in res["per_user"]:  # rho: the service's agreement of C and G over the checkpoints (policy level)
-        typer.echo(f"user {u['user_id']:4d} target {u['target']:.2f}: checkpoint {u['checkpoint_id']} "
-                   f"competence {u['competence']:.3f}  G {u['G']:.3f}  rho {num(u.get('rho'))}  "
-                   f"serve regret {num(u.get('serve_regret'))}")  # fmt: skip
-    typer.echo(f"W_util {res['W_util']:.3f}  W_nash {res['W_nash']:.3f}  W_egal {res['W_egal']:.3f}  "
-               f"({res['stages']} stages, stop: {res['stop_reason']}, {res['env_steps']:,} env steps, "
-               f"{res['wall_time_s']:.0f} s)")
+        typer.echo(
+            f"user {u['user_id']:4d} target {u['target']:.2f}: checkpoint {u['checkpoint_id']} "
+            f"competence {u['competence']:.3f}  G {u['G']:.3f}  rho {num(u.get('rho'))}  "
+            f"serve regret {num(u.get('serve_regret'))}"
+        )
+    typer.echo(
+        f"W_util {res['W_util']:.3f}  W_nash {res['W_nash']:.3f}  W_egal {res['W_egal']:.3f}  "
+        f"({res['stages']} stages, stop: {res['stop_reason']}, {res['env_steps']:,} env steps, "
+        f"{res['wall_time_s']:.0f} s)"
+    )
     ag = res.get("agreement")
     if ag:
-        typer.echo(f"agreement of C with G over {ag['checkpoints']} checkpoints: mean rho {num(ag['mean'])}, "
-                   f"worst rho {num(ag['worst'])} (user {ag['worst_user']}), {ag['defined']} of "
-                   f"{len(ag['user_ids'])} defined; mean serve regret {num(ag['mean_serve_regret'])}")  # fmt: skip
+        typer.echo(
+            f"agreement of C with G over {ag['checkpoints']} checkpoints: mean rho {num(ag['mean'])}, "
+            f"worst rho {num(ag['worst'])} (user {ag['worst_user']}), {ag['defined']} of "
+            f"{len(ag['user_ids'])} defined; mean serve regret {num(ag['mean_serve_regret'])}"
+        )
 
 
 @bench_app.command("serve")
-def bench_serve_cmd(seconds: float = typer.Option(15.0, help="seconds of load per endpoint"),
-                    concurrency: int = typer.Option(32, help="concurrent keep-alive connections"),
-                    as_json: bool = typer.Option(False, "--json")):  # fmt: skip
+def bench_serve_cmd(
+    seconds: float = typer.Option(15.0, help="seconds of load per endpoint"),
+    concurrency: int = typer.Option(32, help="concurrent keep-alive connections"),
+    as_json: bool = typer.Option(False, "--json"),
+):
     """/act vs /health on loopback with a real assigned checkpoint: requests/s, p50, p99, ratio."""
     import json
 
@@ -135,8 +160,13 @@ def bench_serve_cmd(seconds: float = typer.Option(15.0, help="seconds of load pe
         sys.stdout.write(json.dumps(res) + "\n")
         return
     typer.echo(f"/act    {res['act_rps']:8.0f} req/s  p50 {res['act_p50_ms']:.2f} ms  p99 {res['act_p99_ms']:.2f} ms")
-    typer.echo(f"/health {res['health_rps']:8.0f} req/s  p50 {res['health_p50_ms']:.2f} ms  p99 {res['health_p99_ms']:.2f} ms")
-    typer.echo(f"ratio act/health {res['ratio']:.2f}; batched /act ({res['batch']} obs) {res['batch_actions_per_s']:.0f} actions/s")
+    typer.echo(
+        f"/health {res['health_rps']:8.0f} req/s  p50 {res['health_p50_ms']:.2f} ms  p99 {res['health_p99_ms']:.2f} ms"
+    )
+    typer.echo(
+        f"ratio act/health {res['ratio']:.2f}; "
+        f"batched /act ({res['batch']} obs) {res['batch_actions_per_s']:.0f} actions/s"
+    )
 
 
 def _die_with_parent() -> None:

@@ -11,9 +11,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from sqlalchemy import func
@@ -30,8 +30,19 @@ from curripo_core.traversal import TraversalConfig, ppo_stage, probe_competence,
 
 from .ground_truth import checkpoint_g, scripted_population
 from .jobs import Reporter
-from .models import (Assignment, Checkpoint, Competence, Job, Preference, Query, RewardModel, Segment, Traversal, User,
-                     utcnow)  # fmt: skip
+from .models import (
+    Assignment,
+    Checkpoint,
+    Competence,
+    Job,
+    Preference,
+    Query,
+    RewardModel,
+    Segment,
+    Traversal,
+    User,
+    utcnow,
+)
 from .pool_state import PoolState
 from .settings import Settings
 
@@ -43,8 +54,11 @@ class Executors:
         self.settings, self.engine, self.pool = settings, engine, pool
 
     def table(self) -> dict:
-        return {"pool_build": self.pool_build, "train_reward_models": self.train_reward_models,
-                "traversal": self.traversal}  # fmt: skip
+        return {
+            "pool_build": self.pool_build,
+            "train_reward_models": self.train_reward_models,
+            "traversal": self.traversal,
+        }
 
     # ------------------------------------------------------------------ pool
     def pool_build(self, job: Job, rep: Reporter) -> dict:
@@ -57,9 +71,12 @@ class Executors:
     # ------------------------------------------------------------------ bank
     def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int]]:
         index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
-        rows = s.exec(select(Preference.user_id, Preference.choice, Query.seg_a, Query.seg_b)
-                      .join(Query, Query.id == Preference.query_id)
-                      .where(Preference.user_id.in_(users)).order_by(Preference.id)).all()  # fmt: skip
+        rows = s.exec(
+            select(Preference.user_id, Preference.choice, Query.seg_a, Query.seg_b)
+            .join(Query, Query.id == Preference.query_id)
+            .where(Preference.user_id.in_(users))
+            .order_by(Preference.id)
+        ).all()
         per: dict[int, list] = {u: [] for u in users}
         for uid, choice, a, b in rows:
             per[uid].append((index[b], index[a], LABEL.get(choice, np.nan)))
@@ -82,24 +99,44 @@ class Executors:
             prefs, counts = self._labels(s, users)
         cfg = BankConfig()
         rep(0.0, f"fitting {len(users)} reward models", force=True)
-        fit = fit_bank(pool.segments, prefs, cfg, seed=int(job.id), threads=1,
-                       progress=lambda step, mx, acc: rep(0.9 * step / mx, f"step {step}, held-out accuracy {acc:.3f}"))  # fmt: skip
+        fit = fit_bank(
+            pool.segments,
+            prefs,
+            cfg,
+            seed=int(job.id),
+            threads=1,
+            progress=lambda step, mx, acc: rep(0.9 * step / mx, f"step {step}, held-out accuracy {acc:.3f}"),
+        )
         stats = compute_stats(fit.bank, pool.segments)
         out = self.settings.artifacts / "banks"
         out.mkdir(parents=True, exist_ok=True)
         path = out / f"bank-job{job.id}.safetensors"
-        save_bank(path, fit.bank, stats, {"user_ids": users, "pool": str(pool.path), "job_id": job.id,
-                                          "config": asdict(cfg)})  # fmt: skip
+        save_bank(
+            path, fit.bank, stats, {"user_ids": users, "pool": str(pool.path), "job_id": job.id, "config": asdict(cfg)}
+        )
         with Session(self.engine) as s:
             for i, u in enumerate(users):
                 prev = s.exec(select(func.max(RewardModel.version)).where(RewardModel.user_id == u)).one() or 0
                 acc = float(fit.accuracy[i])
-                s.add(RewardModel(user_id=u, version=prev + 1, accuracy=None if not np.isfinite(acc) else acc,
-                                  label_count=counts[i], bank_path=str(path), bank_index=i, job_id=job.id))  # fmt: skip
+                s.add(
+                    RewardModel(
+                        user_id=u,
+                        version=prev + 1,
+                        accuracy=None if not np.isfinite(acc) else acc,
+                        label_count=counts[i],
+                        bank_path=str(path),
+                        bank_index=i,
+                        job_id=job.id,
+                    )
+                )
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()
-        return {"bank_path": str(path), "users": users, "accuracy": [float(a) for a in fit.accuracy],
-                "steps": fit.steps}  # fmt: skip
+        return {
+            "bank_path": str(path),
+            "users": users,
+            "accuracy": [float(a) for a in fit.accuracy],
+            "steps": fit.steps,
+        }
 
     # ------------------------------------------------------------------ traversal
     def traversal(self, job: Job, rep: Reporter) -> dict:
@@ -136,10 +173,15 @@ class Executors:
         def stage_progress(log: dict) -> None:  # every PPO rollout: progress, heartbeat, cancel
             rep(min(core.state.steps_used / cfg.budget_steps, 1.0), f"PPO {log['steps']:,} steps in this stage")
 
-        core = CoreTraversal(cfg, len(users), make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
-                             ppo_stage(pool.task, bank, stats, ppo_cfg, cfg, seed, progress=stage_progress),
-                             probe_competence(pool.task, bank, stats, cfg, seed, pool.segments.length),
-                             out_dir=work, callback=callback)  # fmt: skip
+        core = CoreTraversal(
+            cfg,
+            len(users),
+            make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
+            ppo_stage(pool.task, bank, stats, ppo_cfg, cfg, seed, progress=stage_progress),
+            probe_competence(pool.task, bank, stats, cfg, seed, pool.segments.length),
+            out_dir=work,
+            callback=callback,
+        )
         res = core.run()
         self._record_wake(tid, core, users, rep, measure)
         assignment = serve(res.state.comp_array)
@@ -148,9 +190,15 @@ class Executors:
             comp = res.state.comp_array
             for i, u in enumerate(users):
                 w = int(assignment[i])
-                row = s.get(Assignment, u) or Assignment(user_id=u, checkpoint_id=ck[w].id, traversal_id=tid,
-                                                         competence=0.0)  # fmt: skip
-                row.checkpoint_id, row.traversal_id, row.competence, row.updated_at = ck[w].id, tid, float(comp[w, i]), utcnow()
+                row = s.get(Assignment, u) or Assignment(
+                    user_id=u, checkpoint_id=ck[w].id, traversal_id=tid, competence=0.0
+                )
+                row.checkpoint_id, row.traversal_id, row.competence, row.updated_at = (
+                    ck[w].id,
+                    tid,
+                    float(comp[w, i]),
+                    utcnow(),
+                )
                 s.add(row)
             trav = s.get(Traversal, tid)
             trav.status, trav.stop_reason = "succeeded", res.state.stop_reason
@@ -158,16 +206,24 @@ class Executors:
             s.add(trav)
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()
-        return {"traversal_id": tid, "stop_reason": res.state.stop_reason, "stages": len(res.wake) - 1,
-                "env_steps": res.state.steps_used}  # fmt: skip
+        return {
+            "traversal_id": tid,
+            "stop_reason": res.state.stop_reason,
+            "stages": len(res.wake) - 1,
+            "env_steps": res.state.steps_used,
+        }
 
     @staticmethod
-    def _ground_truth(task, tid: int, users: list[int], profiles: dict[int, dict | None],
-                      horizon: int) -> Callable[[int, Path], dict[int, float]] | None:  # fmt: skip
+    def _ground_truth(
+        task, tid: int, users: list[int], profiles: dict[int, dict | None], horizon: int
+    ) -> Callable[[int, Path], dict[int, float]] | None:
         """For the traversal's scripted users: checkpoint (wake index, file) -> {user column: G(w, u)}.
         None when every user is a person (no ground truth to measure)."""
-        cols = [i for i, u in enumerate(users)
-                if profiles.get(u) is not None and len(profiles[u]["target"]) == task.n_features]  # fmt: skip
+        cols = [
+            i
+            for i, u in enumerate(users)
+            if profiles.get(u) is not None and len(profiles[u]["target"]) == task.n_features
+        ]
         if not cols:
             return None
         pop = scripted_population(task, [profiles[users[i]] for i in cols])
@@ -179,8 +235,14 @@ class Executors:
 
         return measure
 
-    def _record_wake(self, tid: int, core: CoreTraversal, users: list[int], rep: Reporter,
-                     measure: Callable[[int, Path], dict[int, float]] | None = None) -> None:  # fmt: skip
+    def _record_wake(
+        self,
+        tid: int,
+        core: CoreTraversal,
+        users: list[int],
+        rep: Reporter,
+        measure: Callable[[int, Path], dict[int, float]] | None = None,
+    ) -> None:
         """Rows for every wake node not yet recorded (idempotent: a resumed job re-runs it safely), with
         the scripted users' G measured first, outside the transaction that writes the rows."""
         st = core.state
@@ -198,16 +260,27 @@ class Executors:
                     continue
                 path = core.out_dir / node.checkpoint
                 pol = core.policies[node.index]
-                c = Checkpoint(traversal_id=tid, wake_index=node.index,
-                               parent_id=None if node.parent is None else have[node.parent].id,
-                               user_id=None if node.user is None else users[node.user], stage=node.stage,
-                               path=str(path), sha256=file_sha256(path), obs_dim=pol.obs_dim, act_dim=pol.act_dim)  # fmt: skip
+                c = Checkpoint(
+                    traversal_id=tid,
+                    wake_index=node.index,
+                    parent_id=None if node.parent is None else have[node.parent].id,
+                    user_id=None if node.user is None else users[node.user],
+                    stage=node.stage,
+                    path=str(path),
+                    sha256=file_sha256(path),
+                    obs_dim=pol.obs_dim,
+                    act_dim=pol.act_dim,
+                )
                 s.add(c)
                 s.flush()
                 have[node.index] = c
                 g = G.get(node.index, {})
-                s.add_all([Competence(checkpoint_id=c.id, user_id=users[i], value=float(v), g=g.get(i))
-                           for i, v in enumerate(st.comp[node.index])])  # fmt: skip
+                s.add_all(
+                    [
+                        Competence(checkpoint_id=c.id, user_id=users[i], value=float(v), g=g.get(i))
+                        for i, v in enumerate(st.comp[node.index])
+                    ]
+                )
             trav = s.get(Traversal, tid)
             trav.stage_count, trav.env_steps = len(st.wake) - 1, st.steps_used
             s.add(trav)

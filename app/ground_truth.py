@@ -20,9 +20,12 @@ G_EPISODES = EvalConfig().episodes
 
 def scripted_population(task, profiles: list[dict]) -> Population:
     """The Population of these stored profiles ({target, eta, bandwidth}, one per user, in order)."""
-    return Population(targets=np.array([p["target"] for p in profiles], np.float64),
-                      eta=np.array([p["eta"] for p in profiles], np.float64),
-                      b=np.array([p["bandwidth"] for p in profiles], np.float64), task=task.name)  # fmt: skip
+    return Population(
+        targets=np.array([p["target"] for p in profiles], np.float64),
+        eta=np.array([p["eta"] for p in profiles], np.float64),
+        b=np.array([p["bandwidth"] for p in profiles], np.float64),
+        task=task.name,
+    )
 
 
 def g_seed(traversal_id: int, wake_index: int) -> int:
@@ -32,8 +35,9 @@ def g_seed(traversal_id: int, wake_index: int) -> int:
 
 def checkpoint_g(task, policy, pop: Population, horizon: int, traversal_id: int, wake_index: int) -> np.ndarray:
     """G(w, u) of one checkpoint for every user of ``pop`` (one set of rollouts shared by all): (N,)."""
-    G, _, _ = evaluate_policy(task, policy, pop, episodes=G_EPISODES, horizon=horizon,
-                              seed=g_seed(traversal_id, wake_index))  # fmt: skip
+    G, _, _ = evaluate_policy(
+        task, policy, pop, episodes=G_EPISODES, horizon=horizon, seed=g_seed(traversal_id, wake_index)
+    )
     return G
 
 
@@ -42,11 +46,24 @@ def agreement(user_ids: list[int], checkpoint_ids: list[int], comp: np.ndarray, 
     the traversal's other tables) and ``worst_user`` as a user id. No checkpoint yet: nothing defined."""
     if len(checkpoint_ids) == 0:
         none = {str(u): None for u in user_ids}
-        return {"user_ids": user_ids, "checkpoint_ids": [], "per_user": none, "mean": None, "worst": None,
-                "worst_user": None, "defined": 0, "checkpoints": 0, "serve_regret": dict(none),
-                "mean_serve_regret": None}  # fmt: skip
+        return {
+            "user_ids": user_ids,
+            "checkpoint_ids": [],
+            "per_user": none,
+            "mean": None,
+            "worst": None,
+            "worst_user": None,
+            "defined": 0,
+            "checkpoints": 0,
+            "serve_regret": dict(none),
+            "mean_serve_regret": None,
+        }
     a = policy_agreement(comp, G)
-    return {**a, "user_ids": user_ids, "checkpoint_ids": checkpoint_ids,
-            "per_user": {str(u): r for u, r in zip(user_ids, a["per_user"])},
-            "serve_regret": {str(u): r for u, r in zip(user_ids, a["serve_regret"])},
-            "worst_user": None if a["worst_user"] is None else user_ids[a["worst_user"]]}  # fmt: skip
+    return {
+        **a,
+        "user_ids": user_ids,
+        "checkpoint_ids": checkpoint_ids,
+        "per_user": {str(u): r for u, r in zip(user_ids, a["per_user"])},
+        "serve_regret": {str(u): r for u, r in zip(user_ids, a["serve_regret"])},
+        "worst_user": None if a["worst_user"] is None else user_ids[a["worst_user"]],
+    }

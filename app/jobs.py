@@ -25,8 +25,8 @@ import socket
 import threading
 import time
 import traceback
-from datetime import datetime, timedelta, timezone
-from typing import Callable
+from collections.abc import Callable
+from datetime import UTC, datetime, timedelta
 
 from sqlalchemy import DateTime, bindparam, text, update
 from sqlalchemy.engine import Engine
@@ -84,14 +84,26 @@ def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
             if job.cancel_requested:
                 values = {"status": "cancelled", "finished_at": utcnow(), "error": "cancelled (its worker had died)"}
             elif job.attempts >= MAX_ATTEMPTS:
-                values = {"status": "failed", "finished_at": utcnow(),
-                          "error": f"its worker stopped heartbeating {job.attempts} times (worker {job.worker_id}); giving up"}  # fmt: skip
+                values = {
+                    "status": "failed",
+                    "finished_at": utcnow(),
+                    "error": f"its worker stopped heartbeating {job.attempts} times "
+                    f"(worker {job.worker_id}); giving up",
+                }
             else:
-                values = {"status": "queued", "worker_id": None,
-                          "message": f"re-queued: worker stopped heartbeating (attempt {job.attempts})"}  # fmt: skip
-            r = s.execute(update(Job).where(Job.id == job.id, Job.status == "running", Job.attempts == job.attempts,
-                                            Job.heartbeat_at < cutoff).values(**values)
-                          .execution_options(synchronize_session=False))  # fmt: skip  (SQLite's naive datetimes)
+                values = {
+                    "status": "queued",
+                    "worker_id": None,
+                    "message": f"re-queued: worker stopped heartbeating (attempt {job.attempts})",
+                }
+            r = s.execute(
+                update(Job)
+                .where(
+                    Job.id == job.id, Job.status == "running", Job.attempts == job.attempts, Job.heartbeat_at < cutoff
+                )
+                .values(**values)
+                .execution_options(synchronize_session=False)
+            )  # SQLite's naive datetimes
             if r.rowcount == 1:
                 out.append(job.id)
         s.commit()
@@ -132,8 +144,11 @@ class Reporter:
                 return
             self._last = now
             with Session(self.engine) as s:
-                r = s.execute(update(Job).where(*self._mine()).values(
-                    progress=float(min(max(frac, 0.0), 1.0)), message=message[:500], heartbeat_at=utcnow()))  # fmt: skip
+                r = s.execute(
+                    update(Job)
+                    .where(*self._mine())
+                    .values(progress=float(min(max(frac, 0.0), 1.0)), message=message[:500], heartbeat_at=utcnow())
+                )
                 s.commit()
                 if r.rowcount != 1:
                     raise self._lost()
@@ -153,7 +168,9 @@ class Reporter:
             if r.rowcount != 1:
                 self.superseded = True
                 return
-            self.cancelled = self.cancelled or bool(s.exec(select(Job.cancel_requested).where(Job.id == self.job_id)).one())
+            self.cancelled = self.cancelled or bool(
+                s.exec(select(Job.cancel_requested).where(Job.id == self.job_id)).one()
+            )
 
 
 Executor = Callable[[Job, Reporter], dict]
@@ -212,8 +229,13 @@ def worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def work_loop(engine: Engine, executors: dict[str, Executor], stop: threading.Event | None = None,
-              poll_s: float = 0.5, once: bool = False) -> None:  # fmt: skip
+def work_loop(
+    engine: Engine,
+    executors: dict[str, Executor],
+    stop: threading.Event | None = None,
+    poll_s: float = 0.5,
+    once: bool = False,
+) -> None:
     """Claim and run jobs until ``stop`` is set (or the queue is empty, with ``once``)."""
     wid = worker_id()
     stop = stop or threading.Event()
@@ -236,4 +258,4 @@ def as_utc(dt: datetime | None) -> datetime | None:
     """SQLite hands back naive datetimes; they were written in UTC."""
     if dt is None or dt.tzinfo is not None:
         return dt
-    return dt.replace(tzinfo=timezone.utc)
+    return dt.replace(tzinfo=UTC)

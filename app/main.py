@@ -109,8 +109,12 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
         app.state.scenes.close()
         engine.dispose()
 
-    app = CurripoAPI(title="curripo", version=__version__, lifespan=lifespan,
-                  description="Per-user policies from pairwise preferences (CurriPO).")  # fmt: skip
+    app = CurripoAPI(
+        title="curripo",
+        version=__version__,
+        lifespan=lifespan,
+        description="Per-user policies from pairwise preferences (CurriPO).",
+    )
     app.state.settings, app.state.engine, app.state.pool = settings, engine, pool
     app.state.admin_token, app.state.admin_token_created = token, created
     app.state.policies = PolicyCache(settings.policy_cache)
@@ -138,7 +142,9 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
-        errs = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+        errs = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()
+        ]
         return JSONResponse(status_code=422, content={"detail": errs})
 
     for r in (users.router, segments.router, work.router, policies.router, health.router, ui_routes.router):

@@ -67,13 +67,16 @@ class PoolState:
             have = session.exec(select(func.count()).select_from(Segment).where(Segment.pool_key == self.key)).one()
             if have < n:
                 known = set(session.exec(select(Segment.pool_index).where(Segment.pool_key == self.key)).all())
-                session.add_all([Segment(task=self.task.name, pool_key=self.key, pool_index=i)
-                                 for i in range(n) if i not in known])  # fmt: skip
+                session.add_all(
+                    [Segment(task=self.task.name, pool_key=self.key, pool_index=i) for i in range(n) if i not in known]
+                )
                 try:
                     session.commit()
                 except IntegrityError:  # another process registered them first
                     session.rollback()
-            ids = session.exec(select(Segment.id).where(Segment.pool_key == self.key).order_by(Segment.pool_index)).all()
+            ids = session.exec(
+                select(Segment.id).where(Segment.pool_key == self.key).order_by(Segment.pool_index)
+            ).all()
             if len(ids) != n:
                 raise RuntimeError(f"pool {self.key} has {n} segments but {len(ids)} rows")
             self._segment_ids = list(ids)

@@ -29,4 +29,3 @@ class PolicyCache:
             while len(self._items) > self.capacity:
                 self._items.popitem(last=False)
         return pol
-

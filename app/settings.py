@@ -20,10 +20,14 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CURRIPO_", extra="ignore")
 
     data_dir: Path = Field(default=Path("data"), description="pools, banks, the SQLite file and the admin token")
-    artifact_dir: Path | None = Field(default=None, description="checkpoints and bank files (default data_dir/artifacts)")
+    artifact_dir: Path | None = Field(
+        default=None, description="checkpoints and bank files (default data_dir/artifacts)"
+    )
     database_url: str | None = Field(default=None, description="SQLAlchemy URL (default sqlite:///data_dir/curripo.db)")
     task: str = Field(default="hc-1d", description="the task this service personalises")
-    pool_profile: str = Field(default="paper", description="behaviour pool profile: paper (shipped with the package) | tiny (tests)")
+    pool_profile: str = Field(
+        default="paper", description="behaviour pool profile: paper (shipped with the package) | tiny (tests)"
+    )
     admin_token: str | None = Field(default=None, description="admin bearer token (generated on first start if unset)")
     host: str = "127.0.0.1"
     port: int = 8000

@@ -40,7 +40,9 @@ class Client:
     def wait_job(self, job_id: int, what: str, log) -> dict:
         from tqdm import tqdm
 
-        bar = tqdm(total=100, desc=what, file=sys.stderr, leave=True, bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+        bar = tqdm(
+            total=100, desc=what, file=sys.stderr, leave=True, bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}"
+        )
         try:
             while True:
                 j = self.call("GET", f"/jobs/{job_id}").json()
@@ -56,9 +58,19 @@ class Client:
         return j
 
 
-def simulate(url: str, admin: str, task: str = "hc-1d", users: int = 12, feedback: str = "oracle", labels: int = 200,
-             seed: int = 0, budget: int | None = None, params: dict | None = None, episodes: int = 10,
-             log=lambda m: print(m, file=sys.stderr, flush=True)) -> dict:  # fmt: skip
+def simulate(
+    url: str,
+    admin: str,
+    task: str = "hc-1d",
+    users: int = 12,
+    feedback: str = "oracle",
+    labels: int = 200,
+    seed: int = 0,
+    budget: int | None = None,
+    params: dict | None = None,
+    episodes: int = 10,
+    log=lambda m: print(m, file=sys.stderr, flush=True),
+) -> dict:
     t0 = time.perf_counter()
     t = get_task(task)
     if t.n_features > 1:
@@ -82,8 +94,11 @@ def simulate(url: str, admin: str, task: str = "hc-1d", users: int = 12, feedbac
     ids, tokens = [], []
     for u in range(users):
         profile = {"target": pop.targets[u].tolist(), "eta": pop.eta[u].tolist(), "bandwidth": float(pop.b[u])}
-        r = c.call("POST", "/users", json={"name": f"scripted-{seed}-{u} (target {pop.targets[u, 0]:.2f})",
-                                           "scripted": profile}).json()  # fmt: skip
+        r = c.call(
+            "POST",
+            "/users",
+            json={"name": f"scripted-{seed}-{u} (target {pop.targets[u, 0]:.2f})", "scripted": profile},
+        ).json()
         ids.append(r["id"])
         tokens.append(r["token"])
         queries = [c.call("GET", f"/users/{r['id']}/queries/next", r["token"]).json() for _ in range(labels)]
@@ -98,7 +113,7 @@ def simulate(url: str, admin: str, task: str = "hc-1d", users: int = 12, feedbac
             y = label_pair(pop, u, feats(b, r["token"]), feats(a, r["token"]), feedback, rbar, rng, cfg)
             items.append({"query_id": q["query_id"], "choice": CHOICE.get(y, "skip")})
         for i in range(0, len(items), 200):
-            c.call("POST", f"/users/{r['id']}/preferences", r["token"], json={"items": items[i:i + 200]})
+            c.call("POST", f"/users/{r['id']}/preferences", r["token"], json={"items": items[i : i + 200]})
         log(f"user {u}: target {pop.targets[u, 0]:.2f}, {labels} labels")
     job = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
     c.wait_job(job, "reward models", log)
@@ -120,11 +135,28 @@ def simulate(url: str, admin: str, task: str = "hc-1d", users: int = 12, feedbac
             policy, _ = load_checkpoint(path)
             g, _, _ = evaluate_policy(t, policy, pop.select(u), episodes=episodes, seed=seed * 31 + u)
             G[u] = g[0]
-            served.append({"user_id": uid, "target": float(pop.targets[u, 0]), "checkpoint_id": pol["checkpoint_id"],
-                           "competence": pol["competence"], "G": float(G[u]),
-                           "rho": agree.get("per_user", {}).get(str(uid)),
-                           "serve_regret": agree.get("serve_regret", {}).get(str(uid))})  # fmt: skip
-    return {"task": task, "users": users, "feedback": feedback, "labels": labels, **welfare(G),
-            "traversal_id": r["traversal_id"], "stop_reason": trav["stop_reason"], "stages": trav["stage_count"],
-            "env_steps": trav["env_steps"], "per_user": served, "agreement": trav.get("agreement"),
-            "wall_time_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+            served.append(
+                {
+                    "user_id": uid,
+                    "target": float(pop.targets[u, 0]),
+                    "checkpoint_id": pol["checkpoint_id"],
+                    "competence": pol["competence"],
+                    "G": float(G[u]),
+                    "rho": agree.get("per_user", {}).get(str(uid)),
+                    "serve_regret": agree.get("serve_regret", {}).get(str(uid)),
+                }
+            )
+    return {
+        "task": task,
+        "users": users,
+        "feedback": feedback,
+        "labels": labels,
+        **welfare(G),
+        "traversal_id": r["traversal_id"],
+        "stop_reason": trav["stop_reason"],
+        "stages": trav["stage_count"],
+        "env_steps": trav["env_steps"],
+        "per_user": served,
+        "agreement": trav.get("agreement"),
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+    }

@@ -65,17 +65,37 @@ def bench_sb3(task: Task, steps: int, cfg: PPOConfig, target: float, seed: int, 
     def make(i):
         return lambda: TargetSpeed(gym.make(task.env.env_id))
 
-    venv = VecNormalize(DummyVecEnv([make(i) for i in range(cfg.n_envs)]), norm_obs=True, norm_reward=False,
-                        clip_obs=cfg.obs_clip, gamma=cfg.gamma)  # fmt: skip
+    venv = VecNormalize(
+        DummyVecEnv([make(i) for i in range(cfg.n_envs)]),
+        norm_obs=True,
+        norm_reward=False,
+        clip_obs=cfg.obs_clip,
+        gamma=cfg.gamma,
+    )
     venv.seed(seed)
     model = SB3PPO(
-        "MlpPolicy", venv, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps, batch_size=cfg.minibatch_size,
-        n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range,
-        ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, target_kl=cfg.target_kl,
-        policy_kwargs=dict(net_arch=dict(pi=[cfg.hidden] * 2, vf=[cfg.hidden] * 2), activation_fn=torch.nn.Tanh,
-                           log_std_init=cfg.init_log_std),
-        seed=seed, device="cpu", verbose=0,
-    )  # fmt: skip
+        "MlpPolicy",
+        venv,
+        learning_rate=cfg.learning_rate,
+        n_steps=cfg.n_steps,
+        batch_size=cfg.minibatch_size,
+        n_epochs=cfg.n_epochs,
+        gamma=cfg.gamma,
+        gae_lambda=cfg.gae_lambda,
+        clip_range=cfg.clip_range,
+        ent_coef=cfg.ent_coef,
+        vf_coef=cfg.vf_coef,
+        max_grad_norm=cfg.max_grad_norm,
+        target_kl=cfg.target_kl,
+        policy_kwargs=dict(
+            net_arch=dict(pi=[cfg.hidden] * 2, vf=[cfg.hidden] * 2),
+            activation_fn=torch.nn.Tanh,
+            log_std_init=cfg.init_log_std,
+        ),
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
     sec = time.perf_counter() - t0
@@ -86,8 +106,13 @@ def bench_sb3(task: Task, steps: int, cfg: PPOConfig, target: float, seed: int, 
         return np.clip(a, -1, 1)
 
     metric = _learning_check(task, act, target, episodes, seed + 500)
-    return {"sps": model.num_timesteps / sec, "seconds": sec, "steps": int(model.num_timesteps), "metric": metric,
-            "torch_threads": torch.get_num_threads()}  # fmt: skip
+    return {
+        "sps": model.num_timesteps / sec,
+        "seconds": sec,
+        "steps": int(model.num_timesteps),
+        "metric": metric,
+        "torch_threads": torch.get_num_threads(),
+    }
 
 
 def _mean_metric(runs: list[dict]) -> dict:
@@ -100,8 +125,16 @@ def _mean_metric(runs: list[dict]) -> dict:
     return out
 
 
-def bench_ppo(task: Task, steps: int = 200_000, minibatch_size: int = 64, target: float = 3.0, seed: int = 0,
-              episodes: int = 10, sb3: bool = True, seeds: int = 3) -> dict:  # fmt: skip
+def bench_ppo(
+    task: Task,
+    steps: int = 200_000,
+    minibatch_size: int = 64,
+    target: float = 3.0,
+    seed: int = 0,
+    episodes: int = 10,
+    sb3: bool = True,
+    seeds: int = 3,
+) -> dict:
     """Both peers, ``seeds`` training seeds each, interleaved so machine load hits both alike."""
     cfg = PPOConfig(minibatch_size=minibatch_size)
     ours, peer = [], []
@@ -111,23 +144,40 @@ def bench_ppo(task: Task, steps: int = 200_000, minibatch_size: int = 64, target
             peer.append(bench_sb3(task, steps, cfg, target, s, episodes))
     ours_sps = sum(r["steps"] for r in ours) / sum(r["seconds"] for r in ours)
     out = {
-        "task": task.name, "steps": steps, "seeds": seeds, "minibatch_size": minibatch_size,
-        "target_kl": cfg.target_kl, "target_speed": target, "ours_sps": round(ours_sps, 1),
+        "task": task.name,
+        "steps": steps,
+        "seeds": seeds,
+        "minibatch_size": minibatch_size,
+        "target_kl": cfg.target_kl,
+        "target_speed": target,
+        "ours_sps": round(ours_sps, 1),
         "ours_metric": _mean_metric(ours),
-    }  # fmt: skip
+    }
     if sb3:
         sb3_sps = sum(r["steps"] for r in peer) / sum(r["seconds"] for r in peer)
-        out.update(sb3_sps=round(sb3_sps, 1), sb3_metric=_mean_metric(peer), ratio=round(ours_sps / sb3_sps, 2),
-                   sb3_torch_threads=peer[0]["torch_threads"])  # fmt: skip
+        out.update(
+            sb3_sps=round(sb3_sps, 1),
+            sb3_metric=_mean_metric(peer),
+            ratio=round(ours_sps / sb3_sps, 2),
+            sb3_torch_threads=peer[0]["torch_threads"],
+        )
     else:
         out.update(sb3_sps=None, sb3_metric=None, ratio=None)
     out["physics_limit_sps"] = round(physics_rate(task), 1)
     return out
 
 
-def bench_kl(task: Task, data_dir=None, profile: str = "paper", n_users: int = 12, seed: int = 0,
-             steps: int = 400_000, betas: tuple[float, ...] = (0.0, 0.01, 0.1, 1.0), episodes: int = 10,
-             progress=None) -> dict:  # fmt: skip
+def bench_kl(
+    task: Task,
+    data_dir=None,
+    profile: str = "paper",
+    n_users: int = 12,
+    seed: int = 0,
+    steps: int = 400_000,
+    betas: tuple[float, ...] = (0.0, 0.01, 0.1, 1.0),
+    episodes: int = 10,
+    progress=None,
+) -> dict:
     """Does the KL penalty of Eq. (stage) restrain a stage? Both forms, several beta, one warm start.
 
     A policy is trained from scratch on the z-scored reward model of the user nearest 2 m/s (a
@@ -156,12 +206,26 @@ def bench_kl(task: Task, data_dir=None, profile: str = "paper", n_users: int = 1
             res = train_ppo(task, user_reward(bank, stats, ub), steps, cfg, seed=seed + 1, init=base, ref=base)
             G, se, info = evaluate_policy(task, res.policy, pair, episodes, seed=seed + 7)
             kls = [log["kl_ref"] for log in res.logs]
-            runs.append({"kl_mode": mode if beta > 0 else "none", "beta": beta, "kl_last": float(np.mean(kls[-5:])),
-                         "kl_max": float(np.max(kls)), "G_start_user": float(G[0]), "G_stage_user": float(G[1]),
-                         "G_se": [float(se[0]), float(se[1])], "mean_velocity": info["mean_velocity"],
-                         "approx_kl": float(np.mean([log["approx_kl"] for log in res.logs]))})  # fmt: skip
+            runs.append(
+                {
+                    "kl_mode": mode if beta > 0 else "none",
+                    "beta": beta,
+                    "kl_last": float(np.mean(kls[-5:])),
+                    "kl_max": float(np.max(kls)),
+                    "G_start_user": float(G[0]),
+                    "G_stage_user": float(G[1]),
+                    "G_se": [float(se[0]), float(se[1])],
+                    "mean_velocity": info["mean_velocity"],
+                    "approx_kl": float(np.mean([log["approx_kl"] for log in res.logs])),
+                }
+            )
             if progress:
                 progress(len(runs) / (2 * len(betas) - 1), f"{mode} beta={beta}: KL {runs[-1]['kl_last']:.3f}")
-    return {"task": task.name, "steps": steps, "start_user_target": float(v[ua]), "stage_user_target": float(v[ub]),
-            "start": {"G_start_user": float(G0[0]), "G_stage_user": float(G0[1]), "mean_velocity": info0["mean_velocity"]},
-            "runs": runs}  # fmt: skip
+    return {
+        "task": task.name,
+        "steps": steps,
+        "start_user_target": float(v[ua]),
+        "stage_user_target": float(v[ub]),
+        "start": {"G_start_user": float(G0[0]), "G_stage_user": float(G0[1]), "mean_velocity": info0["mean_velocity"]},
+        "runs": runs,
+    }

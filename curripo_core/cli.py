@@ -10,11 +10,12 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Optional
 
 import typer
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="CurriPO: per-user policies from pairwise preferences.")
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="CurriPO: per-user policies from pairwise preferences."
+)
 pool_app = typer.Typer(no_args_is_help=True, help="The behaviour pool D.")
 bank_app = typer.Typer(no_args_is_help=True, help="The reward-model bank.")
 bench_app = typer.Typer(no_args_is_help=True, help="Speed benchmarks against a named peer.")
@@ -52,11 +53,15 @@ def _fail(msg: str) -> None:
 
 
 @pool_app.command("build")
-def pool_build(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
-               force: bool = typer.Option(False, help="rebuild even if cached"),
-               workers: int = typer.Option(0, help="processes (0 = both cores)"),
-               figure: Optional[Path] = typer.Option(None, help="also draw the velocity histogram (PNG) here"),
-               as_json: bool = JsonOpt):  # fmt: skip
+def pool_build(
+    task: str = TaskOpt,
+    profile: str = ProfileOpt,
+    data_dir: Path | None = DataOpt,
+    force: bool = typer.Option(False, help="rebuild even if cached"),
+    workers: int = typer.Option(0, help="processes (0 = both cores)"),
+    figure: Path | None = typer.Option(None, help="also draw the velocity histogram (PNG) here"),
+    as_json: bool = JsonOpt,
+):
     """Build (or load from cache) the pool of a task's env; report its velocity range and bin coverage."""
     from .pool import build_pool
 
@@ -70,22 +75,34 @@ def pool_build(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optiona
         from .report import pool_figure
 
         pool_figure(p, figure)
-    out = {"task": p.task.name, "profile": p.info["profile"], "segments": len(p.segments),
-           "policy_segments": int(cov["total"]), "velocity": p.velocity_summary(), "coverage": cov,
-           "coverage_raw": p.info.get("coverage_raw"), "seconds": round(time.perf_counter() - t0, 3),
-           "build_seconds": round(p.info["seconds"], 1), "key": p.info["key"], "path": str(p.path)}  # fmt: skip
+    out = {
+        "task": p.task.name,
+        "profile": p.info["profile"],
+        "segments": len(p.segments),
+        "policy_segments": int(cov["total"]),
+        "velocity": p.velocity_summary(),
+        "coverage": cov,
+        "coverage_raw": p.info.get("coverage_raw"),
+        "seconds": round(time.perf_counter() - t0, 3),
+        "build_seconds": round(p.info["seconds"], 1),
+        "key": p.info["key"],
+        "path": str(p.path),
+    }
     v = out["velocity"]
     bins = " ".join(f"{b}:{c}" for b, c in zip(cov["bins"], cov["counts"]))
-    _emit(out, as_json, f"pool {out['path']}: {out['segments']} segments, segment velocity "
-                        f"min {v['min']:.2f} / median {v['median']:.2f} / max {v['max']:.2f} m/s\n"
-                        f"policy segments per bin (below {cov['below']}, above {cov['above']}): {bins}\n"
-                        f"coverage rule (>= {cov['min_share']:.0%} and >= {cov['min_count']} per bin): "
-                        f"{'holds' if cov['ok'] else 'FAILS in ' + ', '.join(cov['failing'])}")  # fmt: skip
+    _emit(
+        out,
+        as_json,
+        f"pool {out['path']}: {out['segments']} segments, segment velocity "
+        f"min {v['min']:.2f} / median {v['median']:.2f} / max {v['max']:.2f} m/s\n"
+        f"policy segments per bin (below {cov['below']}, above {cov['above']}): {bins}\n"
+        f"coverage rule (>= {cov['min_share']:.0%} and >= {cov['min_count']} per bin): "
+        f"{'holds' if cov['ok'] else 'FAILS in ' + ', '.join(cov['failing'])}",
+    )
 
 
 @pool_app.command("ship")
-def pool_ship(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
-              as_json: bool = JsonOpt):  # fmt: skip
+def pool_ship(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Path | None = DataOpt, as_json: bool = JsonOpt):
     """Write the (built) pool's compact copy into the package (curripo_core/pools) and record its
     sha256, the command that built it and its coverage in pools/MANIFEST.json."""
     import platform
@@ -102,33 +119,53 @@ def pool_ship(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Optional
     except ValueError as e:
         _fail(str(e))
     manifest = pool_mod.shipped_manifest()
-    entry = {"sha256": pool_mod.file_sha256(dest), "bytes": dest.stat().st_size, "env": p.info["env"],
-             "profile": name, "key": p.info["key"], "segments": len(p.segments),
-             "command": f"curripo pool build --task {p.task.name} --profile {name} --force && "
-                        f"curripo pool ship --task {p.task.name} --profile {name}",
-             "build_seconds": round(p.info["seconds"], 1), "coverage": p.coverage(),
-             "built_with": {"mujoco": mujoco.__version__, "numpy": numpy.__version__,
-                            "python": platform.python_version(), "machine": platform.machine()}}  # fmt: skip
+    entry = {
+        "sha256": pool_mod.file_sha256(dest),
+        "bytes": dest.stat().st_size,
+        "env": p.info["env"],
+        "profile": name,
+        "key": p.info["key"],
+        "segments": len(p.segments),
+        "command": f"curripo pool build --task {p.task.name} --profile {name} --force && "
+        f"curripo pool ship --task {p.task.name} --profile {name}",
+        "build_seconds": round(p.info["seconds"], 1),
+        "coverage": p.coverage(),
+        "built_with": {
+            "mujoco": mujoco.__version__,
+            "numpy": numpy.__version__,
+            "python": platform.python_version(),
+            "machine": platform.machine(),
+        },
+    }
     manifest[dest.name] = entry
     manifest_path = pool_mod.SHIPPED_DIR / "MANIFEST.json"
     tmp = manifest_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(dict(sorted(manifest.items())), indent=1) + "\n")
     tmp.replace(manifest_path)
-    _emit({"path": str(dest), **entry}, as_json, f"shipped {dest} ({entry['bytes'] / 1e6:.1f} MB, sha256 {entry['sha256'][:12]})")
+    _emit(
+        {"path": str(dest), **entry},
+        as_json,
+        f"shipped {dest} ({entry['bytes'] / 1e6:.1f} MB, sha256 {entry['sha256'][:12]})",
+    )
 
 
 @bank_app.command("fit")
-def bank_fit(task: str = TaskOpt, users: int = typer.Option(12, help="population size N"),
-             feedback: str = typer.Option("oracle", help="oracle | noisy"), seed: int = typer.Option(0),
-             profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
-             pairs: int = typer.Option(0, help="labelled pairs per user (0 = BankConfig default)"),
-             max_steps: int = typer.Option(0, help="cap on gradient steps (0 = BankConfig default)"),
-             bank: list[str] = typer.Option([], "--bank", help="BankConfig field=value (stop=plateau, ...), repeatable"),
-             as_json: bool = JsonOpt):  # fmt: skip
+def bank_fit(
+    task: str = TaskOpt,
+    users: int = typer.Option(12, help="population size N"),
+    feedback: str = typer.Option("oracle", help="oracle | noisy"),
+    seed: int = typer.Option(0),
+    profile: str = ProfileOpt,
+    data_dir: Path | None = DataOpt,
+    pairs: int = typer.Option(0, help="labelled pairs per user (0 = BankConfig default)"),
+    max_steps: int = typer.Option(0, help="cap on gradient steps (0 = BankConfig default)"),
+    bank: list[str] = typer.Option([], "--bank", help="BankConfig field=value (stop=plateau, ...), repeatable"),
+    as_json: bool = JsonOpt,
+):
     """Sample N scripted users, label pool pairs with a teacher, fit the batched Bradley-Terry bank."""
-    from .pipeline import fit_population_bank
-
     from dataclasses import replace
+
+    from .pipeline import fit_population_bank
 
     if users < 1:
         _fail("--users must be >= 1")
@@ -137,21 +174,31 @@ def bank_fit(task: str = TaskOpt, users: int = typer.Option(12, help="population
     try:
         cfg = _bank_config(bank)
         cfg = replace(cfg, max_steps=max_steps) if max_steps else cfg
-        res = fit_population_bank(task, users, feedback, seed, profile, data_dir, pairs or None,
-                                  progress=_progress("bank"), cfg=cfg)  # fmt: skip
+        res = fit_population_bank(
+            task, users, feedback, seed, profile, data_dir, pairs or None, progress=_progress("bank"), cfg=cfg
+        )
     except ValueError as e:
         _fail(str(e))
     acc = res["accuracy"]
-    _emit(res, as_json, f"bank of {users} users: held-out accuracy mean {sum(acc) / len(acc):.3f}, "
-                        f"min {min(acc):.3f}; {res['below_90']} below 0.90; {res['seconds']:.1f} s; {res['path']}")  # fmt: skip
+    _emit(
+        res,
+        as_json,
+        f"bank of {users} users: held-out accuracy mean {sum(acc) / len(acc):.3f}, "
+        f"min {min(acc):.3f}; {res['below_90']} below 0.90; {res['seconds']:.1f} s; {res['path']}",
+    )
 
 
 @bench_app.command("ppo")
-def bench_ppo_cmd(task: str = TaskOpt, steps: int = typer.Option(200_000, help="env steps per run"),
-                  minibatch: int = typer.Option(64, help="minibatch size, the same for both peers"),
-                  target: float = typer.Option(3.0, help="target speed of the reward"),
-                  seed: int = typer.Option(0), seeds: int = typer.Option(3, help="training seeds per peer"),
-                  no_sb3: bool = typer.Option(False, help="skip the SB3 peer"), as_json: bool = JsonOpt):  # fmt: skip
+def bench_ppo_cmd(
+    task: str = TaskOpt,
+    steps: int = typer.Option(200_000, help="env steps per run"),
+    minibatch: int = typer.Option(64, help="minibatch size, the same for both peers"),
+    target: float = typer.Option(3.0, help="target speed of the reward"),
+    seed: int = typer.Option(0),
+    seeds: int = typer.Option(3, help="training seeds per peer"),
+    no_sb3: bool = typer.Option(False, help="skip the SB3 peer"),
+    as_json: bool = JsonOpt,
+):
     """Our PPO vs Stable-Baselines3 PPO: env-steps/s, ratio, physics limit, learning check."""
     from .bench import bench_ppo
     from .tasks import get_task
@@ -173,9 +220,14 @@ def bench_ppo_cmd(task: str = TaskOpt, steps: int = typer.Option(200_000, help="
 
 
 @bench_app.command("kl")
-def bench_kl_cmd(task: str = TaskOpt, steps: int = typer.Option(400_000, help="env steps of the start policy and of each stage"),
-                 seed: int = typer.Option(0), profile: str = ProfileOpt, data_dir: Optional[Path] = DataOpt,
-                 as_json: bool = JsonOpt):  # fmt: skip
+def bench_kl_cmd(
+    task: str = TaskOpt,
+    steps: int = typer.Option(400_000, help="env steps of the start policy and of each stage"),
+    seed: int = typer.Option(0),
+    profile: str = ProfileOpt,
+    data_dir: Path | None = DataOpt,
+    as_json: bool = JsonOpt,
+):
     """Measure whether the KL penalty (both forms, several beta) keeps a stage near its reference."""
     from .bench import bench_kl
     from .tasks import get_task
@@ -186,8 +238,10 @@ def bench_kl_cmd(task: str = TaskOpt, steps: int = typer.Option(400_000, help="e
         _fail(str(e))
     lines = [f"start user {out['start_user_target']:.2f} m/s -> stage user {out['stage_user_target']:.2f} m/s"]
     for r in out["runs"]:
-        lines.append(f"  {r['kl_mode']:8s} beta={r['beta']:<5} KL last {r['kl_last']:.3f} max {r['kl_max']:.3f} "
-                     f"G start {r['G_start_user']:.3f} G stage {r['G_stage_user']:.3f} v {r['mean_velocity']:.2f}")
+        lines.append(
+            f"  {r['kl_mode']:8s} beta={r['beta']:<5} KL last {r['kl_last']:.3f} max {r['kl_max']:.3f} "
+            f"G start {r['G_start_user']:.3f} G stage {r['G_stage_user']:.3f} v {r['mean_velocity']:.2f}"
+        )
     _emit(out, as_json, "\n".join(lines))
 
 
@@ -213,39 +267,66 @@ def _bank_config(items: list[str]):
 
 
 @app.command("run")
-def run_cmd(task: str = TaskOpt, users: int = typer.Option(12, help="population size N"),
-            feedback: str = typer.Option("oracle", help="oracle | noisy"),
-            method: str = typer.Option("curripo", help="curripo | chain | no-reuse | no-kl | rm | rm-rnd | random-order"),
-            seed: int = typer.Option(0), profile: str = typer.Option("quick", "--profile", help="quick | paper | tiny"),
-            out: Path = typer.Option(Path("runs"), "--out", help="results directory"),
-            data_dir: Optional[Path] = DataOpt,
-            set_: list[str] = typer.Option([], "--set", help="traversal field=value (c_lo, beta, q, ...), repeatable"),
-            bank: list[str] = typer.Option([], "--bank", help="BankConfig field=value (stop=plateau, ...), repeatable"),
-            tag: str = typer.Option("", help="suffix of the method name in results (e.g. -clo0.5)"),
-            as_json: bool = JsonOpt):  # fmt: skip
+def run_cmd(
+    task: str = TaskOpt,
+    users: int = typer.Option(12, help="population size N"),
+    feedback: str = typer.Option("oracle", help="oracle | noisy"),
+    method: str = typer.Option("curripo", help="curripo | chain | no-reuse | no-kl | rm | rm-rnd | random-order"),
+    seed: int = typer.Option(0),
+    profile: str = typer.Option("quick", "--profile", help="quick | paper | tiny"),
+    out: Path = typer.Option(Path("runs"), "--out", help="results directory"),
+    data_dir: Path | None = DataOpt,
+    set_: list[str] = typer.Option([], "--set", help="traversal field=value (c_lo, beta, q, ...), repeatable"),
+    bank: list[str] = typer.Option([], "--bank", help="BankConfig field=value (stop=plateau, ...), repeatable"),
+    tag: str = typer.Option("", help="suffix of the method name in results (e.g. -clo0.5)"),
+    as_json: bool = JsonOpt,
+):
     """Run one setting end to end and write its results JSON (resumes a killed run in the same --out)."""
     from .experiments import run_setting
 
     if users < 1:
         _fail("--users must be >= 1")
     try:
-        res = run_setting(task, users, feedback, method, seed, profile, out, data_dir, _parse_overrides(set_), tag,
-                          bank=_parse_overrides(bank, "--bank"))  # fmt: skip
+        res = run_setting(
+            task,
+            users,
+            feedback,
+            method,
+            seed,
+            profile,
+            out,
+            data_dir,
+            _parse_overrides(set_),
+            tag,
+            bank=_parse_overrides(bank, "--bank"),
+        )
     except ValueError as e:
         _fail(str(e))
     if "targets" in res:  # random-order
-        _emit(res, as_json, "\n".join(f"user {r['user']} target {r['target']:.2f}: order {r['order']} "
-                                      f"G {r['G_random_order']:.3f} (CurriPO {r['curriculum']}: {r['G_curripo']:.3f})"
-                                      for r in res["targets"]))  # fmt: skip
+        _emit(
+            res,
+            as_json,
+            "\n".join(
+                f"user {r['user']} target {r['target']:.2f}: order {r['order']} "
+                f"G {r['G_random_order']:.3f} (CurriPO {r['curriculum']}: {r['G_curripo']:.3f})"
+                for r in res["targets"]
+            ),
+        )
         return
-    _emit(res, as_json, f"{res['method']} {res['task']} N={users} {feedback} seed {seed}: W_util {res['W_util']:.3f} "
-                        f"W_nash {res['W_nash']:.3f} W_egal {res['W_egal']:.3f}, {res['env_steps']:,} env steps, "
-                        f"{res['wall_time_s']:.0f} s")  # fmt: skip
+    _emit(
+        res,
+        as_json,
+        f"{res['method']} {res['task']} N={users} {feedback} seed {seed}: W_util {res['W_util']:.3f} "
+        f"W_nash {res['W_nash']:.3f} W_egal {res['W_egal']:.3f}, {res['env_steps']:,} env steps, "
+        f"{res['wall_time_s']:.0f} s",
+    )
 
 
 @app.command("report")
-def report_cmd(directory: Path = typer.Argument(..., help="directory of results JSONs (curripo run --out)"),
-               as_json: bool = JsonOpt):  # fmt: skip
+def report_cmd(
+    directory: Path = typer.Argument(..., help="directory of results JSONs (curripo run --out)"),
+    as_json: bool = JsonOpt,
+):
     """Tables (paper's Tables 1, 2, 7 and welfare) in report.md and PNG figures, from the results present."""
     from .report import write_report
 
@@ -257,8 +338,7 @@ def report_cmd(directory: Path = typer.Argument(..., help="directory of results 
 
 
 @app.command("demo")
-def demo(task: str = TaskOpt, users: int = typer.Option(12), data_dir: Optional[Path] = DataOpt,
-         as_json: bool = JsonOpt):  # fmt: skip
+def demo(task: str = TaskOpt, users: int = typer.Option(12), data_dir: Path | None = DataOpt, as_json: bool = JsonOpt):
     """Load the paper pool (shipped with the package), fit a bank of scripted users on oracle labels, and print both."""
     from .pipeline import fit_population_bank
     from .pool import build_pool
@@ -269,9 +349,11 @@ def demo(task: str = TaskOpt, users: int = typer.Option(12), data_dir: Optional[
     except ValueError as e:
         _fail(str(e))
     out = {"pool": {"path": str(p.path), "segments": len(p.segments), "velocity": p.velocity_summary()}, "bank": res}
-    lines = [f"pool: {len(p.segments)} segments at {p.path}",
-             "  segment velocity min {min:.2f} median {median:.2f} max {max:.2f} m/s".format(**p.velocity_summary()),
-             f"bank: {users} users, {res['seconds']:.1f} s, {res['below_90']} below 0.90 held-out accuracy"]  # fmt: skip
+    lines = [
+        f"pool: {len(p.segments)} segments at {p.path}",
+        "  segment velocity min {min:.2f} median {median:.2f} max {max:.2f} m/s".format(**p.velocity_summary()),
+        f"bank: {users} users, {res['seconds']:.1f} s, {res['below_90']} below 0.90 held-out accuracy",
+    ]
     for u, (tgt, acc) in enumerate(zip(res["targets"], res["accuracy"])):
         lines.append(f"  user {u:3d} target {', '.join(f'{x:.2f}' for x in tgt)}  accuracy {acc:.3f}")
     _emit(out, as_json, "\n".join(lines))

@@ -105,8 +105,7 @@ class PPOConfig:
         return self.n_envs * self.n_steps
 
 
-POOL_PPO = PPOConfig(init_log_std=-2.0, gamma=0.98, gae_lambda=0.92, clip_range=0.1, learning_rate=1e-4,
-                     n_epochs=20)
+POOL_PPO = PPOConfig(init_log_std=-2.0, gamma=0.98, gae_lambda=0.92, clip_range=0.1, learning_rate=1e-4, n_epochs=20)
 """PPO of the pool policies (paper silent): a small initial std (e^-2), shorter horizon, smaller steps
 and more epochs, as rl-zoo's tuned HalfCheetah PPO. Measured (docs/decisions.md): with r = v it reaches
 4.3 m/s median segment velocity in 600K steps, where the shared PPOConfig() stalls near 1.8 m/s."""
@@ -157,11 +156,17 @@ class PoolConfig:
 
 
 POOL_PROFILES: dict[str, PoolConfig] = {
-    "paper": PoolConfig(steps_per_checkpoint=4_000, noise_stds=(0.5, 1.0, 1.5, 2.0), bin_cap=550,
-                        min_bin_segments=100),
+    "paper": PoolConfig(steps_per_checkpoint=4_000, noise_stds=(0.5, 1.0, 1.5, 2.0), bin_cap=550, min_bin_segments=100),
     # seconds: two short policies, for smoke tests of the whole pipeline (not for experiments).
-    "tiny": PoolConfig(n_policies=2, steps_per_policy=4096, n_checkpoints=2, steps_per_checkpoint=800,
-                       random_steps=800, episode_steps=100, noise_stds=(1.0,)),
+    "tiny": PoolConfig(
+        n_policies=2,
+        steps_per_policy=4096,
+        n_checkpoints=2,
+        steps_per_checkpoint=800,
+        random_steps=800,
+        episode_steps=100,
+        noise_stds=(1.0,),
+    ),
 }
 
 

@@ -50,8 +50,10 @@ class Segments:
 
     def take(self, idx: np.ndarray) -> Segments:
         """The segments at ``idx``, in that order (copies)."""
-        pick = [None if getattr(self, f) is None else getattr(self, f)[idx]
-                for f in ("obs", "act", "features", "qpos", "qvel", "source", "start")]  # fmt: skip
+        pick = [
+            None if getattr(self, f) is None else getattr(self, f)[idx]
+            for f in ("obs", "act", "features", "qpos", "qvel", "source", "start")
+        ]
         return Segments(*pick)
 
 

@@ -14,9 +14,9 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from .policy import ActorCritic, load_checkpoint, save_checkpoint
 from .pool import build_pool
 from .reward_bank import load_bank, user_reward
 from .tasks import get_task
-from .traversal import Traversal, TraversalConfig, probe_competence, ppo_stage, serve, wake_is_tree
+from .traversal import Traversal, TraversalConfig, ppo_stage, probe_competence, serve, wake_is_tree
 from .users import FEEDBACK, Population
 
 Log = Callable[[str], None]
@@ -61,8 +61,18 @@ PROFILES: dict[str, RunProfile] = {
     # stage budget, and RM / RM+RND at the same total (12 x 400K = 4.8M; the paper's 1.2M per user is `paper`)
     "quick": RunProfile(pool="paper", stage_steps=400_000, budget_steps=4_800_000, rm_steps=400_000),
     # seconds: wiring checks only (tests), nothing to read into the numbers
-    "tiny": RunProfile(pool="tiny", stage_steps=2048, budget_steps=6144, rm_steps=2048, probe_episodes=2,
-                       probe_steps=100, eval_episodes=2, eval_horizon=100, bank_pairs=300, bank_max_steps=100),
+    "tiny": RunProfile(
+        pool="tiny",
+        stage_steps=2048,
+        budget_steps=6144,
+        rm_steps=2048,
+        probe_episodes=2,
+        probe_steps=100,
+        eval_episodes=2,
+        eval_horizon=100,
+        bank_pairs=300,
+        bank_max_steps=100,
+    ),
 }
 
 TRAVERSAL_METHODS = {
@@ -81,27 +91,41 @@ def run_name(task: str, users: int, feedback: str, method: str, seed: int, profi
 
 def make_pi0(obs_dim: int, act_dim: int, ppo_cfg: PPOConfig, seed: int) -> ActorCritic:
     """pi_0: a randomly initialised policy, fixed per run (the same for every method of a seed)."""
-    return ActorCritic(obs_dim, act_dim, ppo_cfg.hidden, seed=10_007 * (seed + 1),
-                       init_log_std=ppo_cfg.init_log_std, norm_obs=ppo_cfg.norm_obs, obs_clip=ppo_cfg.obs_clip)  # fmt: skip
+    return ActorCritic(
+        obs_dim,
+        act_dim,
+        ppo_cfg.hidden,
+        seed=10_007 * (seed + 1),
+        init_log_std=ppo_cfg.init_log_std,
+        norm_obs=ppo_cfg.norm_obs,
+        obs_clip=ppo_cfg.obs_clip,
+    )
 
 
-def _evaluate_nodes(task, policies: list[ActorCritic], pop: Population, ev: EvalConfig,
-                    seed: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def _evaluate_nodes(
+    task, policies: list[ActorCritic], pop: Population, ev: EvalConfig, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     """G_u of every user under every policy, each policy's rollouts shared by all users: (P, N) G and se."""
     G = np.zeros((len(policies), pop.n_users))
     se = np.zeros_like(G)
     for w, pol in enumerate(policies):
-        G[w], se[w], _ = evaluate_policy(task, pol, pop, ev.episodes, ev.horizon, seed=seed * 977 + w,
-                                         deterministic=ev.deterministic)  # fmt: skip
+        G[w], se[w], _ = evaluate_policy(
+            task, pol, pop, ev.episodes, ev.horizon, seed=seed * 977 + w, deterministic=ev.deterministic
+        )
     return G, se
 
 
-def _per_user(pop: Population, G: np.ndarray, se: np.ndarray, assignment: np.ndarray,
-              comp: np.ndarray | None = None) -> list[dict]:  # fmt: skip
+def _per_user(
+    pop: Population, G: np.ndarray, se: np.ndarray, assignment: np.ndarray, comp: np.ndarray | None = None
+) -> list[dict]:
     out = []
     for u in range(pop.n_users):
-        row = {"target": [float(x) for x in pop.targets[u]], "G": float(G[u]), "G_se": float(se[u]),
-               "checkpoint": int(assignment[u])}  # fmt: skip
+        row = {
+            "target": [float(x) for x in pop.targets[u]],
+            "G": float(G[u]),
+            "G_se": float(se[u]),
+            "checkpoint": int(assignment[u]),
+        }
         if len(row["target"]) == 1:
             row["target"] = row["target"][0]
         if comp is not None:
@@ -110,11 +134,27 @@ def _per_user(pop: Population, G: np.ndarray, se: np.ndarray, assignment: np.nda
     return out
 
 
-def run_traversal_method(task, bank, stats, pop, method: str, seed: int, prof: RunProfile, work: Path,
-                         overrides: dict, ev: EvalConfig, log: Log, ppo_cfg: PPOConfig,
-                         segment_len: int) -> dict:  # fmt: skip
-    fields = {"stage_steps": prof.stage_steps, "budget_steps": prof.budget_steps,
-              "probe_episodes": prof.probe_episodes, "probe_steps": prof.probe_steps}  # fmt: skip
+def run_traversal_method(
+    task,
+    bank,
+    stats,
+    pop,
+    method: str,
+    seed: int,
+    prof: RunProfile,
+    work: Path,
+    overrides: dict,
+    ev: EvalConfig,
+    log: Log,
+    ppo_cfg: PPOConfig,
+    segment_len: int,
+) -> dict:
+    fields = {
+        "stage_steps": prof.stage_steps,
+        "budget_steps": prof.budget_steps,
+        "probe_episodes": prof.probe_episodes,
+        "probe_steps": prof.probe_steps,
+    }
     fields.update(TRAVERSAL_METHODS[method])
     fields.update(overrides)
     tcfg = TraversalConfig(**fields)
@@ -122,15 +162,25 @@ def run_traversal_method(task, bank, stats, pop, method: str, seed: int, prof: R
 
     def callback(ev_: dict) -> None:
         if ev_["event"] == "stage_start":
-            log(f"stage {ev_['stage']}: user {ev_['user']} (target {targets[ev_['user']]:.2f}) from checkpoint "
-                f"{ev_['start']}{' (reuse)' if ev_['reuse'] else ''}; {ev_['steps_used']:,}/{tcfg.budget_steps:,} steps, "
-                f"min coverage {ev_['min_coverage']:.2f}")  # fmt: skip
+            log(
+                f"stage {ev_['stage']}: user {ev_['user']} (target {targets[ev_['user']]:.2f}) from checkpoint "
+                f"{ev_['start']}{' (reuse)' if ev_['reuse'] else ''}; "
+                f"{ev_['steps_used']:,}/{tcfg.budget_steps:,} steps, "
+                f"min coverage {ev_['min_coverage']:.2f}"
+            )
         elif ev_["event"] == "stage_done":
             log(f"  done: comp gain {ev_['comp_gain']:+.3f}, mean coverage {ev_['mean_coverage']:.3f}")
 
     t0 = time.perf_counter()
-    trav = Traversal(tcfg, pop.n_users, make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed), ppo_stage(task, bank, stats, ppo_cfg, tcfg, seed),
-                     probe_competence(task, bank, stats, tcfg, seed, segment_len), out_dir=work, callback=callback)  # fmt: skip
+    trav = Traversal(
+        tcfg,
+        pop.n_users,
+        make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
+        ppo_stage(task, bank, stats, ppo_cfg, tcfg, seed),
+        probe_competence(task, bank, stats, tcfg, seed, segment_len),
+        out_dir=work,
+        callback=callback,
+    )
     res = trav.run()
     train_s = time.perf_counter() - t0
     assert wake_is_tree(res.wake)
@@ -146,13 +196,22 @@ def run_traversal_method(task, bank, stats, pop, method: str, seed: int, prof: R
         "train_time_s": round(train_s, 1),
         "stop_reason": res.state.stop_reason,
         "coverage": [float(x) for x in res.coverage],
-        "wake": [{"checkpoint": n.index, "parent": n.parent, "user": n.user, "stage": n.stage, "steps": n.steps,
-                  "kl_ref": n.kl_ref, "wall_time_s": round(n.wall_time_s, 1),
-                  "target": None if n.user is None else float(targets[n.user]),
-                  "mean_velocity": n.info.get("mean_velocity"),
-                  "G_user": None if n.user is None else float(G_nodes[n.index, n.user]),
-                  "G_user_at_parent": None if n.user is None else float(G_nodes[n.parent, n.user])}
-                 for n in res.wake],  # fmt: skip
+        "wake": [
+            {
+                "checkpoint": n.index,
+                "parent": n.parent,
+                "user": n.user,
+                "stage": n.stage,
+                "steps": n.steps,
+                "kl_ref": n.kl_ref,
+                "wall_time_s": round(n.wall_time_s, 1),
+                "target": None if n.user is None else float(targets[n.user]),
+                "mean_velocity": n.info.get("mean_velocity"),
+                "G_user": None if n.user is None else float(G_nodes[n.index, n.user]),
+                "G_user_at_parent": None if n.user is None else float(G_nodes[n.parent, n.user]),
+            }
+            for n in res.wake
+        ],
         "comp": comp.tolist(),
         "G_nodes": G_nodes.tolist(),
         "mean_kl_ref": float(np.mean([n.kl_ref for n in res.wake[1:] if n.kl_ref is not None] or [0.0])),
@@ -160,8 +219,20 @@ def run_traversal_method(task, bank, stats, pop, method: str, seed: int, prof: R
     return out
 
 
-def run_baseline_method(task, bank, stats, pop, method: str, seed: int, prof: RunProfile, work: Path,
-                        ev: EvalConfig, log: Log, ppo_cfg: PPOConfig, segment_len: int) -> dict:  # fmt: skip
+def run_baseline_method(
+    task,
+    bank,
+    stats,
+    pop,
+    method: str,
+    seed: int,
+    prof: RunProfile,
+    work: Path,
+    ev: EvalConfig,
+    log: Log,
+    ppo_cfg: PPOConfig,
+    segment_len: int,
+) -> dict:
     """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model. Each
     user's policy is saved as soon as it is trained, so a killed run resumes at the next user."""
     from .ppo import train_ppo
@@ -178,16 +249,20 @@ def run_baseline_method(task, bank, stats, pop, method: str, seed: int, prof: Ru
             pol, meta = load_checkpoint(path)
         else:
             t1 = time.perf_counter()
-            res = train_ppo(task, user_reward(bank, stats, u), prof.rm_steps, cfg, seed=seed * 1000 + 500 + u,
-                            init=pi0)  # fmt: skip
+            res = train_ppo(task, user_reward(bank, stats, u), prof.rm_steps, cfg, seed=seed * 1000 + 500 + u, init=pi0)
             pol = res.policy
-            meta = {"user": u, "steps": res.steps, "mean_velocity": float(np.mean([x["mean_velocity"]
-                                                                                    for x in res.logs[-5:]]))}  # fmt: skip
+            meta = {
+                "user": u,
+                "steps": res.steps,
+                "mean_velocity": float(np.mean([x["mean_velocity"] for x in res.logs[-5:]])),
+            }
             tmp = path.with_name(path.name + ".tmp")
             save_checkpoint(tmp, pol, meta)
             os.replace(tmp, path)
-            log(f"user {u} (target {pop.targets[u, 0]:.2f}): {res.steps:,} steps in {time.perf_counter() - t1:.0f}s, "
-                f"rollout velocity {meta['mean_velocity']:.2f}")  # fmt: skip
+            log(
+                f"user {u} (target {pop.targets[u, 0]:.2f}): {res.steps:,} steps in {time.perf_counter() - t1:.0f}s, "
+                f"rollout velocity {meta['mean_velocity']:.2f}"
+            )
         velocities.append(meta.get("mean_velocity"))
         policies.append(pol)
     train_s = time.perf_counter() - t0
@@ -204,7 +279,10 @@ def run_baseline_method(task, bank, stats, pop, method: str, seed: int, prof: Ru
         "per_user": _per_user(pop, G, se_table[own, own], own, comp),
         "env_steps": int(prof.rm_steps * pop.n_users),
         "train_time_s": round(train_s, 1),
-        "served_from_pool": {**welfare(G_pool), "per_user": _per_user(pop, G_pool, se_table[pooled, own], pooled, comp)},
+        "served_from_pool": {
+            **welfare(G_pool),
+            "per_user": _per_user(pop, G_pool, se_table[pooled, own], pooled, comp),
+        },
         "comp": comp.tolist(),
         "G_nodes": G_table.tolist(),
         "rollout_velocity": velocities,
@@ -221,8 +299,20 @@ def curriculum_of(wake: list[dict], checkpoint: int) -> list[int]:
     return users[::-1]
 
 
-def run_random_order(task, bank, stats, pop, seed: int, prof: RunProfile, work: Path, curripo: dict, ev: EvalConfig,
-                     log: Log, ppo_cfg: PPOConfig, n_targets: int = 3) -> dict:  # fmt: skip
+def run_random_order(
+    task,
+    bank,
+    stats,
+    pop,
+    seed: int,
+    prof: RunProfile,
+    work: Path,
+    curripo: dict,
+    ev: EvalConfig,
+    log: Log,
+    ppo_cfg: PPOConfig,
+    n_targets: int = 3,
+) -> dict:
     """Random Order (Appendix, Analysis on Ordering): for the hardest users CurriPO served through a
     curriculum of at least two stages, permute the curriculum's intermediate reward models (the final
     stage's stays last), run the same number of KL-anchored stages of the same budget, each from the
@@ -257,21 +347,46 @@ def run_random_order(task, bank, stats, pop, seed: int, prof: RunProfile, work: 
             for k, v in enumerate(order, start=1):
                 pol, steps, _ = stage(pol, v, 1000 * (u + 1) + k)
                 steps_all += steps
-                log(f"random order for user {u} ({target:.2f}): stage {k}/{len(order)} on user {v} "
-                    f"({pop.targets[v, 0]:.2f})")  # fmt: skip
+                log(
+                    f"random order for user {u} ({target:.2f}): stage {k}/{len(order)} on user {v} "
+                    f"({pop.targets[v, 0]:.2f})"
+                )
             tmp = path.with_name(path.name + ".tmp")
             save_checkpoint(tmp, pol, {"user": u, "order": order})
             os.replace(tmp, path)
         G, se, _ = evaluate_policy(task, pol, pop, ev.episodes, ev.horizon, seed=seed * 977 + 5000 + u)
-        rows.append({"user": u, "target": target, "curriculum": cur, "order": order, "G_random_order": float(G[u]),
-                     "G_se": float(se[u]), "G_curripo": float(curripo["per_user"][u]["G"])})  # fmt: skip
-    return {"config": {"traversal": asdict(tcfg), "curripo_run": curripo.get("_file")}, "targets": rows,
-            "env_steps": int(steps_all)}  # fmt: skip
+        rows.append(
+            {
+                "user": u,
+                "target": target,
+                "curriculum": cur,
+                "order": order,
+                "G_random_order": float(G[u]),
+                "G_se": float(se[u]),
+                "G_curripo": float(curripo["per_user"][u]["G"]),
+            }
+        )
+    return {
+        "config": {"traversal": asdict(tcfg), "curripo_run": curripo.get("_file")},
+        "targets": rows,
+        "env_steps": int(steps_all),
+    }
 
 
-def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0, profile: str = "quick",
-                out: str | os.PathLike = "runs", data_dir=None, overrides: dict | None = None, tag: str = "",
-                log: Log | None = None, bank: dict | None = None) -> dict:  # fmt: skip
+def run_setting(
+    task: str,
+    users: int,
+    feedback: str,
+    method: str,
+    seed: int = 0,
+    profile: str = "quick",
+    out: str | os.PathLike = "runs",
+    data_dir=None,
+    overrides: dict | None = None,
+    tag: str = "",
+    log: Log | None = None,
+    bank: dict | None = None,
+) -> dict:
     """One results JSON: see the module docstring; returns the same object it writes. ``bank``:
     BankConfig field overrides (e.g. {"stop": "plateau"}) on top of the profile's."""
     if method not in METHODS:
@@ -297,7 +412,9 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
     if method == "random-order":
         src = out / f"{run_name(t.name, users, feedback, 'curripo', seed, profile)}.json"
         if not src.exists():
-            raise ValueError(f"random-order permutes CurriPO's curriculum: run --method curripo first ({src} is missing)")
+            raise ValueError(
+                f"random-order permutes CurriPO's curriculum: run --method curripo first ({src} is missing)"
+            )
         curripo = json.loads(src.read_text())
         curripo["_file"] = src.name
     bank_cfg = from_dict(BankConfig, bank or {})  # unknown fields: a ValueError naming the valid ones
@@ -311,17 +428,28 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
     pool = build_pool(t, prof.pool, data_dir)
     pop = Population.from_dict(meta["population"])
     assert pop == population_for(pool, users, seed)
-    log(f"[{name}] bank: mean held-out accuracy {np.mean(summary['accuracy']):.3f}, "
-        f"{summary['below_90']} of {users} below 0.9")  # fmt: skip
+    log(
+        f"[{name}] bank: mean held-out accuracy {np.mean(summary['accuracy']):.3f}, "
+        f"{summary['below_90']} of {users} below 0.9"
+    )
     ev = EvalConfig(episodes=prof.eval_episodes, horizon=prof.eval_horizon)
     ppo_cfg = PPOConfig()
     L = pool.segments.length
-    _claim_work_dir(work, {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides,
-                           "profile": asdict(prof)})  # fmt: skip
+    _claim_work_dir(
+        work, {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides, "profile": asdict(prof)}
+    )
     if method == "random-order":
         body = run_random_order(t, bank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg)
-        result = {"method": "random-order" + tag, "task": t.name, "users": users, "feedback": feedback, "seed": seed,
-                  "profile": profile, **body, "wall_time_s": round(time.perf_counter() - t_all, 1)}  # fmt: skip
+        result = {
+            "method": "random-order" + tag,
+            "task": t.name,
+            "users": users,
+            "feedback": feedback,
+            "seed": seed,
+            "profile": profile,
+            **body,
+            "wall_time_s": round(time.perf_counter() - t_all, 1),
+        }
         return _write_result(out, name, result, log)
     if method in TRAVERSAL_METHODS:
         body = run_traversal_method(t, bank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L)
@@ -329,18 +457,31 @@ def run_setting(task: str, users: int, feedback: str, method: str, seed: int = 0
         body = run_baseline_method(t, bank, stats, pop, method, seed, prof, work, ev, log, ppo_cfg, L)
     G = np.array([r["G"] for r in body["per_user"]])
     result = {
-        "method": method + tag, "task": t.name, "users": users, "feedback": feedback, "seed": seed,
-        "profile": profile, **welfare(G), **body,
+        "method": method + tag,
+        "task": t.name,
+        "users": users,
+        "feedback": feedback,
+        "seed": seed,
+        "profile": profile,
+        **welfare(G),
+        **body,
         "agreement": policy_agreement(np.array(body["comp"]), np.array(body["G_nodes"])),
         "bank": {"accuracy": summary["accuracy"], "below_90": summary["below_90"], "path": summary["path"]},
         "pool": {"path": str(pool.path), "segments": len(pool.segments), "velocity": pool.velocity_summary()},
         "wall_time_s": round(time.perf_counter() - t_all, 1),
-    }  # fmt: skip
-    result["config"] = {**result["config"], "profile": asdict(prof), "eval": asdict(ev), "bank": asdict(bank_cfg),
-                        "overrides": overrides}  # fmt: skip
+    }
+    result["config"] = {
+        **result["config"],
+        "profile": asdict(prof),
+        "eval": asdict(ev),
+        "bank": asdict(bank_cfg),
+        "overrides": overrides,
+    }
     agr = result["agreement"]
-    log(f"[{name}] W_util {result['W_util']:.3f}  W_nash {result['W_nash']:.3f}  W_egal {result['W_egal']:.3f}  "
-        f"agreement mean {agr['mean']} worst {agr['worst']} (user {agr['worst_user']})")
+    log(
+        f"[{name}] W_util {result['W_util']:.3f}  W_nash {result['W_nash']:.3f}  W_egal {result['W_egal']:.3f}  "
+        f"agreement mean {agr['mean']} worst {agr['worst']} (user {agr['worst_user']})"
+    )
     return _write_result(out, name, result, log)
 
 
@@ -354,8 +495,9 @@ def _claim_work_dir(work: Path, setting: dict) -> None:
         have = json.loads(path.read_text())
         if have != setting:
             diff = sorted(k for k in set(have) | set(setting) if have.get(k) != setting.get(k))
-            raise ValueError(f"{work} holds a run of another setting (differs in {', '.join(diff)}); "
-                             "use another --out or --tag")  # fmt: skip
+            raise ValueError(
+                f"{work} holds a run of another setting (differs in {', '.join(diff)}); use another --out or --tag"
+            )
         return
     path.write_text(json.dumps(setting, indent=1))
 

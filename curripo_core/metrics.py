@@ -16,9 +16,7 @@ from curripo_core.traversal import serve
 from curripo_core.users import Population
 
 
-def satisfaction(
-    pop: Population, features: np.ndarray, alive: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def satisfaction(pop: Population, features: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """G_u and its standard error over episodes, both (N,) float64.
 
     ``features`` (E, T, F) are rollouts shared by every user (one policy evaluated for all), or
@@ -77,8 +75,9 @@ def welfare(G: np.ndarray) -> dict[str, float]:
     return {"W_util": float(g.mean()), "W_nash": nash, "W_egal": float(g.min())}
 
 
-def rollout_episodes(task, act_fn, episodes: int, horizon: int, seed: int,
-                     record: bool = False) -> tuple[np.ndarray, ...]:  # fmt: skip
+def rollout_episodes(
+    task, act_fn, episodes: int, horizon: int, seed: int, record: bool = False
+) -> tuple[np.ndarray, ...]:
     """Run ``episodes`` fresh episodes of ``horizon`` steps at once; ``act_fn(obs (E, D)) -> (E, A)``.
 
     Returns the task's features (E, T, F) and ``alive`` (E, T): False from the step after a
@@ -111,15 +110,17 @@ def rollout_episodes(task, act_fn, episodes: int, horizon: int, seed: int,
     return feats, alive
 
 
-def evaluate_policy(task, policy, pop: Population, episodes: int = 10, horizon: int = 1000, seed: int = 0,
-                    deterministic: bool = False) -> tuple[np.ndarray, np.ndarray, dict]:  # fmt: skip
+def evaluate_policy(
+    task, policy, pop: Population, episodes: int = 10, horizon: int = 1000, seed: int = 0, deterministic: bool = False
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """G_u(pi) for every user of ``pop`` from the same fresh stochastic rollouts of ``policy``.
 
     Returns (G (N,), se (N,), info) where info holds the rollouts' mean velocity and alive fraction.
     """
     rng = np.random.default_rng(seed + 12345)
-    feats, alive = rollout_episodes(task, lambda o: policy.act(o, rng, deterministic=deterministic),
-                                    episodes, horizon, seed)  # fmt: skip
+    feats, alive = rollout_episodes(
+        task, lambda o: policy.act(o, rng, deterministic=deterministic), episodes, horizon, seed
+    )
     G, se = satisfaction(pop, feats, alive)
     v = feats[..., 0][alive]
     info = {"mean_velocity": float(v.mean()) if v.size else 0.0, "alive_fraction": float(alive.mean())}

@@ -8,9 +8,9 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable
 
 from .config import BankConfig, TeacherConfig, to_dict
 from .pool import Pool, build_pool
@@ -25,10 +25,18 @@ def population_for(pool: Pool, n_users: int, seed: int) -> Population:
     return sample_population(pool.task, n_users, seed, pool_features=feats)
 
 
-def fit_population_bank(task_name: str, n_users: int, feedback: str, seed: int, profile: str = "paper",
-                        data_dir: Path | str | None = None, pairs: int | None = None,
-                        progress: Callable[[float, str], None] | None = None,
-                        cfg: BankConfig | None = None, use_cache: bool = False) -> dict:  # fmt: skip
+def fit_population_bank(
+    task_name: str,
+    n_users: int,
+    feedback: str,
+    seed: int,
+    profile: str = "paper",
+    data_dir: Path | str | None = None,
+    pairs: int | None = None,
+    progress: Callable[[float, str], None] | None = None,
+    cfg: BankConfig | None = None,
+    use_cache: bool = False,
+) -> dict:
     """Fit the bank of ``n_users`` scripted users of ``task_name``; write it beside the pool.
 
     Returns a JSON-ready summary: ``users``, ``accuracy`` (per-user held-out accuracy against oracle
@@ -59,15 +67,29 @@ def fit_population_bank(task_name: str, n_users: int, feedback: str, seed: int, 
     stats = compute_stats(fit.bank, pool.segments)
     seconds = time.perf_counter() - t0
     out_dir.mkdir(parents=True, exist_ok=True)
-    meta = {"task": task.name, "feedback": feedback, "seed": seed, "pool": str(pool.path),
-            "population": pop.to_dict(), "config": to_dict(cfg)}  # fmt: skip
+    meta = {
+        "task": task.name,
+        "feedback": feedback,
+        "seed": seed,
+        "pool": str(pool.path),
+        "population": pop.to_dict(),
+        "config": to_dict(cfg),
+    }
     save_bank(path, fit.bank, stats, meta)
     acc = [float(a) for a in fit.accuracy]
     summary = {
-        "task": task.name, "users": n_users, "feedback": feedback, "seed": seed,
-        "accuracy": acc, "below_90": int(sum(1 for a in acc if not a >= cfg.target_accuracy)),
-        "below_users": [int(u) for u in fit.below_target], "steps": fit.steps, "seconds": round(seconds, 2),
-        "fit_seconds": round(fit.seconds, 2), "targets": pop.targets.tolist(), "path": str(path),
-    }  # fmt: skip
+        "task": task.name,
+        "users": n_users,
+        "feedback": feedback,
+        "seed": seed,
+        "accuracy": acc,
+        "below_90": int(sum(1 for a in acc if not a >= cfg.target_accuracy)),
+        "below_users": [int(u) for u in fit.below_target],
+        "steps": fit.steps,
+        "seconds": round(seconds, 2),
+        "fit_seconds": round(fit.seconds, 2),
+        "targets": pop.targets.tolist(),
+        "path": str(path),
+    }
     path.with_suffix(".json").write_text(json.dumps(summary, indent=1))
     return summary

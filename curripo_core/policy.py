@@ -43,7 +43,7 @@ class RunningMeanStd:
         self.var = m2 / tot
         self.count = tot
 
-    def copy(self) -> "RunningMeanStd":
+    def copy(self) -> RunningMeanStd:
         r = RunningMeanStd(self.mean.shape[0])
         r.mean, r.var, r.count = self.mean.copy(), self.var.copy(), self.count
         return r
@@ -52,14 +52,20 @@ class RunningMeanStd:
 def _layout(obs_dim: int, act_dim: int, hidden: int) -> dict[str, tuple[int, ...]]:
     h = hidden
     return {
-        "actor.w1": (obs_dim, h), "actor.b1": (h,),
-        "actor.w2": (h, h), "actor.b2": (h,),
-        "actor.w3": (h, act_dim), "actor.b3": (act_dim,),
+        "actor.w1": (obs_dim, h),
+        "actor.b1": (h,),
+        "actor.w2": (h, h),
+        "actor.b2": (h,),
+        "actor.w3": (h, act_dim),
+        "actor.b3": (act_dim,),
         "log_std": (act_dim,),
-        "critic.w1": (obs_dim, h), "critic.b1": (h,),
-        "critic.w2": (h, h), "critic.b2": (h,),
-        "critic.w3": (h, 1), "critic.b3": (1,),
-    }  # fmt: skip
+        "critic.w1": (obs_dim, h),
+        "critic.b1": (h,),
+        "critic.w2": (h, h),
+        "critic.b2": (h,),
+        "critic.w3": (h, 1),
+        "critic.b3": (1,),
+    }
 
 
 def flat_views(flat: np.ndarray, layout: dict[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
@@ -92,8 +98,16 @@ class ActorOut:
 class ActorCritic:
     """Gaussian actor + value critic over normalised observations; parameters in one flat vector."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64, seed: int = 0, init_log_std: float = 0.0,
-                 norm_obs: bool = True, obs_clip: float = 10.0):  # fmt: skip
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: int = 64,
+        seed: int = 0,
+        init_log_std: float = 0.0,
+        norm_obs: bool = True,
+        obs_clip: float = 10.0,
+    ):
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, hidden
         self.norm_obs, self.obs_clip = norm_obs, obs_clip
         self.layout = _layout(obs_dim, act_dim, hidden)
@@ -154,7 +168,7 @@ class ActorCritic:
             mu = mu + np.exp(self.log_std) * rng.standard_normal(mu.shape).astype(np.float32)
         return np.clip(mu, -1.0, 1.0)
 
-    def copy(self) -> "ActorCritic":
+    def copy(self) -> ActorCritic:
         c = ActorCritic.__new__(ActorCritic)
         c.__dict__.update(self.__dict__)
         c.theta = self.theta.copy()
@@ -163,8 +177,13 @@ class ActorCritic:
         return c
 
     def config(self) -> dict:
-        return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": self.hidden,
-                "norm_obs": self.norm_obs, "obs_clip": self.obs_clip}  # fmt: skip
+        return {
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "hidden": self.hidden,
+            "norm_obs": self.norm_obs,
+            "obs_clip": self.obs_clip,
+        }
 
 
 class ServedPolicy:
@@ -181,8 +200,10 @@ class ServedPolicy:
             self.shift, self.scale = np.zeros(policy.obs_dim), np.ones(policy.obs_dim)
         self.clip = float(policy.obs_clip) if policy.norm_obs else np.inf
         p = policy.p
-        self.w = [np.array(p[f"actor.{k}"], dtype=np.float32, order="C", copy=True)
-                  for k in ("w1", "b1", "w2", "b2", "w3", "b3")]
+        self.w = [
+            np.array(p[f"actor.{k}"], dtype=np.float32, order="C", copy=True)
+            for k in ("w1", "b1", "w2", "b2", "w3", "b3")
+        ]
         self.std = np.exp(np.asarray(policy.log_std, dtype=np.float32))
         for a in (self.shift, self.scale, self.std, *self.w):
             a.setflags(write=False)
@@ -247,8 +268,9 @@ def load_checkpoint(path) -> tuple[ActorCritic, dict]:
         if version != SCHEMA_VERSION:
             raise ValueError(f"{path} has checkpoint schema {version}; this curripo reads schema {SCHEMA_VERSION}")
         cfg = json.loads(md["config"])
-        pol = ActorCritic(cfg["obs_dim"], cfg["act_dim"], cfg["hidden"], norm_obs=cfg["norm_obs"],
-                          obs_clip=cfg["obs_clip"])  # fmt: skip
+        pol = ActorCritic(
+            cfg["obs_dim"], cfg["act_dim"], cfg["hidden"], norm_obs=cfg["norm_obs"], obs_clip=cfg["obs_clip"]
+        )
         for name in pol.layout:
             pol.p[name][:] = f.get_tensor(name)
         pol.obs_rms.mean = f.get_tensor("obs_rms.mean").astype(np.float64)

@@ -22,9 +22,9 @@ import hashlib
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -71,8 +71,12 @@ def bin_counts(velocity: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return np.bincount(bin_index(velocity, edges), minlength=len(edges) + 1)
 
 
-def coverage(counts: np.ndarray | list[int], edges: np.ndarray | list[float], min_share: float = COVERAGE_MIN_SHARE,
-             min_count: int = 0) -> dict:  # fmt: skip
+def coverage(
+    counts: np.ndarray | list[int],
+    edges: np.ndarray | list[float],
+    min_share: float = COVERAGE_MIN_SHARE,
+    min_count: int = 0,
+) -> dict:
     """The coverage rule on a histogram of policy segments (``bin_counts`` layout: below, bins, above).
 
     Every inner bin must hold at least ``min_share`` of all policy segments and at least ``min_count``
@@ -87,10 +91,19 @@ def coverage(counts: np.ndarray | list[int], edges: np.ndarray | list[float], mi
     shares = inner / total if total else np.zeros(len(inner))
     failing = [i for i in range(len(inner)) if not (shares[i] >= min_share and inner[i] >= min_count)]
     labels = [f"{edges[i]:g}-{edges[i + 1]:g}" for i in range(len(inner))]
-    return {"edges": [float(e) for e in edges], "bins": labels, "below": int(counts[0]), "counts": inner.tolist(),
-            "above": int(counts[-1]), "total": total, "shares": [round(float(x), 4) for x in shares],
-            "min_share": min_share, "min_count": int(min_count), "failing": [labels[i] for i in failing],
-            "ok": total > 0 and not failing}  # fmt: skip
+    return {
+        "edges": [float(e) for e in edges],
+        "bins": labels,
+        "below": int(counts[0]),
+        "counts": inner.tolist(),
+        "above": int(counts[-1]),
+        "total": total,
+        "shares": [round(float(x), 4) for x in shares],
+        "min_share": min_share,
+        "min_count": int(min_count),
+        "failing": [labels[i] for i in failing],
+        "ok": total > 0 and not failing,
+    }
 
 
 def stratify(velocity: np.ndarray, edges: np.ndarray, cap: int, seed: int) -> np.ndarray:
@@ -111,8 +124,16 @@ def default_data_dir() -> Path:
     return Path(os.environ.get("CURRIPO_DATA_DIR", "data"))
 
 
-def collect_segments(task: Task, policy: ActorCritic | None, n_steps: int, seed: int, segment_len: int = 25,
-                     n_envs: int = 8, deterministic: bool = False, noise_std: float | None = None) -> Segments:  # fmt: skip
+def collect_segments(
+    task: Task,
+    policy: ActorCritic | None,
+    n_steps: int,
+    seed: int,
+    segment_len: int = 25,
+    n_envs: int = 8,
+    deterministic: bool = False,
+    noise_std: float | None = None,
+) -> Segments:
     """Roll ``policy`` (None = uniform random actions) for ``n_steps`` env steps and cut segments.
 
     ``noise_std``: sample actions as the policy's mean plus Gaussian noise of this std instead of the
@@ -159,9 +180,14 @@ def collect_segments(task: Task, policy: ActorCritic | None, n_steps: int, seed:
         obs = res.obs
     if not out:
         empty = np.zeros((0, L, 1), np.float32)
-        return Segments(np.zeros((0, L, env.obs_dim), np.float32), np.zeros((0, L, env.act_dim), np.float32),
-                        np.zeros((0, L, 3), np.float32), empty, empty,
-                        start=np.zeros((0, env.nq + 2 * env.nv)))  # fmt: skip
+        return Segments(
+            np.zeros((0, L, env.obs_dim), np.float32),
+            np.zeros((0, L, env.act_dim), np.float32),
+            np.zeros((0, L, 3), np.float32),
+            empty,
+            empty,
+            start=np.zeros((0, env.nq + 2 * env.nv)),
+        )
     cols = [np.stack(c).astype(np.float32) for c in zip(*out)]
     return Segments(*cols, start=np.stack(starts))
 
@@ -180,13 +206,26 @@ def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
     segs = []
     for k in range(cfg.n_checkpoints):
         ppo.learn(per_ckpt)
-        s = collect_segments(task, ppo.policy, cfg.steps_per_checkpoint, seed=10_000 * (i + 1) + k,
-                             segment_len=cfg.segment_len, n_envs=n_envs)  # fmt: skip
+        s = collect_segments(
+            task,
+            ppo.policy,
+            cfg.steps_per_checkpoint,
+            seed=10_000 * (i + 1) + k,
+            segment_len=cfg.segment_len,
+            n_envs=n_envs,
+        )
         s.source = np.tile(np.array([[i, k]], np.int32), (len(s), 1))
         segs.append(s)
         for j, std in enumerate(cfg.noise_stds):  # one whole episode per exploration noise level
-            s = collect_segments(task, ppo.policy, cfg.episode_steps, seed=10_000 * (i + 1) + 100 * (j + 1) + k,
-                                 segment_len=cfg.segment_len, n_envs=1, noise_std=std)  # fmt: skip
+            s = collect_segments(
+                task,
+                ppo.policy,
+                cfg.episode_steps,
+                seed=10_000 * (i + 1) + 100 * (j + 1) + k,
+                segment_len=cfg.segment_len,
+                n_envs=1,
+                noise_std=std,
+            )
             s.source = np.tile(np.array([[i, k]], np.int32), (len(s), 1))
             segs.append(s)
     return segs, ppo.policy
@@ -204,9 +243,17 @@ def concat(parts: list[Segments]) -> Segments:
 def pool_key(task: Task, cfg: PoolConfig) -> str:
     """Content key of a pool: everything that changes what a build holds (env and its stepping, the
     pool config with its PPO settings, targets, reward, coverage bins, builder version)."""
-    blob = json.dumps({"env": dataclasses.asdict(task.env), "cfg": to_dict(cfg), "targets": task.pool_targets,
-                       "reward": POOL_REWARD, "edges": coverage_edges(task).tolist(),
-                       "builder": BUILDER_VERSION}, sort_keys=True)  # fmt: skip
+    blob = json.dumps(
+        {
+            "env": dataclasses.asdict(task.env),
+            "cfg": to_dict(cfg),
+            "targets": task.pool_targets,
+            "reward": POOL_REWARD,
+            "edges": coverage_edges(task).tolist(),
+            "builder": BUILDER_VERSION,
+        },
+        sort_keys=True,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -279,9 +326,14 @@ def write_compact(pool: Pool, path: Path | str) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez_compressed(tmp, start=seg.start, act=seg.act, source=seg.source,
-                        velocity=segment_velocity(pool.full_features).astype(np.float32),
-                        info=np.array(json.dumps({**pool.info, "compact": COMPACT_FORMAT})))  # fmt: skip
+    np.savez_compressed(
+        tmp,
+        start=seg.start,
+        act=seg.act,
+        source=seg.source,
+        velocity=segment_velocity(pool.full_features).astype(np.float32),
+        info=np.array(json.dumps({**pool.info, "compact": COMPACT_FORMAT})),
+    )
     os.replace(tmp, path)
     return path
 
@@ -316,8 +368,10 @@ def expand_compact(task: Task, compact: Path | str, out: Path | str, chunk: int 
     full = {k: np.concatenate(v) if v else np.zeros((0, length, 0), np.float32) for k, v in cols.items()}
     drift = float(np.abs(segment_velocity(full["features"]) - vel).max()) if m else 0.0
     if drift > 1e-4:
-        raise ValueError(f"{compact} does not replay on this MuJoCo build (segment velocity off by up to "
-                         f"{drift:.3g} m/s); rebuild the pool with `curripo pool build --force`")  # fmt: skip
+        raise ValueError(
+            f"{compact} does not replay on this MuJoCo build (segment velocity off by up to "
+            f"{drift:.3g} m/s); rebuild the pool with `curripo pool build --force`"
+        )
     info = {k: v for k, v in info.items() if k != "compact"}
     info["expanded_from"] = Path(compact).name
     out = Path(out)
@@ -328,7 +382,9 @@ def expand_compact(task: Task, compact: Path | str, out: Path | str, chunk: int 
     return out
 
 
-def locate_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir: Path | str | None = None) -> Path | None:
+def locate_pool(
+    task: Task | str, profile: str | PoolConfig = "paper", data_dir: Path | str | None = None
+) -> Path | None:
     """The file of this pool in the data directory's cache; if only the package ships it, its compact
     copy is checked against the manifest's sha256 and replayed into the cache first (seconds, once).
     None if neither exists (the pool must be built)."""
@@ -342,14 +398,22 @@ def locate_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir:
         want = shipped_manifest().get(shipped.name, {}).get("sha256")
         got = file_sha256(shipped)
         if want != got:
-            raise ValueError(f"shipped pool {shipped} has sha256 {got}, its manifest says {want}: "
-                             "the file is damaged; reinstall the package or rebuild with `curripo pool build --force`")
+            raise ValueError(
+                f"shipped pool {shipped} has sha256 {got}, its manifest says {want}: "
+                "the file is damaged; reinstall the package or rebuild with `curripo pool build --force`"
+            )
         return expand_compact(task, shipped, path)
     return None
 
 
-def build_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir: Path | str | None = None,
-               workers: int | None = None, progress: Progress | None = None, force: bool = False) -> Pool:  # fmt: skip
+def build_pool(
+    task: Task | str,
+    profile: str | PoolConfig = "paper",
+    data_dir: Path | str | None = None,
+    workers: int | None = None,
+    progress: Progress | None = None,
+    force: bool = False,
+) -> Pool:
     """Build (or load: the cache, then the package's shipped copy) the pool of ``task``'s env under ``profile``.
 
     With ``cfg.bin_cap`` set, the pool is a seeded selection of at most ``bin_cap`` policy segments
@@ -375,23 +439,51 @@ def build_pool(task: Task | str, profile: str | PoolConfig = "paper", data_dir: 
     else:
         raw = build_pool(task, (f"{name}-raw", dataclasses.replace(cfg, bin_cap=None)), data_dir, workers, progress)
         is_policy = raw.segments.source[:, 0] >= 0
-        all_segs = Segments(raw.segments.obs, raw.segments.act, raw.full_features, raw.segments.qpos,
-                            raw.segments.qvel, raw.segments.source, raw.segments.start)  # fmt: skip
+        all_segs = Segments(
+            raw.segments.obs,
+            raw.segments.act,
+            raw.full_features,
+            raw.segments.qpos,
+            raw.segments.qvel,
+            raw.segments.source,
+            raw.segments.start,
+        )
         policy_segs, rnd = all_segs.take(np.flatnonzero(is_policy)), all_segs.take(np.flatnonzero(~is_policy))
         raw_cov = raw.info["coverage"]
-        policy_segs = policy_segs.take(stratify(segment_velocity(policy_segs.features), edges, cfg.bin_cap,
-                                                seed=cfg.seed + 31_337))  # fmt: skip
+        policy_segs = policy_segs.take(
+            stratify(segment_velocity(policy_segs.features), edges, cfg.bin_cap, seed=cfg.seed + 31_337)
+        )
     kept = coverage(bin_counts(segment_velocity(policy_segs.features), edges), edges, min_count=cfg.min_bin_segments)
     seg = concat([policy_segs, rnd])
     seconds = time.perf_counter() - t0
-    info = {"env": task.env.env_id, "profile": name, "config": to_dict(cfg), "key": pool_key(task, cfg),
-            "targets": list(task.pool_targets), "segments": len(seg), "policy_segments": len(policy_segs),
-            "random_segments": len(rnd), "seconds": seconds, "builder_version": BUILDER_VERSION,
-            "reward": POOL_REWARD, "coverage_raw": raw_cov or kept, "coverage": kept}  # fmt: skip
+    info = {
+        "env": task.env.env_id,
+        "profile": name,
+        "config": to_dict(cfg),
+        "key": pool_key(task, cfg),
+        "targets": list(task.pool_targets),
+        "segments": len(seg),
+        "policy_segments": len(policy_segs),
+        "random_segments": len(rnd),
+        "seconds": seconds,
+        "builder_version": BUILDER_VERSION,
+        "reward": POOL_REWARD,
+        "coverage_raw": raw_cov or kept,
+        "coverage": kept,
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, obs=seg.obs, act=seg.act, features=seg.features, qpos=seg.qpos, qvel=seg.qvel,
-             source=seg.source, start=seg.start, info=np.array(json.dumps(info)))  # fmt: skip
+    np.savez(
+        tmp,
+        obs=seg.obs,
+        act=seg.act,
+        features=seg.features,
+        qpos=seg.qpos,
+        qvel=seg.qvel,
+        source=seg.source,
+        start=seg.start,
+        info=np.array(json.dumps(info)),
+    )
     os.replace(tmp, path)
     if progress:
         progress(1.0, f"pool written: {len(seg)} segments")
@@ -440,10 +532,28 @@ def load_pool(task: Task | str, path: Path | str) -> Pool:
         if info.get("env") != task.env.env_id:
             raise ValueError(f"pool {path} is for {info.get('env')}, task {task.name} needs {task.env.env_id}")
         full = z["features"]
-        seg = Segments(z["obs"], z["act"], full[:, :, list(task.feature_index)], z["qpos"], z["qvel"], z["source"],
-                       z["start"] if "start" in z.files else None)  # fmt: skip
+        seg = Segments(
+            z["obs"],
+            z["act"],
+            full[:, :, list(task.feature_index)],
+            z["qpos"],
+            z["qvel"],
+            z["source"],
+            z["start"] if "start" in z.files else None,
+        )
     return Pool(task, seg, full, path, info)
 
 
-__all__ = ["Pool", "build_pool", "load_pool", "locate_pool", "collect_segments", "pool_path", "coverage",
-           "bin_counts", "coverage_edges", "stratify", "TASKS"]
+__all__ = [
+    "Pool",
+    "build_pool",
+    "load_pool",
+    "locate_pool",
+    "collect_segments",
+    "pool_path",
+    "coverage",
+    "bin_counts",
+    "coverage_edges",
+    "stratify",
+    "TASKS",
+]

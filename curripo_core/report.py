@@ -21,8 +21,17 @@ TASKS = ("hc-1d", "hc-2d", "h-1d", "h-2d")
 FEEDBACKS = ("oracle", "noisy")
 MAIN_METHODS = ("rm", "rm-rnd", "vpl", "cpl", "ipl", "curripo")
 ABLATIONS = ("chain", "no-reuse", "no-kl", "curripo")
-LABEL = {"rm": "RM", "rm-rnd": "RM+RND", "vpl": "VPL", "cpl": "CPL", "ipl": "IPL", "curripo": "CurriPO",
-         "chain": "Chain", "no-reuse": "No reuse", "no-kl": "No KL"}  # fmt: skip
+LABEL = {
+    "rm": "RM",
+    "rm-rnd": "RM+RND",
+    "vpl": "VPL",
+    "cpl": "CPL",
+    "ipl": "IPL",
+    "curripo": "CurriPO",
+    "chain": "Chain",
+    "no-reuse": "No reuse",
+    "no-kl": "No KL",
+}
 REQUIRED = ("method", "task", "users", "feedback", "seed", "W_util", "W_nash", "W_egal", "per_user", "wall_time_s")
 
 
@@ -66,8 +75,9 @@ def _group(runs: list[dict]) -> dict[tuple, list[dict]]:
     return g
 
 
-def _method_table(groups, methods, n_users: int, key: str = "W_util", with_time: bool = True,
-                  variants: bool = False) -> list[str]:  # fmt: skip
+def _method_table(
+    groups, methods, n_users: int, key: str = "W_util", with_time: bool = True, variants: bool = False
+) -> list[str]:
     """Rows: ``methods`` present (and, with ``variants``, CurriPO runs tagged e.g. ``curripo-clo0.3``)."""
     cols = [(f, t) for f in FEEDBACKS for t in TASKS]
     head = "| Method | " + " | ".join(f"{f} {t.upper()}" for f, t in cols) + (" | Time (h) |" if with_time else " |")
@@ -100,15 +110,19 @@ def _agr_cell(rs: list[dict], key: str) -> str:
 
 
 def _welfare_table(groups) -> list[str]:
-    lines = ["| Setting | Method | seeds | W_util | W_nash | W_egal | agreement mean | agreement worst | "
-             "serve regret | env steps | wall time (min) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| Setting | Method | seeds | W_util | W_nash | W_egal | agreement mean | agreement worst | "
+        "serve regret | env steps | wall time (min) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for (m, t, n, f), rs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][2], kv[0][3], kv[0][0])):
-        lines.append(f"| {t.upper()} N={n} {f} | {LABEL.get(m, m)} | {len(rs)} | {_cell([r['W_util'] for r in rs])} | "
-                     f"{_cell([r['W_nash'] for r in rs])} | {_cell([r['W_egal'] for r in rs])} | "
-                     f"{_agr_cell(rs, 'mean')} | {_agr_cell(rs, 'worst')} | {_agr_cell(rs, 'mean_serve_regret')} | "
-                     f"{_cell([r.get('env_steps', 0) / 1e6 for r in rs], 1)}M | "
-                     f"{_cell([r['wall_time_s'] / 60 for r in rs], 1)} |")  # fmt: skip
+        lines.append(
+            f"| {t.upper()} N={n} {f} | {LABEL.get(m, m)} | {len(rs)} | {_cell([r['W_util'] for r in rs])} | "
+            f"{_cell([r['W_nash'] for r in rs])} | {_cell([r['W_egal'] for r in rs])} | "
+            f"{_agr_cell(rs, 'mean')} | {_agr_cell(rs, 'worst')} | {_agr_cell(rs, 'mean_serve_regret')} | "
+            f"{_cell([r.get('env_steps', 0) / 1e6 for r in rs], 1)}M | "
+            f"{_cell([r['wall_time_s'] / 60 for r in rs], 1)} |"
+        )
     return lines
 
 
@@ -117,8 +131,9 @@ def _pool_table(groups) -> list[str]:
     for (m, t, n, f), rs in sorted(groups.items()):
         pooled = [r["served_from_pool"]["W_util"] for r in rs if "served_from_pool" in r]
         if pooled:
-            lines.append(f"| {t.upper()} N={n} {f} | {LABEL.get(m, m)} | {_cell([r['W_util'] for r in rs])} | "
-                         f"{_cell(pooled)} |")  # fmt: skip
+            lines.append(
+                f"| {t.upper()} N={n} {f} | {LABEL.get(m, m)} | {_cell([r['W_util'] for r in rs])} | {_cell(pooled)} |"
+            )
     return lines if len(lines) > 2 else []
 
 
@@ -130,11 +145,16 @@ def _settings(runs):
 
 
 def _per_user_table(rs: list[dict]) -> list[str]:
-    rs = sorted(rs, key=lambda r: (MAIN_METHODS + ABLATIONS).index(r["method"]) if r["method"] in MAIN_METHODS + ABLATIONS else 99)
+    rs = sorted(
+        rs,
+        key=lambda r: (MAIN_METHODS + ABLATIONS).index(r["method"]) if r["method"] in MAIN_METHODS + ABLATIONS else 99,
+    )
     targets = [u["target"] for u in rs[0]["per_user"]]
     order = sorted(range(len(targets)), key=lambda i: np.atleast_1d(targets[i]).tolist())
-    lines = ["| user | target | " + " | ".join(LABEL.get(r["method"], r["method"]) for r in rs) + " |",
-             "|---|---|" + "---|" * len(rs)]  # fmt: skip
+    lines = [
+        "| user | target | " + " | ".join(LABEL.get(r["method"], r["method"]) for r in rs) + " |",
+        "|---|---|" + "---|" * len(rs),
+    ]
     for i in order:
         tgt = ", ".join(f"{x:.2f}" for x in np.atleast_1d(targets[i]))
         lines.append(f"| {i} | {tgt} | " + " | ".join(f"{r['per_user'][i]['G']:.3f}" for r in rs) + " |")
@@ -181,15 +201,22 @@ def _wake_tree(r: dict, path: Path) -> None:
         x1, y1 = n["stage"], y[n["checkpoint"]]
         if n["parent"] is not None:
             p = n["parent"]
-            ax.annotate("", xy=(x1, y1), xytext=(wake[p]["stage"], y[p]),
-                        arrowprops={"arrowstyle": "->", "color": "0.5", "lw": 0.8})  # fmt: skip
+            ax.annotate(
+                "",
+                xy=(x1, y1),
+                xytext=(wake[p]["stage"], y[p]),
+                arrowprops={"arrowstyle": "->", "color": "0.5", "lw": 0.8},
+            )
             gain = n["G_user"] - n["G_user_at_parent"]
             ax.text(x1, y1 + 0.08, f"u{n['user']} {n['target']:.2f}\nΔG {gain:+.2f}", fontsize=6, ha="center")
         ax.plot([x1], [y1], "o", color="C0" if n["parent"] is not None else "C3", ms=5)
     ax.set_xlabel("stage (wake index)")
     ax.set_ylabel("target of the optimised user (π0 at 0)")
-    ax.set_title(f"wake of {LABEL.get(r['method'], r['method'])} {r['task'].upper()} N={r['users']} {r['feedback']} "
-                 f"seed {r['seed']} (stop: {r.get('stop_reason')})", fontsize=9)  # fmt: skip
+    ax.set_title(
+        f"wake of {LABEL.get(r['method'], r['method'])} {r['task'].upper()} N={r['users']} {r['feedback']} "
+        f"seed {r['seed']} (stop: {r.get('stop_reason')})",
+        fontsize=9,
+    )
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
@@ -202,8 +229,14 @@ def write_report(directory: str | Path) -> dict:
     groups = _group(runs)
     fig_dir = d / "figures"
     fig_dir.mkdir(exist_ok=True)
-    md = [f"# Results in {d}", "", f"{len(runs)} runs: " + ", ".join(sorted(r["_file"] for r in runs)), "",
-          "Cells: mean ± std over the seeds present (a single seed: its value). Time: wall hours per run.", ""]  # fmt: skip
+    md = [
+        f"# Results in {d}",
+        "",
+        f"{len(runs)} runs: " + ", ".join(sorted(r["_file"] for r in runs)),
+        "",
+        "Cells: mean ± std over the seeds present (a single seed: its value). Time: wall hours per run.",
+        "",
+    ]
     for n, title in ((12, "Table 1 shape: W_util, N = 12"), (100, "Table 2 shape: W_util, N = 100")):
         if any(k[2] == n for k in groups):
             md += [f"## {title}", ""] + _method_table(groups, MAIN_METHODS, n) + [""]
@@ -211,24 +244,33 @@ def write_report(directory: str | Path) -> dict:
         if any((k[0] in ABLATIONS[:-1] or k[0].startswith("curripo-")) and k[2] == n for k in groups):
             md += [f"## Ablations (Tables 7/8 shape), N = {n}", ""]
             md += _method_table(groups, ABLATIONS, n, with_time=False, variants=True) + [""]
-    md += ["## Welfare: utilitarian, Nash, egalitarian; policy-level agreement", "",
-           "Agreement: per user, Spearman's rho across the run's checkpoints between competence (the bank's "
-           "belief) and G (the truth); mean over users and the worst user. Serve regret: mean over users of "
-           "max_w G - G of the checkpoint Eq. serve picks.", ""]  # fmt: skip
+    md += [
+        "## Welfare: utilitarian, Nash, egalitarian; policy-level agreement",
+        "",
+        "Agreement: per user, Spearman's rho across the run's checkpoints between competence (the bank's "
+        "belief) and G (the truth); mean over users and the worst user. Serve regret: mean over users of "
+        "max_w G - G of the checkpoint Eq. serve picks.",
+        "",
+    ]
     md += _welfare_table(groups) + [""]
     pool = _pool_table(groups)
     if pool:
         md += ["## Baselines served from their own pool (Tables 3/4 shape; Eq. serve over the method's policies)", ""]
         md += pool + [""]
     if ro:
-        md += ["## Random Order (Appendix, Analysis on Ordering): the target user's G_u", "",
-               "| setting | user | target | CurriPO curriculum (users) | permuted order | CurriPO G | Random Order G |",
-               "|---|---|---|---|---|---|---|"]  # fmt: skip
+        md += [
+            "## Random Order (Appendix, Analysis on Ordering): the target user's G_u",
+            "",
+            "| setting | user | target | CurriPO curriculum (users) | permuted order | CurriPO G | Random Order G |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for r in ro:
             for t in r["targets"]:
-                md.append(f"| {r['task'].upper()} N={r['users']} {r['feedback']} s{r['seed']} | {t['user']} | "
-                          f"{t['target']:.2f} | {t['curriculum']} | {t['order']} | {t['G_curripo']:.3f} | "
-                          f"{t['G_random_order']:.3f} |")  # fmt: skip
+                md.append(
+                    f"| {r['task'].upper()} N={r['users']} {r['feedback']} s{r['seed']} | {t['user']} | "
+                    f"{t['target']:.2f} | {t['curriculum']} | {t['order']} | {t['G_curripo']:.3f} | "
+                    f"{t['G_random_order']:.3f} |"
+                )
         md.append("")
     figures = []
     for (task, n, f, seed), rs in sorted(_settings(runs).items()):
@@ -244,9 +286,16 @@ def write_report(directory: str | Path) -> dict:
                 _wake_tree(r, w)
                 figures.append(w)
                 kl = r.get("mean_kl_ref")
-                md += [f"{LABEL.get(r['method'], r['method'])}: {len(r['wake']) - 1} stages, stop: {r.get('stop_reason')}, "
-                       f"mean KL to reference per step {kl:.3f}" if kl is not None else "", "",
-                       f"![wake]({w.relative_to(d)})", ""]  # fmt: skip
+                md += [
+                    f"{LABEL.get(r['method'], r['method'])}: {len(r['wake']) - 1} stages, "
+                    f"stop: {r.get('stop_reason')}, "
+                    f"mean KL to reference per step {kl:.3f}"
+                    if kl is not None
+                    else "",
+                    "",
+                    f"![wake]({w.relative_to(d)})",
+                    "",
+                ]
     out = d / "report.md"
     out.write_text("\n".join(md) + "\n")
     return {"report": str(out), "runs": len(runs), "figures": [str(p) for p in figures]}
@@ -268,14 +317,22 @@ def pool_figure(pool, path: str | Path) -> Path:
     fig, ax = plt.subplots(figsize=(8, 3.4))
     ax.bar(x - 0.2, before, 0.4, color="#bbbbbb", label=f"raw build ({raw['total']} policy segments)")
     ax.bar(x + 0.2, kept, 0.4, color="#1f77b4", label=f"pool ({cov['total']} policy segments)")
-    ax.axhline(cov["min_share"] * cov["total"], color="#d62728", lw=1, ls="--",
-               label=f"{cov['min_share']:.0%} of the pool's policy segments")  # fmt: skip
+    ax.axhline(
+        cov["min_share"] * cov["total"],
+        color="#d62728",
+        lw=1,
+        ls="--",
+        label=f"{cov['min_share']:.0%} of the pool's policy segments",
+    )
     n_rand = int((pool.segments.source[:, 0] < 0).sum())
     ax.set_xticks(x, labels, rotation=35, fontsize=8)
     ax.set_xlabel("segment-mean forward velocity (m/s)")
     ax.set_ylabel("segments")
-    ax.set_title(f"{pool.info['env']} {pool.info['profile']} pool: coverage rule "
-                 f"{'holds' if cov['ok'] else 'fails'}; + {n_rand} random-policy segments", fontsize=9)  # fmt: skip
+    ax.set_title(
+        f"{pool.info['env']} {pool.info['profile']} pool: coverage rule "
+        f"{'holds' if cov['ok'] else 'fails'}; + {n_rand} random-policy segments",
+        fontsize=9,
+    )
     ax.legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)

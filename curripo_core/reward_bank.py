@@ -79,8 +79,9 @@ class RewardBank(nn.Module):
     user u's initial network depends on the seed and u only, not on N.
     """
 
-    def __init__(self, n_users: int, obs_dim: int, act_dim: int, hidden: int = 64, n_layers: int = 3,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, n_users: int, obs_dim: int, act_dim: int, hidden: int = 64, n_layers: int = 3, seed: int = 0
+    ) -> None:
         super().__init__()
         if n_users < 1 or obs_dim < 0 or act_dim < 0 or obs_dim + act_dim < 1:
             raise ValueError(f"need n_users >= 1 and obs_dim + act_dim >= 1, got {n_users}, {obs_dim}, {act_dim}")
@@ -114,8 +115,14 @@ class RewardBank(nn.Module):
 
     def config(self) -> dict[str, int]:
         """The constructor arguments (what :func:`save_bank` records)."""
-        return {"n_users": self.n_users, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
-                "hidden": self.hidden, "n_layers": self.n_layers, "seed": self.seed}
+        return {
+            "n_users": self.n_users,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "hidden": self.hidden,
+            "n_layers": self.n_layers,
+            "seed": self.seed,
+        }
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={v}" for k, v in self.config().items())
@@ -125,8 +132,9 @@ class RewardBank(nn.Module):
         ``STD_FLOOR`` (a constant feature) is replaced by 1."""
         mean_t, std_t = _as_tensor(mean).reshape(-1), _as_tensor(std).reshape(-1)
         if mean_t.shape != (self.in_dim,) or std_t.shape != (self.in_dim,):
-            raise ValueError(f"input stats must have shape ({self.in_dim},), got {tuple(mean_t.shape)}, "
-                             f"{tuple(std_t.shape)}")
+            raise ValueError(
+                f"input stats must have shape ({self.in_dim},), got {tuple(mean_t.shape)}, {tuple(std_t.shape)}"
+            )
         std_t = torch.where(std_t < STD_FLOOR, torch.ones_like(std_t), std_t)
         self.input_mean.copy_(mean_t)
         self.input_std.copy_(std_t)
@@ -141,10 +149,12 @@ class RewardBank(nn.Module):
         out.n_users = int(idx.numel())
         for k in ("obs_dim", "act_dim", "hidden", "n_layers", "seed"):
             setattr(out, k, getattr(self, k))
-        out.weights = nn.ParameterList([nn.Parameter(w.detach()[idx].clone(), requires_grad=w.requires_grad)
-                                        for w in self.weights])
-        out.biases = nn.ParameterList([nn.Parameter(b.detach()[idx].clone(), requires_grad=b.requires_grad)
-                                       for b in self.biases])
+        out.weights = nn.ParameterList(
+            [nn.Parameter(w.detach()[idx].clone(), requires_grad=w.requires_grad) for w in self.weights]
+        )
+        out.biases = nn.ParameterList(
+            [nn.Parameter(b.detach()[idx].clone(), requires_grad=b.requires_grad) for b in self.biases]
+        )
         out.register_buffer("input_mean", self.input_mean.clone())
         out.register_buffer("input_std", self.input_std.clone())
         return out
@@ -179,28 +189,34 @@ class RewardBank(nn.Module):
         """
         x = torch.cat([_as_tensor(obs), _as_tensor(act)], dim=-1)
         if x.dim() != 2 or x.shape[-1] != self.in_dim:
-            raise ValueError(f"score_all wants obs (B, {self.obs_dim}) and act (B, {self.act_dim}), "
-                             f"got concat shape {tuple(x.shape)}")
+            raise ValueError(
+                f"score_all wants obs (B, {self.obs_dim}) and act (B, {self.act_dim}), "
+                f"got concat shape {tuple(x.shape)}"
+            )
         return self(x, _user_index(users, self.n_users))
 
     def score_per_user(self, obs: ArrayLike, act: ArrayLike) -> torch.Tensor:
         """User u's f_u on its own batch: obs (N, B, D), act (N, B, A) -> (N, B) torch tensor."""
         x = torch.cat([_as_tensor(obs), _as_tensor(act)], dim=-1)
         if x.dim() != 3 or x.shape[0] != self.n_users or x.shape[-1] != self.in_dim:
-            raise ValueError(f"score_per_user wants obs ({self.n_users}, B, {self.obs_dim}) and act "
-                             f"({self.n_users}, B, {self.act_dim}), got concat shape {tuple(x.shape)}")
+            raise ValueError(
+                f"score_per_user wants obs ({self.n_users}, B, {self.obs_dim}) and act "
+                f"({self.n_users}, B, {self.act_dim}), got concat shape {tuple(x.shape)}"
+            )
         return self(x)
 
     def _auto_chunk(self, n: int, rows_per_item: int) -> int:
         width = max(self.hidden, self.in_dim)
         return max(1, _ACT_BUDGET // max(1, n * rows_per_item * width))
 
-    def _iter_step_scores(self, obs: ArrayLike, act: ArrayLike, chunk: int | None,
-                          users: torch.Tensor | None) -> Iterator[tuple[int, int, torch.Tensor]]:
+    def _iter_step_scores(
+        self, obs: ArrayLike, act: ArrayLike, chunk: int | None, users: torch.Tensor | None
+    ) -> Iterator[tuple[int, int, torch.Tensor]]:
         """Yield (start, stop, (n, stop-start, L) per-step scores) over chunks of segments."""
         if obs.ndim != 3 or act.ndim != 3 or obs.shape[:2] != act.shape[:2]:
-            raise ValueError(f"segments want obs (M, L, D) and act (M, L, A), got {tuple(obs.shape)}, "
-                             f"{tuple(act.shape)}")
+            raise ValueError(
+                f"segments want obs (M, L, D) and act (M, L, A), got {tuple(obs.shape)}, {tuple(act.shape)}"
+            )
         if obs.shape[2] != self.obs_dim or act.shape[2] != self.act_dim:
             raise ValueError(f"segment dims ({obs.shape[2]}, {act.shape[2]}) != bank ({self.obs_dim}, {self.act_dim})")
         m, length = int(obs.shape[0]), int(obs.shape[1])
@@ -212,8 +228,9 @@ class RewardBank(nn.Module):
                 x = torch.cat([_as_tensor(obs[s:e]), _as_tensor(act[s:e])], dim=-1).reshape((e - s) * length, -1)
                 yield s, e, self(x, users).reshape(n, e - s, length)
 
-    def segment_scores(self, obs: ArrayLike, act: ArrayLike, chunk: int | None = None,
-                       users: Sequence[int] | None = None) -> np.ndarray:
+    def segment_scores(
+        self, obs: ArrayLike, act: ArrayLike, chunk: int | None = None, users: Sequence[int] | None = None
+    ) -> np.ndarray:
         """f̄_u(ξ) for every user and segment: obs (M, L, D), act (M, L, A) -> (N, M) float32 numpy.
 
         ``chunk`` segments are scored per forward (default: sized to keep one activation tensor
@@ -229,8 +246,7 @@ class RewardBank(nn.Module):
 
 def pool_input_stats(pool: Segments) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std (in_dim,) of concat(obs, act) over every (s, a) step of the pool (float64 accumulation)."""
-    x = np.concatenate([pool.obs.reshape(-1, pool.obs.shape[-1]), pool.act.reshape(-1, pool.act.shape[-1])],
-                       axis=1)
+    x = np.concatenate([pool.obs.reshape(-1, pool.obs.shape[-1]), pool.act.reshape(-1, pool.act.shape[-1])], axis=1)
     return x.mean(axis=0, dtype=np.float64), x.std(axis=0, dtype=np.float64)
 
 
@@ -300,9 +316,15 @@ def _agreement(diff: torch.Tensor, y: torch.Tensor) -> np.ndarray:
     return acc.numpy()
 
 
-def fit_bank(pool: Segments, prefs: Preferences, cfg: BankConfig, seed: int,
-             progress: Callable[[int, int, float], Any] | None = None, init: RewardBank | None = None,
-             threads: int | None = None) -> FitResult:
+def fit_bank(
+    pool: Segments,
+    prefs: Preferences,
+    cfg: BankConfig,
+    seed: int,
+    progress: Callable[[int, int, float], Any] | None = None,
+    init: RewardBank | None = None,
+    threads: int | None = None,
+) -> FitResult:
     """Fit every user's f_u by Bradley-Terry cross-entropy (Eq. bcce) with soft labels, all users at once.
 
     * Split: per user, a seeded random ``round(cfg.held_out * P)`` of its P pairs (at least 1, at
@@ -345,8 +367,10 @@ def fit_bank(pool: Segments, prefs: Preferences, cfg: BankConfig, seed: int,
 
     if init is not None:
         if (init.n_users, init.obs_dim, init.act_dim) != (n, pool.obs.shape[-1], pool.act.shape[-1]):
-            raise ValueError(f"init bank is (users, obs, act) = {(init.n_users, init.obs_dim, init.act_dim)}, "
-                             f"data is {(n, pool.obs.shape[-1], pool.act.shape[-1])}")
+            raise ValueError(
+                f"init bank is (users, obs, act) = {(init.n_users, init.obs_dim, init.act_dim)}, "
+                f"data is {(n, pool.obs.shape[-1], pool.act.shape[-1])}"
+            )
         bank = copy.deepcopy(init)
     else:
         bank = RewardBank(n, pool.obs.shape[-1], pool.act.shape[-1], cfg.hidden, cfg.n_layers, seed)
@@ -418,7 +442,7 @@ def fit_bank(pool: Segments, prefs: Preferences, cfg: BankConfig, seed: int,
         accuracy = acc
         if newly.any():
             reached_at[newly.numpy()] = step
-            for q, snap, s_ in zip(params, snapshot, src):
+            for _q, snap, s_ in zip(params, snapshot, src):
                 snap[newly] = s_[newly]
             frozen[newly] = True
         mean_acc = float(np.nanmean(acc)) if np.isfinite(acc).any() else float("nan")
@@ -466,9 +490,17 @@ def fit_bank(pool: Segments, prefs: Preferences, cfg: BankConfig, seed: int,
 
     bank.requires_grad_(False)
     below = [u for u in range(n) if not (accuracy[u] >= cfg.target_accuracy) or n_train[u] == 0]
-    return FitResult(bank=bank, accuracy=accuracy, train_accuracy=train_acc, below_target=below, steps=step,
-                     seconds=time.perf_counter() - t_start, history=history, n_train=n_train,
-                     reached_at=reached_at)
+    return FitResult(
+        bank=bank,
+        accuracy=accuracy,
+        train_accuracy=train_acc,
+        below_target=below,
+        steps=step,
+        seconds=time.perf_counter() - t_start,
+        history=history,
+        n_train=n_train,
+        reached_at=reached_at,
+    )
 
 
 # ====================================================================== pool statistics
@@ -486,8 +518,10 @@ class BankStats:
     def __post_init__(self) -> None:
         n = self.sorted_scores.shape[0]
         if self.sorted_scores.ndim != 2 or self.mu.shape != (n,) or self.sigma.shape != (n,):
-            raise ValueError(f"BankStats shapes mu {self.mu.shape}, sigma {self.sigma.shape}, "
-                             f"sorted_scores {self.sorted_scores.shape} disagree")
+            raise ValueError(
+                f"BankStats shapes mu {self.mu.shape}, sigma {self.sigma.shape}, "
+                f"sorted_scores {self.sorted_scores.shape} disagree"
+            )
 
     @property
     def n_users(self) -> int:
@@ -523,8 +557,9 @@ def compute_stats(bank: RewardBank, pool: Segments, chunk: int | None = None) ->
     return BankStats(mu=mu, sigma=sigma, sorted_scores=np.sort(seg, axis=1))
 
 
-def zscore(bank: RewardBank, stats: BankStats, obs: ArrayLike, act: ArrayLike,
-           users: Sequence[int] | None = None) -> np.ndarray:
+def zscore(
+    bank: RewardBank, stats: BankStats, obs: ArrayLike, act: ArrayLike, users: Sequence[int] | None = None
+) -> np.ndarray:
     """r̂_u(s, a) = (f_u(s, a) - mu_u) / sigma_u (Eq. zscore) for obs (B, D), act (B, A):
     -> (N, B), or (len(users), B) for the given users; float32 numpy. sigma is floored at SIGMA_FLOOR."""
     with torch.no_grad():
@@ -541,8 +576,9 @@ def ecdf(stats: BankStats, scores: ArrayLike, users: Sequence[int] | None = None
     v = np.asarray(scores, dtype=np.float32)
     if v.ndim != 2 or v.shape[0] != ss.shape[0]:
         raise ValueError(f"scores must be ({ss.shape[0]}, K), got {v.shape}")
-    idx = torch.searchsorted(torch.from_numpy(np.ascontiguousarray(ss)), torch.from_numpy(np.ascontiguousarray(v)),
-                             right=True)
+    idx = torch.searchsorted(
+        torch.from_numpy(np.ascontiguousarray(ss)), torch.from_numpy(np.ascontiguousarray(v)), right=True
+    )
     return idx.numpy().astype(np.float64) / ss.shape[1]
 
 
@@ -552,8 +588,9 @@ def competence(stats: BankStats, scores: ArrayLike, users: Sequence[int] | None 
 
 
 # ====================================================================== save / load
-def save_bank(path: str | os.PathLike, bank: RewardBank, stats: BankStats | None = None,
-              meta: dict | None = None) -> None:
+def save_bank(
+    path: str | os.PathLike, bank: RewardBank, stats: BankStats | None = None, meta: dict | None = None
+) -> None:
     """Write the bank (and optionally its stats and a JSON-able ``meta`` dict) as ONE safetensors
     file: tensors only; config, schema_version and meta as JSON in the file's metadata. Written to
     a temporary file and renamed, so a reader never sees half a file."""
@@ -576,8 +613,12 @@ def save_bank(path: str | os.PathLike, bank: RewardBank, stats: BankStats | None
         meta_json = json.dumps(meta if meta is not None else {})
     except TypeError as e:
         raise TypeError(f"save_bank meta must be JSON-serialisable: {e}") from e
-    metadata = {"format": FORMAT_NAME, "schema_version": str(SCHEMA_VERSION),
-                "config": json.dumps(bank.config()), "meta": meta_json}
+    metadata = {
+        "format": FORMAT_NAME,
+        "schema_version": str(SCHEMA_VERSION),
+        "config": json.dumps(bank.config()),
+        "meta": meta_json,
+    }
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=metadata)
@@ -607,9 +648,11 @@ def load_bank(path: str | os.PathLike) -> tuple[RewardBank, BankStats | None, di
     bank.requires_grad_(False)
     stats = None
     if "stats.mu" in tensors:
-        stats = BankStats(mu=tensors["stats.mu"].numpy().astype(np.float64),
-                          sigma=tensors["stats.sigma"].numpy().astype(np.float64),
-                          sorted_scores=tensors["stats.sorted_scores"].numpy().astype(np.float32))
+        stats = BankStats(
+            mu=tensors["stats.mu"].numpy().astype(np.float64),
+            sigma=tensors["stats.sigma"].numpy().astype(np.float64),
+            sorted_scores=tensors["stats.sorted_scores"].numpy().astype(np.float32),
+        )
     return bank, stats, json.loads(metadata.get("meta", "{}"))
 
 

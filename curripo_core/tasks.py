@@ -91,9 +91,7 @@ TASKS: dict[str, Task] = {
         "hc-2d", HALF_CHEETAH, ("velocity", "energy"), ((0.0, 5.0), (0.0, 6.0)), (0.5, 0.5), 1.0, _HC_TARGETS
     ),
     "h-1d": Task("h-1d", HOPPER, ("velocity",), ((0.0, 2.5),), (0.25,), 1.0, _H_TARGETS),
-    "h-2d": Task(
-        "h-2d", HOPPER, ("velocity", "height"), ((0.0, 2.5), (0.7, 1.6)), (0.25, 0.05), 1.0, _H_TARGETS
-    ),
+    "h-2d": Task("h-2d", HOPPER, ("velocity", "height"), ((0.0, 2.5), (0.7, 1.6)), (0.25, 0.05), 1.0, _H_TARGETS),
 }
 
 
@@ -123,9 +121,7 @@ def load_model(spec: EnvSpec):
     return mujoco.MjModel.from_xml_path(_model_path(spec.xml_file))
 
 
-def step_features(
-    x_before: np.ndarray, qpos_after: np.ndarray, action: np.ndarray, dt: float
-) -> np.ndarray:
+def step_features(x_before: np.ndarray, qpos_after: np.ndarray, action: np.ndarray, dt: float) -> np.ndarray:
     """Full feature vector (velocity, energy, height) per env for one step; shape (n, 3).
 
     ``x_before`` (n,), ``qpos_after`` (n, nq), ``action`` (n, nu) the applied (clipped) action.

@@ -21,9 +21,9 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -126,17 +126,32 @@ class TraversalState:
         return np.asarray(self.comp, dtype=np.float64).reshape(len(self.comp), self.n_users)
 
     def to_dict(self) -> dict:
-        return {"version": STATE_VERSION, "n_users": self.n_users, "wake": [asdict(n) for n in self.wake],
-                "comp": self.comp, "uses": self.uses, "last_start": self.last_start,
-                "last_stage": self.last_stage, "steps_used": self.steps_used, "stop_reason": self.stop_reason}  # fmt: skip
+        return {
+            "version": STATE_VERSION,
+            "n_users": self.n_users,
+            "wake": [asdict(n) for n in self.wake],
+            "comp": self.comp,
+            "uses": self.uses,
+            "last_start": self.last_start,
+            "last_stage": self.last_stage,
+            "steps_used": self.steps_used,
+            "stop_reason": self.stop_reason,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> TraversalState:
         if d.get("version") != STATE_VERSION:
             raise ValueError(f"traversal state version {d.get('version')!r}, this code reads {STATE_VERSION}")
-        return cls(n_users=d["n_users"], wake=[WakeNode(**n) for n in d["wake"]], comp=d["comp"], uses=d["uses"],
-                   last_start=d["last_start"], last_stage=d["last_stage"], steps_used=d["steps_used"],
-                   stop_reason=d["stop_reason"])  # fmt: skip
+        return cls(
+            n_users=d["n_users"],
+            wake=[WakeNode(**n) for n in d["wake"]],
+            comp=d["comp"],
+            uses=d["uses"],
+            last_start=d["last_start"],
+            last_stage=d["last_stage"],
+            steps_used=d["steps_used"],
+            stop_reason=d["stop_reason"],
+        )
 
 
 # ====================================================================== the rules (pure functions)
@@ -166,7 +181,7 @@ def reuse_triggered(state: TraversalState, user: int) -> bool:
         return False
     comp = state.comp_array
     base = comp[start, user]
-    for node in state.wake[last + 1:]:
+    for node in state.wake[last + 1 :]:
         if node.user != user and comp[node.index, user] > base:
             return True
     return False
@@ -246,8 +261,16 @@ class Traversal:
     """The CurriPO loop. With ``out_dir`` its state and every checkpoint are saved after each stage,
     and a new Traversal over the same directory resumes where the last finished stage left off."""
 
-    def __init__(self, cfg: TraversalConfig, n_users: int, pi0: ActorCritic, stage_fn: StageFn, probe_fn: ProbeFn,
-                 out_dir: str | os.PathLike | None = None, callback: Callback | None = None):  # fmt: skip
+    def __init__(
+        self,
+        cfg: TraversalConfig,
+        n_users: int,
+        pi0: ActorCritic,
+        stage_fn: StageFn,
+        probe_fn: ProbeFn,
+        out_dir: str | os.PathLike | None = None,
+        callback: Callback | None = None,
+    ):
         self.cfg, self.n_users, self.pi0 = cfg, n_users, pi0
         self.stage_fn, self.probe_fn, self.callback = stage_fn, probe_fn, callback
         self.out_dir = Path(out_dir) if out_dir is not None else None
@@ -282,8 +305,10 @@ class Traversal:
         doc = json.loads((self.out_dir / "state.json").read_text())
         saved = TraversalConfig(**doc["config"])
         if saved != self.cfg:
-            raise ValueError(f"{self.out_dir} holds a traversal with config {saved}, not {self.cfg}; "
-                             "use a fresh directory or the same config to resume")  # fmt: skip
+            raise ValueError(
+                f"{self.out_dir} holds a traversal with config {saved}, not {self.cfg}; "
+                "use a fresh directory or the same config to resume"
+            )
         st = TraversalState.from_dict(doc["state"])
         if st.n_users != self.n_users:
             raise ValueError(f"{self.out_dir} holds a traversal of {st.n_users} users, not {self.n_users}")
@@ -294,9 +319,17 @@ class Traversal:
     def _emit(self, event: str, **kw) -> None:
         if self.callback is not None:
             cov = coverage(self.state.comp_array) if self.state.comp else np.zeros(self.n_users)
-            self.callback({"event": event, "stage": len(self.state.wake) - 1, "steps_used": self.state.steps_used,
-                           "budget_steps": self.cfg.budget_steps, "min_coverage": float(cov.min()),
-                           "mean_coverage": float(cov.mean()), **kw})  # fmt: skip
+            self.callback(
+                {
+                    "event": event,
+                    "stage": len(self.state.wake) - 1,
+                    "steps_used": self.state.steps_used,
+                    "budget_steps": self.cfg.budget_steps,
+                    "min_coverage": float(cov.min()),
+                    "mean_coverage": float(cov.mean()),
+                    **kw,
+                }
+            )
 
     def _add(self, policy: ActorCritic, node: WakeNode) -> None:
         row = np.asarray(self.probe_fn(policy, node.index), dtype=np.float64)
@@ -329,9 +362,16 @@ class Traversal:
             t0 = time.perf_counter()
             policy, steps, info = self.stage_fn(self.policies[sel.start], sel.user, k)
             kl = info.get("kl_ref")
-            node = WakeNode(index=k, parent=sel.start, user=sel.user, stage=k, steps=int(steps), wall_time_s=0.0,
-                            kl_ref=None if kl is None else float(kl),
-                            info={k_: v for k_, v in info.items() if k_ != "kl_ref"})  # fmt: skip
+            node = WakeNode(
+                index=k,
+                parent=sel.start,
+                user=sel.user,
+                stage=k,
+                steps=int(steps),
+                wall_time_s=0.0,
+                kl_ref=None if kl is None else float(kl),
+                info={k_: v for k_, v in info.items() if k_ != "kl_ref"},
+            )
             self._add(policy, node)
             node.wall_time_s = time.perf_counter() - t0
             st.uses[sel.user] += 1
@@ -339,15 +379,26 @@ class Traversal:
             st.last_stage[sel.user] = k
             st.steps_used += int(steps)
             self._save()
-            self._emit("stage_done", user=sel.user, start=sel.start, comp_gain=float(
-                st.comp[k][sel.user] - st.comp[sel.start][sel.user]))
+            self._emit(
+                "stage_done",
+                user=sel.user,
+                start=sel.start,
+                comp_gain=float(st.comp[k][sel.user] - st.comp[sel.start][sel.user]),
+            )
         self._emit("done", stop_reason=st.stop_reason)
         return TraversalResult(st, self.policies, serve(st.comp_array))
 
 
 # ====================================================================== the real stage and probe
-def ppo_stage(task, bank, stats, ppo_cfg: PPOConfig, cfg: TraversalConfig, seed: int,
-              progress: Callable[[dict], None] | None = None) -> StageFn:  # fmt: skip
+def ppo_stage(
+    task,
+    bank,
+    stats,
+    ppo_cfg: PPOConfig,
+    cfg: TraversalConfig,
+    seed: int,
+    progress: Callable[[dict], None] | None = None,
+) -> StageFn:
     """Eq. stage: PPO from pi_{w_k} on r̂_{u_k}, beta * KL to the frozen pi_{w_k} (ppo_cfg.kl_mode's form),
     cfg.stage_steps env steps, seeded by (seed, stage)."""
     from .ppo import train_ppo
@@ -356,16 +407,28 @@ def ppo_stage(task, bank, stats, ppo_cfg: PPOConfig, cfg: TraversalConfig, seed:
     pcfg = replace(ppo_cfg, kl_beta=cfg.beta)
 
     def stage(start: ActorCritic, user: int, k: int) -> tuple[ActorCritic, int, dict]:
-        res = train_ppo(task, user_reward(bank, stats, user), cfg.stage_steps, pcfg, seed=seed * 1000 + k,
-                        init=start, ref=start, progress=progress or False)  # fmt: skip
+        res = train_ppo(
+            task,
+            user_reward(bank, stats, user),
+            cfg.stage_steps,
+            pcfg,
+            seed=seed * 1000 + k,
+            init=start,
+            ref=start,
+            progress=progress or False,
+        )
         rms = res.policy.obs_rms
         if not (np.isfinite(res.policy.theta).all() and np.isfinite(rms.mean).all() and np.isfinite(rms.var).all()):
-            raise FloatingPointError(f"stage {k} (user {user}) produced non-finite policy weights; "
-                                     "the checkpoint is not published")  # fmt: skip
+            raise FloatingPointError(
+                f"stage {k} (user {user}) produced non-finite policy weights; the checkpoint is not published"
+            )
         kls = [x["kl_ref"] for x in res.logs if "kl_ref" in x]
         vel = [x["mean_velocity"] for x in res.logs[-5:]]
-        return res.policy, res.steps, {"kl_ref": float(np.mean(kls)) if kls else None,
-                                       "mean_velocity": float(np.mean(vel)) if vel else None}  # fmt: skip
+        return (
+            res.policy,
+            res.steps,
+            {"kl_ref": float(np.mean(kls)) if kls else None, "mean_velocity": float(np.mean(vel)) if vel else None},
+        )
 
     return stage
 
@@ -395,8 +458,9 @@ def probe_competence(task, bank, stats, cfg: TraversalConfig, seed: int, segment
     from .reward_bank import ecdf
 
     def probe(policy: ActorCritic, index: int) -> np.ndarray:
-        obs, act, seg_alive = probe_segments(task, policy, cfg.probe_episodes, cfg.probe_steps,
-                                             seed * 7919 + index, segment_len)  # fmt: skip
+        obs, act, seg_alive = probe_segments(
+            task, policy, cfg.probe_episodes, cfg.probe_steps, seed * 7919 + index, segment_len
+        )
         scores = bank.segment_scores(obs, act)  # (N, K)
         pct = ecdf(stats, scores) * seg_alive[None, :]
         return pct.mean(axis=1)

@@ -121,9 +121,7 @@ class Population:
         """Inverse of :meth:`to_dict`; missing or unknown keys are an error."""
         keys = {"task", "targets", "eta", "b"}
         if set(data) != keys:
-            raise ValueError(
-                f"Population dict needs exactly the keys {sorted(keys)}, got {sorted(data)}"
-            )
+            raise ValueError(f"Population dict needs exactly the keys {sorted(keys)}, got {sorted(data)}")
         return cls(
             targets=np.asarray(data["targets"], dtype=np.float64),
             eta=np.asarray(data["eta"], dtype=np.float64),
@@ -162,9 +160,7 @@ class FeasibleRegion:
         return inside & self.mask[tuple(cells)]
 
 
-def feasible_region(
-    task: Task, pool_features: np.ndarray, bins: int = 10, min_count: int = 5
-) -> FeasibleRegion:
+def feasible_region(task: Task, pool_features: np.ndarray, bins: int = 10, min_count: int = 5) -> FeasibleRegion:
     """Grid task.user_ranges into ``bins`` per feature; a bin is feasible if at least ``min_count``
     pool segments' mean feature vectors (over their L steps) fall in it. pool_features: (M, L, F)."""
     x = np.asarray(pool_features, dtype=np.float64)
@@ -385,9 +381,7 @@ def make_preferences(
         y = y_oracle.copy()
     else:
         Rm = R[1]
-        y = bpref_labels(
-            np.take_along_axis(Rm, idx0, 1), np.take_along_axis(Rm, idx1, 1), Rm.mean(axis=1), cfg, rng
-        )
+        y = bpref_labels(np.take_along_axis(Rm, idx0, 1), np.take_along_axis(Rm, idx1, 1), Rm.mean(axis=1), cfg, rng)
     return Preferences(idx0.astype(np.int64), idx1.astype(np.int64), y, y_oracle)
 
 

@@ -48,8 +48,9 @@ class StepResult:
 class VecEnv:
     """n_envs copies of one MuJoCo locomotion env, stepped in a tight loop."""
 
-    def __init__(self, spec: EnvSpec | Task, n_envs: int, seed: int, max_episode_steps: int | None = None,
-                 threads: int = 1):  # fmt: skip
+    def __init__(
+        self, spec: EnvSpec | Task, n_envs: int, seed: int, max_episode_steps: int | None = None, threads: int = 1
+    ):
         if isinstance(spec, Task):
             spec = spec.env
         if n_envs < 1:
@@ -121,9 +122,10 @@ class VecEnv:
         lo, hi = HOPPER_HEALTHY_STATE
         state_ok = lo < min(qpos[2:].min(), qvel.min()) and max(qpos[2:].max(), qvel.max()) < hi
         return bool(
-            state_ok and HOPPER_HEALTHY_Z[0] < z < HOPPER_HEALTHY_Z[1]
+            state_ok
+            and HOPPER_HEALTHY_Z[0] < z < HOPPER_HEALTHY_Z[1]
             and HOPPER_HEALTHY_ANGLE[0] < angle < HOPPER_HEALTHY_ANGLE[1]
-        )  # fmt: skip
+        )
 
     def _reset_one(self, i: int) -> np.ndarray:
         d, rng, s = self.datas[i], self.rngs[i], self.spec.reset_noise_scale
@@ -163,7 +165,7 @@ class VecEnv:
         nq, nv = self.nq, self.nv
         for i, d in enumerate(self.datas):
             mujoco.mj_resetData(self.model, d)
-            d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = states[i, :nq], states[i, nq:nq + nv], states[i, nq + nv:]
+            d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = states[i, :nq], states[i, nq : nq + nv], states[i, nq + nv :]
             self._obs[i] = self._get_obs(d)
         self.elapsed[:] = 0
         return self._obs.copy()

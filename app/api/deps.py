@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import secrets
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Annotated, Iterator
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -48,10 +49,15 @@ def resolve_caller(request: Request, cred: HTTPAuthorizationCredentials | None, 
     """Admin, or the user whose token this is (token hash -> id cached in memory; the DB only on a miss,
     through ``session``, or a short-lived one when None)."""
     if cred is None or cred.scheme.lower() != "bearer" or not cred.credentials:
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer token (Authorization: Bearer <token>)",
-                            headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "missing bearer token (Authorization: Bearer <token>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
     # bytes, not str: compare_digest refuses non-ASCII str (a TypeError, i.e. a 500 for "Bearer é")
-    if secrets.compare_digest(cred.credentials.encode("utf-8", "surrogateescape"), request.app.state.admin_token.encode()):
+    if secrets.compare_digest(
+        cred.credentials.encode("utf-8", "surrogateescape"), request.app.state.admin_token.encode()
+    ):
         return Caller(admin=True)
     th = hash_token(cred.credentials)
     cache = request.app.state.token_cache

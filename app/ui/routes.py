@@ -43,7 +43,9 @@ def label_link(user_id: int, request: Request, session: SessionDep, _: AdminDep)
         raise HTTPException(404, f"user {user_id} not found")
     st = request.app.state.settings
     code = secrets.token_urlsafe(24)
-    link = LabelLink(user_id=user_id, code_hash=hash_token(code), expires_at=utcnow() + timedelta(days=st.label_link_days))
+    link = LabelLink(
+        user_id=user_id, code_hash=hash_token(code), expires_at=utcnow() + timedelta(days=st.label_link_days)
+    )
     session.add(link)
     session.commit()
     base = (st.public_url or str(request.base_url)).rstrip("/")
@@ -69,8 +71,15 @@ def open_session(body: SessionBody, request: Request, response: Response, sessio
     # Secure when people reach the service over https: the public URL says so (behind a TLS proxy the
     # request itself is plain http, and proxy headers are not read)
     secure = (st.public_url or str(request.base_url)).lower().startswith("https://")
-    response.set_cookie(COOKIE, token, max_age=int(st.label_session_days * 86400), httponly=True, samesite="strict",
-                        path="/label", secure=secure)  # fmt: skip
+    response.set_cookie(
+        COOKIE,
+        token,
+        max_age=int(st.label_session_days * 86400),
+        httponly=True,
+        samesite="strict",
+        path="/label",
+        secure=secure,
+    )
     return {"user_id": link.user_id, "name": session.get(User, link.user_id).name}
 
 
@@ -91,26 +100,36 @@ def _status(session: Session, user: User) -> dict:
     """Who is labelling, how many pairs they answered, whether their reward model and policy exist."""
     up = user_public(session, user)
     rm, pol = up.reward_model, up.policy
-    return {"user": {"id": up.id, "name": up.name}, "answered": up.label_count,
-            "reward_model": None if rm is None else {"version": rm.version, "accuracy": rm.accuracy},
-            "policy": None if pol is None else {"checkpoint_id": pol.checkpoint_id, "competence": pol.competence}}  # fmt: skip
+    return {
+        "user": {"id": up.id, "name": up.name},
+        "answered": up.label_count,
+        "reward_model": None if rm is None else {"version": rm.version, "accuracy": rm.accuracy},
+        "policy": None if pol is None else {"checkpoint_id": pol.checkpoint_id, "competence": pol.competence},
+    }
 
 
 @router.get("/label/api/next")
 def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
     """This user's oldest unanswered pair, else a new one; with the scene to play and how fast."""
     answered = select(Preference.query_id).where(Preference.user_id == user.id)
-    q = session.exec(select(Query).where(Query.user_id == user.id, Query.id.not_in(answered))
-                     .order_by(Query.id)).first()  # fmt: skip
+    q = session.exec(
+        select(Query).where(Query.user_id == user.id, Query.id.not_in(answered)).order_by(Query.id)
+    ).first()
     if q is None:
         q = draw_query(request, session, user.id)
     pool = request.app.state.pool.get()
     task = pool.task
     renderer = request.app.state.scenes
     pb = playback(float(renderer.model(task).opt.timestep) * task.env.frame_skip, pool.segments.length)
-    return {"query_id": q.id, "segments": [q.seg_a, q.seg_b], "task": task.name,
-            "scene_url": f"/label/scenes/{q.id}.viser", "slowdown": pb.slowdown, "camera": CAMERA,
-            **_status(session, user)}  # fmt: skip
+    return {
+        "query_id": q.id,
+        "segments": [q.seg_a, q.seg_b],
+        "task": task.name,
+        "scene_url": f"/label/scenes/{q.id}.viser",
+        "slowdown": pb.slowdown,
+        "camera": CAMERA,
+        **_status(session, user),
+    }
 
 
 class AnswerBody(BaseModel):
@@ -151,9 +170,11 @@ def page_scene(query_id: int, request: Request, session: SessionDep, user: Label
 # renders a recording's HTML elements, so a crafted link could otherwise play a foreign file with
 # script in it on this origin. Inline script, wasm and blob workers are what viser's single-file
 # client needs; nothing may frame the pages but this origin.
-CSP = ("default-src 'self'; connect-src 'self'; script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval' blob:; "
-       "worker-src 'self' blob:; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
-       "font-src 'self' data:; frame-ancestors 'self'; base-uri 'none'; form-action 'none'")
+CSP = (
+    "default-src 'self'; connect-src 'self'; script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval' blob:; "
+    "worker-src 'self' blob:; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
+    "font-src 'self' data:; frame-ancestors 'self'; base-uri 'none'; form-action 'none'"
+)
 PAGE_HEADERS = {"Content-Security-Policy": CSP, "Referrer-Policy": "no-referrer", "X-Content-Type-Options": "nosniff"}
 
 

@@ -87,9 +87,18 @@ def _add_geom(scene, name: str, model, g: int, color, position, wxyz) -> None:
     if t == G.mjGEOM_PLANE:
         w = 2 * size[0] if size[0] > 0 else 40.0
         h = 2 * size[1] if size[1] > 0 else 40.0
-        scene.add_grid(name, width=float(w), height=float(h), plane="xy", cell_size=0.5, section_size=2.0,
-                       plane_color=(235, 235, 228), plane_opacity=1.0,
-                       section_color=(170, 170, 170), **pose)  # fmt: skip
+        scene.add_grid(
+            name,
+            width=float(w),
+            height=float(h),
+            plane="xy",
+            cell_size=0.5,
+            section_size=2.0,
+            plane_color=(235, 235, 228),
+            plane_opacity=1.0,
+            section_color=(170, 170, 170),
+            **pose,
+        )
     elif t == G.mjGEOM_BOX:
         scene.add_box(name, color=color, dimensions=tuple(2 * size), **pose)
     elif t == G.mjGEOM_SPHERE:
@@ -106,8 +115,13 @@ def _add_geom(scene, name: str, model, g: int, color, position, wxyz) -> None:
         mid = model.geom_dataid[g]
         v0, nv = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
         f0, nf = model.mesh_faceadr[mid], model.mesh_facenum[mid]
-        scene.add_mesh_simple(name, vertices=model.mesh_vert[v0:v0 + nv].copy(), faces=model.mesh_face[f0:f0 + nf].copy(),
-                              color=color, **pose)  # fmt: skip
+        scene.add_mesh_simple(
+            name,
+            vertices=model.mesh_vert[v0 : v0 + nv].copy(),
+            faces=model.mesh_face[f0 : f0 + nf].copy(),
+            color=color,
+            **pose,
+        )
     else:  # hfield, sdf: not in these tasks; still a node, so nothing of the model goes missing silently
         scene.add_box(name, color=color, dimensions=(0.05, 0.05, 0.05), **pose)
 
@@ -127,23 +141,39 @@ def record_pair(server, model, dt: float, qpos_a: np.ndarray, qpos_b: np.ndarray
     scene.add_frame("/floor", show_axes=False)
     for g in range(model.ngeom):
         if model.geom_bodyid[g] == 0:
-            _add_geom(scene, f"/floor/{gname[g]}", model, g, tuple(int(255 * c) for c in model.geom_rgba[g][:3]),
-                      model.geom_pos[g], model.geom_quat[g])  # fmt: skip
+            _add_geom(
+                scene,
+                f"/floor/{gname[g]}",
+                model,
+                g,
+                tuple(int(255 * c) for c in model.geom_rgba[g][:3]),
+                model.geom_pos[g],
+                model.geom_quat[g],
+            )
     handles: dict[str, list] = {}
     for (lane, (side, color)), qpos in zip(LANES.items(), (qpos_a, qpos_b)):
         y = side * LANE_GAP / 2
         scene.add_frame(f"/{lane}", show_axes=False, position=(-float(qpos[0, 0]), y, 0.0))
-        scene.add_label(f"/{lane}/label", lane.upper(), position=(float(qpos[0, 0]), 0.0, 1.1), anchor="bottom-center",
-                        font_screen_scale=1.4)  # fmt: skip
+        scene.add_label(
+            f"/{lane}/label",
+            lane.upper(),
+            position=(float(qpos[0, 0]), 0.0, 1.1),
+            anchor="bottom-center",
+            font_screen_scale=1.4,
+        )
         data.qpos[:] = qpos[0]
         mujoco.mj_forward(model, data)
         hs = []
         for b in range(1, model.nbody):
-            hs.append(scene.add_frame(f"/{lane}/{bname[b]}", show_axes=False, position=data.xpos[b], wxyz=data.xquat[b]))
+            hs.append(
+                scene.add_frame(f"/{lane}/{bname[b]}", show_axes=False, position=data.xpos[b], wxyz=data.xquat[b])
+            )
         for g in range(model.ngeom):
             b = model.geom_bodyid[g]
             if b != 0:
-                _add_geom(scene, f"/{lane}/{bname[b]}/{gname[g]}", model, g, color, model.geom_pos[g], model.geom_quat[g])
+                _add_geom(
+                    scene, f"/{lane}/{bname[b]}/{gname[g]}", model, g, color, model.geom_pos[g], model.geom_quat[g]
+                )
         handles[lane] = hs
     server.initial_camera.position = CAMERA["position"]
     server.initial_camera.look_at = CAMERA["look_at"]
@@ -218,7 +248,7 @@ def decode(blob: bytes) -> dict:
     inner = int.from_bytes(blob[:8], "little")
     raw = zstandard.ZstdDecompressor().decompress(blob[8:], max_output_size=inner)
     n = int.from_bytes(raw[:8], "little")
-    return msgspec.msgpack.decode(raw[8:8 + n])
+    return msgspec.msgpack.decode(raw[8 : 8 + n])
 
 
 def client_index() -> Path:

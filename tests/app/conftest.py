@@ -63,8 +63,15 @@ def db_url(request, tmp_path):
 
 @pytest.fixture
 def settings(db_url, data_dir, tmp_path) -> Settings:
-    return Settings(data_dir=data_dir, artifact_dir=tmp_path / "artifacts", database_url=db_url, task="hc-1d",
-                    pool_profile="tiny", admin_token=ADMIN, max_batch=64)
+    return Settings(
+        data_dir=data_dir,
+        artifact_dir=tmp_path / "artifacts",
+        database_url=db_url,
+        task="hc-1d",
+        pool_profile="tiny",
+        admin_token=ADMIN,
+        max_batch=64,
+    )
 
 
 @pytest.fixture

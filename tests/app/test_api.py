@@ -6,14 +6,13 @@ import json
 
 import numpy as np
 import pytest
+from conftest import ADMIN, auth
 from sqlmodel import Session, func, select
 
 from app.executors import Executors
 from app.jobs import work_loop
 from app.models import Job, Preference, Query, User
 from app.pool_state import PoolState
-
-from conftest import ADMIN, auth
 
 TINY = {"stage_steps": 2048, "budget_steps": 4096, "probe_episodes": 2, "probe_steps": 100, "c_lo": 0.0}
 
@@ -25,8 +24,9 @@ def run_worker(client) -> None:
 
 
 def make_user(client, name="ann", scripted: dict | None = None) -> tuple[int, str]:
-    r = client.post("/users", json={"name": name} if scripted is None else {"name": name, "scripted": scripted},
-                    headers=auth(ADMIN))  # fmt: skip
+    r = client.post(
+        "/users", json={"name": name} if scripted is None else {"name": name, "scripted": scripted}, headers=auth(ADMIN)
+    )
     assert r.status_code == 201, r.text
     return r.json()["id"], r.json()["token"]
 
@@ -40,8 +40,9 @@ def label(client, uid, token, n, target):
         va = np.mean([f[0] for f in client.get(f"/segments/{a}", headers=auth(token)).json()["features"]])
         vb = np.mean([f[0] for f in client.get(f"/segments/{b}", headers=auth(token)).json()["features"]])
         choice = "a" if abs(va - target) < abs(vb - target) else "b"
-        r = client.post(f"/users/{uid}/preferences", json={"query_id": q.json()["query_id"], "choice": choice},
-                        headers=auth(token))
+        r = client.post(
+            f"/users/{uid}/preferences", json={"query_id": q.json()["query_id"], "choice": choice}, headers=auth(token)
+        )
         assert r.status_code == 201, r.text
 
 
@@ -105,7 +106,9 @@ def test_a_non_ascii_bearer_token_is_refused_with_401_not_500(client):
             r = client.get(path, headers={"Authorization": f"Bearer {token}".encode()})
             assert r.status_code == 401, (token, path, r.text)
     uid, _ = make_user(client)
-    r = client.post(f"/users/{uid}/act", json={"observation": [0.0] * 17}, headers={"Authorization": "Bearer é".encode()})
+    r = client.post(
+        f"/users/{uid}/act", json={"observation": [0.0] * 17}, headers={"Authorization": "Bearer é".encode()}
+    )
     assert r.status_code == 401
 
 
@@ -136,7 +139,12 @@ def test_auth(client):
         assert client.get(path).status_code == 401
     listed = client.get("/users", headers=auth(ADMIN)).json()
     assert [u["id"] for u in listed] == [a, b] and listed[0]["label_count"] == 0
-    for bad in ("/jobs?limit=0", "/traversals?limit=x", f"/users/{a}/preferences?limit=0", f"/users/{a}/preferences?offset=-1"):
+    for bad in (
+        "/jobs?limit=0",
+        "/traversals?limit=x",
+        f"/users/{a}/preferences?limit=0",
+        f"/users/{a}/preferences?offset=-1",
+    ):
         r = client.get(bad, headers=auth(ADMIN))
         assert r.status_code == 422 and "detail" in r.json(), (bad, r.text)
     assert client.get(f"/users/{a}/label-link", headers=auth(ta)).status_code == 403
@@ -180,7 +188,9 @@ def test_preferences_idempotent_conflict_and_bad_input(client):
     listed = client.get(url, headers=auth(tok)).json()  # the user's own answers, oldest first
     assert [(p["query_id"], p["choice"]) for p in listed] == [(q1["query_id"], "equal"), (q2["query_id"], "skip")]
     assert listed[0]["segments"] == q1["segments"]
-    assert [p["query_id"] for p in client.get(url + "?offset=1&limit=5", headers=auth(ADMIN)).json()] == [q2["query_id"]]
+    assert [p["query_id"] for p in client.get(url + "?offset=1&limit=5", headers=auth(ADMIN)).json()] == [
+        q2["query_id"]
+    ]
     # bad training / traversal requests
     assert client.post("/reward-models/train", json={"user_ids": [999]}, headers=auth(ADMIN)).status_code == 404
     assert client.post("/reward-models/train", json={"user_ids": "all"}, headers=auth(ADMIN)).status_code == 422
@@ -189,8 +199,11 @@ def test_preferences_idempotent_conflict_and_bad_input(client):
     r = client.post("/traversals", json={"params": {"q": 0}}, headers=auth(ADMIN))
     assert r.status_code == 422
     for huge in ("Infinity", "1e999", "NaN", "101.0"):  # a KL weight the maths cannot hold: 422, no job
-        r = client.post("/traversals", content=f'{{"params": {{"beta": {huge}}}}}',
-                        headers={**auth(ADMIN), "Content-Type": "application/json"})  # fmt: skip
+        r = client.post(
+            "/traversals",
+            content=f'{{"params": {{"beta": {huge}}}}}',
+            headers={**auth(ADMIN), "Content-Type": "application/json"},
+        )
         assert r.status_code == 422, (huge, r.text)
     assert client.post("/traversals", json={}, headers=auth(ADMIN)).status_code == 409  # no bank yet
     assert count(client, Job) == 0
@@ -228,25 +241,42 @@ def test_act_rejects_bad_observations(client):
     assert f"curripo_act_fast_path_total {n_fast}" in client.get("/metrics").text
 
     # every bad input, on warm caches, is still answered by the route (the fast path declines)
-    for body in ({"observation": [0.0] * 16}, {"observation": [0.0] * 18}, {"observation": ["a"] * 17},
-                 {"observations": [[0.0] * 17, [0.0] * 3]}, {}, {"observation": [0.0] * 17, "observations": []},
-                 {"observations": [[0.0] * 17] * 65}, {"observation": [0.0] * 17, "deterministic": "yes"}):
+    for body in (
+        {"observation": [0.0] * 16},
+        {"observation": [0.0] * 18},
+        {"observation": ["a"] * 17},
+        {"observations": [[0.0] * 17, [0.0] * 3]},
+        {},
+        {"observation": [0.0] * 17, "observations": []},
+        {"observations": [[0.0] * 17] * 65},
+        {"observation": [0.0] * 17, "deterministic": "yes"},
+    ):
         r = client.post(url, json=body, headers=auth(tok))
         assert 400 <= r.status_code < 500 and "detail" in r.json(), (body, r.text)
     for bad in (b"NaN", b"Infinity", b"-Infinity"):
         raw = b'{"observation": [' + b", ".join([b"0.0"] * 16 + [bad]) + b"]}"
         r = client.post(url, content=raw, headers={**auth(tok), "Content-Type": "application/json"})
         assert r.status_code == 422 and "NaN or infinity" in r.json()["detail"], r.text
-    for raw, ctype in ((b'{"observation": [0.0', "application/json"), (b"[1, 2]", "application/json"),
-                       (json.dumps({"observation": [0.0] * 17}).encode(), "text/plain"),
-                       (json.dumps({"observation": [True] * 17}).encode(), "application/json"),
-                       (json.dumps({"observation": [0.0] * 17, "extra": 1}).encode(), "application/json")):
+    for raw, ctype in (
+        (b'{"observation": [0.0', "application/json"),
+        (b"[1, 2]", "application/json"),
+        (json.dumps({"observation": [0.0] * 17}).encode(), "text/plain"),
+        (json.dumps({"observation": [True] * 17}).encode(), "application/json"),
+        (json.dumps({"observation": [0.0] * 17, "extra": 1}).encode(), "application/json"),
+    ):
         r = client.post(url, content=raw, headers={**auth(tok), "Content-Type": ctype})
         assert 400 <= r.status_code < 500 and "detail" in r.json(), (raw, r.text)
     # what the route would refuse, the fast path must not answer: it declines and the route refuses
     good = json.dumps({"observation": obs}).encode()
-    r = client.post(url, content=good, headers=[("Authorization", "Bearer not-a-token"), ("Authorization", f"Bearer {tok}"),
-                                                ("Content-Type", "application/json")])  # fmt: skip
+    r = client.post(
+        url,
+        content=good,
+        headers=[
+            ("Authorization", "Bearer not-a-token"),
+            ("Authorization", f"Bearer {tok}"),
+            ("Content-Type", "application/json"),
+        ],
+    )
     assert r.status_code == 401  # the first Authorization header counts, as in Starlette
     r = client.post(url, content=good, headers={**auth(tok), "Content-Type": "application/jsonx"})
     assert r.status_code == 422
@@ -312,8 +342,11 @@ def test_scripted_user_with_a_bad_profile_answers_422_and_writes_nothing(client)
             raw = f'{{"name": "bot", "scripted": {{"target": [{t}], "eta": [{e}], "bandwidth": {b}}}}}'
             r = client.post("/users", content=raw.encode(), headers={**auth(ADMIN), "Content-Type": "application/json"})
             assert r.status_code == 422, (raw, r.text)
-    r = client.post("/users", json={"name": "bot", "scripted": {**PROFILE, "target": [1.0, 2.0], "eta": [0.5, 1]}},
-                    headers=auth(ADMIN))  # fmt: skip
+    r = client.post(
+        "/users",
+        json={"name": "bot", "scripted": {**PROFILE, "target": [1.0, 2.0], "eta": [0.5, 1]}},
+        headers=auth(ADMIN),
+    )
     assert "1 value(s) each" in r.json()["detail"] and "velocity" in r.json()["detail"], r.text
     assert count(client, User) == 0  # nothing written by a rejected request
     _, tok = make_user(client, "ann")  # a user may not create users, scripted or not
@@ -342,8 +375,12 @@ def stored_tables(client, tid: int) -> tuple[list[int], list[int], np.ndarray, n
 
     with Session(client.app.state.engine) as s:
         users = list(s.get(Traversal, tid).user_ids)
-        cks = [c.id for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)
-                                    .order_by(Checkpoint.wake_index)).all()]  # fmt: skip
+        cks = [
+            c.id
+            for c in s.exec(
+                select(Checkpoint).where(Checkpoint.traversal_id == tid).order_by(Checkpoint.wake_index)
+            ).all()
+        ]
         comp, g = np.full((len(cks), len(users)), np.nan), np.full((len(cks), len(users)), np.nan)
         for row in s.exec(select(Competence).where(Competence.checkpoint_id.in_(cks))).all():
             w, u = cks.index(row.checkpoint_id), users.index(row.user_id)
@@ -352,13 +389,12 @@ def stored_tables(client, tid: int) -> tuple[list[int], list[int], np.ndarray, n
 
 
 def test_traversal_over_scripted_users_stores_g_of_every_checkpoint_and_reports_their_agreement(client):
+    from app.ground_truth import checkpoint_g
+    from app.models import Checkpoint
     from curripo_core.metrics import policy_agreement
     from curripo_core.policy import load_checkpoint
     from curripo_core.tasks import get_task
     from curripo_core.users import Population
-
-    from app.ground_truth import checkpoint_g
-    from app.models import Checkpoint
 
     bots = []
     for name, target in (("bot0", 0.0), ("bot1", 1.0)):

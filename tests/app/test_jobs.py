@@ -11,17 +11,27 @@ import time
 
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
+from conftest import ADMIN, auth
 from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
+from test_api import TINY, label, make_user, run_worker
 
 from app.db import make_engine, upgrade
 from app.jobs import Superseded, claim, enqueue, requeue_stale, run_one
 from app.models import Checkpoint, Competence, Job  # importing app.models registers every table for the drift check
-from conftest import ADMIN, auth
-from test_api import TINY, label, make_user, run_worker
 
-TABLES = {"user", "segment", "query", "preference", "rewardmodel", "job", "traversal", "checkpoint", "competence",
-          "assignment"}
+TABLES = {
+    "user",
+    "segment",
+    "query",
+    "preference",
+    "rewardmodel",
+    "job",
+    "traversal",
+    "checkpoint",
+    "competence",
+    "assignment",
+}
 
 
 def test_migrations_from_empty_to_head_without_drift(db_url):
@@ -174,21 +184,29 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
     client.post("/reward-models/train", json={}, headers=auth(ADMIN))
     run_worker(client)
     r = client.post("/traversals", json={"params": {**TINY, "budget_steps": 3 * 2048}}, headers=auth(ADMIN)).json()
-    env = dict(os.environ, CURRIPO_DATA_DIR=str(settings.data_dir), CURRIPO_ARTIFACT_DIR=str(settings.artifact_dir),
-               CURRIPO_DATABASE_URL=settings.db_url, CURRIPO_POOL_PROFILE="tiny", CURRIPO_ADMIN_TOKEN=ADMIN)
+    env = dict(
+        os.environ,
+        CURRIPO_DATA_DIR=str(settings.data_dir),
+        CURRIPO_ARTIFACT_DIR=str(settings.artifact_dir),
+        CURRIPO_DATABASE_URL=settings.db_url,
+        CURRIPO_POOL_PROFILE="tiny",
+        CURRIPO_ADMIN_TOKEN=ADMIN,
+    )
     eng = client.app.state.engine
 
     def stages() -> list[Checkpoint]:
         with Session(eng) as s:
-            return s.exec(select(Checkpoint).where(Checkpoint.traversal_id == r["traversal_id"])
-                          .order_by(Checkpoint.wake_index)).all()
+            return s.exec(
+                select(Checkpoint).where(Checkpoint.traversal_id == r["traversal_id"]).order_by(Checkpoint.wake_index)
+            ).all()
 
     def g_of_a() -> dict[int, float | None]:
         with Session(eng) as s:
             return dict(s.exec(select(Competence.checkpoint_id, Competence.g).where(Competence.user_id == a_id)).all())
 
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "worker"], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "worker"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.time() + 240
     while len(stages()) < 2 and time.time() < deadline:  # pi_0 and stage 1 recorded
         time.sleep(0.2)

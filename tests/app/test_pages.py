@@ -15,6 +15,7 @@ from types import SimpleNamespace
 import httpx
 import numpy as np
 import pytest
+from conftest import ADMIN, auth
 from sqlmodel import Session, select
 
 from app.executors import Executors
@@ -24,12 +25,17 @@ from app.models import LabelSession, Query
 from app.pool_state import PoolState
 from app.settings import Settings
 from app.ui.scene import node_names
-from conftest import ADMIN, auth
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
-FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-         "--disable-sync", "--no-first-run"]  # fmt: skip  (software WebGL works with these)
+FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]  # software WebGL works with these
 
 try:
     import playwright.sync_api  # noqa: F401
@@ -37,7 +43,9 @@ try:
     _missing = None if Path(CHROMIUM).exists() else f"no Chromium at {CHROMIUM} (Debian package `chromium`)"
 except ImportError:
     _missing = "the playwright Python package is not installed"
-pytestmark = pytest.mark.skipif(_missing is not None, reason=f"browser tests skipped: {_missing}; `make test` installs both")
+pytestmark = pytest.mark.skipif(
+    _missing is not None, reason=f"browser tests skipped: {_missing}; `make test` installs both"
+)
 
 
 def _free_port() -> int:
@@ -51,8 +59,14 @@ def live(data_dir, tmp_path_factory):
     import uvicorn
 
     tmp = tmp_path_factory.mktemp("pages")
-    st = Settings(data_dir=data_dir, artifact_dir=tmp / "artifacts", database_url=f"sqlite:///{tmp / 'curripo.db'}",
-                  task="hc-1d", pool_profile="tiny", admin_token=ADMIN)  # fmt: skip
+    st = Settings(
+        data_dir=data_dir,
+        artifact_dir=tmp / "artifacts",
+        database_url=f"sqlite:///{tmp / 'curripo.db'}",
+        task="hc-1d",
+        pool_profile="tiny",
+        admin_token=ADMIN,
+    )
     app = create_app(st)
     port = _free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
@@ -104,7 +118,8 @@ def scene_frame(page, live):
     frame.wait_for_function(
         """(names) => { const t = window.__viserSceneTree; if (!t) return false;
                         const s = t.getState(); return names.every((n) => n in s); }""",
-        arg=expected, timeout=90_000,
+        arg=expected,
+        timeout=90_000,
     )
     return frame, expected
 
@@ -224,12 +239,19 @@ def test_label_api_unhappy_paths(live):
     scene = sa.get(f"/label/scenes/{qa}.viser")
     assert scene.status_code == 200 and len(scene.content) > 1000
     before = prefs(live, ub)
-    for body, code in (({"query_id": qa, "choice": "a"}, 404), ({"query_id": qa, "choice": "left"}, 422),
-                       ({"query_id": "1", "choice": "a"}, 422)):  # fmt: skip
+    for body, code in (
+        ({"query_id": qa, "choice": "a"}, 404),
+        ({"query_id": qa, "choice": "left"}, 422),
+        ({"query_id": "1", "choice": "a"}, 422),
+    ):
         r = sb.post("/label/api/answer", json=body)
         assert r.status_code == code and "detail" in r.json(), r.text
-    assert sa.post("/label/api/answer", content=b'{"query_id": %d, "choice": "a"}' % qa,
-                   headers={"Content-Type": "text/plain"}).status_code == 422  # a form post's type: refused
+    assert (
+        sa.post(
+            "/label/api/answer", content=b'{"query_id": %d, "choice": "a"}' % qa, headers={"Content-Type": "text/plain"}
+        ).status_code
+        == 422
+    )  # a form post's type: refused
     assert prefs(live, ub) == before and prefs(live, ua) == []
     assert sa.post("/label/api/answer", json={"query_id": qa, "choice": "equal"}).status_code == 201
     assert sa.post("/label/api/answer", json={"query_id": qa, "choice": "a"}).status_code == 409
@@ -250,8 +272,10 @@ def test_dashboard_shows_users_jobs_the_wake_tree_and_g_beside_c_for_scripted_us
         uid, tok, _ = new_user(live, name, {"target": [target], "eta": [0.5], "bandwidth": 1.0} if scripted else None)
         for _ in range(8):
             q = c.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()
-            v = [np.mean([f[0] for f in c.get(f"/segments/{s}", headers=auth(tok)).json()["features"]])
-                 for s in q["segments"]]  # fmt: skip
+            v = [
+                np.mean([f[0] for f in c.get(f"/segments/{s}", headers=auth(tok)).json()["features"]])
+                for s in q["segments"]
+            ]
             choice = "a" if abs(v[0] - target) < abs(v[1] - target) else "b"
             c.post(f"/users/{uid}/preferences", json={"query_id": q["query_id"], "choice": choice}, headers=auth(tok))
         users.append(uid)
@@ -295,7 +319,7 @@ def test_dashboard_shows_users_jobs_the_wake_tree_and_g_beside_c_for_scripted_us
         ag = trav["agreement"]
         assert ag["user_ids"] == [hana]
         for uid in users:
-            cells = page.locator(f'#comp tr[data-user="{uid}"] td.num').all_inner_texts()[:len(trav["wake"])]
+            cells = page.locator(f'#comp tr[data-user="{uid}"] td.num').all_inner_texts()[: len(trav["wake"])]
             for ck, text in zip(trav["wake"], cells):
                 want = trav["competence"][str(ck["checkpoint_id"])][str(uid)]
                 got = cell_numbers(text)

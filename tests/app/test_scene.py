@@ -60,8 +60,14 @@ def test_every_geom_type_becomes_its_node_in_both_lanes(renderer):
     blob = renderer._record(model, 0.05, qa, qb)
     got = names_by_type(blob)
     assert set(node_names(model)) <= set(got)
-    kinds = {"b": "BoxMessage", "s": "IcosphereMessage", "c": "CylinderMessage", "k": "MeshMessage",
-             "e": "MeshMessage", "m": "MeshMessage"}  # fmt: skip
+    kinds = {
+        "b": "BoxMessage",
+        "s": "IcosphereMessage",
+        "c": "CylinderMessage",
+        "k": "MeshMessage",
+        "e": "MeshMessage",
+        "m": "MeshMessage",
+    }
     for lane in ("left", "right"):
         for g, kind in kinds.items():
             body = "child" if g in "em" else "root"

@@ -37,8 +37,28 @@ def test_pool_build_json(data_dir):
 
 
 def test_bank_fit_json(data_dir):
-    p = run(["bank", "fit", "--task", "hc-1d", "--users", "3", "--feedback", "noisy", "--seed", "1",
-             "--profile", "tiny", "--pairs", "200", "--max-steps", "200", "--json"], data_dir)
+    p = run(
+        [
+            "bank",
+            "fit",
+            "--task",
+            "hc-1d",
+            "--users",
+            "3",
+            "--feedback",
+            "noisy",
+            "--seed",
+            "1",
+            "--profile",
+            "tiny",
+            "--pairs",
+            "200",
+            "--max-steps",
+            "200",
+            "--json",
+        ],
+        data_dir,
+    )
     out = json.loads(p.stdout)
     assert out["users"] == 3 and len(out["accuracy"]) == 3
     assert all(0.0 <= a <= 1.0 for a in out["accuracy"])
@@ -73,14 +93,43 @@ def test_bad_input_is_a_clear_error(data_dir, args, needle):
     assert p.stdout == ""
 
 
-RESULT_KEYS = {"config", "method", "task", "users", "feedback", "seed", "W_util", "W_nash", "W_egal", "per_user",
-               "env_steps", "wall_time_s"}
+RESULT_KEYS = {
+    "config",
+    "method",
+    "task",
+    "users",
+    "feedback",
+    "seed",
+    "W_util",
+    "W_nash",
+    "W_egal",
+    "per_user",
+    "env_steps",
+    "wall_time_s",
+}
 
 
 def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     out = tmp_path / "runs"
-    p = run(["run", "--task", "hc-1d", "--users", "3", "--method", "curripo", "--profile", "tiny", "--out", str(out),
-             "--set", "c_lo=0.0", "--json"], data_dir)
+    p = run(
+        [
+            "run",
+            "--task",
+            "hc-1d",
+            "--users",
+            "3",
+            "--method",
+            "curripo",
+            "--profile",
+            "tiny",
+            "--out",
+            str(out),
+            "--set",
+            "c_lo=0.0",
+            "--json",
+        ],
+        data_dir,
+    )
     res = json.loads(p.stdout)
     assert set(res) >= RESULT_KEYS | {"wake", "stop_reason"}
     assert res["method"] == "curripo" and res["stop_reason"] == "budget" and res["config"]["traversal"]["c_lo"] == 0.0
@@ -94,15 +143,66 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     assert len(agr["per_user"]) == 3 and agr["checkpoints"] == len(res["wake"])
     assert len(agr["serve_regret"]) == 3 and all(r >= 0 for r in agr["serve_regret"])
     # the same out and name with another bank would resume this run's checkpoints: refused
-    clash = run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(out),
-                 "--set", "c_lo=0.0", "--bank", "stop=target"], data_dir, check=False)
+    clash = run(
+        [
+            "run",
+            "--task",
+            "hc-1d",
+            "--users",
+            "3",
+            "--profile",
+            "tiny",
+            "--out",
+            str(out),
+            "--set",
+            "c_lo=0.0",
+            "--bank",
+            "stop=target",
+        ],
+        data_dir,
+        check=False,
+    )
     assert clash.returncode == 2 and "another setting" in clash.stderr
     # the same command again resumes the finished traversal: same wake, nothing retrained
-    again = json.loads(run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(out),
-                            "--set", "c_lo=0.0", "--json"], data_dir).stdout)
+    again = json.loads(
+        run(
+            [
+                "run",
+                "--task",
+                "hc-1d",
+                "--users",
+                "3",
+                "--profile",
+                "tiny",
+                "--out",
+                str(out),
+                "--set",
+                "c_lo=0.0",
+                "--json",
+            ],
+            data_dir,
+        ).stdout
+    )
     assert again["wake"] == res["wake"]
-    rm = json.loads(run(["run", "--task", "hc-1d", "--users", "3", "--method", "rm", "--profile", "tiny",
-                         "--out", str(out), "--json"], data_dir).stdout)
+    rm = json.loads(
+        run(
+            [
+                "run",
+                "--task",
+                "hc-1d",
+                "--users",
+                "3",
+                "--method",
+                "rm",
+                "--profile",
+                "tiny",
+                "--out",
+                str(out),
+                "--json",
+            ],
+            data_dir,
+        ).stdout
+    )
     assert set(rm) >= RESULT_KEYS and "served_from_pool" in rm and "wake" not in rm
     assert rm["env_steps"] == 3 * 2048
     rep = json.loads(run(["report", str(out), "--json"], data_dir).stdout)
@@ -111,21 +211,27 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     assert all(os.path.getsize(f) > 1000 for f in rep["figures"]) and len(rep["figures"]) == 2
 
 
-@pytest.mark.parametrize("args, msg", [
-    (["--method", "dpo"], "unknown method"),
-    (["--feedback", "loud"], "unknown feedback"),
-    (["--profile", "huge"], "unknown profile"),
-    (["--set", "c_low=0.5"], "unknown traversal field"),
-    (["--set", "c_lo"], "field=value"),
-    (["--method", "rm", "--set", "q=1"], "traversal methods only"),
-    (["--set", "q=0"], "q must be"),
-    (["--method", "random-order"], "run --method curripo first"),
-    (["--bank", "widht=3"], "unknown BankConfig field"),
-    (["--bank", "stop=early"], "stop must be"),
-])
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (["--method", "dpo"], "unknown method"),
+        (["--feedback", "loud"], "unknown feedback"),
+        (["--profile", "huge"], "unknown profile"),
+        (["--set", "c_low=0.5"], "unknown traversal field"),
+        (["--set", "c_lo"], "field=value"),
+        (["--method", "rm", "--set", "q=1"], "traversal methods only"),
+        (["--set", "q=0"], "q must be"),
+        (["--method", "random-order"], "run --method curripo first"),
+        (["--bank", "widht=3"], "unknown BankConfig field"),
+        (["--bank", "stop=early"], "stop must be"),
+    ],
+)
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
-    p = run(["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(tmp_path)] + args,
-            data_dir, check=False)
+    p = run(
+        ["run", "--task", "hc-1d", "--users", "3", "--profile", "tiny", "--out", str(tmp_path)] + args,
+        data_dir,
+        check=False,
+    )
     assert p.returncode == 2 and msg in p.stderr
     assert not list(tmp_path.iterdir())  # nothing written
 
@@ -138,8 +244,13 @@ def test_report_of_an_empty_directory_fails(data_dir, tmp_path):
 def test_curriculum_of_follows_parents():
     from curripo_core.experiments import curriculum_of
 
-    wake = [{"parent": None, "user": None}, {"parent": 0, "user": 4}, {"parent": 1, "user": 2},
-            {"parent": 0, "user": 7}, {"parent": 2, "user": 9}]
+    wake = [
+        {"parent": None, "user": None},
+        {"parent": 0, "user": 4},
+        {"parent": 1, "user": 2},
+        {"parent": 0, "user": 7},
+        {"parent": 2, "user": 9},
+    ]
     assert curriculum_of(wake, 4) == [4, 2, 9]
     assert curriculum_of(wake, 3) == [7]
     assert curriculum_of(wake, 0) == []

@@ -54,9 +54,15 @@ def _traversal(setting, out_dir=None, callback=None):
     ppo_cfg = PPOConfig(n_steps=64)
     cfg = TraversalConfig(c_lo=0.0, stage_steps=512, budget_steps=1536, probe_episodes=2, probe_steps=100)
     pi0 = make_pi0(fit.bank.obs_dim, fit.bank.act_dim, ppo_cfg, seed=0)
-    return Traversal(cfg, pop.n_users, pi0, ppo_stage(pool.task, fit.bank, stats, ppo_cfg, cfg, seed=0),
-                     probe_competence(pool.task, fit.bank, stats, cfg, 0, pool.segments.length),
-                     out_dir=out_dir, callback=callback)
+    return Traversal(
+        cfg,
+        pop.n_users,
+        pi0,
+        ppo_stage(pool.task, fit.bank, stats, ppo_cfg, cfg, seed=0),
+        probe_competence(pool.task, fit.bank, stats, cfg, 0, pool.segments.length),
+        out_dir=out_dir,
+        callback=callback,
+    )
 
 
 def test_real_traversal_resumes_after_a_kill_with_the_same_result(setting, tmp_path):

@@ -7,8 +7,19 @@ import numpy as np
 import pytest
 
 from curripo_core.config import POOL_PROFILES
-from curripo_core.pool import (bin_counts, build_pool, collect_segments, coverage, coverage_edges, load_pool,
-                               locate_pool, pool_key, pool_path, segment_velocity, stratify)
+from curripo_core.pool import (
+    bin_counts,
+    build_pool,
+    collect_segments,
+    coverage,
+    coverage_edges,
+    load_pool,
+    locate_pool,
+    pool_key,
+    pool_path,
+    segment_velocity,
+    stratify,
+)
 from curripo_core.tasks import get_task
 
 

@@ -56,8 +56,9 @@ def _torch_loss(pol: ActorCritic, cfg: PPOConfig, x, a, old_logp, adv, ret, mu_r
     loss = pg + cfg.vf_coef * ((v - torch.tensor(ret, dtype=torch.float64)) ** 2).mean()
     loss = loss - cfg.ent_coef * dist.entropy().sum(-1).mean()
     if cfg.kl_mode == "loss" and cfg.kl_beta > 0:
-        ref = torch.distributions.Normal(torch.tensor(mu_ref, dtype=torch.float64),
-                                         torch.tensor(ref_log_std, dtype=torch.float64).exp())
+        ref = torch.distributions.Normal(
+            torch.tensor(mu_ref, dtype=torch.float64), torch.tensor(ref_log_std, dtype=torch.float64).exp()
+        )
         loss = loss + cfg.kl_beta * torch.distributions.kl_divergence(dist, ref).sum(-1).mean()
     loss.backward()
     return {k: t.grad.numpy() for k, t in P.items()}
@@ -145,8 +146,11 @@ def test_served_policy_acts_as_the_policy():
     served = ServedPolicy(pol)
     obs = np.random.default_rng(0).standard_normal((64, 17)) * np.geomspace(0.1, 1e3, 17)
     np.testing.assert_allclose(served.act(obs), pol.act(obs, deterministic=True), atol=1e-6)
-    np.testing.assert_allclose(served.act(obs, np.random.default_rng(3), deterministic=False),
-                               pol.act(obs, np.random.default_rng(3)), atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        served.act(obs, np.random.default_rng(3), deterministic=False),
+        pol.act(obs, np.random.default_rng(3)),
+        atol=1e-6,
+    )
     assert np.abs(served.act(obs)).max() <= 1.0
     pol.theta[:] = 0  # a frozen copy: later training of the source does not leak into what is served
     assert not np.allclose(served.act(obs), pol.act(obs, deterministic=True))

@@ -8,13 +8,25 @@ from curripo_core.report import write_report
 
 
 def result(method, seed, W, task="hc-1d", users=12, wake=False):
-    r = {"method": method, "task": task, "users": users, "feedback": "oracle", "seed": seed, "W_util": W,
-         "W_nash": W / 2, "W_egal": W / 4, "wall_time_s": 3600.0, "env_steps": 1_000_000, "config": {},
-         "per_user": [{"target": 0.5, "G": W, "checkpoint": 0}, {"target": 3.0, "G": W, "checkpoint": 1}]}
+    r = {
+        "method": method,
+        "task": task,
+        "users": users,
+        "feedback": "oracle",
+        "seed": seed,
+        "W_util": W,
+        "W_nash": W / 2,
+        "W_egal": W / 4,
+        "wall_time_s": 3600.0,
+        "env_steps": 1_000_000,
+        "config": {},
+        "per_user": [{"target": 0.5, "G": W, "checkpoint": 0}, {"target": 3.0, "G": W, "checkpoint": 1}],
+    }
     if wake:
-        r["wake"] = [{"checkpoint": 0, "parent": None, "user": None, "stage": 0, "target": None},
-                     {"checkpoint": 1, "parent": 0, "user": 1, "stage": 1, "target": 3.0, "G_user": W,
-                      "G_user_at_parent": 0.0}]
+        r["wake"] = [
+            {"checkpoint": 0, "parent": None, "user": None, "stage": 0, "target": None},
+            {"checkpoint": 1, "parent": 0, "user": 1, "stage": 1, "target": 3.0, "G_user": W, "G_user_at_parent": 0.0},
+        ]
         r["stop_reason"], r["mean_kl_ref"] = "budget", 0.5
     if method == "rm":
         r["served_from_pool"] = {"W_util": W + 0.1}
@@ -24,14 +36,36 @@ def result(method, seed, W, task="hc-1d", users=12, wake=False):
 
 
 def test_report_tables_and_figures(tmp_path):
-    runs = [result("curripo", 0, 0.5, wake=True), result("curripo", 1, 0.3, wake=True), result("rm", 0, 0.2),
-            result("no-kl", 0, 0.25, wake=True), result("curripo-clo0.3", 0, 0.4, wake=True)]
+    runs = [
+        result("curripo", 0, 0.5, wake=True),
+        result("curripo", 1, 0.3, wake=True),
+        result("rm", 0, 0.2),
+        result("no-kl", 0, 0.25, wake=True),
+        result("curripo-clo0.3", 0, 0.4, wake=True),
+    ]
     for i, r in enumerate(runs):
         (tmp_path / f"r{i}.json").write_text(json.dumps(r))
-    (tmp_path / "ro.json").write_text(json.dumps({
-        "method": "random-order", "task": "hc-1d", "users": 12, "feedback": "oracle", "seed": 0,
-        "targets": [{"user": 1, "target": 3.0, "curriculum": [0, 2, 1], "order": [2, 0, 1], "G_curripo": 0.5,
-                     "G_random_order": 0.1}]}))
+    (tmp_path / "ro.json").write_text(
+        json.dumps(
+            {
+                "method": "random-order",
+                "task": "hc-1d",
+                "users": 12,
+                "feedback": "oracle",
+                "seed": 0,
+                "targets": [
+                    {
+                        "user": 1,
+                        "target": 3.0,
+                        "curriculum": [0, 2, 1],
+                        "order": [2, 0, 1],
+                        "G_curripo": 0.5,
+                        "G_random_order": 0.1,
+                    }
+                ],
+            }
+        )
+    )
     (tmp_path / "state").mkdir()
     (tmp_path / "state" / "state.json").write_text("{}")  # sub-directories are not results
     (tmp_path / "other.json").write_text(json.dumps({"unrelated": True}))

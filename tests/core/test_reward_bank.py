@@ -55,8 +55,17 @@ def _prefs(pool: Segments, w: np.ndarray, p: int = 400, seed: int = 2) -> Prefer
     return Preferences(idx0=idx0, idx1=idx1, y=y.copy(), y_oracle=y.copy())
 
 
-CFG = BankConfig(hidden=32, n_layers=2, held_out=0.25, batch_pairs=32, learning_rate=3e-3, max_steps=800,
-                 eval_every=100, target_accuracy=0.9, stop="target")  # the paper's rule; plateau tested apart
+CFG = BankConfig(
+    hidden=32,
+    n_layers=2,
+    held_out=0.25,
+    batch_pairs=32,
+    learning_rate=3e-3,
+    max_steps=800,
+    eval_every=100,
+    target_accuracy=0.9,
+    stop="target",
+)  # the paper's rule; plateau tested apart
 
 
 @pytest.fixture(scope="module")
@@ -262,8 +271,11 @@ def test_zscore_over_pool_is_standardised(linear_fit):
 
 
 def test_ecdf_hand_case():
-    stats = BankStats(mu=np.zeros(2), sigma=np.ones(2),
-                      sorted_scores=np.array([[1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 2.0, 5.0]], np.float32))
+    stats = BankStats(
+        mu=np.zeros(2),
+        sigma=np.ones(2),
+        sorted_scores=np.array([[1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 2.0, 5.0]], np.float32),
+    )
     q = np.array([[0.0, 1.0, 2.5, 4.0, 9.0], [0.5, 1.0, 1.5, 5.0, 4.9]], np.float32)
     got = ecdf(stats, q)
     np.testing.assert_allclose(got, [[0, 0.25, 0.5, 1, 1], [0, 0.5, 0.5, 1, 0.75]])
@@ -309,8 +321,12 @@ def test_save_load_round_trip(tmp_path, linear_fit):
     save_bank(tmp_path / "bare.safetensors", res.bank.user(1))
     b1, s1, m1 = load_bank(tmp_path / "bare.safetensors")
     assert s1 is None and m1 == {} and b1.n_users == 1
-    np.testing.assert_allclose(b1.segment_scores(pool.obs, pool.act)[0],  # other N: other matmul blocking
-                               res.bank.segment_scores(pool.obs, pool.act)[1], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        b1.segment_scores(pool.obs, pool.act)[0],  # other N: other matmul blocking
+        res.bank.segment_scores(pool.obs, pool.act)[1],
+        rtol=1e-5,
+        atol=1e-5,
+    )
     with pytest.raises(TypeError):
         save_bank(tmp_path / "x.safetensors", res.bank, meta={"bad": object()})
 

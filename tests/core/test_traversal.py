@@ -28,8 +28,10 @@ def state_from(comp, users=None, parents=None, uses=None, last_start=None, last_
     W, N = comp.shape
     users = users or [None] + [0] * (W - 1)
     parents = parents or [None] + list(range(W - 1))
-    wake = [WakeNode(index=i, parent=parents[i], user=users[i], stage=i, steps=0 if i == 0 else 10, wall_time_s=0.0)
-            for i in range(W)]
+    wake = [
+        WakeNode(index=i, parent=parents[i], user=users[i], stage=i, steps=0 if i == 0 else 10, wall_time_s=0.0)
+        for i in range(W)
+    ]
     st = TraversalState(n_users=N, wake=wake, comp=comp.tolist(), steps_used=steps_used)
     if uses is not None:
         st.uses, st.last_start, st.last_stage = list(uses), list(last_start), list(last_stage)
@@ -58,8 +60,9 @@ def test_ties_toward_most_recent_checkpoint():
 def test_branches_from_an_older_checkpoint():
     # node 2 (the newest) is worse for user 1 than node 1: CurriPO starts there, Chain from the newest.
     comp = [[0.6, 0.2, 0.0], [0.9, 0.7, 0.1], [0.95, 0.3, 0.65]]
-    st = state_from(comp, users=[None, 0, 2], parents=[None, 0, 1], uses=[1, 0, 1], last_start=[0, None, 1],
-                    last_stage=[1, None, 2])
+    st = state_from(
+        comp, users=[None, 0, 2], parents=[None, 0, 1], uses=[1, 0, 1], last_start=[0, None, 1], last_stage=[1, None, 2]
+    )
     sel = select_next(st, CFG)
     # user 2's last stage produced the newest node, so nothing newer can trigger its reuse.
     assert not reuse_triggered(st, 2)
@@ -81,8 +84,9 @@ def test_reuse_trigger_and_cap():
     st2 = state_from(comp, **base, uses=[1, 2], last_start=[0, 0], last_stage=[2, 1])
     assert select_next(st2, CFG) is None
     # the user's own new checkpoint does not trigger reuse, nor does a newer one that is not better
-    st3 = state_from([[0.95, 0.62], [0.95, 0.64], [0.97, 0.6]], **base, uses=[1, 1], last_start=[0, 0],
-                     last_stage=[2, 1])
+    st3 = state_from(
+        [[0.95, 0.62], [0.95, 0.64], [0.97, 0.6]], **base, uses=[1, 1], last_start=[0, 0], last_stage=[2, 1]
+    )
     assert not reuse_triggered(st3, 1)
 
 
@@ -150,8 +154,9 @@ def test_budget_stop_and_chain(tmp_path):
     cfg = TraversalConfig(stage_steps=10, budget_steps=30)
     res = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe).run()
     assert res.state.stop_reason == "budget" and len(res.wake) == 4 and res.state.steps_used == 30
-    chain = Traversal(TraversalConfig(stage_steps=10, budget_steps=400, branch=False), len(TARGETS), pi0(),
-                      toy_stage, toy_probe).run()
+    chain = Traversal(
+        TraversalConfig(stage_steps=10, budget_steps=400, branch=False), len(TARGETS), pi0(), toy_stage, toy_probe
+    ).run()
     assert all(n.parent == n.index - 1 for n in chain.wake[1:])
     assert max(chain.state.uses) == 1
 
@@ -197,8 +202,17 @@ def test_config_validation():
         TraversalConfig(c_lo=1.5)
 
 
-@pytest.mark.parametrize("field, value", [("beta", float("inf")), ("beta", float("nan")), ("beta", 1e999),
-                                          ("beta", 101.0), ("c_lo", float("nan")), ("c_stop", float("inf"))])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("beta", float("inf")),
+        ("beta", float("nan")),
+        ("beta", 1e999),
+        ("beta", 101.0),
+        ("c_lo", float("nan")),
+        ("c_stop", float("inf")),
+    ],
+)
 def test_traversal_config_refuses_non_finite_and_huge_floats(field, value):
     with pytest.raises(ValueError, match=field):
         TraversalConfig(**{field: value})

@@ -174,9 +174,7 @@ def test_segment_returns_hand_values_and_chunking():
     rng = np.random.default_rng(0)
     pop3 = sample_population(get_task("hc-1d"), 7, seed=0)
     many = rng.uniform(0, 5, (53, 4, 1))
-    np.testing.assert_allclose(
-        segment_returns(pop3, many, max_elements=1), segment_returns(pop3, many), rtol=1e-13
-    )
+    np.testing.assert_allclose(segment_returns(pop3, many, max_elements=1), segment_returns(pop3, many), rtol=1e-13)
     with pytest.raises(ValueError, match="weights"):
         segment_returns(pop, feats, np.ones(4))
 
@@ -224,8 +222,7 @@ def test_bpref_flip_rate_without_skip_and_equal():
     sd = math.sqrt(0.1 * 0.9 / decided.sum())  # >= 10000 labels -> sd <= 0.003
     assert abs(flipped - 0.1) < 5 * sd
     # with no flips and infinite-like rationality the teacher is the oracle
-    y0 = bpref_labels(R0, R1, Rbar, TeacherConfig(skip=0, equal=0, rationality=1e9, flip=0.0),
-                      np.random.default_rng(1))
+    y0 = bpref_labels(R0, R1, Rbar, TeacherConfig(skip=0, equal=0, rationality=1e9, flip=0.0), np.random.default_rng(1))
     np.testing.assert_array_equal(y0[decided], oracle_labels(R0, R1)[decided])
 
 

@@ -35,8 +35,13 @@ def _assigned(session, user_id: int) -> tuple[Assignment, Checkpoint]:
 def get_policy(user_id: int, session: SessionDep, caller: CallerDep) -> dict:
     user_or_admin(caller, session, user_id)
     asg, ck = _assigned(session, user_id)
-    return {"checkpoint_id": ck.id, "competence": asg.competence, "traversal_id": asg.traversal_id,
-            "obs_dim": ck.obs_dim, "act_dim": ck.act_dim}  # fmt: skip
+    return {
+        "checkpoint_id": ck.id,
+        "competence": asg.competence,
+        "traversal_id": asg.traversal_id,
+        "obs_dim": ck.obs_dim,
+        "act_dim": ck.act_dim,
+    }
 
 
 @router.get("/checkpoints/{checkpoint_id}/weights")
@@ -76,7 +81,9 @@ def check_batch(batch: list, obs_dim: int, limit: int) -> np.ndarray:
         raise HTTPException(413, f"at most {limit} observations per request, got {len(batch)}")
     bad_len = next((i for i, o in enumerate(batch) if len(o) != obs_dim), None)
     if bad_len is not None:
-        raise HTTPException(422, f"observation {bad_len} has {len(batch[bad_len])} entries, this policy takes {obs_dim}")
+        raise HTTPException(
+            422, f"observation {bad_len} has {len(batch[bad_len])} entries, this policy takes {obs_dim}"
+        )
     obs = np.asarray(batch, dtype=np.float64)
     finite = np.isfinite(obs).all(axis=1)
     if not finite.all():
@@ -112,7 +119,8 @@ class ActFastPath:
     """Pure-ASGI answer to the warm, well-formed ``POST /users/{id}/act``, outermost, in front of
     Starlette's middleware and FastAPI's routing, dependency solving and body model (measured: those
     cost ~0.5 ms a request on this machine, 10x the inference); it counts its answers in /metrics.
-    It answers only when every check passes on cached state: a JSON body of exactly ``observation`` or ``observations`` (+ optional bool ``deterministic``), a user
+    It answers only when every check passes on cached state: a JSON body of exactly ``observation`` or
+    ``observations`` (+ optional bool ``deterministic``), a user
     token already in the token cache for this very user, an unexpired cached assignment. Anything
     else -- a cold cache, a bad token, a malformed body, a wrong length, NaN -- is handed, body
     replayed, to the ``act`` route above, so every error answer comes from one place."""
@@ -122,8 +130,12 @@ class ActFastPath:
 
     async def __call__(self, scope, receive, send):
         path = scope.get("path", "")
-        if scope["type"] != "http" or scope["method"] != "POST" or not path.endswith("/act") \
-                or not path.startswith("/users/"):  # fmt: skip
+        if (
+            scope["type"] != "http"
+            or scope["method"] != "POST"
+            or not path.endswith("/act")
+            or not path.startswith("/users/")
+        ):
             return await self.app(scope, receive, send)
         t0 = time.perf_counter()
         chunks, more = [], True
@@ -149,14 +161,19 @@ class ActFastPath:
                 return await receive()
 
             return await self.app(scope, replay, send)
-        await send({"type": "http.response.start", "status": 200,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(out)).encode())]})  # fmt: skip
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 200,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(out)).encode())],
+            }
+        )
         await send({"type": "http.response.body", "body": out})
         self.fa.state.metrics.observe_fast_act(ACT_ROUTE.path, time.perf_counter() - t0)
 
     def _answer(self, scope, body: bytes) -> bytes | None:
         """The response body, or None: let the route answer."""
-        uid = scope["path"][len("/users/"):-len("/act")]
+        uid = scope["path"][len("/users/") : -len("/act")]
         if not (uid.isascii() and uid.isdigit()):  # what the route's int path parameter takes, no more
             return None
         user_id = int(uid)
@@ -166,8 +183,12 @@ class ActFastPath:
                 auth = v
             elif k == b"content-type" and ctype is None:
                 ctype = v
-        if auth is None or ctype is None or ctype.split(b";")[0].strip().lower() != b"application/json" \
-                or auth[:7].lower() != b"bearer ":  # fmt: skip
+        if (
+            auth is None
+            or ctype is None
+            or ctype.split(b";")[0].strip().lower() != b"application/json"
+            or auth[:7].lower() != b"bearer "
+        ):
             return None
         state = self.fa.state
         if state.token_cache.get(hash_token(auth[7:].decode("latin-1"))) != user_id:

@@ -22,5 +22,11 @@ def get_segment(segment_id: int, request: Request, session: SessionDep, _: Calle
     s = pool.segments
     i = seg.pool_index
     qpos = s.qpos[i].tolist() if s.qpos is not None else []
-    return SegmentPublic(id=seg.id, task=pool.task.name, length=s.length, feature_names=list(pool.task.features),
-                         features=s.features[i].astype(float).tolist(), qpos=qpos)  # fmt: skip
+    return SegmentPublic(
+        id=seg.id,
+        task=pool.task.name,
+        length=s.length,
+        feature_names=list(pool.task.features),
+        features=s.features[i].astype(float).tolist(),
+        qpos=qpos,
+    )

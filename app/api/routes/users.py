@@ -13,9 +13,22 @@ from sqlmodel import select
 
 from curripo_core.tasks import get_task
 
-from ...models import (Assignment, Preference, PreferenceBody, PreferenceItem, PolicyRef, Query, QueryPublic,
-                       RewardModel, RewardModelPublic, ScriptedProfile, User, UserCreate, UserCreated,
-                       UserPublic)  # fmt: skip
+from ...models import (
+    Assignment,
+    PolicyRef,
+    Preference,
+    PreferenceBody,
+    PreferenceItem,
+    Query,
+    QueryPublic,
+    RewardModel,
+    RewardModelPublic,
+    ScriptedProfile,
+    User,
+    UserCreate,
+    UserCreated,
+    UserPublic,
+)
 from ..deps import AdminDep, CallerDep, SessionDep, hash_token, self_only, user_or_admin
 
 router = APIRouter(tags=["users"])
@@ -30,9 +43,12 @@ def create_user(body: UserCreate, request: Request, session: SessionDep, _: Admi
         task = get_task(request.app.state.settings.task)
         f, sp = task.n_features, body.scripted
         if len(sp.target) != f or len(sp.eta) != f:
-            raise HTTPException(422, f"scripted.target and scripted.eta need {f} value(s) each, one per feature "
-                                     f"of {task.name} ({', '.join(task.features)}); "
-                                     f"got {len(sp.target)} and {len(sp.eta)}")  # fmt: skip
+            raise HTTPException(
+                422,
+                f"scripted.target and scripted.eta need {f} value(s) each, one per feature "
+                f"of {task.name} ({', '.join(task.features)}); "
+                f"got {len(sp.target)} and {len(sp.eta)}",
+            )
         scripted = sp.model_dump()
     token = secrets.token_urlsafe(24)
     user = User(name=body.name, token_hash=hash_token(token), scripted=scripted)
@@ -43,8 +59,9 @@ def create_user(body: UserCreate, request: Request, session: SessionDep, _: Admi
 
 
 def label_count(session, user_id: int) -> int:
-    return session.exec(select(func.count()).select_from(Preference)
-                        .where(Preference.user_id == user_id, Preference.choice != "skip")).one()  # fmt: skip
+    return session.exec(
+        select(func.count()).select_from(Preference).where(Preference.user_id == user_id, Preference.choice != "skip")
+    ).one()
 
 
 @router.get("/users", response_model=list[UserPublic])
@@ -61,18 +78,23 @@ def get_user(user_id: int, session: SessionDep, caller: CallerDep) -> UserPublic
 def user_public(session, user: User, admin: bool = False) -> UserPublic:
     """The user's public shape; the scripted profile (its ground truth) only for the admin."""
     user_id = user.id
-    rm = session.exec(select(RewardModel).where(RewardModel.user_id == user_id)
-                      .order_by(RewardModel.version.desc())).first()  # fmt: skip
+    rm = session.exec(
+        select(RewardModel).where(RewardModel.user_id == user_id).order_by(RewardModel.version.desc())
+    ).first()
     asg = session.get(Assignment, user_id)
     return UserPublic(
-        id=user.id, name=user.name, label_count=label_count(session, user_id),
-        reward_model=None if rm is None else RewardModelPublic(version=rm.version, accuracy=rm.accuracy,
-                                                               label_count=rm.label_count),
-        policy=None if asg is None else PolicyRef(checkpoint_id=asg.checkpoint_id, competence=asg.competence,
-                                                  traversal_id=asg.traversal_id),
+        id=user.id,
+        name=user.name,
+        label_count=label_count(session, user_id),
+        reward_model=None
+        if rm is None
+        else RewardModelPublic(version=rm.version, accuracy=rm.accuracy, label_count=rm.label_count),
+        policy=None
+        if asg is None
+        else PolicyRef(checkpoint_id=asg.checkpoint_id, competence=asg.competence, traversal_id=asg.traversal_id),
         scripted=user.scripted is not None,
         profile=ScriptedProfile(**user.scripted) if admin and user.scripted is not None else None,
-    )  # fmt: skip
+    )
 
 
 def draw_query(request: Request, session, user_id: int) -> Query:
@@ -82,10 +104,12 @@ def draw_query(request: Request, session, user_id: int) -> Query:
     pool = pool_state.get()
     if pool is None:
         info = request.app.state.pool_info(session)
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
-                            f"the behaviour pool is still being built ({100 * info.progress:.0f}%: {info.message}); "
-                            "try again when GET /health says pool.ready",
-                            headers={"Retry-After": "30"})  # fmt: skip
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            f"the behaviour pool is still being built ({100 * info.progress:.0f}%: {info.message}); "
+            "try again when GET /health says pool.ready",
+            headers={"Retry-After": "30"},
+        )
     ids = pool_state.segment_ids(session)
     rng = np.random.default_rng()
     for _ in range(20):
@@ -111,8 +135,9 @@ def next_query(user_id: int, request: Request, session: SessionDep, caller: Call
 
 
 @router.post("/users/{user_id}/preferences", status_code=201)
-def post_preferences(user_id: int, body: PreferenceBody, request: Request, response: Response, session: SessionDep,
-                     caller: CallerDep) -> dict:  # fmt: skip
+def post_preferences(
+    user_id: int, body: PreferenceBody, request: Request, response: Response, session: SessionDep, caller: CallerDep
+) -> dict:
     """One answer ``{query_id, choice}`` or a batch ``{items: [...]}``; all or nothing. A query answers
     once: the same answer again is idempotent (200), a different one 409."""
     self_only(caller, user_id)
@@ -136,14 +161,32 @@ def post_preferences(user_id: int, body: PreferenceBody, request: Request, respo
 
 
 @router.get("/users/{user_id}/preferences")
-def list_preferences(user_id: int, session: SessionDep, caller: CallerDep,
-                     limit: int = QueryParam(100, ge=1, le=1000), offset: int = QueryParam(0, ge=0)) -> list[dict]:  # fmt: skip
+def list_preferences(
+    user_id: int,
+    session: SessionDep,
+    caller: CallerDep,
+    limit: int = QueryParam(100, ge=1, le=1000),
+    offset: int = QueryParam(0, ge=0),
+) -> list[dict]:
     """This user's answers, oldest first (that user or admin): query, its two segments, the choice."""
     user_or_admin(caller, session, user_id)
-    rows = session.exec(select(Preference, Query).join(Query, Query.id == Preference.query_id)
-                        .where(Preference.user_id == user_id).order_by(Preference.id).offset(offset).limit(limit)).all()  # fmt: skip
-    return [{"query_id": p.query_id, "segments": [q.seg_a, q.seg_b], "choice": p.choice,
-             "created_at": p.created_at.isoformat()} for p, q in rows]  # fmt: skip
+    rows = session.exec(
+        select(Preference, Query)
+        .join(Query, Query.id == Preference.query_id)
+        .where(Preference.user_id == user_id)
+        .order_by(Preference.id)
+        .offset(offset)
+        .limit(limit)
+    ).all()
+    return [
+        {
+            "query_id": p.query_id,
+            "segments": [q.seg_a, q.seg_b],
+            "choice": p.choice,
+            "created_at": p.created_at.isoformat(),
+        }
+        for p, q in rows
+    ]
 
 
 def store_answers(session, user_id: int, items: list[PreferenceItem]) -> tuple[int, int]:
@@ -168,7 +211,7 @@ def store_answers(session, user_id: int, items: list[PreferenceItem]) -> tuple[i
     session.add_all(new)
     try:
         session.commit()
-    except IntegrityError:  # a concurrent answer to the same query
+    except IntegrityError as e:  # a concurrent answer to the same query
         session.rollback()
-        raise HTTPException(409, "a query in this request was answered concurrently; fetch and retry")
+        raise HTTPException(409, "a query in this request was answered concurrently; fetch and retry") from e
     return len(new), len(items) - len(new)

@@ -45,9 +45,18 @@ class TraversalBody(BaseModel):
 
 
 def job_public(job: Job) -> JobPublic:
-    return JobPublic(id=job.id, kind=job.kind, status=job.status, progress=job.progress, message=job.message,
-                     error=job.error, created_at=as_utc(job.created_at), started_at=as_utc(job.started_at),
-                     finished_at=as_utc(job.finished_at), result=job.result)  # fmt: skip
+    return JobPublic(
+        id=job.id,
+        kind=job.kind,
+        status=job.status,
+        progress=job.progress,
+        message=job.message,
+        error=job.error,
+        created_at=as_utc(job.created_at),
+        started_at=as_utc(job.started_at),
+        finished_at=as_utc(job.finished_at),
+        result=job.result,
+    )
 
 
 @router.post("/reward-models/train", status_code=202)
@@ -84,8 +93,9 @@ def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> di
     rm = session.exec(select(RewardModel).order_by(RewardModel.id.desc())).first()
     if rm is None:
         raise HTTPException(409, "no reward models yet: POST /reward-models/train and wait for its job")
-    rows = session.exec(select(RewardModel).where(RewardModel.bank_path == rm.bank_path)
-                        .order_by(RewardModel.bank_index)).all()  # fmt: skip
+    rows = session.exec(
+        select(RewardModel).where(RewardModel.bank_path == rm.bank_path).order_by(RewardModel.bank_index)
+    ).all()
     users = [r.user_id for r in rows]
     job = Job(kind="traversal", params={})
     session.add(job)
@@ -105,8 +115,16 @@ def list_traversals(session: SessionDep, _: AdminDep, limit: int = Query(20, ge=
     out = []
     for trav in session.exec(select(Traversal).order_by(Traversal.id.desc()).limit(limit)).all():
         job = session.get(Job, trav.job_id)
-        out.append({"id": trav.id, "job_id": trav.job_id, "status": job.status if job else trav.status,
-                    "stage_count": trav.stage_count, "env_steps": trav.env_steps, "stop_reason": trav.stop_reason})  # fmt: skip
+        out.append(
+            {
+                "id": trav.id,
+                "job_id": trav.job_id,
+                "status": job.status if job else trav.status,
+                "stage_count": trav.stage_count,
+                "env_steps": trav.env_steps,
+                "stop_reason": trav.stop_reason,
+            }
+        )
     return out
 
 
@@ -116,37 +134,52 @@ def get_traversal(traversal_id: int, session: SessionDep, _: AdminDep) -> dict[s
     if trav is None:
         raise HTTPException(404, f"traversal {traversal_id} not found")
     job = session.get(Job, trav.job_id)
-    cks = session.exec(select(Checkpoint).where(Checkpoint.traversal_id == traversal_id)
-                       .order_by(Checkpoint.wake_index)).all()  # fmt: skip
+    cks = session.exec(
+        select(Checkpoint).where(Checkpoint.traversal_id == traversal_id).order_by(Checkpoint.wake_index)
+    ).all()
     cov: dict[str, float] = {}
     comp: dict[str, dict[str, dict]] = {}  # checkpoint id -> user id -> {c: C(w, u) (the probe's), g: G(w, u) | None}
     if cks:
-        rows = session.exec(select(Competence.checkpoint_id, Competence.user_id, Competence.value, Competence.g)
-                            .where(Competence.checkpoint_id.in_([c.id for c in cks]))).all()  # fmt: skip
+        rows = session.exec(
+            select(Competence.checkpoint_id, Competence.user_id, Competence.value, Competence.g).where(
+                Competence.checkpoint_id.in_([c.id for c in cks])
+            )
+        ).all()
         for ck_id, u, v, g in rows:
             comp.setdefault(str(ck_id), {})[str(u)] = {"c": float(v), "g": None if g is None else float(g)}
             cov[str(u)] = max(cov.get(str(u), 0.0), float(v))
     return {
-        "id": trav.id, "status": job.status if job else trav.status, "job_id": trav.job_id, "params": trav.params,
-        "user_ids": trav.user_ids, "stage_count": trav.stage_count, "env_steps": trav.env_steps,
-        "stop_reason": trav.stop_reason, "coverage": cov, "competence": comp,
+        "id": trav.id,
+        "status": job.status if job else trav.status,
+        "job_id": trav.job_id,
+        "params": trav.params,
+        "user_ids": trav.user_ids,
+        "stage_count": trav.stage_count,
+        "env_steps": trav.env_steps,
+        "stop_reason": trav.stop_reason,
+        "coverage": cov,
+        "competence": comp,
         "agreement": traversal_agreement(session, trav.user_ids, [c.id for c in cks], comp),
-        "wake": [{"checkpoint_id": c.id, "parent_id": c.parent_id, "user_id": c.user_id, "stage": c.stage}
-                 for c in cks],
-    }  # fmt: skip
+        "wake": [
+            {"checkpoint_id": c.id, "parent_id": c.parent_id, "user_id": c.user_id, "stage": c.stage} for c in cks
+        ],
+    }
 
 
-def traversal_agreement(session, user_ids: list[int], checkpoint_ids: list[int],
-                        comp: dict[str, dict[str, dict]]) -> dict[str, Any] | None:  # fmt: skip
+def traversal_agreement(
+    session, user_ids: list[int], checkpoint_ids: list[int], comp: dict[str, dict[str, dict]]
+) -> dict[str, Any] | None:
     """Policy-level agreement over the traversal's scripted users (curripo_core.metrics.policy_agreement):
     rows are the checkpoints where every one of them has G, in wake order. None when none is scripted."""
-    scripted = {u for u, p in session.exec(select(User.id, User.scripted).where(User.id.in_(user_ids))).all()
-                if p is not None}  # fmt: skip
+    scripted = {
+        u for u, p in session.exec(select(User.id, User.scripted).where(User.id.in_(user_ids))).all() if p is not None
+    }
     users = [u for u in user_ids if u in scripted]
     if not users:
         return None
-    rows = [ck for ck in checkpoint_ids
-            if all(comp.get(str(ck), {}).get(str(u), {}).get("g") is not None for u in users)]  # fmt: skip
+    rows = [
+        ck for ck in checkpoint_ids if all(comp.get(str(ck), {}).get(str(u), {}).get("g") is not None for u in users)
+    ]
     C = np.array([[comp[str(ck)][str(u)]["c"] for u in users] for ck in rows]).reshape(len(rows), len(users))
     G = np.array([[comp[str(ck)][str(u)]["g"] for u in users] for ck in rows]).reshape(len(rows), len(users))
     return agreement(users, rows, C, G)
