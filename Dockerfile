@@ -12,9 +12,8 @@ RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 COPY pyproject.toml README.md ./
 COPY curripo_core ./curripo_core
 COPY app ./app
-COPY migrations ./migrations
 COPY static ./static
-# editable: app/ finds migrations/ and static/ beside it, as in the repository
+# editable: app/ finds static/ beside it, as in the repository (app/migrations ships inside app/)
 RUN pip install -e .
 
 VOLUME /data

@@ -34,8 +34,11 @@ def pg_url():
     try:
         with admin.connect() as c:
             c.execute(sa.text(f'CREATE DATABASE "{name}"'))
-    except Exception as e:  # pragma: no cover
-        pytest.fail(f"PostgreSQL at {PG_ADMIN} is required for the PostgreSQL tests: {e}")
+    except sa.exc.OperationalError as e:  # pragma: no cover - no server answers
+        reason = f"no PostgreSQL server answers at {PG_ADMIN} ({type(e.orig).__name__})"
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(f"{reason}; CI runs the PostgreSQL half of the tests, so this is an error")
+        pytest.skip(f"{reason}: the PostgreSQL half of the tests skips (set CURRIPO_TEST_PG, or CI=true to fail)")
     yield PG_ADMIN.rsplit("/", 1)[0] + f"/{name}"
     with admin.connect() as c:
         c.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))

@@ -52,6 +52,29 @@ def test_migrations_from_empty_to_head_without_drift(db_url):
     eng.dispose()
 
 
+def test_make_migration_writes_the_next_numbered_revision_and_no_ops_without_drift(tmp_path):
+    """`make migration m=...` autogenerates against head: with models and schema in step, the new
+    revision follows the last one and changes nothing; an empty message is refused."""
+    import shutil
+
+    import pytest
+
+    from app.db import MIGRATIONS, make_revision
+
+    scripts = tmp_path / "migrations"
+    shutil.copytree(MIGRATIONS, scripts, ignore=shutil.ignore_patterns("__pycache__"))
+    last = max(int(f.name[:4]) for f in (scripts / "versions").glob("[0-9][0-9][0-9][0-9]_*.py"))
+    path = make_revision("nothing changes", scripts)
+    text = path.read_text()
+    assert path.name == f"{last + 1:04d}_nothing_changes.py"
+    assert f"revision = '{last + 1:04d}'" in text and f"down_revision = '{last:04d}'" in text
+    body = text.split("def upgrade() -> None:", 1)[1].split("def downgrade", 1)[0]
+    assert "op." not in body, body
+    with pytest.raises(ValueError, match="message"):
+        make_revision("  ", scripts)
+    assert len(list((scripts / "versions").glob("*.py"))) == last + 1  # the refused one wrote nothing
+
+
 def columns(eng, table: str) -> set[str]:
     return {c["name"] for c in inspect(eng).get_columns(table)}
 
