@@ -12,8 +12,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from curripo_core.config import POOL_PROFILES
-
-TASKS = ("hc-1d", "hc-2d", "h-1d", "h-2d")
+from curripo_core.tasks import TASKS
 
 
 class Settings(BaseSettings):

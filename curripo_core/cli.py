@@ -1,4 +1,5 @@
-"""The ``curripo`` command: pool, bank, bench and a quick demo.
+"""The ``curripo`` command: pool, bank, run (one experiment setting), report, bench and a quick demo
+(the service adds serve, worker and simulate in app/cli.py).
 
 Human-readable output by default; ``--json`` prints exactly one JSON object on stdout. Progress
 always goes to stderr.
@@ -13,6 +14,9 @@ from pathlib import Path
 
 import typer
 
+from .config import POOL_PROFILES
+from .tasks import TASKS
+
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="CurriPO: per-user policies from pairwise preferences."
 )
@@ -23,8 +27,8 @@ app.add_typer(pool_app, name="pool")
 app.add_typer(bank_app, name="bank")
 app.add_typer(bench_app, name="bench")
 
-TaskOpt = typer.Option("hc-1d", "--task", help="hc-1d | hc-2d | h-1d | h-2d")
-ProfileOpt = typer.Option("paper", "--profile", help="pool profile: paper (shipped) | tiny")
+TaskOpt = typer.Option("hc-1d", "--task", help=" | ".join(TASKS))
+ProfileOpt = typer.Option("paper", "--profile", help=f"pool profile: {' | '.join(POOL_PROFILES)} (paper is shipped)")
 DataOpt = typer.Option(None, "--data-dir", help="data directory (default $CURRIPO_DATA_DIR or ./data)")
 JsonOpt = typer.Option(False, "--json", help="print one JSON object on stdout")
 

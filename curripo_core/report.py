@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from .metrics import policy_agreement
+from .tasks import TASKS
 
-TASKS = ("hc-1d", "hc-2d", "h-1d", "h-2d")
 FEEDBACKS = ("oracle", "noisy")
 MAIN_METHODS = ("rm", "rm-rnd", "vpl", "cpl", "ipl", "curripo")
 ABLATIONS = ("chain", "no-reuse", "no-kl", "curripo")
