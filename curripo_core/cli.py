@@ -326,6 +326,50 @@ def run_cmd(
     )
 
 
+@app.command("transfer")
+def transfer_cmd(
+    out: Path = typer.Option(Path("runs/transfer"), "--out", help="results directory (resumes a killed run)"),
+    seed: int = typer.Option(0),
+    stage_steps: int = typer.Option(400_000, help="PPO env steps of every cell's stage"),
+    variants: str = typer.Option("paper,beta0,plastic", help="comma-separated: paper | beta0 | plastic"),
+    targets: str = typer.Option("1,2,3,4,5", help="comma-separated target users (m/s)"),
+    running: str = typer.Option("1,2,3", help="comma-separated targets whose pi_0 stage is a running start"),
+    pool_profile: str = typer.Option("paper", "--pool", help=f"pool profile: {' | '.join(POOL_PROFILES)}"),
+    eval_episodes: int = typer.Option(10, help="ground-truth episodes per cell"),
+    figure: Path | None = typer.Option(None, help="also draw the heatmaps (PNG) here"),
+    data_dir: Path | None = DataOpt,
+    as_json: bool = JsonOpt,
+):
+    """The transfer experiment: one stage per (start point, target user, stage variant); G after it."""
+    from .transfer import TransferConfig, run_transfer, transfer_figure
+
+    def floats(s: str) -> tuple[float, ...]:
+        return tuple(float(x) for x in s.split(",") if x.strip())
+
+    try:
+        cfg = TransferConfig(
+            seed=seed,
+            stage_steps=stage_steps,
+            variants=tuple(v.strip() for v in variants.split(",") if v.strip()),
+            targets=floats(targets),
+            running=floats(running),
+            pool_profile=pool_profile,
+            eval_episodes=eval_episodes,
+        )
+        res = run_transfer(cfg, out, data_dir, log=lambda m: typer.echo(m, err=True))
+    except ValueError as e:
+        _fail(str(e))
+    if figure:
+        transfer_figure(res, figure)
+    if as_json:
+        sys.stdout.write(json.dumps(res["grid"]) + "\n")
+        return
+    for v, g in res["grid"].items():
+        typer.echo(f"{v}: G after one stage (rows: start, columns: target m/s {g['targets']})")
+        for s, row in zip(g["starts"], g["G"]):
+            typer.echo(f"  {s:>7} " + " ".join(f"{x:6.3f}" for x in row))
+
+
 @app.command("report")
 def report_cmd(
     directory: Path = typer.Argument(..., help="directory of results JSONs (curripo run --out)"),

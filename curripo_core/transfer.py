@@ -1,0 +1,304 @@
+"""The transfer experiment: where a warm-started stage helps, where it traps, and what frees it.
+
+A grid of single CurriPO stages (Eq. stage, ``stage_steps`` PPO steps on one user's z-scored learned
+reward) over
+
+* **start points**: pi_0; a *slow* checkpoint (pi_0's stage for a ``slow_target`` = 0 m/s user: the
+  converged standing policy that trapped later stages); *running* checkpoints (pi_0's stages for the
+  1, 2 and 3 m/s users, i.e. RM policies of those users);
+* **target users** at ``targets`` m/s (HalfCheetah 1..5), whose reward models are fitted on oracle
+  labels over the shipped pool (the same bank recipe as every run);
+* **stage variants** (``VARIANTS``): ``paper`` (beta = 0.01 KL to the stage's frozen start),
+  ``beta0`` (no KL anchor), ``plastic`` (beta = 0.01, but the start's critic is re-initialised and its
+  observation normaliser forgets its history, so both adapt to the new user at the stage's own rate;
+  the actor, and so the start's behaviour, is unchanged).
+
+Every cell's result is G of the stage's policy for its target user (ground truth, the run's
+``EvalConfig``), next to G of the same variant's stage from pi_0 ("from scratch"). Each cell is
+written as soon as it is trained (``cells/<start>-<user>-<variant>.json`` and its policy), so a
+killed run resumes at the next cell. ``transfer_figure`` draws one heatmap per variant.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import BankConfig, EvalConfig, PPOConfig, TeacherConfig, from_dict
+from .metrics import evaluate_policy
+from .policy import ActorCritic, load_checkpoint, save_checkpoint
+from .pool import build_pool
+from .reward_bank import compute_stats, fit_bank, load_bank, save_bank, user_reward
+from .tasks import get_task
+from .users import Population, make_preferences
+
+VARIANTS = ("paper", "beta0", "plastic")
+"""stage variants: see the module docstring."""
+PI0 = "pi0"
+SLOW = "slow"
+
+
+@dataclass(frozen=True)
+class TransferConfig:
+    task: str = "hc-1d"
+    seed: int = 0
+    stage_steps: int = 400_000
+    """PPO env steps of every cell's stage (the paper's stage budget)."""
+    targets: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
+    """the target users' speeds (m/s)."""
+    slow_target: float = 0.0
+    """the user whose stage from pi_0 makes the slow start point."""
+    running: tuple[float, ...] = (1.0, 2.0, 3.0)
+    """targets whose pi_0 stage (paper variant) is a running start point; each must be in ``targets``."""
+    variants: tuple[str, ...] = VARIANTS
+    beta: float = 0.01
+    """KL weight of the anchored variants (TraversalConfig.beta's default)."""
+    pool_profile: str = "paper"
+    eval_episodes: int = 10
+    eval_horizon: int = 1000
+    bank_pairs: int | None = None
+    """pairs per user (None: BankConfig's default)."""
+    bank_max_steps: int | None = None
+    """bank fit steps (None: BankConfig's default)."""
+
+    def __post_init__(self) -> None:
+        bad = sorted(set(self.variants) - set(VARIANTS))
+        if bad:
+            raise ValueError(f"unknown variant(s) {bad}; choose from {', '.join(VARIANTS)}")
+        if not set(self.running) <= set(self.targets):
+            raise ValueError(f"running starts {self.running} must be among the targets {self.targets}")
+        if self.stage_steps < 2048:
+            raise ValueError("stage_steps must be at least one rollout (2048)")
+
+    @property
+    def speeds(self) -> tuple[float, ...]:
+        """Every user's target: the slow user first, then the targets (user index = position)."""
+        return (self.slow_target, *self.targets)
+
+    def start_names(self) -> list[str]:
+        return [PI0, SLOW] + [f"run{c:g}" for c in self.running]
+
+
+def population(task_name: str, speeds: tuple[float, ...]) -> Population:
+    """Users at the given target speeds with the task's tolerance and bandwidth (1-D tasks)."""
+    task = get_task(task_name)
+    if task.n_features != 1:
+        raise ValueError(f"the transfer experiment is defined on 1-D tasks, not {task_name}")
+    n = len(speeds)
+    return Population(
+        np.asarray(speeds, np.float64)[:, None],
+        np.tile(np.asarray(task.eta, np.float64), (n, 1)),
+        np.full(n, float(task.bandwidth)),
+        task.name,
+    )
+
+
+def plastic_start(start: ActorCritic, ppo_cfg: PPOConfig, seed: int) -> ActorCritic:
+    """``start`` with a freshly initialised critic and an observation normaliser whose running count is
+    cut to one rollout, so its statistics follow the new stage's data; actor and normaliser mean/var,
+    hence the start's actions, are unchanged."""
+    p = start.copy()
+    fresh = ActorCritic(p.obs_dim, p.act_dim, p.hidden, seed=seed, norm_obs=p.norm_obs, obs_clip=p.obs_clip)
+    for name, view in p.p.items():
+        if name.startswith("critic."):
+            view[:] = fresh.p[name]
+    p.obs_rms.count = min(p.obs_rms.count, float(ppo_cfg.n_envs * ppo_cfg.n_steps))
+    return p
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def run_transfer(
+    cfg: TransferConfig,
+    out: Path | str,
+    data_dir: Path | str | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict:
+    """Run (or resume) the grid into ``out`` and return (and write ``out/transfer.json``) the result."""
+    from .experiments import make_pi0
+    from .ppo import train_ppo
+
+    log = log or (lambda m: print(m, flush=True))
+    out = Path(out)
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    setting = asdict(cfg)
+    marker = out / "setting.json"
+    if marker.exists() and json.loads(marker.read_text()) != json.loads(json.dumps(setting)):
+        raise ValueError(f"{out} holds a transfer run of another setting ({marker}); use another --out")
+    _atomic_json(marker, setting)
+    task = get_task(cfg.task)
+    pool = build_pool(task, cfg.pool_profile, data_dir)
+    pop = population(cfg.task, cfg.speeds)
+    bank_path = out / "bank.safetensors"
+    if not bank_path.exists():
+        bcfg = BankConfig()
+        if cfg.bank_pairs:
+            bcfg = replace(bcfg, pairs_per_user=cfg.bank_pairs)
+        if cfg.bank_max_steps:
+            bcfg = replace(bcfg, max_steps=cfg.bank_max_steps, eval_every=min(bcfg.eval_every, cfg.bank_max_steps))
+        prefs = make_preferences(pop, pool.segments, bcfg.pairs_per_user, "oracle", cfg.seed, TeacherConfig())
+        fit = fit_bank(pool.segments, prefs, bcfg, cfg.seed)
+        save_bank(bank_path, fit.bank, compute_stats(fit.bank, pool.segments), {"population": pop.to_dict()})
+        log(f"bank: held-out accuracy {[round(float(a), 3) for a in fit.accuracy]}")
+    bank, stats, _ = load_bank(bank_path)
+    if stats is None:
+        raise ValueError(f"{bank_path} has no pool statistics; delete it to refit")
+    ppo_cfg = PPOConfig()
+    ev = EvalConfig(episodes=cfg.eval_episodes, horizon=cfg.eval_horizon)
+    pi0 = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, cfg.seed)  # the runs' pi_0 of this seed
+    starts: dict[str, ActorCritic] = {PI0: pi0}
+    cells: dict[str, dict] = {}
+    t_all = time.perf_counter()
+
+    def cell(start_name: str, user: int, variant: str, index: int) -> dict:
+        key = f"{start_name}-u{user}-{variant}"
+        path = out / "cells" / f"{key}.json"
+        pol_path = path.with_suffix(".safetensors")
+        if path.exists() and pol_path.exists():
+            res = json.loads(path.read_text())
+            res["_policy"], _ = load_checkpoint(pol_path)
+            return res
+        start = starts[start_name]
+        init, beta = start, cfg.beta
+        ref_: ActorCritic | None = start
+        if variant == "beta0":
+            ref_, beta = None, 0.0
+        elif variant == "plastic":
+            init = plastic_start(start, ppo_cfg, seed=cfg.seed * 1000 + index)
+        t0 = time.perf_counter()
+        r = train_ppo(
+            task,
+            user_reward(bank, stats, user),
+            cfg.stage_steps,
+            replace(ppo_cfg, kl_beta=beta),
+            seed=cfg.seed * 100_000 + index,
+            init=init,
+            ref=ref_,
+        )
+        G, se, info = evaluate_policy(
+            task, r.policy, pop, ev.episodes, ev.horizon, seed=cfg.seed * 977 + index, deterministic=ev.deterministic
+        )
+        kls = [x["kl_ref"] for x in r.logs if "kl_ref" in x]
+        res = {
+            "start": start_name,
+            "user": user,
+            "target": cfg.speeds[user],
+            "variant": variant,
+            "G": float(G[user]),
+            "G_se": float(se[user]),
+            "G_all": [float(g) for g in G],
+            "velocity": float(info["mean_velocity"]),
+            "std": float(np.exp(r.policy.log_std).mean()),
+            "kl_ref": float(np.mean(kls)) if kls else None,
+            "steps": int(r.steps),
+            "seconds": round(time.perf_counter() - t0, 1),
+        }
+        save_checkpoint(pol_path.with_name(pol_path.name + ".tmp"), r.policy, {"cell": key})
+        os.replace(pol_path.with_name(pol_path.name + ".tmp"), pol_path)
+        _atomic_json(path, res)
+        log(
+            f"{key}: target {res['target']:g} m/s, G {res['G']:.3f}, velocity {res['velocity']:.2f}, "
+            f"std {res['std']:.2f} ({res['seconds']:.0f} s)"
+        )
+        res["_policy"] = r.policy
+        return res
+
+    # round 1: from pi_0 (the "from scratch" row; the plastic variant from pi_0 is the paper stage,
+    # pi_0's critic being fresh and its normaliser empty), which also makes the slow and running starts
+    index = 0
+    scratch_variants = [v for v in cfg.variants if v != "plastic"] or ["paper"]
+    if "paper" not in scratch_variants:
+        scratch_variants.insert(0, "paper")
+    for variant in scratch_variants:
+        for user in range(len(cfg.speeds)):
+            index += 1
+            cells[f"{PI0}-u{user}-{variant}"] = cell(PI0, user, variant, index)
+    if "plastic" in cfg.variants:
+        for user in range(len(cfg.speeds)):
+            cells[f"{PI0}-u{user}-plastic"] = {**cells[f"{PI0}-u{user}-paper"], "variant": "plastic"}
+    starts[SLOW] = cells[f"{PI0}-u0-paper"]["_policy"]
+    for c in cfg.running:
+        starts[f"run{c:g}"] = cells[f"{PI0}-u{cfg.speeds.index(c)}-paper"]["_policy"]
+    # round 2: every warm start x target x variant
+    for start_name in cfg.start_names()[1:]:
+        for user in range(1, len(cfg.speeds)):
+            for variant in cfg.variants:
+                index += 1
+                cells[f"{start_name}-u{user}-{variant}"] = cell(start_name, user, variant, index)
+    start_info = {}
+    for name in cfg.start_names()[1:]:
+        src = cells[f"{PI0}-u{0 if name == SLOW else cfg.speeds.index(float(name[3:]))}-paper"]
+        start_info[name] = {"velocity": src["velocity"], "std": src["std"], "G_all": src["G_all"]}
+    result = {
+        "config": setting,
+        "users": list(cfg.speeds),
+        "starts": start_info,
+        "cells": [{k: v for k, v in c.items() if k != "_policy"} for c in cells.values()],
+        "wall_time_s": round(time.perf_counter() - t_all, 1),
+    }
+    result["grid"] = transfer_grid(result)
+    _atomic_json(out / "transfer.json", result)
+    return result
+
+
+def config_from(d: dict) -> TransferConfig:
+    """The TransferConfig of a result's ``config`` (JSON lists back to tuples)."""
+    return from_dict(TransferConfig, d)
+
+
+def transfer_grid(result: dict) -> dict:
+    """Per variant: rows = start points, columns = target users (not the slow one), G and G - G(pi_0)."""
+    cfg = config_from(result["config"])
+    by = {(c["start"], c["user"], c["variant"]): c for c in result["cells"]}
+    grid = {}
+    users = list(range(1, len(cfg.speeds)))
+    for v in cfg.variants:
+        G = [[by[(s, u, v)]["G"] for u in users] for s in cfg.start_names()]
+        scratch = G[0]
+        grid[v] = {
+            "starts": cfg.start_names(),
+            "targets": [cfg.speeds[u] for u in users],
+            "G": G,
+            "gain": [[g - g0 for g, g0 in zip(row, scratch)] for row in G],
+        }
+    return grid
+
+
+def transfer_figure(result: dict, path: Path | str) -> Path:
+    """One heatmap per variant: G after the stage, each cell annotated with its gain over pi_0's stage."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grid = result["grid"]
+    fig, axes = plt.subplots(1, len(grid), figsize=(4.2 * len(grid), 3.6), squeeze=False)
+    for ax, (variant, g) in zip(axes[0], grid.items()):
+        G = np.array(g["G"])
+        im = ax.imshow(G, vmin=0.0, vmax=1.0, cmap="viridis")
+        for i in range(G.shape[0]):
+            for j in range(G.shape[1]):
+                gain = g["gain"][i][j]
+                txt = f"{G[i, j]:.2f}" if i == 0 else f"{G[i, j]:.2f}\n{gain:+.2f}"
+                ax.text(j, i, txt, ha="center", va="center", fontsize=7, color="white" if G[i, j] < 0.6 else "black")
+        ax.set_xticks(range(len(g["targets"])), [f"{t:g}" for t in g["targets"]])
+        ax.set_yticks(range(len(g["starts"])), g["starts"])
+        ax.set_xlabel("target user (m/s)")
+        ax.set_title(f"{variant}: G after one stage\n(+/- vs the stage from pi0)", fontsize=9)
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="G of the target user")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path
