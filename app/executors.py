@@ -11,13 +11,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sqlalchemy import func
-from sqlmodel import Session, select
+from sqlmodel import Session, col, select
 
 from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
@@ -41,10 +42,19 @@ from .models import (
     Segment,
     Traversal,
     User,
+    pk,
     utcnow,
 )
 from .pool_state import PoolState
 from .settings import Settings
+
+
+def _traversal_row(s: Session, tid: int) -> Traversal:
+    trav = s.get(Traversal, tid)
+    if trav is None:
+        raise LookupError(f"traversal {tid} does not exist")
+    return trav
+
 
 LABEL = {"a": 1.0, "b": 0.0, "equal": 0.5}  # y = 1: the first segment (a) preferred (idx1 = a)
 
@@ -73,9 +83,9 @@ class Executors:
         index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
         rows = s.exec(
             select(Preference.user_id, Preference.choice, Query.seg_a, Query.seg_b)
-            .join(Query, Query.id == Preference.query_id)
-            .where(Preference.user_id.in_(users))
-            .order_by(Preference.id)
+            .join(Query, col(Query.id) == Preference.query_id)
+            .where(col(Preference.user_id).in_(users))
+            .order_by(col(Preference.id))
         ).all()
         per: dict[int, list] = {u: [] for u in users}
         for uid, choice, a, b in rows:
@@ -103,7 +113,7 @@ class Executors:
             pool.segments,
             prefs,
             cfg,
-            seed=int(job.id),
+            seed=pk(job),
             threads=1,
             progress=lambda step, mx, acc: rep(0.9 * step / mx, f"step {step}, held-out accuracy {acc:.3f}"),
         )
@@ -145,13 +155,16 @@ class Executors:
             raise RuntimeError("the pool is not built yet")
         tid = int(job.params["traversal_id"])
         with Session(self.engine) as s:
-            trav = s.get(Traversal, tid)
+            trav = _traversal_row(s, tid)
             trav.status = "running"
             s.add(trav)
             s.commit()
+            if trav.bank_path is None:
+                raise RuntimeError(f"traversal {tid} has no reward-model bank to train against")
             bank_path, users = trav.bank_path, list(trav.user_ids)
             params = dict(trav.params)
-            profiles = dict(s.exec(select(User.id, User.scripted).where(User.id.in_(users))).all())
+            rows = s.exec(select(User.id, User.scripted).where(col(User.id).in_(users))).all()
+            profiles = {uid: p for uid, p in rows if uid is not None}  # primary keys: never NULL, all kept
         bank, stats, meta = load_bank(bank_path)
         cfg = TraversalConfig(**params)
         ppo_cfg = PPOConfig()
@@ -191,16 +204,16 @@ class Executors:
             for i, u in enumerate(users):
                 w = int(assignment[i])
                 row = s.get(Assignment, u) or Assignment(
-                    user_id=u, checkpoint_id=ck[w].id, traversal_id=tid, competence=0.0
+                    user_id=u, checkpoint_id=pk(ck[w]), traversal_id=tid, competence=0.0
                 )
                 row.checkpoint_id, row.traversal_id, row.competence, row.updated_at = (
-                    ck[w].id,
+                    pk(ck[w]),
                     tid,
                     float(comp[w, i]),
                     utcnow(),
                 )
                 s.add(row)
-            trav = s.get(Traversal, tid)
+            trav = _traversal_row(s, tid)
             trav.status, trav.stop_reason = "succeeded", res.state.stop_reason
             trav.stage_count, trav.env_steps, trav.finished_at = len(res.wake) - 1, res.state.steps_used, utcnow()
             s.add(trav)
@@ -215,18 +228,15 @@ class Executors:
 
     @staticmethod
     def _ground_truth(
-        task, tid: int, users: list[int], profiles: dict[int, dict | None], horizon: int
+        task, tid: int, users: list[int], profiles: Mapping[int, Mapping[str, Any] | None], horizon: int
     ) -> Callable[[int, Path], dict[int, float]] | None:
         """For the traversal's scripted users: checkpoint (wake index, file) -> {user column: G(w, u)}.
         None when every user is a person (no ground truth to measure)."""
-        cols = [
-            i
-            for i, u in enumerate(users)
-            if profiles.get(u) is not None and len(profiles[u]["target"]) == task.n_features
-        ]
+        scripted = {u: p for u in users if (p := profiles.get(u)) is not None}
+        cols = [i for i, u in enumerate(users) if u in scripted and len(scripted[u]["target"]) == task.n_features]
         if not cols:
             return None
-        pop = scripted_population(task, [profiles[users[i]] for i in cols])
+        pop = scripted_population(task, [scripted[users[i]] for i in cols])
 
         def measure(wake_index: int, path: Path) -> dict[int, float]:
             policy, _ = load_checkpoint(path)  # the file that is served, not the trainer's live copy
@@ -246,6 +256,8 @@ class Executors:
         """Rows for every wake node not yet recorded (idempotent: a resumed job re-runs it safely), with
         the scripted users' G measured first, outside the transaction that writes the rows."""
         st = core.state
+        if core.out_dir is None:
+            raise ValueError("the traversal has no out_dir, so its checkpoints have no files to record")
         with Session(self.engine) as s:
             known = set(s.exec(select(Checkpoint.wake_index).where(Checkpoint.traversal_id == tid)).all())
         G: dict[int, dict[int, float]] = {}
@@ -277,11 +289,11 @@ class Executors:
                 g = G.get(node.index, {})
                 s.add_all(
                     [
-                        Competence(checkpoint_id=c.id, user_id=users[i], value=float(v), g=g.get(i))
+                        Competence(checkpoint_id=pk(c), user_id=users[i], value=float(v), g=g.get(i))
                         for i, v in enumerate(st.comp[node.index])
                     ]
                 )
-            trav = s.get(Traversal, tid)
+            trav = _traversal_row(s, tid)
             trav.stage_count, trav.env_steps = len(st.wake) - 1, st.steps_used
             s.add(trav)
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave

@@ -8,6 +8,9 @@ reports the policy-level agreement of their reward models with it (``curripo_cor
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from typing import Any
+
 import numpy as np
 
 from curripo_core.config import EvalConfig
@@ -18,7 +21,7 @@ G_EPISODES = EvalConfig().episodes
 """fresh stochastic episodes per checkpoint (the core's default); each lasts the traversal's probe_steps."""
 
 
-def scripted_population(task, profiles: list[dict]) -> Population:
+def scripted_population(task, profiles: Sequence[Mapping[str, Any]]) -> Population:
     """The Population of these stored profiles ({target, eta, bandwidth}, one per user, in order)."""
     return Population(
         targets=np.array([p["target"] for p in profiles], np.float64),

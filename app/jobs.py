@@ -27,10 +27,11 @@ import time
 import traceback
 from collections.abc import Callable
 from datetime import UTC, datetime, timedelta
+from typing import Any, cast, overload
 
-from sqlalchemy import DateTime, bindparam, text, update
-from sqlalchemy.engine import Engine
-from sqlmodel import Session, select
+from sqlalchemy import ColumnElement, DateTime, bindparam, text, update
+from sqlalchemy.engine import CursorResult, Engine, Result
+from sqlmodel import Session, col, select
 
 from .models import Job, utcnow
 
@@ -46,6 +47,12 @@ class Cancelled(Exception):
 
 class Superseded(Exception):
     """Raised inside an executor whose job was taken from it (re-queued as stale, maybe re-claimed)."""
+
+
+def _rowcount(result: Result[Any]) -> int:
+    """Rows an UPDATE matched (``Session.execute`` is typed as returning a ``Result``; for an UPDATE
+    it is a ``CursorResult``, which has ``rowcount``)."""
+    return cast(CursorResult[Any], result).rowcount
 
 
 def enqueue(session: Session, kind: str, params: dict | None = None) -> Job:
@@ -77,10 +84,11 @@ def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
     Each change is conditional on the row being as it was read (running, same attempt, still stale),
     so a run that heartbeats or finishes meanwhile keeps its job."""
     cutoff = utcnow() - timedelta(seconds=stale_s)
-    out = []
+    out: list[int] = []
     with Session(engine) as s:
-        stale = s.exec(select(Job).where(Job.status == "running", Job.heartbeat_at < cutoff)).all()
+        stale = s.exec(select(Job).where(Job.status == "running", col(Job.heartbeat_at) < cutoff)).all()
         for job in stale:
+            assert job.id is not None  # a row read from the table has its primary key
             if job.cancel_requested:
                 values = {"status": "cancelled", "finished_at": utcnow(), "error": "cancelled (its worker had died)"}
             elif job.attempts >= MAX_ATTEMPTS:
@@ -99,12 +107,15 @@ def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
             r = s.execute(
                 update(Job)
                 .where(
-                    Job.id == job.id, Job.status == "running", Job.attempts == job.attempts, Job.heartbeat_at < cutoff
+                    col(Job.id) == job.id,
+                    col(Job.status) == "running",
+                    col(Job.attempts) == job.attempts,
+                    col(Job.heartbeat_at) < cutoff,
                 )
                 .values(**values)
                 .execution_options(synchronize_session=False)
             )  # SQLite's naive datetimes
-            if r.rowcount == 1:
+            if _rowcount(r) == 1:
                 out.append(job.id)
         s.commit()
     return out
@@ -120,9 +131,9 @@ class Reporter:
         self.cancelled = False
         self.superseded = False
 
-    def _mine(self):
-        cond = [Job.id == self.job_id, Job.status == "running"]
-        return cond if self.attempt is None else cond + [Job.attempts == self.attempt]
+    def _mine(self) -> list[ColumnElement[bool]]:
+        cond = [col(Job.id) == self.job_id, col(Job.status) == "running"]
+        return cond if self.attempt is None else cond + [col(Job.attempts) == self.attempt]
 
     def _lost(self) -> Superseded:
         self.superseded = True
@@ -132,7 +143,7 @@ class Reporter:
         """Inside ``session``'s open transaction, before it commits results: confirm the job is still
         this run's, holding the job row's write lock until that commit; else roll back, Superseded."""
         r = session.execute(update(Job).where(*self._mine()).values(heartbeat_at=utcnow()))
-        if r.rowcount != 1:
+        if _rowcount(r) != 1:
             session.rollback()
             raise self._lost()
 
@@ -150,7 +161,7 @@ class Reporter:
                     .values(progress=float(min(max(frac, 0.0), 1.0)), message=message[:500], heartbeat_at=utcnow())
                 )
                 s.commit()
-                if r.rowcount != 1:
+                if _rowcount(r) != 1:
                     raise self._lost()
                 self.cancelled = bool(s.exec(select(Job.cancel_requested).where(Job.id == self.job_id)).one())
         self.check_cancel()
@@ -165,7 +176,7 @@ class Reporter:
         with Session(self.engine) as s:
             r = s.execute(update(Job).where(*self._mine()).values(heartbeat_at=utcnow()))
             s.commit()
-            if r.rowcount != 1:
+            if _rowcount(r) != 1:
                 self.superseded = True
                 return
             self.cancelled = self.cancelled or bool(
@@ -181,6 +192,8 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
     this run meanwhile, and its row was left to its new owner)."""
     with Session(engine) as s:
         job = s.get(Job, job_id)
+        if job is None:
+            raise LookupError(f"job {job_id} does not exist")
         s.expunge(job)
     rep = Reporter(engine, job_id, attempt=job.attempts)
     stop = threading.Event()
@@ -219,7 +232,7 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
     with Session(engine) as s:
         r = s.execute(update(Job).where(*rep._mine()).values(**values))
         s.commit()
-    if r.rowcount != 1:
+    if _rowcount(r) != 1:
         log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
         return "superseded"
     return status
@@ -254,6 +267,12 @@ def work_loop(
         run_one(engine, jid, executors)
 
 
+@overload
+def as_utc(dt: datetime) -> datetime: ...
+@overload
+def as_utc(dt: None) -> None: ...
+@overload
+def as_utc(dt: datetime | None) -> datetime | None: ...
 def as_utc(dt: datetime | None) -> datetime | None:
     """SQLite hands back naive datetimes; they were written in UTC."""
     if dt is None or dt.tzinfo is not None:

@@ -13,7 +13,7 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlmodel import Session, select
+from sqlmodel import Session, col, select
 
 from . import __version__
 from .api.routes import health, policies, segments, users, work
@@ -28,7 +28,7 @@ from .ui.scene import SceneRenderer
 
 
 class Metrics:
-    def __init__(self):
+    def __init__(self) -> None:
         self.lock = threading.Lock()
         self.counts: dict = defaultdict(int)
         self.latency: dict = defaultdict(lambda: [0, 0.0])
@@ -84,7 +84,9 @@ def ensure_pool_job(engine, pool: PoolState) -> None:
     if pool.exists():
         return
     with Session(engine) as s:
-        pending = s.exec(select(Job).where(Job.kind == "pool_build", Job.status.in_(("queued", "running")))).first()
+        pending = s.exec(
+            select(Job).where(Job.kind == "pool_build", col(Job.status).in_(("queued", "running")))
+        ).first()
         if pending is None:
             enqueue(s, "pool_build", {})
 
@@ -128,7 +130,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     def pool_info(session: Session) -> PoolInfo:
         if pool.exists():
             return PoolInfo(True, 1.0, "ready")
-        job = session.exec(select(Job).where(Job.kind == "pool_build").order_by(Job.id.desc())).first()
+        job = session.exec(select(Job).where(Job.kind == "pool_build").order_by(col(Job.id).desc())).first()
         if job is None:
             return PoolInfo(False, 0.0, "no build job yet")
         msg = job.message or job.status

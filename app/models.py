@@ -8,7 +8,7 @@ banks are paths under the artifact directory.
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict
 from pydantic import Field as PField
@@ -18,6 +18,17 @@ from sqlmodel import Field, SQLModel
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
+
+
+class _HasId(Protocol):
+    id: int | None
+
+
+def pk(row: _HasId) -> int:
+    """The primary key of a row read from its table (or flushed to it); a clear error if it has none yet."""
+    if row.id is None:
+        raise ValueError(f"this {type(row).__name__} row has no primary key yet (it was never flushed)")
+    return row.id
 
 
 class User(SQLModel, table=True):

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from sqlalchemy import func
 from sqlalchemy.exc import IntegrityError
-from sqlmodel import Session, select
+from sqlmodel import Session, col, select
 
 from curripo_core.pool import Pool, load_pool, locate_pool, pool_path, resolve_profile
 from curripo_core.tasks import get_task
@@ -75,11 +75,11 @@ class PoolState:
                 except IntegrityError:  # another process registered them first
                     session.rollback()
             ids = session.exec(
-                select(Segment.id).where(Segment.pool_key == self.key).order_by(Segment.pool_index)
+                select(col(Segment.id)).where(Segment.pool_key == self.key).order_by(col(Segment.pool_index))
             ).all()
             if len(ids) != n:
                 raise RuntimeError(f"pool {self.key} has {n} segments but {len(ids)} rows")
-            self._segment_ids = list(ids)
+            self._segment_ids = [i for i in ids if i is not None]  # primary keys: never NULL, all kept
         return self._segment_ids
 
     def register_segments(self, session: Session) -> int:

@@ -10,6 +10,7 @@ target. The physics limit is the raw ``mj_step`` rate / frame_skip on one core.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
@@ -118,7 +119,7 @@ def bench_sb3(task: Task, steps: int, cfg: PPOConfig, target: float, seed: int, 
 def _mean_metric(runs: list[dict]) -> dict:
     """Mean over seeds of each metric, plus the across-seed std of mean velocity and G."""
     keys = runs[0]["metric"].keys()
-    out = {k: float(np.mean([r["metric"][k] for r in runs])) for k in keys}
+    out: dict[str, Any] = {k: float(np.mean([r["metric"][k] for r in runs])) for k in keys}
     for k in ("mean_velocity", "G_target"):
         out[k + "_seed_std"] = float(np.std([r["metric"][k] for r in runs]))
     out["per_seed_velocity"] = [round(r["metric"]["mean_velocity"], 3) for r in runs]
@@ -191,6 +192,8 @@ def bench_kl(
 
     summary = fit_population_bank(task.name, n_users, "oracle", seed, profile, data_dir, progress=progress)
     bank, stats, meta = load_bank(summary["path"])
+    if stats is None:
+        raise ValueError(f"{summary['path']} holds no bank stats: the z-scored rewards need them")
     pop = Population.from_dict(meta["population"])
     v = pop.targets[:, 0]
     ua, ub = int(np.argmin(np.abs(v - 2.0))), int(np.argmin(np.abs(v - 3.0)))

@@ -50,11 +50,19 @@ class Segments:
 
     def take(self, idx: np.ndarray) -> Segments:
         """The segments at ``idx``, in that order (copies)."""
-        pick = [
-            None if getattr(self, f) is None else getattr(self, f)[idx]
-            for f in ("obs", "act", "features", "qpos", "qvel", "source", "start")
-        ]
-        return Segments(*pick)
+
+        def pick(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[idx]
+
+        return Segments(
+            self.obs[idx],
+            self.act[idx],
+            self.features[idx],
+            qpos=pick(self.qpos),
+            qvel=pick(self.qvel),
+            source=pick(self.source),
+            start=pick(self.start),
+        )
 
 
 @dataclass

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -75,7 +76,7 @@ PROFILES: dict[str, RunProfile] = {
     ),
 }
 
-TRAVERSAL_METHODS = {
+TRAVERSAL_METHODS: dict[str, dict[str, Any]] = {
     "curripo": {},
     "chain": {"branch": False},
     "no-reuse": {"q": 1},
@@ -120,7 +121,7 @@ def _per_user(
 ) -> list[dict]:
     out = []
     for u in range(pop.n_users):
-        row = {
+        row: dict[str, Any] = {
             "target": [float(x) for x in pop.targets[u]],
             "G": float(G[u]),
             "G_se": float(se[u]),
@@ -149,7 +150,7 @@ def run_traversal_method(
     ppo_cfg: PPOConfig,
     segment_len: int,
 ) -> dict:
-    fields = {
+    fields: dict[str, Any] = {
         "stage_steps": prof.stage_steps,
         "budget_steps": prof.budget_steps,
         "probe_episodes": prof.probe_episodes,
@@ -424,7 +425,7 @@ def run_setting(
         bank_cfg = replace(bank_cfg, pairs_per_user=prof.bank_pairs)
     log(f"[{name}] pool ({prof.pool}) and bank ...")
     summary = fit_population_bank(t.name, users, feedback, seed, prof.pool, data_dir, cfg=bank_cfg, use_cache=True)
-    bank, stats, meta = load_bank(summary["path"])
+    rbank, stats, meta = load_bank(summary["path"])  # (``bank`` is the BankConfig overrides)
     pool = build_pool(t, prof.pool, data_dir)
     pop = Population.from_dict(meta["population"])
     assert pop == population_for(pool, users, seed)
@@ -439,7 +440,7 @@ def run_setting(
         work, {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides, "profile": asdict(prof)}
     )
     if method == "random-order":
-        body = run_random_order(t, bank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg)
+        body = run_random_order(t, rbank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg)
         result = {
             "method": "random-order" + tag,
             "task": t.name,
@@ -452,9 +453,9 @@ def run_setting(
         }
         return _write_result(out, name, result, log)
     if method in TRAVERSAL_METHODS:
-        body = run_traversal_method(t, bank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L)
+        body = run_traversal_method(t, rbank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L)
     else:
-        body = run_baseline_method(t, bank, stats, pop, method, seed, prof, work, ev, log, ppo_cfg, L)
+        body = run_baseline_method(t, rbank, stats, pop, method, seed, prof, work, ev, log, ppo_cfg, L)
     G = np.array([r["G"] for r in body["per_user"]])
     result = {
         "method": method + tag,

@@ -79,6 +79,9 @@ class RewardBank(nn.Module):
     user u's initial network depends on the seed and u only, not on N.
     """
 
+    input_mean: torch.Tensor  # buffers (register_buffer), declared for the type checker
+    input_std: torch.Tensor
+
     def __init__(
         self, n_users: int, obs_dim: int, act_dim: int, hidden: int = 64, n_layers: int = 3, seed: int = 0
     ) -> None:
@@ -549,7 +552,7 @@ def compute_stats(bank: RewardBank, pool: Segments, chunk: int | None = None) ->
         s1 += d.sum(dim=1).numpy()
         s2 += (d * d).sum(dim=1).numpy()
         count += flat.shape[1]
-    if count == 0:
+    if count == 0 or shift is None:  # shift is set by the first chunk: None means there was none
         raise ValueError("the pool is empty")
     mean_d = s1 / count
     mu = shift.squeeze(1).numpy() + mean_d

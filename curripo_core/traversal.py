@@ -302,6 +302,8 @@ class Traversal:
         return name
 
     def _load(self) -> None:
+        if self.out_dir is None:
+            raise ValueError("a traversal without out_dir has no saved state to resume")
         doc = json.loads((self.out_dir / "state.json").read_text())
         saved = TraversalConfig(**doc["config"])
         if saved != self.cfg:
@@ -357,6 +359,7 @@ class Traversal:
                 st.stop_reason = reason
                 self._save()
                 break
+            assert sel is not None  # reason is None here, so select_next found a candidate
             k = len(st.wake)
             self._emit("stage_start", stage=k, user=sel.user, start=sel.start, reuse=sel.reuse)
             t0 = time.perf_counter()

@@ -171,7 +171,7 @@ def feasible_region(task: Task, pool_features: np.ndarray, bins: int = 10, min_c
         raise ValueError(f"bins and min_count must be >= 1, got bins={bins}, min_count={min_count}")
     means = x.mean(axis=1)
     means = means[np.all(np.isfinite(means), axis=1)]
-    counts, edges = np.histogramdd(means, bins=bins, range=[tuple(r) for r in task.user_ranges])
+    counts, edges = np.histogramdd(means, bins=bins, range=[(lo, hi) for lo, hi in task.user_ranges])
     counts = counts.astype(np.int64)
     return FeasibleRegion(tuple(np.asarray(e) for e in edges), counts, counts >= min_count)
 
@@ -215,8 +215,8 @@ def sample_population(
         u = rng.random((n, nf))
         targets = np.empty((n, nf))
         for f, e in enumerate(region.edges):
-            lo, hi = e[pick[f]], e[pick[f] + 1]
-            targets[:, f] = lo + u[:, f] * (hi - lo)
+            lo_f, hi_f = e[pick[f]], e[pick[f] + 1]
+            targets[:, f] = lo_f + u[:, f] * (hi_f - lo_f)
     eta = np.tile(np.asarray(task.eta, dtype=np.float64), (n, 1))
     b = np.full(n, float(task.bandwidth))
     return Population(targets, eta, b, task.name)

@@ -14,6 +14,7 @@ V(final_obs) on truncation.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -27,6 +28,10 @@ from .tasks import (
     load_model,
     step_features,
 )
+
+if TYPE_CHECKING:
+    import queue
+    from collections.abc import Callable
 
 
 @dataclass
@@ -73,14 +78,15 @@ class VecEnv:
         self._obs = np.zeros((n_envs, self.obs_dim))
         # mj_step releases the GIL: with threads=2 a helper thread steps the second half of the envs,
         # fed through C-level SimpleQueues (a ThreadPoolExecutor's futures cost ~20 us per step).
-        self._todo = None
+        self._todo: queue.SimpleQueue[Callable[[], None] | None] | None = None
         self._split = n_envs
         if threads > 1 and n_envs > 1:
             import queue
             import threading
 
             self._split = n_envs // 2
-            self._todo, self._done = queue.SimpleQueue(), queue.SimpleQueue()
+            self._todo = queue.SimpleQueue()
+            self._done: queue.SimpleQueue[BaseException | None] = queue.SimpleQueue()
             self._worker = threading.Thread(target=self._serve, args=(self._todo, self._done), daemon=True)
             self._worker.start()
 
@@ -216,7 +222,7 @@ class VecEnv:
         final_obs = obs.copy()
         done = terminated | truncated
         for i in np.flatnonzero(done):
-            obs[i] = self._reset_one(i)
+            obs[i] = self._reset_one(int(i))
         self._obs = obs
         return StepResult(obs.copy(), features, terminated, truncated, final_obs)
 

@@ -7,7 +7,7 @@ from datetime import timedelta
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 from sqlalchemy import func, text
-from sqlmodel import select
+from sqlmodel import col, select
 
 from ...jobs import STALE_S
 from ...models import Job, utcnow
@@ -26,7 +26,7 @@ def health(request: Request, session: SessionDep) -> dict:
     info = request.app.state.pool_info(session)
     cutoff = utcnow() - timedelta(seconds=STALE_S)
     running = session.exec(
-        select(func.count()).select_from(Job).where(Job.status == "running", Job.heartbeat_at >= cutoff)
+        select(func.count()).select_from(Job).where(Job.status == "running", col(Job.heartbeat_at) >= cutoff)
     ).one()
     queued = session.exec(select(func.count()).select_from(Job).where(Job.status == "queued")).one()
     worker = request.app.state.worker_status()

@@ -69,6 +69,7 @@ def _assigned_cached(request: Request, user_id: int) -> tuple[int, str, int]:
         return hit[1:]
     with Session(request.app.state.engine) as session:
         _, ck = _assigned(session, user_id)
+    assert ck.id is not None  # a row read from the table has its primary key
     cache[user_id] = (now + ASSIGNMENT_TTL_S, ck.id, ck.path, ck.obs_dim)
     return ck.id, ck.path, ck.obs_dim
 
@@ -91,8 +92,8 @@ def check_batch(batch: list, obs_dim: int, limit: int) -> np.ndarray:
     return obs
 
 
-@router.post("/users/{user_id}/act")
-async def act(user_id: int, body: ActBody, request: Request, cred: CredDep) -> dict:
+@router.post("/users/{user_id}/act", response_model=dict)  # the OpenAPI shape the JSONResponse body has
+async def act(user_id: int, body: ActBody, request: Request, cred: CredDep) -> JSONResponse:
     """Async, no thread hop; a warm call reads no table (token and assignment cached) and runs numpy
     inference on the cached policy. Warm, well-formed calls are answered by ``ActFastPath`` before
     they reach this route; this route is the reference for every other case (all the 4xx answers)."""

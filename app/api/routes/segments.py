@@ -16,6 +16,7 @@ def get_segment(segment_id: int, request: Request, session: SessionDep, _: Calle
     pool_state = request.app.state.pool
     if seg is None or seg.pool_key != pool_state.key:
         raise HTTPException(404, f"segment {segment_id} not found")
+    assert seg.id is not None  # a row read from the table has its primary key
     pool = pool_state.get()
     if pool is None:
         raise HTTPException(503, "the behaviour pool is not loaded yet")

@@ -9,7 +9,7 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi import Query as QueryParam
 from sqlalchemy import func
 from sqlalchemy.exc import IntegrityError
-from sqlmodel import select
+from sqlmodel import col, select
 
 from curripo_core.tasks import get_task
 
@@ -55,6 +55,7 @@ def create_user(body: UserCreate, request: Request, session: SessionDep, _: Admi
     session.add(user)
     session.commit()
     session.refresh(user)
+    assert user.id is not None  # the primary key, set by the commit
     return UserCreated(id=user.id, name=user.name, token=token)
 
 
@@ -67,7 +68,7 @@ def label_count(session, user_id: int) -> int:
 @router.get("/users", response_model=list[UserPublic])
 def list_users(session: SessionDep, _: AdminDep) -> list[UserPublic]:
     """Every user (admin), with label counts, reward models and policies."""
-    return [user_public(session, u, admin=True) for u in session.exec(select(User).order_by(User.id)).all()]
+    return [user_public(session, u, admin=True) for u in session.exec(select(User).order_by(col(User.id))).all()]
 
 
 @router.get("/users/{user_id}", response_model=UserPublic)
@@ -78,12 +79,13 @@ def get_user(user_id: int, session: SessionDep, caller: CallerDep) -> UserPublic
 def user_public(session, user: User, admin: bool = False) -> UserPublic:
     """The user's public shape; the scripted profile (its ground truth) only for the admin."""
     user_id = user.id
+    assert user_id is not None  # a row read from the table has its primary key
     rm = session.exec(
-        select(RewardModel).where(RewardModel.user_id == user_id).order_by(RewardModel.version.desc())
+        select(RewardModel).where(RewardModel.user_id == user_id).order_by(col(RewardModel.version).desc())
     ).first()
     asg = session.get(Assignment, user_id)
     return UserPublic(
-        id=user.id,
+        id=user_id,
         name=user.name,
         label_count=label_count(session, user_id),
         reward_model=None
@@ -131,6 +133,7 @@ def next_query(user_id: int, request: Request, session: SessionDep, caller: Call
     """A uniform random pair of pool segments this user has not been asked yet."""
     self_only(caller, user_id)
     q = draw_query(request, session, user_id)
+    assert q.id is not None  # the primary key, set by the commit
     return QueryPublic(query_id=q.id, segments=[q.seg_a, q.seg_b])
 
 
@@ -172,9 +175,9 @@ def list_preferences(
     user_or_admin(caller, session, user_id)
     rows = session.exec(
         select(Preference, Query)
-        .join(Query, Query.id == Preference.query_id)
+        .join(Query, col(Query.id) == Preference.query_id)
         .where(Preference.user_id == user_id)
-        .order_by(Preference.id)
+        .order_by(col(Preference.id))
         .offset(offset)
         .limit(limit)
     ).all()
@@ -195,8 +198,8 @@ def store_answers(session, user_id: int, items: list[PreferenceItem]) -> tuple[i
     ids = [it.query_id for it in items]
     if len(set(ids)) != len(ids):
         raise HTTPException(422, "a query_id appears twice in one batch")
-    queries = {q.id: q for q in session.exec(select(Query).where(Query.id.in_(ids))).all()}
-    existing = {p.query_id: p for p in session.exec(select(Preference).where(Preference.query_id.in_(ids))).all()}
+    queries = {q.id: q for q in session.exec(select(Query).where(col(Query.id).in_(ids))).all()}
+    existing = {p.query_id: p for p in session.exec(select(Preference).where(col(Preference.query_id).in_(ids))).all()}
     new = []
     for it in items:
         q = queries.get(it.query_id)

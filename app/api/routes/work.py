@@ -8,13 +8,13 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
-from sqlmodel import select
+from sqlmodel import col, select
 
 from curripo_core.traversal import TraversalConfig
 
 from ...ground_truth import agreement
 from ...jobs import as_utc, enqueue
-from ...models import Checkpoint, Competence, Job, JobPublic, Preference, RewardModel, Traversal, User, utcnow
+from ...models import Checkpoint, Competence, Job, JobPublic, Preference, RewardModel, Traversal, User, pk, utcnow
 from ..deps import AdminDep, SessionDep
 
 router = APIRouter(tags=["work"])
@@ -46,7 +46,7 @@ class TraversalBody(BaseModel):
 
 def job_public(job: Job) -> JobPublic:
     return JobPublic(
-        id=job.id,
+        id=pk(job),
         kind=job.kind,
         status=job.status,
         progress=job.progress,
@@ -69,7 +69,7 @@ def train(body: TrainBody, request: Request, session: SessionDep, _: AdminDep) -
         users = sorted(labelled)
     else:
         users = sorted(set(body.user_ids))
-        known = set(session.exec(select(User.id).where(User.id.in_(users))).all())
+        known = set(session.exec(select(User.id).where(col(User.id).in_(users))).all())
         missing = [u for u in users if u not in known]
         if missing:
             raise HTTPException(404, f"unknown user id(s) {missing}")
@@ -90,17 +90,17 @@ def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> di
         cfg = TraversalConfig(**params)
     except ValueError as e:
         raise HTTPException(422, str(e)) from e
-    rm = session.exec(select(RewardModel).order_by(RewardModel.id.desc())).first()
+    rm = session.exec(select(RewardModel).order_by(col(RewardModel.id).desc())).first()
     if rm is None:
         raise HTTPException(409, "no reward models yet: POST /reward-models/train and wait for its job")
     rows = session.exec(
-        select(RewardModel).where(RewardModel.bank_path == rm.bank_path).order_by(RewardModel.bank_index)
+        select(RewardModel).where(RewardModel.bank_path == rm.bank_path).order_by(col(RewardModel.bank_index))
     ).all()
     users = [r.user_id for r in rows]
     job = Job(kind="traversal", params={})
     session.add(job)
     session.flush()
-    trav = Traversal(job_id=job.id, params=asdict(cfg), user_ids=users, bank_path=rm.bank_path)
+    trav = Traversal(job_id=pk(job), params=asdict(cfg), user_ids=users, bank_path=rm.bank_path)
     session.add(trav)
     session.flush()
     job.params = {"traversal_id": trav.id}
@@ -113,7 +113,7 @@ def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> di
 def list_traversals(session: SessionDep, _: AdminDep, limit: int = Query(20, ge=1, le=200)) -> list[dict[str, Any]]:
     """The newest traversals first (id, status, stages, steps, stop reason)."""
     out = []
-    for trav in session.exec(select(Traversal).order_by(Traversal.id.desc()).limit(limit)).all():
+    for trav in session.exec(select(Traversal).order_by(col(Traversal.id).desc()).limit(limit)).all():
         job = session.get(Job, trav.job_id)
         out.append(
             {
@@ -135,14 +135,14 @@ def get_traversal(traversal_id: int, session: SessionDep, _: AdminDep) -> dict[s
         raise HTTPException(404, f"traversal {traversal_id} not found")
     job = session.get(Job, trav.job_id)
     cks = session.exec(
-        select(Checkpoint).where(Checkpoint.traversal_id == traversal_id).order_by(Checkpoint.wake_index)
+        select(Checkpoint).where(Checkpoint.traversal_id == traversal_id).order_by(col(Checkpoint.wake_index))
     ).all()
     cov: dict[str, float] = {}
     comp: dict[str, dict[str, dict]] = {}  # checkpoint id -> user id -> {c: C(w, u) (the probe's), g: G(w, u) | None}
     if cks:
         rows = session.exec(
             select(Competence.checkpoint_id, Competence.user_id, Competence.value, Competence.g).where(
-                Competence.checkpoint_id.in_([c.id for c in cks])
+                col(Competence.checkpoint_id).in_([c.id for c in cks])
             )
         ).all()
         for ck_id, u, v, g in rows:
@@ -159,7 +159,7 @@ def get_traversal(traversal_id: int, session: SessionDep, _: AdminDep) -> dict[s
         "stop_reason": trav.stop_reason,
         "coverage": cov,
         "competence": comp,
-        "agreement": traversal_agreement(session, trav.user_ids, [c.id for c in cks], comp),
+        "agreement": traversal_agreement(session, trav.user_ids, [pk(c) for c in cks], comp),
         "wake": [
             {"checkpoint_id": c.id, "parent_id": c.parent_id, "user_id": c.user_id, "stage": c.stage} for c in cks
         ],
@@ -172,7 +172,9 @@ def traversal_agreement(
     """Policy-level agreement over the traversal's scripted users (curripo_core.metrics.policy_agreement):
     rows are the checkpoints where every one of them has G, in wake order. None when none is scripted."""
     scripted = {
-        u for u, p in session.exec(select(User.id, User.scripted).where(User.id.in_(user_ids))).all() if p is not None
+        u
+        for u, p in session.exec(select(User.id, User.scripted).where(col(User.id).in_(user_ids))).all()
+        if p is not None
     }
     users = [u for u in user_ids if u in scripted]
     if not users:
@@ -188,7 +190,7 @@ def traversal_agreement(
 @router.get("/jobs", response_model=list[JobPublic])
 def list_jobs(session: SessionDep, _: AdminDep, limit: int = Query(50, ge=1, le=500)) -> list[JobPublic]:
     """The newest jobs first."""
-    return [job_public(j) for j in session.exec(select(Job).order_by(Job.id.desc()).limit(limit)).all()]
+    return [job_public(j) for j in session.exec(select(Job).order_by(col(Job.id).desc()).limit(limit)).all()]
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic)
