@@ -7,7 +7,7 @@ Create Date: 2026-12-14 23:16:31.165194
 
 from alembic import op
 import sqlalchemy as sa
-import sqlmodel
+import sqlmodel.sql.sqltypes  # binds sqlmodel; the explicit submodule lets mypy see sqlmodel.sql
 
 
 revision = '0002'
