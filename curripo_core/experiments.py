@@ -79,7 +79,7 @@ PROFILES: dict[str, RunProfile] = {
 TRAVERSAL_METHODS: dict[str, dict[str, Any]] = {
     "curripo": {},
     "chain": {"branch": False},
-    "no-reuse": {"q": 1},
+    "no-reuse": {"q": 0},
     "no-kl": {"beta": 0.0},
 }
 BASELINE_METHODS = {"rm": 0.0, "rm-rnd": 1.0}
@@ -165,12 +165,16 @@ def run_traversal_method(
         if ev_["event"] == "stage_start":
             log(
                 f"stage {ev_['stage']}: user {ev_['user']} (target {targets[ev_['user']]:.2f}) from checkpoint "
-                f"{ev_['start']}{' (reuse)' if ev_['reuse'] else ''}; "
+                f"{ev_['start']}{' (reuse)' if ev_['reuse'] else ''}"
+                f"{' (fallback: no user admissible)' if ev_.get('fallback') else ''}; "
                 f"{ev_['steps_used']:,}/{tcfg.budget_steps:,} steps, "
                 f"min coverage {ev_['min_coverage']:.2f}"
             )
         elif ev_["event"] == "stage_done":
             log(f"  done: comp gain {ev_['comp_gain']:+.3f}, mean coverage {ev_['mean_coverage']:.3f}")
+        elif ev_["event"] == "done":
+            warn = "WARNING: the traversal ran no stage; every user is served pi_0. " if ev_["stage"] == 0 else ""
+            log(f"{warn}stop ({ev_['stop_reason']}): {ev_['stop_detail']}")
 
     t0 = time.perf_counter()
     trav = Traversal(
@@ -196,6 +200,8 @@ def run_traversal_method(
         "env_steps": int(res.state.steps_used),
         "train_time_s": round(train_s, 1),
         "stop_reason": res.state.stop_reason,
+        "stop_detail": res.state.stop_detail,
+        "stages": len(res.wake) - 1,
         "coverage": [float(x) for x in res.coverage],
         "wake": [
             {
@@ -271,7 +277,7 @@ def run_baseline_method(
     # the "served from own pool" variant (Tables 3/4): Eq. serve over the method's own policies
     tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
     probe = probe_competence(task, bank, stats, tcfg, seed, segment_len)
-    comp = np.stack([probe(p, i) for i, p in enumerate(policies)])
+    comp = np.stack([probe(p, i)[0] for i, p in enumerate(policies)])
     pooled = serve(comp)
     G_table, se_table = _evaluate_nodes(task, policies, pop, ev, seed)
     G, G_pool = G_table[own, own], G_table[pooled, own]

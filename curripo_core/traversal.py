@@ -33,7 +33,9 @@ from .policy import ActorCritic, load_checkpoint, save_checkpoint
 STATE_VERSION = 1
 MAX_BETA = 100.0
 """largest KL weight accepted: beyond it the penalty dwarfs any z-scored reward (and infinity makes NaN)."""
-STOP_REASONS = ("coverage", "budget", "no_candidate")
+ON_EMPTY = ("stop", "closest")
+"""what TraversalConfig.on_empty may be."""
+MAX_REUSE_MARGIN = 10.0
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,8 @@ class TraversalConfig:
     beta: float = 0.01
     """weight of the KL penalty to the stage's frozen start (Eq. stage); 0 = the No KL ablation."""
     q: int = 2
-    """times in all one reward model may be optimised (1 = the No reuse ablation)."""
+    """times one reward model may be reused after its first stage (the paper: "reused up to q times"),
+    so at most 1 + q stages per user; 0 = the No reuse ablation."""
     stage_steps: int = 400_000
     """PPO env steps per stage."""
     budget_steps: int = 9_600_000
@@ -58,11 +61,23 @@ class TraversalConfig:
     """steps per probe episode, cut into pool-length segments."""
     branch: bool = True
     """False = the Chain ablation: always continue from the newest checkpoint, no reuse."""
+    reuse_margin: float = 0.0
+    """a reuse triggers only if the newer checkpoint beats the old start by more than this many probe
+    standard errors (of both comps together); 0 = any improvement, the paper (docs/decisions.md)."""
+    on_empty: str = "stop"
+    """when no user is admissible while some are below c_stop: "stop" (the paper; stop_reason
+    "no_candidate") or "closest": optimise the unserved candidate with the highest coverage, the one
+    nearest the frontier, from the checkpoint that serves it best (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         _check(0.0 <= self.c_lo <= 1.0 and 0.0 <= self.c_stop <= 1.0, "c_lo and c_stop must be in [0, 1]")
         _check(0.0 <= self.beta <= MAX_BETA, f"beta must be a finite number in [0, {MAX_BETA:g}]")
-        _check(self.q >= 1, "q must be >= 1 (1 = no reuse)")
+        _check(0 <= self.q <= 100, "q must be in [0, 100] (reuses per reward model; 0 = no reuse)")
+        _check(
+            0.0 <= self.reuse_margin <= MAX_REUSE_MARGIN,
+            f"reuse_margin must be in [0, {MAX_REUSE_MARGIN:g}] probe standard errors",
+        )
+        _check(self.on_empty in ON_EMPTY, f"on_empty must be one of {', '.join(ON_EMPTY)}")
         _check(self.stage_steps >= 1 and self.budget_steps >= 1, "stage_steps and budget_steps must be positive")
         _check(self.probe_episodes >= 1 and self.probe_steps >= 1, "probe_episodes and probe_steps must be >= 1")
 
@@ -96,6 +111,8 @@ class Selection:
     user: int
     start: int
     reuse: bool
+    fallback: bool = False
+    """chosen by on_empty="closest" (no user was admissible), not by Eq. pick."""
 
 
 @dataclass
@@ -106,6 +123,8 @@ class TraversalState:
     wake: list[WakeNode] = field(default_factory=list)
     comp: list[list[float]] = field(default_factory=list)
     """comp[w][u], one row per wake node."""
+    comp_se: list[list[float]] = field(default_factory=list)
+    """standard error of comp[w][u] over the probe's segments (empty where the probe gave none)."""
     uses: list[int] = field(default_factory=list)
     """stages that optimised user u so far."""
     last_start: list[int | None] = field(default_factory=list)
@@ -114,6 +133,8 @@ class TraversalState:
     """wake index of the checkpoint user u's most recent stage produced."""
     steps_used: int = 0
     stop_reason: str | None = None
+    stop_detail: str | None = None
+    """why it stopped, in words (``stop_explained``)."""
 
     def __post_init__(self) -> None:
         if not self.uses:
@@ -131,11 +152,13 @@ class TraversalState:
             "n_users": self.n_users,
             "wake": [asdict(n) for n in self.wake],
             "comp": self.comp,
+            "comp_se": self.comp_se,
             "uses": self.uses,
             "last_start": self.last_start,
             "last_stage": self.last_stage,
             "steps_used": self.steps_used,
             "stop_reason": self.stop_reason,
+            "stop_detail": self.stop_detail,
         }
 
     @classmethod
@@ -146,11 +169,13 @@ class TraversalState:
             n_users=d["n_users"],
             wake=[WakeNode(**n) for n in d["wake"]],
             comp=d["comp"],
+            comp_se=d.get("comp_se", []),
             uses=d["uses"],
             last_start=d["last_start"],
             last_stage=d["last_stage"],
             steps_used=d["steps_used"],
             stop_reason=d["stop_reason"],
+            stop_detail=d.get("stop_detail"),
         )
 
 
@@ -172,17 +197,22 @@ def serve(comp: np.ndarray) -> np.ndarray:
     return np.array([best_checkpoint(c, u) for u in range(c.shape[1])], dtype=np.int64)
 
 
-def reuse_triggered(state: TraversalState, user: int) -> bool:
-    """The reuse rule (docs/decisions.md): user u, already optimised, may be selected again iff it has
-    been optimised fewer than q times and a checkpoint added after its most recent stage, by a stage
-    of another user, scores higher under u than the checkpoint u's most recent stage started from."""
+def reuse_triggered(state: TraversalState, user: int, margin: float = 0.0) -> bool:
+    """The reuse rule (docs/decisions.md): user u, already optimised, may be selected again if a
+    checkpoint added after its most recent stage, by a stage of another user, scores higher under u
+    than the checkpoint u's most recent stage started from; with ``margin`` > 0 higher by more than
+    ``margin`` standard errors of the difference (sqrt(se_new^2 + se_old^2), from the probes)."""
     last, start = state.last_stage[user], state.last_start[user]
     if last is None or start is None:
         return False
     comp = state.comp_array
+    se = np.zeros_like(comp)
+    for w, row in enumerate(state.comp_se[: len(comp)]):  # a state saved before comp_se existed has none
+        se[w] = row
     base = comp[start, user]
     for node in state.wake[last + 1 :]:
-        if node.user != user and comp[node.index, user] > base:
+        w = node.index
+        if node.user != user and comp[w, user] - base > margin * np.hypot(se[w, user], se[start, user]):
             return True
     return False
 
@@ -199,18 +229,49 @@ def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None
     """
     comp = state.comp_array
     cov = coverage(comp)
-    q = cfg.q if cfg.branch else 1
-    cands = []
-    for u in range(state.n_users):
-        if cov[u] < cfg.c_lo:
-            continue
-        if state.uses[u] == 0 or (state.uses[u] < q and reuse_triggered(state, u)):
-            cands.append(u)
-    if not cands:
+    open_ = [u for u in range(state.n_users) if _selectable(state, cfg, u)]
+    cands = [u for u in open_ if cov[u] >= cfg.c_lo]
+    if cands:
+        u = min(cands, key=lambda i: (cov[i], i))
+        fallback = False
+    elif cfg.on_empty == "closest" and (unserved := [u for u in open_ if cov[u] < cfg.c_stop]):
+        u = min(unserved, key=lambda i: (-cov[i], i))
+        fallback = True
+    else:
         return None
-    u = min(cands, key=lambda i: (cov[i], i))
     w = best_checkpoint(comp, u) if cfg.branch else len(state.wake) - 1
-    return Selection(user=u, start=w, reuse=state.uses[u] > 0)
+    return Selection(user=u, start=w, reuse=state.uses[u] > 0, fallback=fallback)
+
+
+def _selectable(state: TraversalState, cfg: TraversalConfig, u: int) -> bool:
+    """Never optimised, or reuse-triggered with reuses left (Chain: never optimised only)."""
+    if state.uses[u] == 0:
+        return True
+    reuses_left = cfg.branch and state.uses[u] - 1 < cfg.q
+    return reuses_left and reuse_triggered(state, u, cfg.reuse_margin)
+
+
+def stop_explained(state: TraversalState, cfg: TraversalConfig, reason: str) -> str:
+    """The stop in words: what held, with the numbers behind it."""
+    cov = coverage(state.comp_array)
+    stages = len(state.wake) - 1
+    if reason == "coverage":
+        return f"every user is covered: min coverage {cov.min():.3f} >= c_stop {cfg.c_stop:g} after {stages} stages"
+    if reason == "budget":
+        return f"budget used: {state.steps_used:,} of {cfg.budget_steps:,} env steps in {stages} stages"
+    below = [u for u in range(state.n_users) if cov[u] < cfg.c_lo]
+    spent = [u for u in range(state.n_users) if cov[u] >= cfg.c_lo and not _selectable(state, cfg, u)]
+    head = "no stage ran: " if stages == 0 else f"after {stages} stages, "
+    parts = []
+    if below:
+        best = max(below, key=lambda u: cov[u])
+        parts.append(
+            f"{len(below)} users are below c_lo {cfg.c_lo:g} (the closest, user {best}, at {cov[best]:.3f})"
+            + (" and on_empty is 'stop'" if cfg.on_empty == "stop" else "")
+        )
+    if spent:
+        parts.append(f"{len(spent)} admissible users have no reuse left or no better checkpoint")
+    return head + "no admissible user can be selected: " + "; ".join(parts or ["no user is open"])
 
 
 def stop_reason(state: TraversalState, cfg: TraversalConfig) -> str | None:
@@ -236,8 +297,8 @@ def wake_is_tree(wake: list[WakeNode]) -> bool:
 # ====================================================================== the loop
 StageFn = Callable[[ActorCritic, int, int], tuple[ActorCritic, int, dict]]
 """(start policy, user, stage index) -> (new policy, env steps used, info with optional 'kl_ref')."""
-ProbeFn = Callable[[ActorCritic, int], np.ndarray]
-"""(policy, wake index) -> comp row (N,) in [0, 1]."""
+ProbeFn = Callable[[ActorCritic, int], "np.ndarray | tuple[np.ndarray, np.ndarray]"]
+"""(policy, wake index) -> comp row (N,) in [0, 1], or (comp row, its standard errors (N,))."""
 Callback = Callable[[dict], None]
 
 
@@ -334,12 +395,16 @@ class Traversal:
             )
 
     def _add(self, policy: ActorCritic, node: WakeNode) -> None:
-        row = np.asarray(self.probe_fn(policy, node.index), dtype=np.float64)
-        if row.shape != (self.n_users,) or not np.all(np.isfinite(row)):
-            raise ValueError(f"probe returned comp row of shape {row.shape} (want ({self.n_users},), finite)")
+        out = self.probe_fn(policy, node.index)
+        row, se = out if isinstance(out, tuple) else (out, np.zeros(self.n_users))
+        row, se = np.asarray(row, dtype=np.float64), np.asarray(se, dtype=np.float64)
+        for name, a in (("comp", row), ("standard-error", se)):
+            if a.shape != (self.n_users,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"probe returned a {name} row of shape {a.shape} (want ({self.n_users},), finite)")
         node.checkpoint = self._save_policy(node.index, policy)
         self.state.wake.append(node)
         self.state.comp.append([float(x) for x in row])
+        self.state.comp_se.append([float(x) for x in se])
         self.policies.append(policy)
 
     def run(self) -> TraversalResult:
@@ -357,11 +422,12 @@ class Traversal:
                 reason = "no_candidate"
             if reason is not None:
                 st.stop_reason = reason
+                st.stop_detail = stop_explained(st, cfg, reason)
                 self._save()
                 break
             assert sel is not None  # reason is None here, so select_next found a candidate
             k = len(st.wake)
-            self._emit("stage_start", stage=k, user=sel.user, start=sel.start, reuse=sel.reuse)
+            self._emit("stage_start", stage=k, user=sel.user, start=sel.start, reuse=sel.reuse, fallback=sel.fallback)
             t0 = time.perf_counter()
             policy, steps, info = self.stage_fn(self.policies[sel.start], sel.user, k)
             kl = info.get("kl_ref")
@@ -373,7 +439,10 @@ class Traversal:
                 steps=int(steps),
                 wall_time_s=0.0,
                 kl_ref=None if kl is None else float(kl),
-                info={k_: v for k_, v in info.items() if k_ != "kl_ref"},
+                info={
+                    **{k_: v for k_, v in info.items() if k_ != "kl_ref"},
+                    **({"fallback": True} if sel.fallback else {}),
+                },
             )
             self._add(policy, node)
             node.wall_time_s = time.perf_counter() - t0
@@ -388,7 +457,7 @@ class Traversal:
                 start=sel.start,
                 comp_gain=float(st.comp[k][sel.user] - st.comp[sel.start][sel.user]),
             )
-        self._emit("done", stop_reason=st.stop_reason)
+        self._emit("done", stop_reason=st.stop_reason, stop_detail=st.stop_detail)
         return TraversalResult(st, self.policies, serve(st.comp_array))
 
 
@@ -460,12 +529,14 @@ def probe_competence(task, bank, stats, cfg: TraversalConfig, seed: int, segment
     call, mapped through each user's pool ECDF; segments after a fall count percentile 0."""
     from .reward_bank import ecdf
 
-    def probe(policy: ActorCritic, index: int) -> np.ndarray:
+    def probe(policy: ActorCritic, index: int) -> tuple[np.ndarray, np.ndarray]:
         obs, act, seg_alive = probe_segments(
             task, policy, cfg.probe_episodes, cfg.probe_steps, seed * 7919 + index, segment_len
         )
         scores = bank.segment_scores(obs, act)  # (N, K)
         pct = ecdf(stats, scores) * seg_alive[None, :]
-        return pct.mean(axis=1)
+        k = pct.shape[1]
+        se = pct.std(axis=1, ddof=1) / np.sqrt(k) if k > 1 else np.zeros(pct.shape[0])
+        return pct.mean(axis=1), se
 
     return probe

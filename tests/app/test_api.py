@@ -196,7 +196,7 @@ def test_preferences_idempotent_conflict_and_bad_input(client):
     assert client.post("/reward-models/train", json={"user_ids": "all"}, headers=auth(ADMIN)).status_code == 422
     r = client.post("/traversals", json={"params": {"c_low": 0.5}}, headers=auth(ADMIN))
     assert r.status_code == 422
-    r = client.post("/traversals", json={"params": {"q": 0}}, headers=auth(ADMIN))
+    r = client.post("/traversals", json={"params": {"q": -1}}, headers=auth(ADMIN))
     assert r.status_code == 422
     for huge in ("Infinity", "1e999", "NaN", "101.0"):  # a KL weight the maths cannot hold: 422, no job
         r = client.post(

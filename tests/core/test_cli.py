@@ -220,7 +220,7 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
         (["--set", "c_low=0.5"], "unknown traversal field"),
         (["--set", "c_lo"], "field=value"),
         (["--method", "rm", "--set", "q=1"], "traversal methods only"),
-        (["--set", "q=0"], "q must be"),
+        (["--set", "q=-1"], "q must be"),
         (["--method", "random-order"], "run --method curripo first"),
         (["--bank", "widht=3"], "unknown BankConfig field"),
         (["--bank", "stop=early"], "stop must be"),

@@ -4,6 +4,8 @@ The world: a policy's "speed" is stored in its log-std vector (so it survives a 
 trip); a stage for user u moves the speed at most 1 toward u's target; comp = exp(-(s - c_u)^2).
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -79,9 +81,9 @@ def test_reuse_trigger_and_cap():
     assert reuse_triggered(st, 1)
     sel = select_next(st, CFG)
     assert (sel.user, sel.start, sel.reuse) == (1, 2, True)
-    # q = 1 (No reuse) or uses already at q: not selectable -> no candidate
-    assert select_next(st, TraversalConfig(q=1, stage_steps=10, budget_steps=1000)) is None
-    st2 = state_from(comp, **base, uses=[1, 2], last_start=[0, 0], last_stage=[2, 1])
+    # q = 0 (No reuse), or every reuse spent (1 + q stages): not selectable -> no candidate
+    assert select_next(st, TraversalConfig(q=0, stage_steps=10, budget_steps=1000)) is None
+    st2 = state_from(comp, **base, uses=[1, 3], last_start=[0, 0], last_stage=[2, 1])
     assert select_next(st2, CFG) is None
     # the user's own new checkpoint does not trigger reuse, nor does a newer one that is not better
     st3 = state_from(
@@ -197,7 +199,11 @@ def test_bad_probe_row_fails_loudly():
 
 def test_config_validation():
     with pytest.raises(ValueError, match="q must"):
-        TraversalConfig(q=0)
+        TraversalConfig(q=-1)
+    with pytest.raises(ValueError, match="reuse_margin"):
+        TraversalConfig(reuse_margin=float("inf"))
+    with pytest.raises(ValueError, match="on_empty"):
+        TraversalConfig(on_empty="wait")
     with pytest.raises(ValueError, match="c_lo"):
         TraversalConfig(c_lo=1.5)
 
@@ -216,3 +222,91 @@ def test_config_validation():
 def test_traversal_config_refuses_non_finite_and_huge_floats(field, value):
     with pytest.raises(ValueError, match=field):
         TraversalConfig(**{field: value})
+
+
+# ---------------------------------------------------------------- reuse count, margin, empty U_k
+def _reused_once_state(uses: int):
+    """User 1 optimised from node 0 (.62) into node 1 (.64); node 2, from user 0's stage, scores .8 for it."""
+    comp = [[0.95, 0.62], [0.95, 0.64], [0.97, 0.8]]
+    return state_from(
+        comp, users=[None, 1, 0], parents=[None, 0, 0], uses=[1, uses], last_start=[0, 0], last_stage=[2, 1]
+    )
+
+
+def test_q_counts_reuses_after_the_first_stage():
+    # q = 0 (No reuse): a user optimised once is never selected again, however much better a new node is
+    assert select_next(_reused_once_state(1), replace(CFG, q=0)) is None
+    # q = 1: one reuse, so a user with 1 stage may go again, one with 2 stages (1 reuse spent) may not
+    assert select_next(_reused_once_state(1), replace(CFG, q=1)).user == 1
+    assert select_next(_reused_once_state(2), replace(CFG, q=1)) is None
+    # the paper's q = 2: two reuses, so the third stage of a user is allowed and the fourth is not
+    assert select_next(_reused_once_state(2), CFG).user == 1
+    assert select_next(_reused_once_state(3), CFG) is None
+
+
+def test_a_reuse_margin_ignores_gains_within_the_probes_noise():
+    # seed 0's stage 4: competence .996 against .992 at the old start, each with standard error .01
+    st = state_from(
+        [[0.95, 0.992], [0.95, 0.99], [0.97, 0.996]],
+        users=[None, 1, 0],
+        parents=[None, 0, 0],
+        uses=[1, 1],
+        last_start=[0, 0],
+        last_stage=[2, 1],
+    )
+    st.comp_se = [[0.01, 0.01]] * 3
+    assert reuse_triggered(st, 1)  # the paper: any improvement
+    assert not reuse_triggered(st, 1, margin=1.0)  # .004 < 1 * sqrt(2) * .01
+    st.comp[2][1] = 0.999
+    st.comp[0][1] = 0.95
+    assert reuse_triggered(st, 1, margin=1.0)  # .049 > .014
+    assert select_next(st, replace(CFG, reuse_margin=1.0)).user == 1
+
+
+def test_a_state_saved_without_standard_errors_reads_them_as_zero():
+    st = _reused_once_state(1)
+    st.comp_se = []
+    assert reuse_triggered(st, 1, margin=5.0)  # .8 - .62 > 5 * 0
+
+
+def test_an_empty_admissible_set_stops_or_falls_back_to_the_closest_unserved_user():
+    # nobody reaches c_lo .6: user 2 is the closest (.5); user 0 already at c_stop is not "unserved"
+    st = state_from(
+        [[0.2, 0.3, 0.5], [0.1, 0.45, 0.4]],
+        users=[None, 1],
+        uses=[0, 1, 0],
+        last_start=[None, 0, None],
+        last_stage=[None, 1, None],
+    )
+    assert select_next(st, CFG) is None
+    sel = select_next(st, replace(CFG, on_empty="closest"))
+    assert (sel.user, sel.start, sel.fallback, sel.reuse) == (2, 0, True, False)
+    # user 1 at .7 is admissible but spent (its own node cannot trigger its reuse): still the fallback
+    st.comp[1][1] = 0.7
+    assert select_next(st, replace(CFG, on_empty="closest")).fallback
+    # once a selectable user is admissible, Eq. pick chooses as the paper does
+    st.comp[1][2] = 0.65
+    sel = select_next(st, replace(CFG, on_empty="closest"))
+    assert (sel.user, sel.start, sel.fallback) == (2, 1, False)
+
+
+def test_a_hopper_like_start_where_every_competence_is_zero_still_starts_with_closest():
+    st = state_from([[0.0, 0.0, 0.0]], users=[None])
+    assert select_next(st, CFG) is None
+    sel = select_next(st, replace(CFG, on_empty="closest"))
+    assert (sel.user, sel.start, sel.fallback) == (0, 0, True)
+
+
+def test_a_traversal_that_runs_no_stage_says_so_and_why():
+    # the toy world with pi_0 at speed -3, 3 m/s from the slowest user: nobody is admissible
+    far = pi0()
+    far.p["log_std"][0] = -3.0
+    res = Traversal(CFG, len(TARGETS), far, toy_stage, toy_probe).run()
+    assert res.state.stop_reason == "no_candidate" and len(res.wake) == 1
+    detail = res.state.stop_detail
+    assert detail.startswith("no stage ran: ") and "7 users are below c_lo 0.6" in detail and "user 0" in detail
+    # with the fallback it walks to the closest user first and then climbs as usual
+    out = Traversal(replace(CFG, on_empty="closest"), len(TARGETS), far, toy_stage, toy_probe).run()
+    assert out.wake[1].user == 0 and out.wake[1].info.get("fallback") is True
+    assert wake_is_tree(out.wake) and out.state.stop_detail
+    assert coverage(out.state.comp_array)[:6].min() > 0.9  # every user the toy world can reach is covered
