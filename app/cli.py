@@ -1,32 +1,33 @@
-"""The ``curripo`` command: the core's commands (pool, bank, bench, run, report, demo) plus the
-service's: ``serve`` (API + one worker), ``worker`` (more workers), ``simulate`` (scripted users over HTTP)."""
+"""The ``curripo`` command, assembled here (``build_cli``): the core's commands (pool, bank, bench, run,
+transfer, report, demo; ``curripo_core.cli``, which knows nothing of the service) plus the service's:
+``serve`` (API + supervised worker), ``worker`` (more workers), ``simulate`` (scripted users over HTTP)
+and ``bench serve``."""
 
 from __future__ import annotations
 
 import logging
 import signal
-import subprocess
 import sys
 import threading
 
 import typer
 
-from curripo_core.cli import app, bench_app
+from curripo_core import cli as core_cli
 
-__all__ = ["app"]
+__all__ = ["app", "build_cli"]
 
 
-@app.command("serve")
 def serve(
     host: str = typer.Option(None, help="bind address (default CURRIPO_HOST, 127.0.0.1)"),
     port: int = typer.Option(None, help="port (default CURRIPO_PORT, 8000)"),
     workers: int = typer.Option(1, help="worker processes started beside the API (0: none)"),
 ):
-    """Start the API (uvicorn) and its worker process(es); migrations run first."""
+    """Start the API (uvicorn) and its worker process(es), restarted when they die; migrations run first."""
     import uvicorn
 
     from .main import create_app
     from .settings import get_settings
+    from .supervisor import WorkerSupervisor
 
     st = get_settings()
     api = create_app(st)
@@ -35,29 +36,17 @@ def serve(
             f"admin token (shown once; also in {st.data_dir / 'admin_token'}, mode 0600): {api.state.admin_token}",
             err=True,
         )
-    procs = [
-        subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--die-with-parent"])
-        for _ in range(max(workers, 0))
-    ]
-    api.state.worker_proc_status = lambda: (
-        "running" if procs and all(p.poll() is None for p in procs) else ("none" if not procs else "exited")
-    )
+    # started by the app's lifespan (once the API is up) and stopped by it, before uvicorn re-raises SIGTERM
+    api.state.workers = supervisor = WorkerSupervisor(workers, api.state.engine, st)
     try:
         # no proxy-header rewriting: nothing here reads the client address, and it costs every request
         uvicorn.run(
             api, host=host or st.host, port=port or st.port, log_level="warning", access_log=False, proxy_headers=False
         )
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        supervisor.stop()
 
 
-@app.command("worker")
 def worker(
     once: bool = typer.Option(False, help="exit when the queue is empty"),
     die_with_parent: bool = typer.Option(
@@ -82,10 +71,16 @@ def worker(
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    work_loop(engine, Executors(st, engine, PoolState(st)).table(), stop=stop, once=once)
+    work_loop(
+        engine,
+        Executors(st, engine, PoolState(st)).table(),
+        stop=stop,
+        once=once,
+        heartbeat_s=st.heartbeat_s,
+        stale_s=st.stale_s,
+    )
 
 
-@app.command("simulate")
 def simulate_cmd(
     url: str = typer.Option("http://127.0.0.1:8000", help="the running service"),
     task: str = typer.Option("hc-1d"),
@@ -144,7 +139,6 @@ def simulate_cmd(
         )
 
 
-@bench_app.command("serve")
 def bench_serve_cmd(
     seconds: float = typer.Option(15.0, help="seconds of load per endpoint"),
     concurrency: int = typer.Option(32, help="concurrent keep-alive connections"),
@@ -179,6 +173,27 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
     except OSError:  # not Linux: serve's finally block is the only clean-up
         pass
+
+
+def build_cli() -> typer.Typer:
+    """The full ``curripo`` command: a new Typer holding the core's commands and groups (the core's own
+    objects are read, never changed) and the service's, declared here."""
+    cli = typer.Typer(add_completion=False, no_args_is_help=True, help=core_cli.app.info.help)
+    cli.registered_commands.extend(core_cli.app.registered_commands)
+    for group in core_cli.app.registered_groups:
+        if group.name != "bench":
+            cli.registered_groups.append(group)
+    bench = typer.Typer(no_args_is_help=True, help=core_cli.bench_app.info.help)
+    bench.registered_commands.extend(core_cli.bench_app.registered_commands)
+    bench.command("serve")(bench_serve_cmd)
+    cli.add_typer(bench, name="bench")
+    cli.command("serve")(serve)
+    cli.command("worker")(worker)
+    cli.command("simulate")(simulate_cmd)
+    return cli
+
+
+app = build_cli()
 
 
 def main() -> None:  # pragma: no cover

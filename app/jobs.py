@@ -33,7 +33,7 @@ from sqlalchemy import ColumnElement, DateTime, bindparam, text, update
 from sqlalchemy.engine import CursorResult, Engine, Result
 from sqlmodel import Session, col, select
 
-from .models import Job, utcnow
+from .models import Job, pk, utcnow
 
 log = logging.getLogger("curripo.jobs")
 MAX_ATTEMPTS = 3
@@ -84,39 +84,44 @@ def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
     Each change is conditional on the row being as it was read (running, same attempt, still stale),
     so a run that heartbeats or finishes meanwhile keeps its job."""
     cutoff = utcnow() - timedelta(seconds=stale_s)
+    return _requeue(engine, [col(Job.heartbeat_at) < cutoff], "stopped heartbeating")
+
+
+def requeue_dead(engine: Engine, worker_ids: list[str]) -> list[int]:
+    """Jobs held by workers known to be dead (``serve`` reaped the process): back to queued at once,
+    or failed after MAX_ATTEMPTS, without waiting for their heartbeat to go stale."""
+    if not worker_ids:
+        return []
+    return _requeue(engine, [col(Job.worker_id).in_(worker_ids)], "died")
+
+
+def _requeue(engine: Engine, which: list[ColumnElement[bool]], why: str) -> list[int]:
     out: list[int] = []
     with Session(engine) as s:
-        stale = s.exec(select(Job).where(Job.status == "running", col(Job.heartbeat_at) < cutoff)).all()
-        for job in stale:
-            assert job.id is not None  # a row read from the table has its primary key
+        found = s.exec(select(Job).where(Job.status == "running", *which)).all()
+        for job in found:
             if job.cancel_requested:
                 values = {"status": "cancelled", "finished_at": utcnow(), "error": "cancelled (its worker had died)"}
             elif job.attempts >= MAX_ATTEMPTS:
                 values = {
                     "status": "failed",
                     "finished_at": utcnow(),
-                    "error": f"its worker stopped heartbeating {job.attempts} times "
-                    f"(worker {job.worker_id}); giving up",
+                    "error": f"its worker {why} {job.attempts} times (worker {job.worker_id}); giving up",
                 }
             else:
                 values = {
                     "status": "queued",
                     "worker_id": None,
-                    "message": f"re-queued: worker stopped heartbeating (attempt {job.attempts})",
+                    "message": f"re-queued: its worker {why} (attempt {job.attempts})",
                 }
             r = s.execute(
                 update(Job)
-                .where(
-                    col(Job.id) == job.id,
-                    col(Job.status) == "running",
-                    col(Job.attempts) == job.attempts,
-                    col(Job.heartbeat_at) < cutoff,
-                )
+                .where(col(Job.id) == pk(job), col(Job.status) == "running", col(Job.attempts) == job.attempts, *which)
                 .values(**values)
                 .execution_options(synchronize_session=False)
             )  # SQLite's naive datetimes
             if _rowcount(r) == 1:
-                out.append(job.id)
+                out.append(pk(job))
         s.commit()
     return out
 
@@ -187,9 +192,9 @@ class Reporter:
 Executor = Callable[[Job, Reporter], dict]
 
 
-def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
-    """Run a claimed job to its end state; returns that status ("superseded": the job was taken from
-    this run meanwhile, and its row was left to its new owner)."""
+def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbeat_s: float = HEARTBEAT_S) -> str:
+    """Run a claimed job to its end state, heartbeating every ``heartbeat_s``; returns that status
+    ("superseded": the job was taken from this run meanwhile, and its row was left to its new owner)."""
     with Session(engine) as s:
         job = s.get(Job, job_id)
         if job is None:
@@ -199,7 +204,7 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
     stop = threading.Event()
 
     def beat() -> None:
-        while not stop.wait(HEARTBEAT_S):
+        while not stop.wait(heartbeat_s):
             try:
                 rep.heartbeat()
             except Exception:  # a transient DB error must not kill the heartbeat
@@ -238,8 +243,9 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor]) -> str:
     return status
 
 
-def worker_id() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}"
+def worker_id(pid: int | None = None) -> str:
+    """How a worker process names itself in ``job.worker_id``: host and pid (default: this process)."""
+    return f"{socket.gethostname()}:{os.getpid() if pid is None else pid}"
 
 
 def work_loop(
@@ -248,14 +254,18 @@ def work_loop(
     stop: threading.Event | None = None,
     poll_s: float = 0.5,
     once: bool = False,
+    heartbeat_s: float = HEARTBEAT_S,
+    stale_s: float = STALE_S,
 ) -> None:
-    """Claim and run jobs until ``stop`` is set (or the queue is empty, with ``once``)."""
+    """Claim and run jobs until ``stop`` is set (or the queue is empty, with ``once``); every
+    ``stale_s / 4`` (at most 5 s) between jobs, re-queue the jobs of workers that stopped heartbeating."""
     wid = worker_id()
     stop = stop or threading.Event()
     last_sweep = 0.0
+    sweep_s = min(5.0, stale_s / 4)
     while not stop.is_set():
-        if time.monotonic() - last_sweep > 5:
-            requeue_stale(engine)
+        if time.monotonic() - last_sweep > sweep_s:
+            requeue_stale(engine, stale_s)
             last_sweep = time.monotonic()
         jid = claim(engine, wid)
         if jid is None:
@@ -264,7 +274,7 @@ def work_loop(
             stop.wait(poll_s)
             continue
         log.info("worker %s runs job %s", wid, jid)
-        run_one(engine, jid, executors)
+        run_one(engine, jid, executors, heartbeat_s)
 
 
 @overload

@@ -4,46 +4,73 @@ for the worker process (``curripo worker``, started beside the API by ``curripo 
 from __future__ import annotations
 
 import gc
-import threading
+import json
+import logging
 import time
-from collections import defaultdict
 from contextlib import asynccontextmanager
+from typing import Any
 
 import numpy as np
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlmodel import Session, col, select
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from starlette.concurrency import run_in_threadpool
 
 from . import __version__
 from .api.routes import health, policies, segments, users, work
 from .db import make_engine, upgrade
-from .jobs import enqueue
-from .models import Job
-from .pool_state import PoolInfo, PoolState
+from .pool_state import PoolState
 from .serving import PolicyCache
 from .settings import Settings, get_settings
 from .ui import routes as ui_routes
 from .ui.scene import SceneRenderer
 
+log = logging.getLogger("curripo.api")
+
 
 class Metrics:
+    """Prometheus metrics of one app (its own registry: tests build many apps in one process): requests
+    by route template, method and status; latency histograms by route and method; /act fast-path
+    answers. ``/metrics`` adds the jobs by status and the embedded workers (``health.ServiceCollector``)."""
+
+    BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
     def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.counts: dict = defaultdict(int)
-        self.latency: dict = defaultdict(lambda: [0, 0.0])
-        self.act_fast = 0  # /act answers given by ActFastPath (the rest of /act's count went through the route)
+        self.registry = CollectorRegistry()
+        self.requests = Counter(
+            "curripo_requests",
+            "HTTP requests by route and status",
+            ["route", "method", "status"],
+            registry=self.registry,
+        )
+        self.latency = Histogram(
+            "curripo_request_seconds",
+            "HTTP request latency by route",
+            ["route", "method"],
+            buckets=self.BUCKETS,
+            registry=self.registry,
+        )
+        self.fast = Counter(
+            "curripo_act_fast_path", "/act answers given by the ASGI fast path (warm caches)", registry=self.registry
+        )
+        self.act_fast = 0  # the same count, as a plain number for tests
+        self._children: dict[tuple[str, str, int], tuple[Any, Any]] = {}  # label lookups cached per key
 
     def observe(self, route: str, method: str, code: int, seconds: float) -> None:
-        with self.lock:
-            self.counts[(route, method, code)] += 1
-            lat = self.latency[(route, method)]
-            lat[0] += 1
-            lat[1] += seconds
+        key = (route, method, code)
+        ch = self._children.get(key)
+        if ch is None:
+            ch = self._children[key] = (
+                self.requests.labels(route, method, str(code)),
+                self.latency.labels(route, method),
+            )
+        ch[0].inc()
+        ch[1].observe(seconds)
 
     def observe_fast_act(self, route: str, seconds: float) -> None:
-        with self.lock:
-            self.act_fast += 1
+        self.act_fast += 1
+        self.fast.inc()
         self.observe(route, "POST", 200, seconds)
 
 
@@ -72,23 +99,103 @@ class MetricsMiddleware:
             self.metrics.observe(getattr(route, "path", "unmatched"), scope["method"], code, time.perf_counter() - t0)
 
 
+class BodyTooLarge(HTTPException):
+    """Raised by ``Guard``'s receive once a streamed body passes the limit. An HTTPException, so a route
+    reading its body answers it with the app's own 413; anything else reading (the /act fast path)
+    lets it reach ``Guard``, which answers it."""
+
+    def __init__(self, limit: int):
+        super().__init__(413, f"request body over {limit} bytes", headers={"Connection": "close"})
+
+
+def _json_response(status: int, detail: str, close: bool = False) -> list[dict]:
+    body = json.dumps({"detail": detail}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if close:
+        headers.append((b"connection", b"close"))
+    return [
+        {"type": "http.response.start", "status": status, "headers": headers},
+        {"type": "http.response.body", "body": body},
+    ]
+
+
+class Guard:
+    """The outermost ASGI layer.
+
+    * Bodies over ``max_body_bytes`` answer 413 before they are parsed: from the Content-Length header
+      before a byte of the body is read, and for a body without one (chunked) as soon as the bytes
+      received pass the limit, without waiting for the rest.
+    * An exception that escapes the app after its answer was sent (Starlette's ServerErrorMiddleware
+      sends the 500, JSON by the app's handler, then re-raises it for the server to log) is logged here
+      and ends here: uvicorn closes the connection on any exception the app raises, so without this a
+      500 drops the client's keep-alive connection. One raised before any answer gets a JSON 500."""
+
+    def __init__(self, app, max_body_bytes: int):
+        self.app, self.limit = app, max_body_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = None
+        for k, v in scope["headers"]:
+            if k == b"content-length":
+                length = v
+                break
+        if length is not None:
+            try:
+                too_big = int(length) > self.limit
+            except ValueError:  # uvicorn refuses a malformed Content-Length before the app sees it
+                too_big = False
+            if too_big:
+                for m in _json_response(413, f"request body over {self.limit} bytes", close=True):
+                    await send(m)
+                return
+            inner_receive = receive  # the server stops at Content-Length: nothing more to count
+        else:
+            seen = 0
+
+            async def inner_receive():
+                nonlocal seen
+                msg = await receive()
+                if msg["type"] == "http.request":
+                    seen += len(msg.get("body", b""))
+                    if seen > self.limit:
+                        raise BodyTooLarge(self.limit)
+                return msg
+
+        started = done = False
+
+        async def inner_send(msg):
+            nonlocal started, done
+            if msg["type"] == "http.response.start":
+                started = True
+            elif msg["type"] == "http.response.body" and not msg.get("more_body", False):
+                done = True
+            await send(msg)
+
+        try:
+            await self.app(scope, inner_receive, inner_send)
+        except BodyTooLarge as e:
+            if started:
+                raise
+            for m in _json_response(413, str(e.detail), close=True):
+                await send(m)
+        except Exception as e:
+            log.error("%s %s raised %s", scope.get("method"), scope.get("path"), type(e).__name__, exc_info=e)
+            if done:  # answered (500) already: the connection goes on
+                return
+            if started:  # half an answer: only closing the connection can tell the client
+                raise
+            for m in _json_response(500, "internal server error"):
+                await send(m)
+
+
 class CurripoAPI(FastAPI):
-    """FastAPI with the warm /act fast path as the outermost layer of its middleware stack."""
+    """FastAPI with ``Guard`` (body limit, errors) and the warm /act fast path as the outermost layers."""
 
     def build_middleware_stack(self):
-        return policies.ActFastPath(super().build_middleware_stack(), self)
-
-
-def ensure_pool_job(engine, pool: PoolState) -> None:
-    """On first start with no cached pool: queue its build (once)."""
-    if pool.exists():
-        return
-    with Session(engine) as s:
-        pending = s.exec(
-            select(Job).where(Job.kind == "pool_build", col(Job.status).in_(("queued", "running")))
-        ).first()
-        if pending is None:
-            enqueue(s, "pool_build", {})
+        inner = policies.ActFastPath(super().build_middleware_stack(), self)
+        return Guard(inner, self.state.settings.max_body_bytes)
 
 
 def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAPI:
@@ -102,12 +209,18 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        ensure_pool_job(engine, pool)
+        pool.ensure_build_job(engine)
+        if app.state.workers is not None:  # serve's supervised workers (serve sets them)
+            await run_in_threadpool(app.state.workers.start)
+        app.state.health.start()
         # everything imported and built so far lives as long as the process: keep it out of the
         # cyclic GC's generations, so a collection walks only what requests allocate (cuts /act's p99)
         gc.collect()
         gc.freeze()
         yield
+        app.state.health.stop()
+        if app.state.workers is not None:
+            await run_in_threadpool(app.state.workers.stop)
         app.state.scenes.close()
         engine.dispose()
 
@@ -125,22 +238,17 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.rng = np.random.default_rng()
     app.state.metrics = Metrics()
     app.state.scenes = SceneRenderer(settings.artifacts / "scenes")  # the comparison page's pair recordings
-    app.state.worker_status = lambda: getattr(app.state, "worker_proc_status", lambda: "external")()
-
-    def pool_info(session: Session) -> PoolInfo:
-        if pool.exists():
-            return PoolInfo(True, 1.0, "ready")
-        job = session.exec(select(Job).where(Job.kind == "pool_build").order_by(col(Job.id).desc())).first()
-        if job is None:
-            return PoolInfo(False, 0.0, "no build job yet")
-        msg = job.message or job.status
-        if job.status == "failed":
-            msg = f"the pool build failed: {(job.error or '').splitlines()[0] if job.error else 'unknown'}"
-        return PoolInfo(False, float(job.progress), msg)
-
-    app.state.pool_info = pool_info
+    app.state.workers = None  # a WorkerSupervisor under `curripo serve`; None: workers run elsewhere
+    app.state.pool_info = pool.info  # the name the routes know
+    app.state.health = health.HealthMonitor(app)
+    app.state.metrics.registry.register(health.ServiceCollector(app))
 
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception):
+        # ServerErrorMiddleware sends this, then re-raises exc; Guard logs it and keeps the connection
+        return JSONResponse(status_code=500, content={"detail": "internal server error"})
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):

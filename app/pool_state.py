@@ -6,14 +6,15 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass
 
-from sqlalchemy import func
+from sqlalchemy import Engine, func
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, col, select
 
 from curripo_core.pool import Pool, load_pool, locate_pool, pool_path, resolve_profile
 from curripo_core.tasks import get_task
 
-from .models import Segment
+from .jobs import enqueue
+from .models import Job, Segment
 from .settings import Settings
 
 
@@ -55,6 +56,29 @@ class PoolState:
                 if found is not None:
                     self._pool = load_pool(self.task, found)
         return self._pool
+
+    def info(self, session: Session) -> PoolInfo:
+        """Ready, or how far its build job has got (its message, or why it failed)."""
+        if self.exists():
+            return PoolInfo(True, 1.0, "ready")
+        job = session.exec(select(Job).where(Job.kind == "pool_build").order_by(col(Job.id).desc())).first()
+        if job is None:
+            return PoolInfo(False, 0.0, "no build job yet")
+        msg = job.message or job.status
+        if job.status == "failed":
+            msg = f"the pool build failed: {(job.error or '').splitlines()[0] if job.error else 'unknown'}"
+        return PoolInfo(False, float(job.progress), msg)
+
+    def ensure_build_job(self, engine: Engine) -> None:
+        """On first start with no cached pool: queue its build (once)."""
+        if self.exists():
+            return
+        with Session(engine) as s:
+            pending = s.exec(
+                select(Job).where(Job.kind == "pool_build", col(Job.status).in_(("queued", "running")))
+            ).first()
+            if pending is None:
+                enqueue(s, "pool_build", {})
 
     def segment_ids(self, session: Session) -> list[int]:
         """Segment row ids in pool order, registering the pool's rows on first use; cached per process

@@ -8,7 +8,7 @@ import secrets
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from curripo_core.config import POOL_PROFILES
@@ -35,6 +35,24 @@ class Settings(BaseSettings):
     label_link_days: float = Field(default=7.0, gt=0, description="how long a labelling link can be opened")
     label_session_days: float = Field(default=30.0, gt=0, description="how long a browser's labelling session lasts")
     public_url: str | None = Field(default=None, description="base URL for labelling links (default: the request's)")
+    max_body_bytes: int = Field(
+        default=4 << 20,
+        ge=1024,
+        le=1 << 30,
+        description="largest request body; larger ones answer 413 from Content-Length, or while streaming",
+    )
+    metrics_public: bool = Field(default=False, description="serve /metrics without the admin token")
+    heartbeat_s: float = Field(default=2.0, ge=0.05, le=60, description="how often a running job heartbeats")
+    stale_s: float = Field(
+        default=20.0, ge=0.2, le=3600, description="a running job without a heartbeat this long is re-queued"
+    )
+    worker_restart_s: float = Field(
+        default=1.0, ge=0.05, le=60, description="serve restarts a dead worker after this, doubling per quick death"
+    )
+    worker_restart_max_s: float = Field(default=30.0, ge=0.05, le=600, description="the longest restart backoff")
+    health_refresh_s: float = Field(
+        default=0.5, ge=0.02, le=1.0, description="how often /health's state is refreshed in the background"
+    )
 
     @field_validator("task")
     @classmethod
@@ -49,6 +67,17 @@ class Settings(BaseSettings):
         if v not in POOL_PROFILES:
             raise ValueError(f"CURRIPO_POOL_PROFILE must be one of {', '.join(POOL_PROFILES)}, got {v!r}")
         return v
+
+    @model_validator(mode="after")
+    def _timing(self) -> Settings:
+        if self.stale_s < 2 * self.heartbeat_s:
+            raise ValueError(
+                f"CURRIPO_STALE_S ({self.stale_s}) must be at least twice CURRIPO_HEARTBEAT_S ({self.heartbeat_s}): "
+                "a job must miss a heartbeat before it is taken for dead"
+            )
+        if self.worker_restart_max_s < self.worker_restart_s:
+            raise ValueError("CURRIPO_WORKER_RESTART_MAX_S must be at least CURRIPO_WORKER_RESTART_S")
+        return self
 
     @property
     def db_url(self) -> str:

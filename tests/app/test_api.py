@@ -96,8 +96,8 @@ def test_whole_flow(client):
     assert b["actions"][0] == pytest.approx(a.json()["action"], abs=1e-5)  # deterministic by default
     w = client.get(f"/checkpoints/{pol['checkpoint_id']}/weights", headers=auth(tok))
     assert w.status_code == 200 and len(w.content) > 1000
-    m = client.get("/metrics").text
-    assert "curripo_requests_total" in m and 'curripo_jobs{status="succeeded"} 2' in m
+    m = client.get("/metrics", headers=auth(ADMIN)).text
+    assert "curripo_requests_total" in m and 'curripo_jobs{status="succeeded"} 2.0' in m
 
 
 def test_a_non_ascii_bearer_token_is_refused_with_401_not_500(client):
@@ -238,7 +238,7 @@ def test_act_rejects_bad_observations(client):
     noisy = client.post(url, json={"observation": obs, "deterministic": False}, headers=auth(tok)).json()
     assert len(noisy["action"]) == 6 and noisy["action"] != ref.json()["action"]
     n_fast = state.metrics.act_fast
-    assert f"curripo_act_fast_path_total {n_fast}" in client.get("/metrics").text
+    assert f"curripo_act_fast_path_total {float(n_fast)}" in client.get("/metrics", headers=auth(ADMIN)).text
 
     # every bad input, on warm caches, is still answered by the route (the fast path declines)
     for body in (

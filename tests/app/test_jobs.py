@@ -255,3 +255,143 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
     assert t["agreement"]["user_ids"] == [a_id] and t["agreement"]["checkpoints"] == 4
     with Session(eng) as s:
         assert s.get(Job, r["job_id"]).attempts == 2
+
+
+def test_serve_restarts_its_sigkilled_worker_and_the_job_finishes_without_a_hand_started_one(data_dir, tmp_path):
+    """`curripo serve` (a real process, SQLite, the tiny pool): SIGKILL its worker while it trains. serve
+    reaps it (no zombie), gives its job back to the queue, says degraded while no worker lives, restarts
+    the worker after its backoff, and the job finishes there: succeeded, in its second attempt."""
+    import socket
+
+    import httpx
+    import sqlalchemy as sa
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    db = tmp_path / "serve.db"
+    env = dict(
+        os.environ,
+        OMP_NUM_THREADS="1",
+        CURRIPO_DATA_DIR=str(data_dir),
+        CURRIPO_ARTIFACT_DIR=str(tmp_path / "artifacts"),
+        CURRIPO_DATABASE_URL=f"sqlite:///{db}",
+        CURRIPO_POOL_PROFILE="tiny",
+        CURRIPO_ADMIN_TOKEN=ADMIN,
+        CURRIPO_PORT=str(port),
+        CURRIPO_HEARTBEAT_S="0.2",
+        CURRIPO_STALE_S="2",
+        CURRIPO_WORKER_RESTART_S="3",  # long enough to see /health degraded while no worker lives
+        CURRIPO_HEALTH_REFRESH_S="0.1",
+    )
+    deadline = time.monotonic() + 300  # the whole test; every wait below is bounded by it
+
+    def until(what: str, cond, step: float = 0.05):
+        while True:
+            got = cond()
+            if got:
+                return got
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            time.sleep(step)
+
+    serve = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its own process group: the clean-up below reaches the workers too
+    )
+    eng = sa.create_engine(f"sqlite:///{db}")
+    try:
+        c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
+
+        def health() -> dict | None:
+            try:
+                return c.get("/health").json()
+            except httpx.TransportError:
+                assert serve.poll() is None, f"serve exited with {serve.returncode}"
+                return None
+
+        until("serve to answer", lambda: (h := health()) is not None and h["worker"]["embedded"] == "running")
+        ids = {}
+        for name, target in (("a", 0.0), ("b", 1.4)):  # labels over HTTP, as a person's client sends them
+            ids[name], tok = make_user(c, name)
+            label(c, ids[name], tok, 8, target)
+        job = c.post("/reward-models/train", json={}, headers=auth(ADMIN)).json()["job_id"]
+        until("the reward models", lambda: c.get(f"/jobs/{job}", headers=auth(ADMIN)).json()["status"] == "succeeded")
+        r = c.post("/traversals", json={"params": {**TINY, "budget_steps": 3 * 2048}}, headers=auth(ADMIN))
+        job = r.json()["job_id"]
+
+        def holder() -> int | None:  # the worker holding the job, once it trains (progress reported)
+            with eng.connect() as conn:
+                row = conn.execute(sa.text("SELECT status, worker_id, progress FROM job WHERE id = :j"), {"j": job})
+                status, wid, progress = row.one()
+            return int(wid.rsplit(":", 1)[1]) if status == "running" and progress > 0 else None
+
+        pid = until("the traversal to train", holder)
+        h = health()
+        assert h is not None and h["worker"]["embedded_pids"] == [pid] and h["status"] == "ok", h
+        with open(f"/proc/{pid}/stat") as f:
+            assert int(f.read().rsplit(")", 1)[1].split()[1]) == serve.pid  # serve's own child
+        os.kill(pid, signal.SIGKILL)
+
+        degraded = until(
+            "/health to say degraded", lambda: (h := health()) is not None and h["status"] == "degraded" and h
+        )
+        assert degraded["worker"]["embedded"] == "restarting" and degraded["worker"]["live"] is False, degraded
+        assert degraded["worker"]["queued_jobs"] == 1, degraded  # given back at once, not after stale_s
+        assert "waiting and no live worker" in degraded["problems"][0]
+        try:  # reaped: gone, not a zombie
+            with open(f"/proc/{pid}/stat") as f:
+                assert f.read().rsplit(")", 1)[1].split()[0] != "Z", "the killed worker was left a zombie"
+        except FileNotFoundError:
+            pass
+        back = until("/health ok again", lambda: (h := health()) is not None and h["status"] == "ok" and h)
+        assert back["worker"]["restarts"] == 1 and back["worker"]["embedded_pids"] not in ([], [pid]), back
+
+        final = until(
+            "the traversal to finish",
+            lambda: (j := c.get(f"/jobs/{job}", headers=auth(ADMIN)).json())["status"] in ("succeeded", "failed") and j,
+            step=0.25,
+        )
+        assert final["status"] == "succeeded", final
+        with eng.connect() as conn:
+            attempts = conn.execute(sa.text("SELECT attempts FROM job WHERE id = :j"), {"j": job}).scalar_one()
+        assert attempts == 2
+        t = c.get(f"/traversals/{r.json()['traversal_id']}", headers=auth(ADMIN)).json()
+        assert t["stage_count"] == 3 and t["stop_reason"] == "budget"
+        c.close()
+    finally:
+        eng.dispose()
+        if serve.poll() is None:
+            os.killpg(serve.pid, signal.SIGTERM)
+            try:
+                serve.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(serve.pid, signal.SIGKILL)
+                serve.wait(timeout=10)
+
+
+def test_the_service_commands_are_declared_where_the_cli_is_assembled_not_added_to_the_core_cli():
+    import app.cli
+    import curripo_core.cli as core
+
+    def names(t) -> set[str]:
+        return {ci.name for ci in t.registered_commands}
+
+    def group(t, name):
+        return next(g.typer_instance for g in t.registered_groups if g.name == name)
+
+    service = {"serve", "worker", "simulate"}
+    assert service <= names(app.cli.app) and not service & names(core.app)  # importing app.cli changed nothing
+    assert names(core.app) <= names(app.cli.app)
+    assert names(group(app.cli.app, "bench")) == names(core.bench_app) | {"serve"}
+    assert "serve" not in names(core.bench_app)
+    assert {g.name for g in app.cli.app.registered_groups} == {g.name for g in core.app.registered_groups}
+    # the core's command line knows nothing of the service, and does not import it
+    code = "import sys, curripo_core.cli; sys.exit(any(m == 'app' or m.startswith('app.') for m in sys.modules))"
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+    out = subprocess.run(
+        [sys.executable, "-m", "app.cli", "--help"], capture_output=True, text=True, timeout=120, env=os.environ
+    ).stdout
+    assert all(f" {cmd} " in out for cmd in ("serve", "worker", "simulate", "run", "pool", "bench"))

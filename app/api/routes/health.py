@@ -1,60 +1,192 @@
-"""Liveness, readiness of the pool and the worker, and Prometheus metrics."""
+"""Liveness and readiness (the database, the pool, the workers), and Prometheus metrics.
+
+``/health`` answers from a snapshot a background thread refreshes every ``health_refresh_s`` (so it is
+at most a second old and costs a request no query); ``/health?deep=true`` checks everything now, and
+more. ``status`` is ``degraded`` when the database fails, or when jobs wait and no worker lives (no
+running job heartbeats, no embedded worker process is alive). ``/metrics`` needs the admin token
+unless ``metrics_public`` is set."""
 
 from __future__ import annotations
 
-from datetime import timedelta
+import json
+import logging
+import os
+import threading
+import time
+from datetime import UTC, datetime, timedelta
 
-from fastapi import APIRouter, Request
-from fastapi.responses import PlainTextResponse
-from sqlalchemy import func, text
-from sqlmodel import col, select
+from fastapi import APIRouter, FastAPI, HTTPException, Request
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from sqlalchemy import case, func, text
+from sqlmodel import Session, col, select
+from starlette.concurrency import run_in_threadpool
 
-from ...jobs import STALE_S
 from ...models import Job, utcnow
-from ..deps import SessionDep
+from ...pool_state import PoolInfo
+from ..deps import CredDep, resolve_caller
+
+log = logging.getLogger("curripo.health")
+MAX_AGE_S = 1.0  # an older snapshot is not served: the request checks now instead
+
+
+class HealthMonitor:
+    """The state /health answers from, checked by a background thread and kept as JSON bytes."""
+
+    def __init__(self, app: FastAPI):
+        self.app = app
+        self._body: bytes | None = None
+        self._at = float("-inf")
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def check(self, deep: bool = False) -> dict:
+        st = self.app.state
+        settings, sup = st.settings, st.workers
+        t0 = time.perf_counter()
+        counts = {"queued": 0, "running": 0, "stale": 0}
+        extra: dict = {}
+        try:
+            with Session(st.engine) as s:
+                cutoff = utcnow() - timedelta(seconds=settings.stale_s)
+                fresh = func.sum(case((col(Job.heartbeat_at) >= cutoff, 1), else_=0))
+                rows = s.exec(
+                    select(Job.status, func.count(), fresh)
+                    .where(col(Job.status).in_(("queued", "running")))
+                    .group_by(Job.status)
+                ).all()
+                for status, n, n_fresh in rows:
+                    if status == "queued":
+                        counts["queued"] = int(n)
+                    else:
+                        counts["running"], counts["stale"] = int(n_fresh or 0), int(n) - int(n_fresh or 0)
+                info = st.pool.info(s)
+                if deep:
+                    s.exec(select(text("1"))).one()
+                    extra["db_latency_ms"] = round(1000 * (time.perf_counter() - t0), 3)
+                    extra["jobs"] = dict(s.exec(select(Job.status, func.count()).group_by(Job.status)).all())
+                    oldest = s.exec(select(func.min(Job.created_at)).where(Job.status == "queued")).one()
+                    extra["oldest_queued_s"] = None if oldest is None else round(_age_s(oldest), 3)
+            db = "ok"
+        except Exception as e:  # reported, not raised: health must answer
+            db = f"error: {type(e).__name__}"
+            info = PoolInfo(st.pool.get() is not None, 0.0, "unknown: the database did not answer")
+        if deep:
+            art = settings.artifacts
+            extra["artifacts_writable"] = os.access(art if art.exists() else settings.data_dir, os.W_OK)
+        alive = sup.alive() if sup is not None else 0
+        live = counts["running"] > 0 or alive > 0
+        waiting = counts["queued"] + counts["stale"]
+        problems = []
+        if db != "ok":
+            problems.append(f"the database: {db}")
+        if waiting and not live:
+            problems.append(f"{waiting} job(s) waiting and no live worker")
+        return {
+            "status": "degraded" if problems else "ok",
+            "problems": problems,
+            "version": self.app.version,
+            "db": db,
+            "pool": {"ready": info.ready, "progress": info.progress, "message": info.message},
+            "worker": {
+                "embedded": "external" if sup is None else sup.status(),
+                "embedded_pids": [] if sup is None else sup.pids(),
+                "restarts": 0 if sup is None else sup.restarts,
+                "live": live,
+                "running_jobs": counts["running"],
+                "stale_jobs": counts["stale"],
+                "queued_jobs": counts["queued"],
+            },
+            "checked_at": utcnow().isoformat(),
+            **extra,
+        }
+
+    def refresh(self, deep: bool = False) -> bytes:
+        """Check now; the plain check also becomes the snapshot that requests are answered from."""
+        at = time.monotonic()
+        body = json.dumps({**self.check(deep), **({"deep": True} if deep else {})}).encode()
+        if not deep:
+            self._body, self._at = body, at
+        return body
+
+    def cached(self) -> bytes | None:
+        """The snapshot, or None if it is older than MAX_AGE_S (never taken, or the refresher lags)."""
+        return self._body if time.monotonic() - self._at <= MAX_AGE_S else None
+
+    def start(self) -> None:
+        self.refresh()
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._loop, name="health-refresh", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5)
+            self._thread = None
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.app.state.settings.health_refresh_s):
+            try:
+                self.refresh()
+            except Exception:  # the next round tries again; a request meanwhile checks for itself
+                log.exception("refreshing the health snapshot failed")
+
+
+def _age_s(dt: datetime) -> float:
+    """Seconds since ``dt`` (SQLite hands back naive datetimes; they were written in UTC)."""
+    return (utcnow() - (dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC))).total_seconds()
+
+
+class ServiceCollector:
+    """Read at scrape time: jobs by status (one query) and the embedded workers."""
+
+    def __init__(self, app: FastAPI):
+        self.app = app
+
+    def describe(self):  # no scrape at registration
+        return []
+
+    def collect(self):
+        st = self.app.state
+        jobs = GaugeMetricFamily("curripo_jobs", "Jobs by status", labels=["status"])
+        with Session(st.engine) as s:
+            for status, n in s.exec(select(Job.status, func.count()).group_by(Job.status)).all():
+                jobs.add_metric([status], n)
+        yield jobs
+        sup = st.workers
+        yield GaugeMetricFamily(
+            "curripo_workers_alive", "Embedded worker processes alive", value=0 if sup is None else sup.alive()
+        )
+        yield CounterMetricFamily(
+            "curripo_worker_restarts",
+            "Embedded workers restarted after dying",
+            value=0 if sup is None else sup.restarts,
+        )
+
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/health")
-def health(request: Request, session: SessionDep) -> dict:
-    try:
-        session.exec(select(text("1"))).one()
-        db = "ok"
-    except Exception as e:  # reported, not raised: health must answer
-        db = f"error: {type(e).__name__}"
-    info = request.app.state.pool_info(session)
-    cutoff = utcnow() - timedelta(seconds=STALE_S)
-    running = session.exec(
-        select(func.count()).select_from(Job).where(Job.status == "running", col(Job.heartbeat_at) >= cutoff)
-    ).one()
-    queued = session.exec(select(func.count()).select_from(Job).where(Job.status == "queued")).one()
-    worker = request.app.state.worker_status()
-    return {
-        "status": "ok" if db == "ok" else "degraded",
-        "version": request.app.version,
-        "db": db,
-        "pool": {"ready": info.ready, "progress": info.progress, "message": info.message},
-        "worker": {"embedded": worker, "running_jobs": running, "queued_jobs": queued},
-    }
+@router.get("/health", response_model=dict)
+async def health(request: Request, deep: bool = False) -> Response:
+    """Liveness and readiness from the background snapshot (at most 1 s old; no query per request);
+    ``deep=true``: everything checked now, plus the database's latency, jobs by status, the oldest
+    queued job's age and whether the artifact directory is writable. Always 200 while the API answers:
+    ``status`` says ok or degraded, and ``problems`` why."""
+    mon = request.app.state.health
+    body = None if deep else mon.cached()
+    if body is None:
+        body = await run_in_threadpool(mon.refresh, deep)
+    return Response(body, media_type="application/json")
 
 
-@router.get("/metrics", response_class=PlainTextResponse)
-def metrics(request: Request, session: SessionDep) -> str:
-    m = request.app.state.metrics
-    lines = ["# HELP curripo_requests_total HTTP requests by route and status", "# TYPE curripo_requests_total counter"]
-    for (route, method, code), n in sorted(m.counts.items()):
-        lines.append(f'curripo_requests_total{{route="{route}",method="{method}",status="{code}"}} {n}')
-    lines += ["# HELP curripo_request_seconds HTTP request latency", "# TYPE curripo_request_seconds summary"]
-    for (route, method), (n, total) in sorted(m.latency.items()):
-        lines.append(f'curripo_request_seconds_count{{route="{route}",method="{method}"}} {n}')
-        lines.append(f'curripo_request_seconds_sum{{route="{route}",method="{method}"}} {total:.6f}')
-    lines += [
-        "# HELP curripo_act_fast_path_total /act answers given by the ASGI fast path (warm caches)",
-        "# TYPE curripo_act_fast_path_total counter",
-        f"curripo_act_fast_path_total {m.act_fast}",
-    ]
-    lines += ["# HELP curripo_jobs Jobs by status", "# TYPE curripo_jobs gauge"]
-    for status, n in session.exec(select(Job.status, func.count()).group_by(Job.status)).all():
-        lines.append(f'curripo_jobs{{status="{status}"}} {n}')
-    return "\n".join(lines) + "\n"
+@router.get("/metrics", response_class=Response)
+def metrics(request: Request, cred: CredDep) -> Response:
+    """Prometheus text: requests and latency histograms by route, jobs by status, workers. The admin
+    token is needed unless the service is configured with ``CURRIPO_METRICS_PUBLIC=true``."""
+    if not request.app.state.settings.metrics_public and not resolve_caller(request, cred, None).admin:
+        raise HTTPException(403, "/metrics needs the admin token (or CURRIPO_METRICS_PUBLIC=true)")
+    return Response(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)

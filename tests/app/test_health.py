@@ -1,0 +1,228 @@
+"""/health, /metrics and the service's outermost HTTP behaviour (body limit, 500s), through TestClient
+and through a live uvicorn server on loopback (raw HTTP/1.1 on one socket, where the connection matters)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from contextlib import contextmanager
+
+import pytest
+from conftest import ADMIN, auth
+from fastapi.testclient import TestClient
+from sqlalchemy import event
+from sqlmodel import Session
+
+from app.jobs import claim, enqueue
+from app.main import create_app
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def live_server(app):
+    """The app under a real uvicorn server in a thread (lifespan included); yields its port."""
+    import uvicorn
+
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False))
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline and t.is_alive(), "uvicorn did not start"
+        time.sleep(0.02)
+    try:
+        yield port
+    finally:
+        server.should_exit = True
+        t.join(15)
+
+
+class Raw:
+    """One keep-alive HTTP/1.1 connection: requests written by hand, responses read by Content-Length."""
+
+    def __init__(self, port: int, timeout: float = 10.0):
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+        self.file = self.sock.makefile("rb")
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def request(self, method: str, path: str, headers: dict | None = None, body: bytes | None = None) -> None:
+        lines = [f"{method} {path} HTTP/1.1", "Host: 127.0.0.1", "Connection: keep-alive"]
+        lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
+        if body is not None:
+            lines.append(f"Content-Length: {len(body)}")
+        self.send(("\r\n".join(lines) + "\r\n\r\n").encode() + (body or b""))
+
+    def response(self) -> tuple[int, dict[str, str], bytes]:
+        status_line = self.file.readline()
+        assert status_line, "the server closed the connection"
+        status = int(status_line.split()[1])
+        headers: dict[str, str] = {}
+        while (line := self.file.readline()) not in (b"\r\n", b""):
+            k, v = line.decode().split(":", 1)
+            headers[k.strip().lower()] = v.strip()
+        return status, headers, self.file.read(int(headers.get("content-length", 0)))
+
+    def closed_by_server(self) -> bool:
+        self.sock.settimeout(2.0)
+        try:
+            return self.sock.recv(1) == b""
+        except TimeoutError:
+            return False
+
+    def close(self) -> None:
+        self.file.close()
+        self.sock.close()
+
+
+def test_health_answers_from_the_background_snapshot_without_a_query_per_request(client):
+    eng = client.app.state.engine
+    by_thread: list[str] = []
+
+    def seen(*_):
+        by_thread.append(threading.current_thread().name)
+
+    event.listen(eng, "before_cursor_execute", seen)
+    try:
+        for _ in range(50):
+            r = client.get("/health")
+            assert r.status_code == 200 and r.json()["status"] == "ok", r.text
+    finally:
+        event.remove(eng, "before_cursor_execute", seen)
+    assert set(by_thread) <= {"health-refresh"}, f"/health queried the database itself: {by_thread}"
+
+    with Session(eng) as s:  # a job appears: the snapshot shows it within a second, deep=true at once
+        enqueue(s, "noop")
+    deep = client.get("/health", params={"deep": "true"}).json()
+    assert deep["deep"] is True and deep["worker"]["queued_jobs"] == 1 and deep["jobs"] == {"queued": 1}
+    assert deep["db_latency_ms"] >= 0 and deep["oldest_queued_s"] >= 0 and deep["artifacts_writable"] is True
+    t0 = time.monotonic()
+    while client.get("/health").json()["worker"]["queued_jobs"] != 1:
+        assert time.monotonic() - t0 < 1.5, "the /health snapshot is more than a second old"
+        time.sleep(0.02)
+    assert "jobs" not in client.get("/health").json()  # the deeper check only behind the parameter
+
+
+def test_health_is_degraded_while_jobs_wait_and_no_worker_heartbeats(client):
+    eng = client.app.state.engine
+    h = client.get("/health", params={"deep": "true"}).json()
+    assert h["status"] == "ok" and h["problems"] == [] and h["worker"]["embedded"] == "external"
+    with Session(eng) as s:
+        enqueue(s, "noop")
+        enqueue(s, "noop")
+    h = client.get("/health", params={"deep": "true"}).json()
+    assert h["status"] == "degraded" and h["worker"]["live"] is False
+    assert h["problems"] == ["2 job(s) waiting and no live worker"], h
+    assert claim(eng, "w1") is not None  # a worker takes one: its heartbeat is fresh, the other job waits for it
+    h = client.get("/health", params={"deep": "true"}).json()
+    assert h["status"] == "ok" and h["worker"]["live"] is True
+    assert (h["worker"]["running_jobs"], h["worker"]["queued_jobs"]) == (1, 1)
+
+
+def test_metrics_need_the_admin_token_unless_configured_public_and_hold_latency_histograms(client, settings):
+    client.get("/health")
+    assert client.post("/users", json={"name": "m"}, headers=auth(ADMIN)).status_code == 201
+    user_tok = client.post("/users", json={"name": "n"}, headers=auth(ADMIN)).json()["token"]
+    assert client.get("/metrics").status_code == 401
+    assert client.get("/metrics", headers=auth(user_tok)).status_code == 403
+    r = client.get("/metrics", headers=auth(ADMIN))
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    m = r.text
+    assert "# TYPE curripo_request_seconds histogram" in m
+    assert 'curripo_request_seconds_bucket{le="0.005",method="GET",route="/health"}' in m
+    assert 'curripo_requests_total{method="POST",route="/users",status="201"} 2.0' in m
+    assert 'curripo_requests_total{method="GET",route="/metrics",status="403"} 1.0' in m
+    assert "curripo_jobs" in m and "curripo_act_fast_path_total 0.0" in m and "curripo_workers_alive 0.0" in m
+
+    public = create_app(settings.model_copy(update={"metrics_public": True}))
+    with TestClient(public) as c:
+        r = c.get("/metrics")
+        assert r.status_code == 200 and "# TYPE curripo_requests_total counter" in r.text
+
+
+def test_a_body_over_the_limit_is_refused_by_content_length_before_it_is_read(settings):
+    app = create_app(settings.model_copy(update={"max_body_bytes": 64 * 1024}))
+    with live_server(app) as port:
+        for path in ("/users/1/preferences", "/users/1/act"):  # a route, and the /act fast path in front
+            c = Raw(port)
+            # a 23 MB body announced; not a byte of it sent: the answer must come from the header alone
+            c.send(
+                f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {23 * 1024 * 1024}\r\n\r\n".encode()
+            )
+            t0 = time.monotonic()
+            status, headers, body = c.response()
+            assert status == 413 and time.monotonic() - t0 < 5, (path, status, body)
+            assert "65536 bytes" in json.loads(body)["detail"] and headers["connection"] == "close"
+            c.close()
+        c = Raw(port)  # a body under the limit is read and answered as before (here: no token, 401)
+        c.request("POST", "/users/1/preferences", {"Content-Type": "application/json"}, b'{"items": []}')
+        assert c.response()[0] == 401
+        c.close()
+
+
+def test_a_chunked_body_over_the_limit_is_refused_while_it_streams(settings):
+    app = create_app(settings.model_copy(update={"max_body_bytes": 64 * 1024}))
+    with live_server(app) as port:
+        for path in ("/users/1/preferences", "/users/1/act"):
+            c = Raw(port)
+            c.send(
+                f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                "Transfer-Encoding: chunked\r\n\r\n".encode()
+            )
+            chunk = b"[" + b"0," * (8 * 1024 - 1)  # 16 KiB of an endless JSON array
+            for _ in range(5):  # 80 KiB, past the 64 KiB limit, and the body never ends (no last chunk)
+                c.send(f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n")
+            status, headers, body = c.response()
+            assert status == 413 and "65536 bytes" in json.loads(body)["detail"], (path, status, body)
+            assert headers["connection"] == "close"
+            c.close()
+
+
+def test_a_500_is_a_json_answer_and_the_keep_alive_connection_stays_open(settings):
+    app = create_app(settings)
+
+    def broken_sync():
+        raise RuntimeError("a bug in a sync route")
+
+    async def broken_async():
+        raise KeyError("a bug in an async route")
+
+    app.add_api_route("/test/broken-sync", broken_sync)
+    app.add_api_route("/test/broken-async", broken_async)
+    with live_server(app) as port:
+        c = Raw(port)
+        for path in ("/test/broken-sync", "/test/broken-async", "/test/broken-sync"):
+            c.request("GET", path)
+            status, headers, body = c.response()
+            assert status == 500 and headers["content-type"] == "application/json", (status, headers, body)
+            assert json.loads(body) == {"detail": "internal server error"}
+            assert headers.get("connection") != "close"
+            c.request("GET", "/health")  # the same connection answers the next request
+            status, _, body = c.response()
+            assert status == 200 and json.loads(body)["db"] == "ok"
+        assert not c.closed_by_server()
+        c.request("GET", "/metrics", {"Authorization": f"Bearer {ADMIN}"})
+        status, _, body = c.response()
+        assert status == 200
+        assert 'curripo_requests_total{method="GET",route="/test/broken-sync",status="500"} 2.0' in body.decode()
+        c.close()
+
+
+@pytest.mark.parametrize("bad", [{"stale_s": 1.0, "heartbeat_s": 2.0}, {"health_refresh_s": 2.0}])
+def test_timing_settings_out_of_bounds_are_refused(settings, bad):
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    with pytest.raises(ValidationError):
+        Settings(**{**settings.model_dump(), **bad})
