@@ -232,3 +232,84 @@ def bench_kl(
         "start": {"G_start_user": float(G0[0]), "G_stage_user": float(G0[1]), "mean_velocity": info0["mean_velocity"]},
         "runs": runs,
     }
+
+
+def bench_batched_ppo(
+    task: Task,
+    runs: int = 12,
+    steps: int = 40_000,
+    target: float = 3.0,
+    seed: int = 0,
+    cfg: PPOConfig | None = None,
+    physics_seconds: float = 3.0,
+) -> dict:
+    """`curripo bench ppo --users K`: K PPO runs trained one after another against the same K runs in one
+    ``BatchedPPO``, in this process, same config, seeds and reward functions (target speeds spread over
+    0.5..1.5 x ``target``), ``steps`` env steps per run. Reports env-steps/s of both (wall clock, and per
+    CPU-second, which a busy machine disturbs less), their ratio, whether the K policies came out
+    bit-identical (they should), and the one-core physics limit on the same cores: a VecEnv of n_envs
+    envs stepped with random actions on one thread, measured before and after the two. JSON-ready."""
+    import os
+
+    from .batched_ppo import BatchedPPO
+    from .ppo import PPO
+    from .vecenv import VecEnv
+
+    cfg = cfg or PPOConfig()
+    alive = 1.0 if task.env.terminates else 0.0
+    targets = [float(t) for t in np.linspace(0.5 * target, 1.5 * target, runs)]
+    seeds = [seed + k for k in range(runs)]
+
+    def physics_limit() -> float:
+        env = VecEnv(task, cfg.n_envs, seed=seed, threads=1)
+        env.reset()
+        acts = np.random.default_rng(seed).uniform(-1, 1, size=(64, cfg.n_envs, env.act_dim))
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < physics_seconds:
+            for a in acts:
+                env.step(a)
+            n += len(acts) * cfg.n_envs
+        return n / (time.perf_counter() - t0)
+
+    def timed(fn) -> tuple[Any, float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        return out, time.perf_counter() - t0, time.process_time() - c0
+
+    def sequential() -> list:
+        return [PPO(task, target_speed_reward(t, alive), cfg, s).learn(steps) for t, s in zip(targets, seeds)]
+
+    def batched() -> list:
+        return BatchedPPO(task, [target_speed_reward(t, alive) for t in targets], cfg, seeds).learn(steps)
+
+    phys_before = physics_limit()
+    seq, seq_wall, seq_cpu = timed(sequential)
+    bat, bat_wall, bat_cpu = timed(batched)
+    phys_after = physics_limit()
+    total = sum(r.steps for r in seq)
+    assert total == sum(r.steps for r in bat)
+    return {
+        "task": task.name,
+        "runs": runs,
+        "steps_per_run": seq[0].steps,
+        "total_steps": total,
+        "n_envs": cfg.n_envs,
+        "n_steps": cfg.n_steps,
+        "minibatch_size": cfg.minibatch_size,
+        "env_threads": cfg.env_threads,
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "sequential_sps": round(total / seq_wall, 1),
+        "batched_sps": round(total / bat_wall, 1),
+        "ratio": round(seq_wall / bat_wall, 2),
+        "sequential_seconds": round(seq_wall, 2),
+        "batched_seconds": round(bat_wall, 2),
+        "sequential_cpu_sps": round(total / seq_cpu, 1),
+        "batched_cpu_sps": round(total / bat_cpu, 1),
+        "cpu_ratio": round(seq_cpu / bat_cpu, 2),
+        "identical_policies": all(
+            np.array_equal(a.policy.theta, b.policy.theta) for a, b in zip(seq, bat, strict=True)
+        ),
+        "physics_limit_sps": round((phys_before + phys_after) / 2, 1),
+        "physics_limit_sps_before_after": [round(phys_before, 1), round(phys_after, 1)],
+        "mj_step_limit_sps": round(physics_rate(task), 1),
+    }

@@ -27,8 +27,8 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -41,8 +41,9 @@ RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """(obs (B, obs_dim) raw, applied action (B, act_dim), features (B, 3)) -> reward (B,)."""
 
 
-def compute_gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, last_value: np.ndarray,
-                gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def compute_gae(
+    rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, last_value: np.ndarray, gamma: float, lam: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Generalised advantage estimation over (T, n) arrays.
 
     ``dones[t]`` marks that the episode ended at step t (terminated or truncated); any truncation
@@ -99,10 +100,12 @@ class RND:
 
         def mlp():
             net = torch.nn.Sequential(
-                torch.nn.Linear(obs_dim, hidden), torch.nn.LeakyReLU(),
-                torch.nn.Linear(hidden, hidden), torch.nn.LeakyReLU(),
+                torch.nn.Linear(obs_dim, hidden),
+                torch.nn.LeakyReLU(),
+                torch.nn.Linear(hidden, hidden),
+                torch.nn.LeakyReLU(),
                 torch.nn.Linear(hidden, features),
-            )  # fmt: skip
+            )
             with torch.no_grad():
                 for prm in net.parameters():
                     prm.copy_((torch.rand(prm.shape, generator=g) * 2 - 1) / math.sqrt(max(1, prm.shape[-1])))
@@ -158,6 +161,76 @@ class RND:
         return float(np.mean(losses))
 
 
+def shape_rewards(
+    cfg: PPOConfig, reward_fn: RewardFn, policy: ActorCritic, ref: ActorCritic | None, rnd: RND | None, ro: Rollout
+) -> dict:
+    """The rollout's rewards before GAE: task reward, KL log-ratio to ``ref``, RND bonus and the truncation
+    bootstrap, into ``ro.extrinsic`` / ``ro.mu_ref`` / ``ro.rewards``. Returns the KL / RND log entries.
+    One run's part of ``PPO.compute_rewards`` (also used per run by ``batched_ppo.BatchedPPO``)."""
+    T, n = ro.logp.shape
+    ext = np.asarray(reward_fn(ro.flat("obs_raw"), ro.flat("applied"), ro.flat("features")), np.float64)
+    if ext.shape != (T * n,):
+        raise ValueError(f"reward_fn returned shape {ext.shape}, expected ({T * n},)")
+    ro.extrinsic = ext.reshape(T, n)
+    r = ro.extrinsic.copy()
+    log: dict = {}
+    if ref is not None:
+        x_ref = ref.normalize(ro.flat("obs_raw"))
+        mu_ref = ref.actor(x_ref).mu
+        ro.mu_ref = mu_ref.reshape(T, n, -1)
+        kl = gaussian_kl(ro.flat("mu"), policy.log_std, mu_ref, ref.log_std)
+        log["kl_ref"] = float(kl.mean())
+        if cfg.kl_beta > 0 and cfg.kl_mode == "logratio":
+            logp_ref = gaussian_log_prob(mu_ref, ref.log_std, ro.flat("actions")).reshape(T, n)
+            r -= cfg.kl_beta * (ro.logp - logp_ref)
+    if rnd is not None:
+        nxt = ro.flat("next_obs_raw")
+        bonus = rnd.bonus(nxt).reshape(T, n)
+        log["rnd_bonus"] = float(bonus.mean())
+        log["rnd_loss"] = rnd.train(nxt)
+        r += cfg.rnd_coef * bonus
+    r += cfg.gamma * ro.trunc_values * ro.truncated
+    ro.rewards = r
+    return log
+
+
+def rollout_log(ro: Rollout) -> dict:
+    """Task reward, velocity and episode ends of a rollout whose rewards are shaped."""
+    assert ro.extrinsic is not None
+    return {
+        "mean_reward": float(ro.flat("extrinsic").mean()),
+        "mean_velocity": float(ro.features[..., 0].mean()),
+        "episodes_ended": int((ro.terminated | ro.truncated).sum()),
+    }
+
+
+def update_log(
+    ro: Rollout,
+    policy: ActorCritic,
+    kls: list[float],
+    clips: list[float],
+    pgs: list[float],
+    vls: list[float],
+    epochs: int,
+    stop: bool,
+) -> dict:
+    """One run's update log: the minibatch statistics' means, explained variance, epochs, steps, std."""
+    y, yhat = ro.flat("returns"), ro.flat("values")
+    var_y = float(np.var(y))
+    ev = float("nan") if var_y == 0 else 1.0 - float(np.var(y - yhat)) / var_y
+    return {
+        "approx_kl": float(np.mean(kls)),
+        "clipfrac": float(np.mean(clips)),
+        "pg_loss": float(np.mean(pgs)),
+        "v_loss": float(np.mean(vls)),
+        "explained_variance": ev,
+        "epochs": epochs,
+        "grad_steps": len(kls) - int(stop),
+        "early_stop": stop,
+        "std": float(np.exp(policy.log_std).mean()),
+    }
+
+
 @dataclass
 class PPOResult:
     policy: ActorCritic
@@ -169,24 +242,41 @@ class PPOResult:
 class PPO:
     """PPO on a batched VecEnv. ``learn(total_steps)`` alternates collect_rollouts() and update()."""
 
-    def __init__(self, task: Task, reward_fn: RewardFn, cfg: PPOConfig = PPOConfig(), seed: int = 0,
-                 init: ActorCritic | None = None, ref: ActorCritic | None = None):  # fmt: skip
+    def __init__(
+        self,
+        task: Task,
+        reward_fn: RewardFn,
+        cfg: PPOConfig = PPOConfig(),
+        seed: int = 0,
+        init: ActorCritic | None = None,
+        ref: ActorCritic | None = None,
+    ):
         self.task, self.reward_fn, self.cfg, self.seed = task, reward_fn, cfg, seed
         self.env = VecEnv(task, cfg.n_envs, seed=seed * 1000 + 1, threads=cfg.env_threads)
         if init is None:
-            self.policy = ActorCritic(self.env.obs_dim, self.env.act_dim, cfg.hidden, seed=seed,
-                                      init_log_std=cfg.init_log_std, norm_obs=cfg.norm_obs, obs_clip=cfg.obs_clip)  # fmt: skip
+            self.policy = ActorCritic(
+                self.env.obs_dim,
+                self.env.act_dim,
+                cfg.hidden,
+                seed=seed,
+                init_log_std=cfg.init_log_std,
+                norm_obs=cfg.norm_obs,
+                obs_clip=cfg.obs_clip,
+            )
         else:
             if (init.obs_dim, init.act_dim) != (self.env.obs_dim, self.env.act_dim):
-                raise ValueError(f"warm-start policy is for obs/act {init.obs_dim}/{init.act_dim}, "
-                                 f"task {task.name} has {self.env.obs_dim}/{self.env.act_dim}")  # fmt: skip
+                raise ValueError(
+                    f"warm-start policy is for obs/act {init.obs_dim}/{init.act_dim}, "
+                    f"task {task.name} has {self.env.obs_dim}/{self.env.act_dim}"
+                )
             self.policy = init.copy()
         if cfg.kl_beta > 0 and ref is None:
             ref = self.policy.copy()  # Eq. stage: the stage's own start, frozen
         self.ref = ref.copy() if ref is not None else None
         self.rng = np.random.default_rng(seed)
-        self.rnd = (RND(self.env.obs_dim, cfg.rnd_hidden, cfg.rnd_features, cfg.rnd_lr, seed)
-                    if cfg.rnd_coef > 0 else None)  # fmt: skip
+        self.rnd = (
+            RND(self.env.obs_dim, cfg.rnd_hidden, cfg.rnd_features, cfg.rnd_lr, seed) if cfg.rnd_coef > 0 else None
+        )
         n = self.policy.n_params
         self.grad = np.zeros(n, dtype=np.float32)
         self.g = flat_views(self.grad, self.policy.layout)
@@ -202,10 +292,17 @@ class PPO:
         cfg, pol, env = self.cfg, self.policy, self.env
         T, n, D, A = cfg.n_steps, cfg.n_envs, env.obs_dim, env.act_dim
         f32 = np.float32
-        obs_raw = np.empty((T, n, D)); next_raw = np.empty((T, n, D))  # fmt: skip
-        obs_n = np.empty((T, n, D), f32); acts = np.empty((T, n, A), f32); applied = np.empty((T, n, A), f32)  # fmt: skip
-        mus = np.empty((T, n, A), f32); logps = np.empty((T, n)); values = np.empty((T, n))  # fmt: skip
-        feats = np.empty((T, n, 3)); term = np.empty((T, n), bool); trunc = np.empty((T, n), bool)  # fmt: skip
+        obs_raw = np.empty((T, n, D))
+        next_raw = np.empty((T, n, D))
+        obs_n = np.empty((T, n, D), f32)
+        acts = np.empty((T, n, A), f32)
+        applied = np.empty((T, n, A), f32)
+        mus = np.empty((T, n, A), f32)
+        logps = np.empty((T, n))
+        values = np.empty((T, n))
+        feats = np.empty((T, n, 3))
+        term = np.empty((T, n), bool)
+        trunc = np.empty((T, n), bool)
         trunc_v = np.zeros((T, n))
         std = np.exp(pol.log_std)
         obs = self.obs
@@ -230,42 +327,18 @@ class PPO:
         self.obs = obs
         last_value = pol.value(pol.normalize(obs))
         self.steps += T * n
-        return Rollout(obs_raw, obs_n, acts, applied, logps, values, mus, feats, term, trunc, trunc_v,
-                       next_raw, last_value)  # fmt: skip
+        return Rollout(
+            obs_raw, obs_n, acts, applied, logps, values, mus, feats, term, trunc, trunc_v, next_raw, last_value
+        )
 
     def compute_rewards(self, ro: Rollout) -> dict:
         """Rewards (task reward, KL log-ratio, RND), truncation bootstrap, GAE. Returns log entries."""
         cfg = self.cfg
-        T, n = ro.logp.shape
-        ext = np.asarray(self.reward_fn(ro.flat("obs_raw"), ro.flat("applied"), ro.flat("features")), np.float64)
-        if ext.shape != (T * n,):
-            raise ValueError(f"reward_fn returned shape {ext.shape}, expected ({T * n},)")
-        ro.extrinsic = ext.reshape(T, n)
-        r = ro.extrinsic.copy()
-        log: dict = {}
-        if self.ref is not None:
-            ref = self.ref
-            x_ref = ref.normalize(ro.flat("obs_raw"))
-            mu_ref = ref.actor(x_ref).mu
-            ro.mu_ref = mu_ref.reshape(T, n, -1)
-            kl = gaussian_kl(ro.flat("mu"), self.policy.log_std, mu_ref, ref.log_std)
-            log["kl_ref"] = float(kl.mean())
-            if cfg.kl_beta > 0 and cfg.kl_mode == "logratio":
-                logp_ref = gaussian_log_prob(mu_ref, ref.log_std, ro.flat("actions")).reshape(T, n)
-                r -= cfg.kl_beta * (ro.logp - logp_ref)
-        if self.rnd is not None:
-            nxt = ro.flat("next_obs_raw")
-            bonus = self.rnd.bonus(nxt).reshape(T, n)
-            log["rnd_bonus"] = float(bonus.mean())
-            log["rnd_loss"] = self.rnd.train(nxt)
-            r += cfg.rnd_coef * bonus
-        r += cfg.gamma * ro.trunc_values * ro.truncated
-        ro.rewards = r
+        log = shape_rewards(cfg, self.reward_fn, self.policy, self.ref, self.rnd, ro)
+        assert ro.rewards is not None
         dones = (ro.terminated | ro.truncated).astype(np.float64)
-        ro.advantages, ro.returns = compute_gae(r, ro.values, dones, ro.last_value, cfg.gamma, cfg.gae_lambda)
-        log["mean_reward"] = float(ext.mean())
-        log["mean_velocity"] = float(ro.features[..., 0].mean())
-        log["episodes_ended"] = int((ro.terminated | ro.truncated).sum())
+        ro.advantages, ro.returns = compute_gae(ro.rewards, ro.values, dones, ro.last_value, cfg.gamma, cfg.gae_lambda)
+        log.update(rollout_log(ro))
         return log
 
     # -- update ------------------------------------------------------------------------------------
@@ -295,6 +368,7 @@ class PPO:
         g_mu = g_logp[:, None] * z * inv_std
         g["log_std"][:] = np.sum(g_logp[:, None] * (z * z - 1.0), axis=0) - cfg.ent_coef
         if cfg.kl_beta > 0 and cfg.kl_mode == "loss":
+            assert self.ref is not None  # kl_beta > 0 requires a reference (checked in __init__)
             ref_inv_var = np.exp(-2 * self.ref.log_std)
             g_mu += (cfg.kl_beta / m) * (mu - mu_ref) * ref_inv_var
             g["log_std"][:] += cfg.kl_beta * (np.exp(2 * log_std) * ref_inv_var - 1.0)
@@ -358,9 +432,18 @@ class PPO:
                 if mb > 1:  # advantage normalisation per minibatch (SB3 / CleanRL)
                     adv = adv - adv.sum() / mb
                     adv = adv / (math.sqrt(float(np.dot(adv, adv)) / mb) + 1e-8)
-                kl, cf, pg, vl = self._grad(x_all[idx], a_all[idx], logp_all[idx], adv, ret_all[idx],
-                                            None if mu_ref_all is None else mu_ref_all[idx])  # fmt: skip
-                kls.append(kl); clips.append(cf); pgs.append(pg); vls.append(vl)  # fmt: skip
+                kl, cf, pg, vl = self._grad(
+                    x_all[idx],
+                    a_all[idx],
+                    logp_all[idx],
+                    adv,
+                    ret_all[idx],
+                    None if mu_ref_all is None else mu_ref_all[idx],
+                )
+                kls.append(kl)
+                clips.append(cf)
+                pgs.append(pg)
+                vls.append(vl)
                 if cfg.target_kl is not None and kl > 1.5 * cfg.target_kl:
                     stop = True
                     break
@@ -368,14 +451,7 @@ class PPO:
             epochs += 1
             if stop:
                 break
-        y, yhat = ro.flat("returns"), ro.flat("values")
-        var_y = float(np.var(y))
-        ev = float("nan") if var_y == 0 else 1.0 - float(np.var(y - yhat)) / var_y
-        return {
-            "approx_kl": float(np.mean(kls)), "clipfrac": float(np.mean(clips)), "pg_loss": float(np.mean(pgs)),
-            "v_loss": float(np.mean(vls)), "explained_variance": ev, "epochs": epochs, "grad_steps": len(kls) - int(stop),
-            "early_stop": stop, "std": float(np.exp(self.policy.log_std).mean()),
-        }  # fmt: skip
+        return update_log(ro, self.policy, kls, clips, pgs, vls, epochs, stop)
 
     # -- loop ---------------------------------------------------------------------------------------
     def learn(self, total_steps: int, progress: bool | Callable[[dict], None] = False, desc: str = "ppo") -> PPOResult:
@@ -397,9 +473,13 @@ class PPO:
             self.logs.append(log)
             if bar is not None:
                 bar.update(self.cfg.batch_size)
-                post = {"v": f"{log['mean_velocity']:.2f}", "r": f"{log['mean_reward']:.2f}",
-                        "akl": f"{log['approx_kl']:.3f}", "clip": f"{log['clipfrac']:.2f}",
-                        "ev": f"{log['explained_variance']:.2f}"}  # fmt: skip
+                post = {
+                    "v": f"{log['mean_velocity']:.2f}",
+                    "r": f"{log['mean_reward']:.2f}",
+                    "akl": f"{log['approx_kl']:.3f}",
+                    "clip": f"{log['clipfrac']:.2f}",
+                    "ev": f"{log['explained_variance']:.2f}",
+                }
                 if "kl_ref" in log:
                     post["kl_ref"] = f"{log['kl_ref']:.3f}"
                 bar.set_postfix(post)
@@ -410,18 +490,30 @@ class PPO:
         return PPOResult(self.policy, self.steps, time.perf_counter() - t0, self.logs)
 
 
-def train_ppo(task: Task, reward_fn: RewardFn, total_steps: int, cfg: PPOConfig = PPOConfig(), seed: int = 0,
-              init: ActorCritic | None = None, ref: ActorCritic | None = None,
-              progress: bool | Callable[[dict], None] = False) -> PPOResult:  # fmt: skip
+def train_ppo(
+    task: Task,
+    reward_fn: RewardFn,
+    total_steps: int,
+    cfg: PPOConfig = PPOConfig(),
+    seed: int = 0,
+    init: ActorCritic | None = None,
+    ref: ActorCritic | None = None,
+    progress: bool | Callable[[dict], None] = False,
+) -> PPOResult:
     """Run PPO from ``init`` (or a fresh policy) on ``reward_fn`` for ``total_steps`` env steps."""
     return PPO(task, reward_fn, cfg, seed, init, ref).learn(total_steps, progress)
 
 
-def target_speed_reward(target: float, alive_bonus: float = 0.0) -> RewardFn:
-    """The pool policies' reward: alive_bonus + 1 - |v - c| / max(c, 1) (docs/decisions.md)."""
+def target_speed_reward(target: float, alive_bonus: float = 0.0, energy_target: float | None = None) -> RewardFn:
+    """The pool policies' reward: alive_bonus + 1 - |v - c| / max(c, 1), minus |e - e_c| / max(e_c, 1)
+    when an ``energy_target`` e_c is given (e = sum(a^2) of the applied action; docs/decisions.md)."""
     scale = max(float(target), 1.0)
+    e_scale = max(float(energy_target), 1.0) if energy_target is not None else 1.0
 
     def reward(obs: np.ndarray, act: np.ndarray, features: np.ndarray) -> np.ndarray:
-        return alive_bonus + 1.0 - np.abs(features[:, 0] - target) / scale
+        r = alive_bonus + 1.0 - np.abs(features[:, 0] - target) / scale
+        if energy_target is not None:
+            r = r - np.abs(features[:, 1] - energy_target) / e_scale
+        return r
 
     return reward

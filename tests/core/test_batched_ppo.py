@@ -1,0 +1,197 @@
+"""BatchedPPO: K runs in one loop are bit for bit the K separate PPO runs; no leaks between runs;
+a killed and resumed batch is the unbroken one; a run stopped by target_kl is masked. Real MuJoCo."""
+
+import numpy as np
+import pytest
+
+from curripo_core.batched_ppo import STATE_FILE, BatchedPPO, train_batched
+from curripo_core.config import PPOConfig
+from curripo_core.policy import ActorCritic
+from curripo_core.ppo import PPO, target_speed_reward
+from curripo_core.tasks import get_task
+
+HC = get_task("hc-1d")
+HOP = get_task("h-1d")
+SMALL = PPOConfig(n_envs=4, n_steps=32)  # 128 transitions, 2 minibatches of 64 per epoch
+
+
+def _strip(logs):
+    """Per-rollout logs without wall-clock time."""
+    return [{k: v for k, v in log.items() if k != "seconds"} for log in logs]
+
+
+def _assert_same_rollout(ro, bro_run):
+    for name in ("obs_raw", "obs", "actions", "applied", "logp", "values", "mu", "features", "trunc_values"):
+        np.testing.assert_array_equal(getattr(ro, name), getattr(bro_run, name), err_msg=name)
+    for name in ("rewards", "advantages", "returns"):
+        np.testing.assert_array_equal(getattr(ro, name), getattr(bro_run, name), err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "task, cfg",
+    [
+        (HC, SMALL),
+        # KL anchor in the loss and a tight target_kl: early stops (masking) on the path
+        (HC, PPOConfig(n_envs=4, n_steps=32, kl_beta=0.1, kl_mode="loss", target_kl=0.002)),
+        # Hopper (terminations and resets), KL in the reward, RND
+        (HOP, PPOConfig(n_envs=4, n_steps=32, kl_beta=0.1, rnd_coef=1.0)),
+    ],
+    ids=["plain", "kl-loss-early-stop", "hopper-logratio-rnd"],
+)
+def test_k1_gives_exactly_the_actions_and_parameters_of_unbatched_ppo(task, cfg):
+    reward = target_speed_reward(2.0, 1.0 if task.env.terminates else 0.0)
+    ppo = PPO(task, reward, cfg, seed=5)
+    b = BatchedPPO(task, [reward], cfg, seeds=[5])
+    np.testing.assert_array_equal(ppo.policy.theta, b.theta[0])
+    for _ in range(2):  # the second rollout acts with the updated parameters and normaliser
+        ro, bro = ppo.collect_rollouts(), b.collect_rollouts()
+        log, blog = ppo.compute_rewards(ro), b.compute_rewards(bro)[0]
+        _assert_same_rollout(ro, bro.runs[0])
+        log.update(ppo.update(ro))
+        blog.update(b.update(bro)[0])
+        assert log == blog
+        np.testing.assert_array_equal(ppo.policy.theta, b.theta[0])
+        np.testing.assert_array_equal(ppo.adam_m, b.adam_m[0])
+        np.testing.assert_array_equal(ppo.adam_v, b.adam_v[0])
+        assert ppo.adam_t == b.adam_t[0]
+    res = b.results()[0]
+    np.testing.assert_array_equal(res.policy.obs_rms.mean, ppo.policy.obs_rms.mean)
+    np.testing.assert_array_equal(res.policy.obs_rms.var, ppo.policy.obs_rms.var)
+    assert res.policy.obs_rms.count == ppo.policy.obs_rms.count
+
+
+def test_k3_each_run_equals_its_separate_ppo_run():
+    """Run k of a batch of 3 (own seed, own reward) is its separate PPO run: the first update, then every
+    rollout's log and the final parameters of a short training, exactly. Bit-identity is stronger than
+    a statistical check of mean velocity against the spread of separate runs: it says the batch is
+    those separate runs."""
+    seeds, targets = [3, 8, 13], [1.0, 2.5, 4.0]
+    fns = [target_speed_reward(t) for t in targets]
+    ppos = [PPO(HC, fn, SMALL, seed=s) for fn, s in zip(fns, seeds, strict=True)]
+    b = BatchedPPO(HC, fns, SMALL, seeds=seeds)
+    bro = b.collect_rollouts()
+    b.compute_rewards(bro)
+    b.update(bro)
+    for k, ppo in enumerate(ppos):
+        ro = ppo.collect_rollouts()
+        ppo.compute_rewards(ro)
+        ppo.update(ro)
+        _assert_same_rollout(ro, bro.runs[k])
+        np.testing.assert_allclose(b.theta[k], ppo.policy.theta, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(b.theta[k], ppo.policy.theta)  # in fact bit-identical
+    steps = 4 * SMALL.batch_size
+    results = b.learn(steps)
+    for k, ppo in enumerate(ppos):
+        ref = ppo.learn(steps)
+        assert _strip(results[k].logs) == _strip(ref.logs)
+        np.testing.assert_array_equal(results[k].policy.theta, ref.policy.theta)
+    v = [res.logs[-1]["mean_velocity"] for res in results]
+    assert len(set(v)) == 3  # three different runs, not one run three times
+
+
+def test_swapping_two_runs_reward_functions_swaps_their_outcomes():
+    """Runs 0 and 1 share a seed and differ only in their reward; swapping the rewards swaps the
+    results exactly, and run 2 is untouched: nothing of one run leaks into another."""
+    r_slow, r_fast, r_mid = target_speed_reward(0.0), target_speed_reward(4.0), target_speed_reward(2.0)
+    seeds = [4, 4, 9]
+    a = BatchedPPO(HC, [r_slow, r_fast, r_mid], SMALL, seeds=seeds).learn(3 * SMALL.batch_size)
+    b = BatchedPPO(HC, [r_fast, r_slow, r_mid], SMALL, seeds=seeds).learn(3 * SMALL.batch_size)
+    assert not np.array_equal(a[0].policy.theta, a[1].policy.theta)  # the reward matters
+    for i, j in ((0, 1), (1, 0), (2, 2)):
+        np.testing.assert_array_equal(a[i].policy.theta, b[j].policy.theta)
+        assert _strip(a[i].logs) == _strip(b[j].logs)
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_killed_and_resumed_batch_equals_an_unbroken_one(tmp_path):
+    """train_batched killed after rollout 3 (last checkpoint: rollout 2), then called again, ends where
+    an unbroken run ends: parameters, normalisers and every log. Hopper (episode resets from the env
+    generators), KL anchor (references in the state) and RND (torch state) on the path."""
+    cfg = PPOConfig(n_envs=4, n_steps=32, kl_beta=0.05, rnd_coef=0.5, target_kl=0.01)
+    fns = [target_speed_reward(t, 1.0) for t in (0.5, 1.5)]
+    total = 5 * cfg.batch_size
+    unbroken = train_batched(HOP, fns, total, cfg, seeds=[1, 2])
+
+    def kill_after_three(logs):
+        if logs[0]["steps"] == 3 * cfg.batch_size:
+            raise _Killed
+
+    ckpt = tmp_path / "ckpt"
+    with pytest.raises(_Killed):
+        train_batched(HOP, fns, total, cfg, [1, 2], checkpoint_dir=ckpt, checkpoint_every=2, progress=kill_after_three)
+    assert sorted(p.name for p in ckpt.iterdir()) == [STATE_FILE]  # no temporary left behind
+    assert BatchedPPO.resume(ckpt, HOP, fns).steps == 2 * cfg.batch_size
+    resumed = train_batched(HOP, fns, total, cfg, seeds=[1, 2], checkpoint_dir=ckpt, checkpoint_every=2)
+    for u, r in zip(unbroken, resumed, strict=True):
+        assert r.steps == u.steps == total
+        np.testing.assert_array_equal(r.policy.theta, u.policy.theta)
+        np.testing.assert_array_equal(r.policy.obs_rms.mean, u.policy.obs_rms.mean)
+        assert r.policy.obs_rms.count == u.policy.obs_rms.count
+        assert _strip(r.logs) == _strip(u.logs)
+    # finished: calling it again trains nothing and returns the same policies
+    again = train_batched(HOP, fns, total, cfg, seeds=[1, 2], checkpoint_dir=ckpt)
+    np.testing.assert_array_equal(again[0].policy.theta, unbroken[0].policy.theta)
+
+
+def test_resume_restores_the_envs_mid_episode_exactly(tmp_path):
+    """State saved mid-episode (episode clocks, MuJoCo state, reset generators) gives the same next
+    rollouts, truncations (time limit shortened to 24 steps so they happen) and bootstraps included."""
+    fns = [target_speed_reward(1.0), target_speed_reward(3.0)]
+    a = BatchedPPO(HC, fns, SMALL, seeds=[0, 1])
+    a.env.max_episode_steps = 24
+    a.learn(SMALL.batch_size)
+    a.save(tmp_path)
+    b = BatchedPPO.resume(tmp_path, HC, fns)
+    b.env.max_episode_steps = 24
+    np.testing.assert_array_equal(b.env.elapsed, a.env.elapsed)
+    for _ in range(2):
+        ra, rb = a.collect_rollouts(), b.collect_rollouts()
+        a.compute_rewards(ra)
+        b.compute_rewards(rb)
+        assert ra.runs[0].truncated.any()
+        for k in range(2):
+            _assert_same_rollout(ra.runs[k], rb.runs[k])
+        a.update(ra)
+        b.update(rb)
+    np.testing.assert_array_equal(a.theta, b.theta)
+
+
+def test_a_run_stopped_by_target_kl_is_masked_while_the_others_go_on():
+    """Run 0 starts with a narrow policy (log std -2), so its approx_kl passes 1.5 * target_kl early in
+    the update; it takes no step from then on (its Adam clock stops with it) while run 1 does all its
+    steps. Both equal their separate PPO runs exactly."""
+    narrow = ActorCritic(17, 6, seed=0, init_log_std=-2.0)
+    fn = target_speed_reward(2.0)
+    b = BatchedPPO(HC, [fn, fn], SMALL, seeds=[0, 0], inits=[narrow, None])
+    bro = b.collect_rollouts()
+    b.compute_rewards(bro)
+    logs = b.update(bro)
+    full = SMALL.n_epochs * (SMALL.batch_size // SMALL.minibatch_size)
+    assert logs[0]["early_stop"] and logs[0]["grad_steps"] < full
+    assert not logs[1]["early_stop"] and logs[1]["grad_steps"] == full
+    assert list(b.adam_t) == [logs[0]["grad_steps"], full]
+    for k, init in enumerate((narrow, None)):
+        ppo = PPO(HC, fn, SMALL, seed=0, init=init)
+        ro = ppo.collect_rollouts()
+        ppo.compute_rewards(ro)
+        assert ppo.update(ro) == logs[k]
+        np.testing.assert_array_equal(ppo.policy.theta, b.theta[k])
+
+
+def test_bad_batches_are_refused_with_a_reason(tmp_path):
+    fn = target_speed_reward(1.0)
+    with pytest.raises(ValueError, match="seeds"):
+        BatchedPPO(HC, [fn, fn], SMALL, seeds=[0])
+    with pytest.raises(ValueError, match="warm-start"):
+        BatchedPPO(HC, [fn], SMALL, inits=[ActorCritic(11, 3)])
+    with pytest.raises(ValueError, match="differ"):
+        BatchedPPO(HC, [fn, fn], SMALL, inits=[ActorCritic(17, 6, hidden=32), None])
+    b = BatchedPPO(HC, [fn, fn], SMALL)
+    b.save(tmp_path)
+    with pytest.raises(ValueError, match="2 runs"):
+        BatchedPPO.resume(tmp_path, HC, [fn])
+    with pytest.raises(ValueError, match="task"):
+        BatchedPPO.resume(tmp_path, HOP, [fn, fn])
