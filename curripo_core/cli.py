@@ -142,14 +142,20 @@ def pool_ship(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Path | N
         },
     }
     manifest[dest.name] = entry
+    # a re-ship replaces the package's earlier pool of this env and profile (another key): one ruler
+    superseded = [n for n, e in manifest.items() if n != dest.name and (e["env"], e["profile"]) == (entry["env"], name)]
+    for old in superseded:
+        (pool_mod.SHIPPED_DIR / old).unlink(missing_ok=True)
+        del manifest[old]
     manifest_path = pool_mod.SHIPPED_DIR / "MANIFEST.json"
     tmp = manifest_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(dict(sorted(manifest.items())), indent=1) + "\n")
     tmp.replace(manifest_path)
     _emit(
-        {"path": str(dest), **entry},
+        {"path": str(dest), **entry, "superseded": superseded},
         as_json,
-        f"shipped {dest} ({entry['bytes'] / 1e6:.1f} MB, sha256 {entry['sha256'][:12]})",
+        f"shipped {dest} ({entry['bytes'] / 1e6:.1f} MB, sha256 {entry['sha256'][:12]})"
+        + (f"; removed the superseded {', '.join(superseded)}" if superseded else ""),
     )
 
 

@@ -2,7 +2,8 @@
 
 Per env (HalfCheetah, Hopper; the 1-D and 2-D task of an env share one pool): ``n_policies`` PPO
 policies with different seeds, each on a target-speed reward for one of the task's
-``pool_targets``; trajectories from ``n_checkpoints`` snapshots evenly spaced along each policy's
+``pool_targets`` (HalfCheetah: as many again whose reward also asks for a high control effort,
+``task.pool_energy_targets``); trajectories from ``n_checkpoints`` snapshots evenly spaced along each policy's
 training (whole episodes at the policy's own std and at exploration-noise stds), cut into
 non-overlapping ``segment_len``-step segments that lie inside one episode, plus segments of a
 uniform random policy; then at most ``bin_cap`` policy segments per coverage bin. Per segment we
@@ -40,6 +41,8 @@ BUILDER_VERSION = 4
 3: float32 random actions and each segment's exact start state; 4: exploration-noise episodes)."""
 POOL_REWARD = "alive + 1 - |v - c| / max(c, 1)"
 """the pool policies' reward (ppo.target_speed_reward); part of the cache key."""
+POOL_EFFORT_REWARD = "- |e - e_c| / max(e_c, 1)"
+"""the term the effort policies add (task.pool_energy_targets); in the key of pools that have them."""
 COVERAGE_MIN_SHARE = 0.06
 """coverage rule: every bin of the user velocity range holds at least this share of the policy segments."""
 COVERAGE_BINS = 10
@@ -148,7 +151,7 @@ def collect_segments(
     rng = np.random.default_rng(seed + 7)
     obs = env.reset()
     L = segment_len
-    bufs = [[] for _ in range(n_envs)]
+    bufs: list[list[tuple[np.ndarray, ...]]] = [[] for _ in range(n_envs)]
     out: list[tuple] = []
     per_env = -(-n_steps // n_envs)
     starts: list[np.ndarray] = []
@@ -173,7 +176,7 @@ def collect_segments(
             bufs[i].append((obs[i], act[i], res.features[i], qpos[i], qvel[i]))
             if len(bufs[i]) == L:
                 out.append(tuple(np.stack(col) for col in zip(*bufs[i])))
-                starts.append(begun[i])
+                starts.append(_present(begun[i], "segment start state"))
                 bufs[i] = []
             if res.terminated[i] or res.truncated[i]:
                 bufs[i] = []
@@ -188,8 +191,19 @@ def collect_segments(
             empty,
             start=np.zeros((0, env.nq + 2 * env.nv)),
         )
-    cols = [np.stack(c).astype(np.float32) for c in zip(*out)]
-    return Segments(*cols, start=np.stack(starts))
+    obs_, act_, feats, qpos_, qvel_ = (np.stack(c).astype(np.float32) for c in zip(*out))
+    return Segments(obs_, act_, feats, qpos_, qvel_, start=np.stack(starts))
+
+
+def pool_policies(task: Task, cfg: PoolConfig) -> list[tuple[float, float | None]]:
+    """(target speed, energy target or None) of every pool policy, by index: first ``cfg.n_policies``
+    speed-only policies (target speed i mod the task's targets), then ``cfg.n_policies`` more per entry of
+    ``task.pool_energy_targets`` with the same speeds and that effort target."""
+    speeds = [task.pool_targets[i % len(task.pool_targets)] for i in range(cfg.n_policies)]
+    out: list[tuple[float, float | None]] = [(c, None) for c in speeds]
+    for e in task.pool_energy_targets:
+        out += [(c, e) for c in speeds]
+    return out
 
 
 def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
@@ -197,10 +211,11 @@ def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
     task_name, cfg_dict, i, init = args
     task = get_task(task_name)
     cfg = PoolConfig(**{**cfg_dict, "ppo": PPOConfig(**cfg_dict["ppo"])})
-    target = task.pool_targets[i % len(task.pool_targets)]
+    target, energy = pool_policies(task, cfg)[i]
     alive = 1.0 if task.env.terminates else 0.0
     seed = cfg.seed + i
-    ppo = PPO(task, target_speed_reward(target, alive_bonus=alive), cfg.ppo, seed=seed, init=init)
+    reward = target_speed_reward(target, alive_bonus=alive, energy_target=energy)
+    ppo = PPO(task, reward, cfg.ppo, seed=seed, init=init)
     per_ckpt = max(1, cfg.steps_per_policy // cfg.n_checkpoints)
     n_envs = max(1, -(-cfg.steps_per_checkpoint // cfg.episode_steps))
     segs = []
@@ -233,16 +248,25 @@ def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
 
 def concat(parts: list[Segments]) -> Segments:
     parts = [p for p in parts if len(p)]
-    return Segments(
-        *(np.concatenate([getattr(p, f) for p in parts]) for f in ("obs", "act", "features", "qpos", "qvel")),
-        source=np.concatenate([p.source for p in parts]),
-        start=np.concatenate([p.start for p in parts]),
-    )
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([_present(getattr(p, name), f"Segments.{name}") for p in parts])
+
+    return Segments(cat("obs"), cat("act"), cat("features"), cat("qpos"), cat("qvel"), cat("source"), cat("start"))
+
+
+def _present(a: np.ndarray | None, what: str) -> np.ndarray:
+    """``a``, which a pool always has; a ValueError naming ``what`` if it is missing."""
+    if a is None:
+        raise ValueError(f"pool segments lack {what}")
+    return a
 
 
 def pool_key(task: Task, cfg: PoolConfig) -> str:
     """Content key of a pool: everything that changes what a build holds (env and its stepping, the
-    pool config with its PPO settings, targets, reward, coverage bins, builder version)."""
+    pool config with its PPO settings, targets, reward, coverage bins, builder version; the effort
+    policies' targets and reward only where the task has them, so other pools keep their keys)."""
+    extra = {"energy_targets": task.pool_energy_targets, "effort_reward": POOL_EFFORT_REWARD}
     blob = json.dumps(
         {
             "env": dataclasses.asdict(task.env),
@@ -251,6 +275,7 @@ def pool_key(task: Task, cfg: PoolConfig) -> str:
             "reward": POOL_REWARD,
             "edges": coverage_edges(task).tolist(),
             "builder": BUILDER_VERSION,
+            **(extra if task.pool_energy_targets else {}),
         },
         sort_keys=True,
     )
@@ -291,7 +316,7 @@ class Pool:
 
     def coverage(self) -> dict:
         """The coverage rule's report over this pool's policy segments (random-policy segments excluded)."""
-        policy = self.segments.source[:, 0] >= 0
+        policy = _present(self.segments.source, "source")[:, 0] >= 0
         edges = coverage_edges(self.task)
         counts = bin_counts(segment_velocity(self.segments.features[policy]), edges)
         return coverage(counts, edges, min_count=self.info.get("config", {}).get("min_bin_segments", 0))
@@ -330,7 +355,7 @@ def write_compact(pool: Pool, path: Path | str) -> Path:
         tmp,
         start=seg.start,
         act=seg.act,
-        source=seg.source,
+        source=_present(seg.source, "source"),
         velocity=segment_velocity(pool.full_features).astype(np.float32),
         info=np.array(json.dumps({**pool.info, "compact": COMPACT_FORMAT})),
     )
@@ -377,13 +402,14 @@ def expand_compact(task: Task, compact: Path | str, out: Path | str, chunk: int 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f"{out.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, act=act, source=source, start=start, info=np.array(json.dumps(info)), **full)
+    arrays: dict[str, np.ndarray] = {"act": act, "source": source, "start": start, **full}
+    np.savez(tmp, info=np.array(json.dumps(info)), **arrays)  # type: ignore[arg-type]  # numpy's stub: **kwds vs allow_pickle
     os.replace(tmp, out)
     return out
 
 
 def locate_pool(
-    task: Task | str, profile: str | PoolConfig = "paper", data_dir: Path | str | None = None
+    task: Task | str, profile: str | PoolConfig | tuple[str, PoolConfig] = "paper", data_dir: Path | str | None = None
 ) -> Path | None:
     """The file of this pool in the data directory's cache; if only the package ships it, its compact
     copy is checked against the manifest's sha256 and replayed into the cache first (seconds, once).
@@ -408,7 +434,7 @@ def locate_pool(
 
 def build_pool(
     task: Task | str,
-    profile: str | PoolConfig = "paper",
+    profile: str | PoolConfig | tuple[str, PoolConfig] = "paper",
     data_dir: Path | str | None = None,
     workers: int | None = None,
     progress: Progress | None = None,
@@ -438,7 +464,7 @@ def build_pool(
         raw_cov = None
     else:
         raw = build_pool(task, (f"{name}-raw", dataclasses.replace(cfg, bin_cap=None)), data_dir, workers, progress)
-        is_policy = raw.segments.source[:, 0] >= 0
+        is_policy = _present(raw.segments.source, "source")[:, 0] >= 0
         all_segs = Segments(
             raw.segments.obs,
             raw.segments.act,
@@ -462,6 +488,8 @@ def build_pool(
         "config": to_dict(cfg),
         "key": pool_key(task, cfg),
         "targets": list(task.pool_targets),
+        "energy_targets": list(task.pool_energy_targets),
+        "policies": [{"speed": c, "energy": e} for c, e in pool_policies(task, cfg)],
         "segments": len(seg),
         "policy_segments": len(policy_segs),
         "random_segments": len(rnd),
@@ -478,10 +506,10 @@ def build_pool(
         obs=seg.obs,
         act=seg.act,
         features=seg.features,
-        qpos=seg.qpos,
-        qvel=seg.qvel,
-        source=seg.source,
-        start=seg.start,
+        qpos=_present(seg.qpos, "qpos"),
+        qvel=_present(seg.qvel, "qvel"),
+        source=_present(seg.source, "source"),
+        start=_present(seg.start, "start"),
         info=np.array(json.dumps(info)),
     )
     os.replace(tmp, path)
@@ -493,19 +521,22 @@ def build_pool(
 def _train_policies(task: Task, cfg: PoolConfig, workers: int | None, progress: Progress | None) -> Segments:
     """Train the pool's policies (in parallel unless chained) and return their checkpoints' segments."""
     parts: list[Segments] = []
+    specs = pool_policies(task, cfg)
 
     def report(done: int) -> None:
         if progress:
-            progress(done / (cfg.n_policies + 1), f"policy {done}/{cfg.n_policies} trained")
+            progress(done / (len(specs) + 1), f"policy {done}/{len(specs)} trained")
 
-    if cfg.chain:  # sequential: each policy starts where the previous (slower target) ended
+    if cfg.chain:  # sequential: each policy starts where the previous (slower target, same effort) ended
         prev = None
-        for i in range(cfg.n_policies):
+        for i, (_, energy) in enumerate(specs):
+            if i and specs[i - 1][1] != energy:
+                prev = None
             segs, prev = _train_pool_policy((task.name, to_dict(cfg), i, prev))
             parts.extend(segs)
             report(i + 1)
         return concat(parts)
-    jobs = [(task.name, to_dict(cfg), i, None) for i in range(cfg.n_policies)]
+    jobs = [(task.name, to_dict(cfg), i, None) for i in range(len(specs))]
     workers = workers or min(2, os.cpu_count() or 1)
     if workers > 1:
         import multiprocessing as mp

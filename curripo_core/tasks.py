@@ -71,6 +71,10 @@ class Task:
     """bandwidth b of g_u."""
     pool_targets: tuple[float, ...] = field(default=())
     """target speeds of the pool's 10 PPO policies (Datasets paragraph)."""
+    pool_energy_targets: tuple[float, ...] = field(default=())
+    """per entry e_c, one more pool policy per target speed whose reward also asks for control effort
+    sum(a^2) = e_c (pool.pool_policies): the fast, high-effort gaits that PPO on a learned reward finds
+    and the pool's speed-only policies never show (docs/decisions.md, Pool). Empty: speed targets only."""
 
     @property
     def n_features(self) -> int:
@@ -84,11 +88,19 @@ class Task:
 
 _HC_TARGETS = tuple(np.round(np.linspace(0.5, 6.5, 10), 3).tolist())
 _H_TARGETS = tuple(np.round(np.linspace(0.25, 3.0, 10), 3).tolist())
+_HC_EFFORT = (5.5,)
 
 TASKS: dict[str, Task] = {
-    "hc-1d": Task("hc-1d", HALF_CHEETAH, ("velocity",), ((0.0, 5.0),), (0.5,), 1.0, _HC_TARGETS),
+    "hc-1d": Task("hc-1d", HALF_CHEETAH, ("velocity",), ((0.0, 5.0),), (0.5,), 1.0, _HC_TARGETS, _HC_EFFORT),
     "hc-2d": Task(
-        "hc-2d", HALF_CHEETAH, ("velocity", "energy"), ((0.0, 5.0), (0.0, 6.0)), (0.5, 0.5), 1.0, _HC_TARGETS
+        "hc-2d",
+        HALF_CHEETAH,
+        ("velocity", "energy"),
+        ((0.0, 5.0), (0.0, 6.0)),
+        (0.5, 0.5),
+        1.0,
+        _HC_TARGETS,
+        _HC_EFFORT,
     ),
     "h-1d": Task("h-1d", HOPPER, ("velocity",), ((0.0, 2.5),), (0.25,), 1.0, _H_TARGETS),
     "h-2d": Task("h-2d", HOPPER, ("velocity", "height"), ((0.0, 2.5), (0.7, 1.6)), (0.25, 0.05), 1.0, _H_TARGETS),

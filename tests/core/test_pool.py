@@ -17,9 +17,11 @@ from curripo_core.pool import (
     locate_pool,
     pool_key,
     pool_path,
+    pool_policies,
     segment_velocity,
     stratify,
 )
+from curripo_core.ppo import target_speed_reward
 from curripo_core.tasks import get_task
 
 
@@ -161,7 +163,29 @@ def test_the_pool_key_covers_ppo_settings_reward_targets_and_selection():
     assert pool_key(task, replace(cfg, episode_steps=200)) != base
     assert pool_key(task, replace(cfg, bin_cap=50)) != base
     assert pool_key(replace(task, pool_targets=(1.0, 2.0)), cfg) != base
+    assert pool_key(replace(task, pool_energy_targets=(4.0,)), cfg) != base
     assert pool_key(get_task("h-1d"), cfg) != base
+
+
+def test_a_pool_without_effort_targets_keeps_the_key_it_had_before_they_existed():
+    """Hopper has no effort policies, so its shipped pool (built before they existed) stays valid."""
+    assert get_task("h-1d").pool_energy_targets == ()
+    assert pool_key(get_task("h-1d"), POOL_PROFILES["paper"]) == "715a172818b6326c"
+
+
+def test_every_target_speed_gets_one_more_policy_per_effort_target():
+    cfg = POOL_PROFILES["paper"]
+    hc = pool_policies(get_task("hc-1d"), cfg)
+    speeds = list(get_task("hc-1d").pool_targets)
+    assert hc == [(c, None) for c in speeds] + [(c, 5.5) for c in speeds]
+    assert pool_policies(get_task("h-1d"), cfg) == [(c, None) for c in get_task("h-1d").pool_targets]
+
+
+def test_the_effort_term_rewards_the_asked_for_control_effort():
+    r = target_speed_reward(2.0, energy_target=5.0)
+    feats = np.array([[2.0, 5.0, 0.0], [2.0, 1.0, 0.0], [2.0, 6.0, 0.0]], np.float32)
+    np.testing.assert_allclose(r(None, None, feats), [1.0, 1.0 - 4.0 / 5.0, 1.0 - 1.0 / 5.0], rtol=1e-6)
+    np.testing.assert_allclose(target_speed_reward(2.0)(None, None, feats), [1.0, 1.0, 1.0])
 
 
 def test_a_capped_pool_is_a_seeded_selection_of_its_raw_build(tmp_path):
