@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 
 from sqlalchemy.engine import Engine
 
@@ -23,11 +24,17 @@ from .settings import Settings
 
 log = logging.getLogger("curripo.serve")
 STABLE_S = 60.0  # a worker that lived this long before it died restarts after the first backoff again
+WORKER_CMD = [sys.executable, "-m", "app.cli", "worker", "--die-with-parent"]
 
 
 class WorkerSupervisor:
-    def __init__(self, count: int, engine: Engine, settings: Settings, poll_s: float = 0.1):
+    def __init__(
+        self, count: int, engine: Engine, settings: Settings, poll_s: float = 0.1, cmd: list[str] | None = None
+    ):
         self.count, self.engine, self.settings, self.poll_s = max(count, 0), engine, settings, poll_s
+        self.cmd = cmd or WORKER_CMD
+        self.events: deque[tuple[float, int, str, int, int | None]] = deque(maxlen=200)
+        """(monotonic time, slot, "started" | "exited", pid, exit code): the recent history"""
         self._procs: list[subprocess.Popen | None] = [None] * self.count
         self._started = [0.0] * self.count
         self._due = [0.0] * self.count  # when a dead slot may start again (monotonic)
@@ -67,10 +74,10 @@ class WorkerSupervisor:
             self._thread.join(timeout_s)
 
     def _spawn(self, i: int) -> None:
-        cmd = [sys.executable, "-m", "app.cli", "worker", "--die-with-parent"]
-        self._procs[i] = subprocess.Popen(cmd)
+        p = self._procs[i] = subprocess.Popen(self.cmd)
         self._started[i] = time.monotonic()
-        log.info("worker %d started (pid %d)", i, self._procs[i].pid)  # type: ignore[union-attr]
+        self.events.append((self._started[i], i, "started", p.pid, None))
+        log.info("worker %d started (pid %d)", i, p.pid)
 
     def _watch(self) -> None:
         try:
@@ -86,6 +93,7 @@ class WorkerSupervisor:
             for i, p in enumerate(self._procs):
                 if p is not None and p.poll() is not None:  # poll() reaps it
                     self.deaths += 1
+                    self.events.append((now, i, "exited", p.pid, p.returncode))
                     dead.append(worker_id(p.pid))
                     lived = now - self._started[i]
                     if lived >= STABLE_S:

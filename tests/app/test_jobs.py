@@ -395,3 +395,34 @@ def test_the_service_commands_are_declared_where_the_cli_is_assembled_not_added_
         [sys.executable, "-m", "app.cli", "--help"], capture_output=True, text=True, timeout=120, env=os.environ
     ).stdout
     assert all(f" {cmd} " in out for cmd in ("serve", "worker", "simulate", "run", "pool", "bench"))
+
+
+def test_a_worker_that_keeps_dying_is_reaped_and_restarted_after_a_doubling_backoff(tmp_path):
+    """The supervisor serve runs, on a real process that exits at once: each death is reaped, and the
+    next start waits 0.2, 0.4, 0.8, then 0.8 s (the cap); once stopped, nothing is restarted or left."""
+    from app.settings import Settings
+    from app.supervisor import WorkerSupervisor
+
+    db_url = f"sqlite:///{tmp_path / 'sup.db'}"
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    st = Settings(data_dir=tmp_path, database_url=db_url, worker_restart_s=0.2, worker_restart_max_s=0.8)
+    sup = WorkerSupervisor(1, eng, st, poll_s=0.02, cmd=[sys.executable, "-c", "import sys; sys.exit(3)"])
+    sup.start()
+    try:
+        deadline = time.monotonic() + 60
+        while sup.deaths < 5:
+            assert time.monotonic() < deadline, f"only {sup.deaths} deaths seen: {list(sup.events)}"
+            time.sleep(0.05)
+    finally:
+        sup.stop()
+    events = list(sup.events)
+    exits = [e for e in events if e[2] == "exited"]
+    assert all(code == 3 for *_, code in exits)  # each one reaped, with its exit code
+    gaps = [nxt[0] - ev[0] for ev, nxt in zip(events, events[1:]) if ev[2] == "exited"]
+    for gap, want in zip(gaps, (0.2, 0.4, 0.8, 0.8)):
+        assert want <= gap < want + 1.0, (gaps, events)
+    assert sup.restarts == len([e for e in events if e[2] == "started"]) - 1 and sup.alive() == 0
+    for *_, pid, _ in events:
+        assert not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split(") ")[1][0] != "Z"
+    eng.dispose()
