@@ -207,12 +207,22 @@ def bench_ppo_cmd(
     seed: int = typer.Option(0),
     seeds: int = typer.Option(3, help="training seeds per peer"),
     no_sb3: bool = typer.Option(False, help="skip the SB3 peer"),
+    users: int = typer.Option(
+        0, help="instead: K runs batched in one loop (BatchedPPO) against K sequential PPO runs, --steps each"
+    ),
     as_json: bool = JsonOpt,
 ):
-    """Our PPO vs Stable-Baselines3 PPO: env-steps/s, ratio, physics limit, learning check."""
-    from .bench import bench_ppo
+    """Our PPO vs Stable-Baselines3 PPO: env-steps/s, ratio, physics limit, learning check. With
+    --users K: batched K-run PPO against K sequential runs of our PPO, in the same process."""
+    from .bench import bench_batched_ppo, bench_ppo
     from .tasks import get_task
 
+    if users:
+        if not 1 <= users <= 256 or steps < 2048:
+            _fail("--users must be in [1, 256] and --steps >= 2048")
+        out = bench_batched_ppo(get_task(task), runs=users, steps=steps, target=target, seed=seed)
+        _emit(out, as_json, json.dumps(out))
+        return
     try:
         t = get_task(task)
         if steps < 1 or seeds < 1 or minibatch < 1:

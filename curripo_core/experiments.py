@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -53,6 +54,8 @@ class RunProfile:
     bank_pairs: int | None = None
     """pairs per user (None: BankConfig's default)."""
     bank_max_steps: int | None = None
+    rm_batch: int = 25
+    """RM / RM+RND users trained together in one batched PPO loop (speed only; results are identical)."""
 
 
 PROFILES: dict[str, RunProfile] = {
@@ -240,38 +243,50 @@ def run_baseline_method(
     ppo_cfg: PPOConfig,
     segment_len: int,
 ) -> dict:
-    """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model. Each
-    user's policy is saved as soon as it is trained, so a killed run resumes at the next user."""
-    from .ppo import train_ppo
+    """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model, trained
+    ``prof.rm_batch`` users at a time in one batched loop (BatchedPPO: run k is bit for bit the separate
+    PPO run of its seed, so batching changes the speed, never the result). A batch checkpoints every
+    few rollouts and each user's policy is saved when its batch ends, so a killed run resumes mid-batch."""
+    from .batched_ppo import train_batched
 
     cfg = replace(ppo_cfg, rnd_coef=BASELINE_METHODS[method], kl_beta=0.0)
     pi0 = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed)
     work.mkdir(parents=True, exist_ok=True)
-    policies: list[ActorCritic] = []
     t0 = time.perf_counter()
-    velocities = []
-    for u in range(pop.n_users):
-        path = work / f"user_{u:03d}.safetensors"
-        if path.exists():
-            pol, meta = load_checkpoint(path)
-        else:
-            t1 = time.perf_counter()
-            res = train_ppo(task, user_reward(bank, stats, u), prof.rm_steps, cfg, seed=seed * 1000 + 500 + u, init=pi0)
-            pol = res.policy
+    paths = [work / f"user_{u:03d}.safetensors" for u in range(pop.n_users)]
+    for lo in range(0, pop.n_users, prof.rm_batch):
+        batch = [u for u in range(lo, min(pop.n_users, lo + prof.rm_batch)) if not paths[u].exists()]
+        if not batch:
+            continue
+        t1 = time.perf_counter()
+        state_dir = work / f"batch_{lo:03d}"
+        results = train_batched(
+            task,
+            [user_reward(bank, stats, u) for u in batch],
+            prof.rm_steps,
+            cfg,
+            seeds=[seed * 1000 + 500 + u for u in batch],
+            inits=[pi0] * len(batch),
+            checkpoint_dir=state_dir,
+        )
+        for u, res in zip(batch, results, strict=True):
             meta = {
                 "user": u,
                 "steps": res.steps,
                 "mean_velocity": float(np.mean([x["mean_velocity"] for x in res.logs[-5:]])),
             }
-            tmp = path.with_name(path.name + ".tmp")
-            save_checkpoint(tmp, pol, meta)
-            os.replace(tmp, path)
-            log(
-                f"user {u} (target {pop.targets[u, 0]:.2f}): {res.steps:,} steps in {time.perf_counter() - t1:.0f}s, "
-                f"rollout velocity {meta['mean_velocity']:.2f}"
-            )
-        velocities.append(meta.get("mean_velocity"))
+            tmp = paths[u].with_name(paths[u].name + ".tmp")
+            save_checkpoint(tmp, res.policy, meta)
+            os.replace(tmp, paths[u])
+            log(f"user {u} (target {pop.targets[u, 0]:.2f}): rollout velocity {meta['mean_velocity']:.2f}")
+        shutil.rmtree(state_dir, ignore_errors=True)
+        log(f"users {batch[0]}-{batch[-1]}: {len(batch)} x {prof.rm_steps:,} steps in {time.perf_counter() - t1:.0f}s")
+    policies: list[ActorCritic] = []
+    velocities = []
+    for path in paths:
+        pol, meta = load_checkpoint(path)
         policies.append(pol)
+        velocities.append(meta.get("mean_velocity"))
     train_s = time.perf_counter() - t0
     own = np.arange(pop.n_users)
     # the "served from own pool" variant (Tables 3/4): Eq. serve over the method's own policies
