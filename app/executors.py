@@ -36,11 +36,13 @@ from .models import (
     Checkpoint,
     Competence,
     Job,
+    JobKind,
+    JobStatus,
+    PairQuery,
     Preference,
-    Query,
     RewardModel,
     Segment,
-    Traversal,
+    TraversalRun,
     User,
     pk,
     utcnow,
@@ -49,8 +51,8 @@ from .pool_state import PoolState
 from .settings import Settings
 
 
-def _traversal_row(s: Session, tid: int) -> Traversal:
-    trav = s.get(Traversal, tid)
+def _traversal_row(s: Session, tid: int) -> TraversalRun:
+    trav = s.get(TraversalRun, tid)
     if trav is None:
         raise LookupError(f"traversal {tid} does not exist")
     return trav
@@ -65,9 +67,9 @@ class Executors:
 
     def table(self) -> dict:
         return {
-            "pool_build": self.pool_build,
-            "train_reward_models": self.train_reward_models,
-            "traversal": self.traversal,
+            JobKind.pool_build: self.pool_build,
+            JobKind.train_reward_models: self.train_reward_models,
+            JobKind.traversal: self.traversal,
         }
 
     # ------------------------------------------------------------------ pool
@@ -82,8 +84,8 @@ class Executors:
     def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int]]:
         index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
         rows = s.exec(
-            select(Preference.user_id, Preference.choice, Query.seg_a, Query.seg_b)
-            .join(Query, col(Query.id) == Preference.query_id)
+            select(Preference.user_id, Preference.choice, PairQuery.seg_a, PairQuery.seg_b)
+            .join(PairQuery, col(PairQuery.id) == Preference.query_id)
             .where(col(Preference.user_id).in_(users))
             .order_by(col(Preference.id))
         ).all()
@@ -156,7 +158,7 @@ class Executors:
         tid = int(job.params["traversal_id"])
         with Session(self.engine) as s:
             trav = _traversal_row(s, tid)
-            trav.status = "running"
+            trav.status = JobStatus.running
             s.add(trav)
             s.commit()
             if trav.bank_path is None:
@@ -214,7 +216,7 @@ class Executors:
                 )
                 s.add(row)
             trav = _traversal_row(s, tid)
-            trav.status, trav.stop_reason = "succeeded", res.state.stop_reason
+            trav.status, trav.stop_reason = JobStatus.succeeded, res.state.stop_reason
             trav.stage_count, trav.env_steps, trav.finished_at = len(res.wake) - 1, res.state.steps_used, utcnow()
             s.add(trav)
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave

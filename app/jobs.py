@@ -26,14 +26,14 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from datetime import UTC, datetime, timedelta
-from typing import Any, cast, overload
+from datetime import timedelta
+from typing import Any, cast
 
 from sqlalchemy import ColumnElement, DateTime, bindparam, text, update
 from sqlalchemy.engine import CursorResult, Engine, Result
 from sqlmodel import Session, col, select
 
-from .models import Job, pk, utcnow
+from .models import Job, JobStatus, pk, utcnow
 
 log = logging.getLogger("curripo.jobs")
 MAX_ATTEMPTS = 3
@@ -98,25 +98,34 @@ def requeue_dead(engine: Engine, worker_ids: list[str]) -> list[int]:
 def _requeue(engine: Engine, which: list[ColumnElement[bool]], why: str) -> list[int]:
     out: list[int] = []
     with Session(engine) as s:
-        found = s.exec(select(Job).where(Job.status == "running", *which)).all()
+        found = s.exec(select(Job).where(col(Job.status) == JobStatus.running, *which)).all()
         for job in found:
             if job.cancel_requested:
-                values = {"status": "cancelled", "finished_at": utcnow(), "error": "cancelled (its worker had died)"}
+                values = {
+                    "status": JobStatus.cancelled,
+                    "finished_at": utcnow(),
+                    "error": "cancelled (its worker had died)",
+                }
             elif job.attempts >= MAX_ATTEMPTS:
                 values = {
-                    "status": "failed",
+                    "status": JobStatus.failed,
                     "finished_at": utcnow(),
                     "error": f"its worker {why} {job.attempts} times (worker {job.worker_id}); giving up",
                 }
             else:
                 values = {
-                    "status": "queued",
+                    "status": JobStatus.queued,
                     "worker_id": None,
                     "message": f"re-queued: its worker {why} (attempt {job.attempts})",
                 }
             r = s.execute(
                 update(Job)
-                .where(col(Job.id) == pk(job), col(Job.status) == "running", col(Job.attempts) == job.attempts, *which)
+                .where(
+                    col(Job.id) == pk(job),
+                    col(Job.status) == JobStatus.running,
+                    col(Job.attempts) == job.attempts,
+                    *which,
+                )
                 .values(**values)
                 .execution_options(synchronize_session=False)
             )  # SQLite's naive datetimes
@@ -137,7 +146,7 @@ class Reporter:
         self.superseded = False
 
     def _mine(self) -> list[ColumnElement[bool]]:
-        cond = [col(Job.id) == self.job_id, col(Job.status) == "running"]
+        cond = [col(Job.id) == self.job_id, col(Job.status) == JobStatus.running]
         return cond if self.attempt is None else cond + [col(Job.attempts) == self.attempt]
 
     def _lost(self) -> Superseded:
@@ -275,16 +284,3 @@ def work_loop(
             continue
         log.info("worker %s runs job %s", wid, jid)
         run_one(engine, jid, executors, heartbeat_s)
-
-
-@overload
-def as_utc(dt: datetime) -> datetime: ...
-@overload
-def as_utc(dt: None) -> None: ...
-@overload
-def as_utc(dt: datetime | None) -> datetime | None: ...
-def as_utc(dt: datetime | None) -> datetime | None:
-    """SQLite hands back naive datetimes; they were written in UTC."""
-    if dt is None or dt.tzinfo is not None:
-        return dt
-    return dt.replace(tzinfo=UTC)

@@ -18,6 +18,7 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 from starlette.concurrency import run_in_threadpool
 
 from . import __version__
+from .api.act import ActFastPath
 from .api.routes import health, policies, segments, users, work
 from .db import make_engine, upgrade
 from .pool_state import PoolState
@@ -194,7 +195,7 @@ class CurripoAPI(FastAPI):
     """FastAPI with ``Guard`` (body limit, errors) and the warm /act fast path as the outermost layers."""
 
     def build_middleware_stack(self):
-        inner = policies.ActFastPath(super().build_middleware_stack(), self)
+        inner = ActFastPath(super().build_middleware_stack(), self)
         return Guard(inner, self.state.settings.max_body_bytes)
 
 

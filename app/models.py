@@ -7,17 +7,47 @@ banks are paths under the artifact directory.
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import inspect
+import textwrap
 from datetime import UTC, datetime
-from typing import Annotated, Any, Literal, Protocol
+from enum import StrEnum
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol, get_type_hints, overload
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import AfterValidator, BaseModel, ConfigDict, create_model, model_validator
 from pydantic import Field as PField
 from sqlalchemy import JSON, Column, DateTime, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
+from curripo_core.traversal import TraversalConfig
+
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
+
+
+@overload
+def as_utc(dt: datetime) -> datetime: ...
+@overload
+def as_utc(dt: None) -> None: ...
+@overload
+def as_utc(dt: datetime | None) -> datetime | None: ...
+def as_utc(dt: datetime | None) -> datetime | None:
+    """A stored time as an aware UTC datetime: SQLite hands back naive ones (they were written in UTC),
+    PostgreSQL aware ones in the connection's time zone."""
+    if dt is None:
+        return None
+    return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)
+
+
+DB_INT_MAX = 2**31 - 1
+"""The largest value an integer column holds on every supported database (PostgreSQL's ``integer``)."""
+DbId = Annotated[int, PField(ge=1, le=DB_INT_MAX)]
+"""A row id as the API takes it (path, query or body): an id out of this range is refused with 422,
+never sent to the database (where it would overflow the column: a 500)."""
+DbOffset = Annotated[int, PField(ge=0, le=DB_INT_MAX)]
+"""A list offset (SQLite refuses OFFSET beyond 2**63 - 1; nothing has more rows than an id can count)."""
 
 
 class _HasId(Protocol):
@@ -69,7 +99,11 @@ class Segment(SQLModel, table=True):
     pool_index: int
 
 
-class Query(SQLModel, table=True):
+class PairQuery(SQLModel, table=True):
+    """A pair of pool segments put to a user: ``seg_a`` is the pair's first segment, the answer 'a'
+    (shown on the left of the labelling page), ``seg_b`` the second, 'b'."""
+
+    __tablename__ = "query"
     __table_args__ = (UniqueConstraint("user_id", "seg_a", "seg_b"),)
     id: int | None = Field(default=None, primary_key=True)
     user_id: int = Field(foreign_key="user.id", index=True)
@@ -83,6 +117,7 @@ class Preference(SQLModel, table=True):
     query_id: int = Field(foreign_key="query.id", unique=True)
     user_id: int = Field(foreign_key="user.id", index=True)
     choice: str = Field(max_length=8)
+    """a (the query's first segment, seg_a, preferred) | b (seg_b) | equal | skip (trains on nothing)."""
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 
 
@@ -99,13 +134,34 @@ class RewardModel(SQLModel, table=True):
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 
 
-JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+class JobKind(StrEnum):
+    """What a job runs (the worker's executor table is keyed by these); stored as these strings."""
+
+    pool_build = "pool_build"
+    train_reward_models = "train_reward_models"
+    traversal = "traversal"
+
+
+class JobStatus(StrEnum):
+    """A job's state (a traversal row's status uses the same words); stored as these strings."""
+
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    cancelled = "cancelled"
+
+
+JOB_FINAL = (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
+"""States a job never leaves."""
 
 
 class Job(SQLModel, table=True):
     id: int | None = Field(default=None, primary_key=True)
     kind: str = Field(max_length=32, index=True)
-    status: str = Field(default="queued", max_length=16, index=True)
+    """a JobKind (a plain string column: no SQL enum type)."""
+    status: str = Field(default=JobStatus.queued, max_length=16, index=True)
+    """a JobStatus (a plain string column: no SQL enum type)."""
     progress: float = 0.0
     message: str = Field(default="", max_length=500)
     params: dict = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
@@ -120,10 +176,13 @@ class Job(SQLModel, table=True):
     finished_at: datetime | None = Field(default=None, sa_column=Column(DateTime(timezone=True), nullable=True))
 
 
-class Traversal(SQLModel, table=True):
+class TraversalRun(SQLModel, table=True):
+    """One run of the CurriPO traversal by the service (the core's class is ``curripo_core.traversal.Traversal``)."""
+
+    __tablename__ = "traversal"
     id: int | None = Field(default=None, primary_key=True)
     job_id: int = Field(foreign_key="job.id", index=True)
-    status: str = Field(default="queued", max_length=16)
+    status: str = Field(default=JobStatus.queued, max_length=16)
     params: dict = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
     user_ids: list = Field(default_factory=list, sa_column=Column(JSON, nullable=False))
     bank_path: str | None = Field(default=None, max_length=500)
@@ -169,10 +228,36 @@ class Assignment(SQLModel, table=True):
 
 # ====================================================================== API shapes
 class Strict(BaseModel):
+    """A request body: unknown fields and loose types (a string for a number, a bool for an int) are refused."""
+
     model_config = ConfigDict(extra="forbid", strict=True)
 
 
-Target = Annotated[float, PField(ge=-100, le=100, allow_inf_nan=False)]
+UtcDateTime = Annotated[datetime, AfterValidator(as_utc)]
+"""A time in an answer: always with its UTC offset, on either database."""
+
+NO_CONTROL = r"^[^\x00-\x1f\x7f-\x9f]+$"
+"""Free text the service stores (a name): no control character (C0, DEL, C1; PostgreSQL refuses NUL).
+Lone surrogates are refused by the JSON parsing itself."""
+Name = Annotated[str, PField(min_length=1, max_length=200, pattern=NO_CONTROL)]
+
+
+class Problem(BaseModel):
+    """A refusal (every 4xx but 422, and 503): what went wrong, in words."""
+
+    detail: str
+
+
+class ValidationProblem(BaseModel):
+    """One thing wrong with a request (the shape of FastAPI's validation errors, which the service's own
+    422 answers take too): where (``loc``), what (``msg``), of which kind (``type``)."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+TargetValue = Annotated[float, PField(ge=-100, le=100, allow_inf_nan=False)]
 Eta = Annotated[float, PField(gt=0, le=100, allow_inf_nan=False)]
 
 
@@ -180,13 +265,14 @@ class ScriptedProfile(Strict):
     """A scripted user's ground truth (Eq. per-step-utility): g(d) = exp(-||(d - target) / eta||^2 / bandwidth).
     ``target`` and ``eta`` have one entry per feature of the service's task."""
 
-    target: list[Target] = PField(min_length=1, max_length=16)
+    target: list[TargetValue] = PField(min_length=1, max_length=16)
     eta: list[Eta] = PField(min_length=1, max_length=16)
     bandwidth: float = PField(gt=0, le=100, allow_inf_nan=False)
 
 
+# -- users
 class UserCreate(Strict):
-    name: str = PField(min_length=1, max_length=200)
+    name: Name
     scripted: ScriptedProfile | None = None
 
 
@@ -194,6 +280,7 @@ class UserCreated(BaseModel):
     id: int
     name: str
     token: str
+    """the user's bearer token, shown this once (stored hashed)."""
 
 
 class RewardModelPublic(BaseModel):
@@ -220,23 +307,66 @@ class UserPublic(BaseModel):
     """The scripted user's ground truth (shown to the admin only)."""
 
 
-Choice = Literal["a", "b", "equal", "skip"]
-
-
-class PreferenceItem(Strict):
-    query_id: int = PField(ge=1)
-    choice: Choice
-
-
-class PreferenceBody(Strict):
-    query_id: int | None = PField(default=None, ge=1)
-    choice: Choice | None = None
-    items: list[PreferenceItem] | None = None
+# -- queries and preferences
+Choice = Annotated[
+    Literal["a", "b", "equal", "skip"],
+    PField(
+        description="a: the pair's first segment (segments[0], seg_a; the left one on the labelling page) is "
+        "better; b: the second; equal; skip: no answer (trains on nothing)"
+    ),
+]
 
 
 class QueryPublic(BaseModel):
     query_id: int
-    segments: list[int]
+    segments: list[int] = PField(description="the pair's segment ids [a, b]: the answer 'a' means segments[0]")
+
+
+class PreferenceItem(Strict):
+    query_id: DbId
+    choice: Choice
+
+
+class PreferenceBody(Strict):
+    """One answer ``{query_id, choice}`` or a batch ``{items: [...]}`` (each query once), not both."""
+
+    query_id: DbId | None = None
+    choice: Choice | None = None
+    items: list[PreferenceItem] | None = PField(default=None, min_length=1)
+
+    @model_validator(mode="after")
+    def _one_form(self) -> PreferenceBody:
+        if self.items is not None:
+            if self.query_id is not None or self.choice is not None:
+                raise ValueError("send either {query_id, choice} or {items: [...]}, not both")
+            ids = [it.query_id for it in self.items]
+            if len(set(ids)) != len(ids):
+                raise ValueError("a query_id appears twice in one batch")
+        elif self.query_id is None or self.choice is None:
+            raise ValueError("a preference needs query_id and choice (a | b | equal | skip), or items")
+        return self
+
+    def answers(self) -> list[PreferenceItem]:
+        if self.items is not None:
+            return self.items
+        assert self.query_id is not None and self.choice is not None  # _one_form
+        return [PreferenceItem(query_id=self.query_id, choice=self.choice)]
+
+
+class PreferencesStored(BaseModel):
+    stored: int
+    """answers written by this request."""
+    already: int
+    """answers this request repeats (the same answer stored before: idempotent)."""
+    label_count: int
+    """the user's answers that train (all but skip)."""
+
+
+class PreferencePublic(BaseModel):
+    query_id: int
+    segments: list[int] = PField(description="the pair's segment ids [a, b]")
+    choice: Choice
+    created_at: UtcDateTime
 
 
 class SegmentPublic(BaseModel):
@@ -248,14 +378,245 @@ class SegmentPublic(BaseModel):
     qpos: list[list[float]]
 
 
+# -- reward models, traversals, jobs
+class TrainBody(Strict):
+    user_ids: list[DbId] | None = PField(default=None, max_length=10_000)
+    """the users to fit (default: every user with labels)."""
+
+
+class TrainStarted(BaseModel):
+    job_id: int
+    user_ids: list[int]
+
+
+TRAVERSAL_CAPS = {"probe_episodes": 100, "probe_steps": 10_000}
+"""The service's own ceiling on the probe's cost per checkpoint; every other integer field (all are
+counts: 0 and up) is capped by what the database's integer columns hold (the run's env_steps is one)."""
+
+
+def attribute_docs(cls: type) -> dict[str, str]:
+    """The docstrings under a class's attributes (the string literal after each field), read from its source."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0]
+    assert isinstance(body, ast.ClassDef)
+    out = {}
+    for field_node, doc in zip(body.body, body.body[1:]):
+        if (
+            isinstance(field_node, ast.AnnAssign)
+            and isinstance(field_node.target, ast.Name)
+            and isinstance(doc, ast.Expr)
+            and isinstance(doc.value, ast.Constant)
+            and isinstance(doc.value.value, str)
+        ):
+            out[field_node.target.id] = inspect.cleandoc(doc.value.value)
+    return out
+
+
+class TraversalParamsBase(Strict):
+    """Any field of the core's TraversalConfig (its defaults; unknown fields refused). Its own rules
+    (TraversalConfig.__post_init__) decide what is valid: a value they refuse answers 422."""
+
+    @model_validator(mode="after")
+    def _core_rules(self) -> TraversalParamsBase:
+        self.config()  # its ValueError becomes a validation error: 422
+        return self
+
+    def config(self) -> TraversalConfig:
+        return TraversalConfig(**self.model_dump())
+
+
+def _traversal_params() -> type[TraversalParamsBase]:
+    """TraversalParams, field for field from TraversalConfig: name, type, default, docstring as description;
+    bounds only to keep every value finite, short and inside an integer column (the rules are the core's)."""
+    docs = attribute_docs(TraversalConfig)
+    hints = get_type_hints(TraversalConfig)
+    fields: dict[str, Any] = {}
+    for f in dataclasses.fields(TraversalConfig):
+        t, default, doc = hints[f.name], f.default, docs.get(f.name)
+        if t is bool:
+            fields[f.name] = (bool, PField(default, description=doc))
+        elif t is int:
+            fields[f.name] = (int, PField(default, description=doc, ge=0, le=TRAVERSAL_CAPS.get(f.name, DB_INT_MAX)))
+        elif t is float:
+            fields[f.name] = (float, PField(default, description=doc, allow_inf_nan=False))
+        elif t is str:
+            fields[f.name] = (str, PField(default, description=doc, min_length=1, max_length=64, pattern=NO_CONTROL))
+        else:
+            raise TypeError(f"TraversalConfig.{f.name} is a {t}: give it an API shape in app.models._traversal_params")
+    return create_model("TraversalParams", __base__=TraversalParamsBase, __doc__=TraversalParamsBase.__doc__, **fields)
+
+
+if TYPE_CHECKING:
+    TraversalParams = TraversalParamsBase
+else:
+    TraversalParams = _traversal_params()
+
+
+class TraversalBody(Strict):
+    params: TraversalParams | None = None
+
+
+class TraversalStarted(BaseModel):
+    traversal_id: int
+    job_id: int
+
+
+class TraversalSummary(BaseModel):
+    id: int
+    job_id: int
+    status: JobStatus
+    stage_count: int
+    env_steps: int
+    stop_reason: str | None
+
+
+class CompetenceCell(BaseModel):
+    c: float
+    """C(w, u): the probe's competence of the checkpoint for the user (a pool percentile, 0..1)."""
+    g: float | None
+    """G(w, u): the scripted user's ground-truth satisfaction (None for a person)."""
+
+
+class WakeNodePublic(BaseModel):
+    checkpoint_id: int
+    parent_id: int | None
+    user_id: int | None
+    """the user whose reward model the stage optimised (None for pi_0)."""
+    stage: int
+
+
+class AgreementPublic(BaseModel):
+    """Policy-level agreement of the reward models with the ground truth (curripo_core.metrics.policy_agreement)
+    over the traversal's scripted users; per-user tables keyed by user id."""
+
+    user_ids: list[int]
+    checkpoint_ids: list[int]
+    per_user: dict[str, float | None]
+    mean: float | None
+    worst: float | None
+    worst_user: int | None
+    defined: int
+    checkpoints: int
+    serve_regret: dict[str, float | None]
+    mean_serve_regret: float | None
+
+
+class TraversalPublic(TraversalSummary):
+    params: dict[str, Any]
+    user_ids: list[int]
+    coverage: dict[str, float]
+    """C_k(u) by user id: the best competence over the wake."""
+    competence: dict[str, dict[str, CompetenceCell]]
+    """checkpoint id -> user id -> its cell."""
+    agreement: AgreementPublic | None
+    """None when the traversal has no scripted user."""
+    wake: list[WakeNodePublic]
+    """the checkpoints in creation order (a tree: each parent comes before its children)."""
+
+
 class JobPublic(BaseModel):
     id: int
-    kind: str
-    status: str
+    kind: str = PField(description=f"what it runs: {' | '.join(JobKind)} (a kind no executor knows fails)")
+    status: JobStatus
     progress: float
     message: str
     error: str | None
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
+    created_at: UtcDateTime
+    started_at: UtcDateTime | None
+    finished_at: UtcDateTime | None
     result: dict[str, Any] | None = None
+
+
+# -- policies and actions
+class PolicyPublic(BaseModel):
+    checkpoint_id: int
+    competence: float
+    traversal_id: int
+    obs_dim: int
+    act_dim: int
+
+
+class ActBody(Strict):
+    """Exactly one of ``observation`` (one) or ``observations`` (a batch)."""
+
+    observation: list[float] | None = None
+    observations: list[list[float]] | None = None
+    deterministic: bool = True
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ActBody:
+        if (self.observation is None) == (self.observations is None):
+            raise ValueError("send exactly one of observation (a list) or observations (a list of lists)")
+        return self
+
+
+class ActionPublic(BaseModel):
+    action: list[float]
+
+
+class ActionsPublic(BaseModel):
+    actions: list[list[float]]
+
+
+# -- the labelling page
+LabelCode = Annotated[str, PField(min_length=8, max_length=200, pattern=r"^[A-Za-z0-9_-]+$")]
+"""A link's code (``secrets.token_urlsafe``: URL-safe base64)."""
+
+
+class LabelLinkPublic(BaseModel):
+    url: str
+    expires_at: UtcDateTime
+
+
+class SessionBody(Strict):
+    code: LabelCode
+
+
+class LabelSessionPublic(BaseModel):
+    user_id: int
+    name: str
+
+
+class AnswerBody(Strict):
+    """The person's answer (left = a, right = b)."""
+
+    query_id: DbId
+    choice: Choice
+
+
+class PageUser(BaseModel):
+    id: int
+    name: str
+
+
+class PageRewardModel(BaseModel):
+    version: int
+    accuracy: float | None
+
+
+class PagePolicy(BaseModel):
+    checkpoint_id: int
+    competence: float
+
+
+class PageStatus(BaseModel):
+    """Who is labelling, how many pairs they answered, whether their reward model and policy exist."""
+
+    user: PageUser
+    answered: int
+    reward_model: PageRewardModel | None
+    policy: PagePolicy | None
+
+
+class PageCamera(BaseModel):
+    position: list[float]
+    look_at: list[float]
+    up: list[float]
+
+
+class PageQuery(PageStatus):
+    query_id: int
+    segments: list[int] = PField(description="[a, b]: a plays in the left lane, b in the right")
+    task: str
+    scene_url: str
+    slowdown: float
+    camera: PageCamera

@@ -6,13 +6,13 @@ import hashlib
 import secrets
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from sqlmodel import Session, select
+from sqlmodel import Session, col, select
 
-from ..models import User
+from ..models import DbId, Problem, User, pk
 
 bearer = HTTPBearer(auto_error=False)
 
@@ -34,15 +34,22 @@ class Caller:
     admin: bool
     user_id: int | None = None
 
-    def may_act_as(self, user_id: int) -> bool:
-        return self.user_id is not None and self.user_id == user_id
-
 
 CredDep = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 
 def get_caller(request: Request, session: SessionDep, cred: CredDep) -> Caller:
     return resolve_caller(request, cred, session)
+
+
+def cached_caller(state: Any, token: str) -> Caller | None:
+    """Who holds this bearer token, from memory alone: the admin, a user already in the token cache,
+    or None (not known here: the database must say)."""
+    # bytes, not str: compare_digest refuses non-ASCII str (a TypeError, i.e. a 500 for "Bearer é")
+    if secrets.compare_digest(token.encode("utf-8", "surrogateescape"), state.admin_token.encode()):
+        return Caller(admin=True)
+    uid = state.token_cache.get(hash_token(token))
+    return None if uid is None else Caller(admin=False, user_id=uid)
 
 
 def resolve_caller(request: Request, cred: HTTPAuthorizationCredentials | None, session: Session | None) -> Caller:
@@ -54,25 +61,20 @@ def resolve_caller(request: Request, cred: HTTPAuthorizationCredentials | None, 
             "missing bearer token (Authorization: Bearer <token>)",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    # bytes, not str: compare_digest refuses non-ASCII str (a TypeError, i.e. a 500 for "Bearer é")
-    if secrets.compare_digest(
-        cred.credentials.encode("utf-8", "surrogateescape"), request.app.state.admin_token.encode()
-    ):
-        return Caller(admin=True)
+    state = request.app.state
+    known = cached_caller(state, cred.credentials)
+    if known is not None:
+        return known
     th = hash_token(cred.credentials)
-    cache = request.app.state.token_cache
-    uid = cache.get(th)
-    if uid is not None:
-        return Caller(admin=False, user_id=uid)
     if session is None:
-        with Session(request.app.state.engine) as own:
-            user = own.exec(select(User).where(User.token_hash == th)).first()
+        with Session(state.engine) as own:
+            user = own.exec(select(User).where(col(User.token_hash) == th)).first()
     else:
-        user = session.exec(select(User).where(User.token_hash == th)).first()
+        user = session.exec(select(User).where(col(User.token_hash) == th)).first()
     if user is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid token", headers={"WWW-Authenticate": "Bearer"})
-    cache[th] = user.id
-    return Caller(admin=False, user_id=user.id)
+    state.token_cache[th] = pk(user)
+    return Caller(admin=False, user_id=pk(user))
 
 
 CallerDep = Annotated[Caller, Depends(get_caller)]
@@ -91,10 +93,16 @@ def not_found(what: str, ident: int) -> HTTPException:
     return HTTPException(status.HTTP_404_NOT_FOUND, f"{what} {ident} not found")
 
 
+def unprocessable(msg: str, *loc: str | int) -> HTTPException:
+    """The service's own 422 (a check the request's models cannot make: it needs the task, the policy
+    or the database), in the one documented shape of every 422: FastAPI's validation errors."""
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, [{"loc": list(loc), "msg": msg, "type": "value_error"}])
+
+
 def user_or_admin(caller: Caller, session: Session, user_id: int) -> User:
     """The user ``user_id`` if the caller is that user or the admin; another user's id reads as 404,
     exactly like an unknown id, so ids of others cannot be probed."""
-    if not (caller.admin or caller.may_act_as(user_id)):
+    if not (caller.admin or caller.user_id == user_id):
         raise not_found("user", user_id)
     user = session.get(User, user_id)
     if user is None:
@@ -103,9 +111,43 @@ def user_or_admin(caller: Caller, session: Session, user_id: int) -> User:
 
 
 def self_only(caller: Caller, user_id: int) -> int:
-    """Only the user itself (queries, preferences, actions); anyone else: 404 (admin: 403)."""
+    """Who may act as ``user_id`` (its queries, preferences, actions): only that user itself; anyone
+    else: 404 (the admin: 403). The /act fast path asks this very function."""
     if caller.admin:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "only the user itself may do this (use its token)")
-    if not caller.may_act_as(user_id):
+    if caller.user_id != user_id:
         raise not_found("user", user_id)
     return user_id
+
+
+async def acting_user(request: Request, user_id: DbId, cred: CredDep) -> int:
+    """The dependency of /act: the caller must be ``user_id`` itself. Async and with no session of its
+    own: a warm token never touches the database (a cold one is looked up in a short-lived session)."""
+    return self_only(resolve_caller(request, cred, None), user_id)
+
+
+ActorDep = Annotated[int, Depends(acting_user)]
+
+
+# -- the answers a route declares besides its success (OpenAPI ``responses``) ----------------------
+REFUSALS: dict[int, str] = {
+    400: "The body could not be read",
+    401: "No bearer token, or one the service does not know (or no labelling session)",
+    403: "The token is valid but may not do this (admin only, or the user itself only)",
+    404: "No such resource (another user's resources read exactly like unknown ids)",
+    409: "The request conflicts with the stored state",
+    410: "Gone: the resource belongs to another behaviour pool than the one loaded",
+    413: "The body is too large, or holds too many items",
+    503: "Not ready yet (the behaviour pool is being built); try again later",
+}
+
+
+BODY = (400, 413)
+"""What any route that reads a body may answer besides: a body that cannot be read, one over the size limit."""
+
+
+def refusals(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` for a route: each of these codes answered with ``{"detail": "<what went wrong>"}``.
+    422 needs no entry: FastAPI declares it (HTTPValidationError), and the service's own 422s take that
+    shape (``unprocessable``)."""
+    return {c: {"model": Problem, "description": REFUSALS[c]} for c in codes}

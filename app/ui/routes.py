@@ -15,17 +15,32 @@ from __future__ import annotations
 import secrets
 from datetime import timedelta
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Cookie, Depends, HTTPException, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse
-from pydantic import BaseModel, ConfigDict, Field
 from sqlmodel import Session, select
 
-from ..api.deps import AdminDep, SessionDep, hash_token
-from ..api.routes.users import draw_query, store_answers, user_public
-from ..jobs import as_utc
-from ..models import LabelLink, LabelSession, Preference, PreferenceItem, Query, Segment, User, utcnow
+from ..api.deps import BODY, AdminDep, SessionDep, hash_token, refusals
+from ..crud import draw_query, store_answers, user_public
+from ..models import (
+    AnswerBody,
+    DbId,
+    LabelLink,
+    LabelLinkPublic,
+    LabelSession,
+    LabelSessionPublic,
+    PageQuery,
+    PageStatus,
+    PairQuery,
+    Preference,
+    PreferenceItem,
+    Segment,
+    SessionBody,
+    User,
+    as_utc,
+    utcnow,
+)
 from .scene import CAMERA, client_index, playback
 
 STATIC = Path(__file__).resolve().parent.parent.parent / "static"
@@ -35,8 +50,8 @@ router = APIRouter(include_in_schema=True, tags=["labelling page"])
 
 
 # -- the link and the session ---------------------------------------------------------------------
-@router.get("/users/{user_id}/label-link")
-def label_link(user_id: int, request: Request, session: SessionDep, _: AdminDep) -> dict:
+@router.get("/users/{user_id}/label-link", response_model=LabelLinkPublic, responses=refusals(401, 403, 404))
+def label_link(user_id: DbId, request: Request, session: SessionDep, _: AdminDep) -> dict:
     """A fresh link a person opens to label as this user (valid ``label_link_days``; it can be
     opened again in that time, e.g. on a second device). The code is stored hashed."""
     if session.get(User, user_id) is None:
@@ -52,12 +67,7 @@ def label_link(user_id: int, request: Request, session: SessionDep, _: AdminDep)
     return {"url": f"{base}/label#code={code}", "expires_at": link.expires_at.isoformat()}
 
 
-class SessionBody(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
-    code: str = Field(min_length=8, max_length=200)
-
-
-@router.post("/label/session")
+@router.post("/label/session", response_model=LabelSessionPublic, responses=refusals(*BODY, 401))
 def open_session(body: SessionBody, request: Request, response: Response, session: SessionDep) -> dict:
     """Exchange a link's code for a session cookie (HttpOnly: the page's scripts never see it)."""
     link = session.exec(select(LabelLink).where(LabelLink.code_hash == hash_token(body.code))).first()
@@ -108,12 +118,12 @@ def _status(session: Session, user: User) -> dict:
     }
 
 
-@router.get("/label/api/next")
+@router.get("/label/api/next", response_model=PageQuery, responses=refusals(401, 409, 503))
 def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
     """This user's oldest unanswered pair, else a new one; with the scene to play and how fast."""
     answered = select(Preference.query_id).where(Preference.user_id == user.id)
     q = session.exec(
-        select(Query).where(Query.user_id == user.id, Query.id.not_in(answered)).order_by(Query.id)
+        select(PairQuery).where(PairQuery.user_id == user.id, PairQuery.id.not_in(answered)).order_by(PairQuery.id)
     ).first()
     if q is None:
         q = draw_query(request, session, user.id)
@@ -132,13 +142,7 @@ def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
     }
 
 
-class AnswerBody(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
-    query_id: int
-    choice: Literal["a", "b", "equal", "skip"]
-
-
-@router.post("/label/api/answer", status_code=201)
+@router.post("/label/api/answer", status_code=201, response_model=PageStatus, responses=refusals(*BODY, 401, 404, 409))
 def page_answer(body: AnswerBody, session: SessionDep, user: LabelUser) -> dict:
     """The person's answer, stored as a preference row like any other (left = a, right = b). Only a
     JSON body is read (FastAPI refuses others with 422), which a cross-site form cannot send; the
@@ -147,11 +151,18 @@ def page_answer(body: AnswerBody, session: SessionDep, user: LabelUser) -> dict:
     return _status(session, user)
 
 
-@router.get("/label/scenes/{query_id}.viser")
-def page_scene(query_id: int, request: Request, session: SessionDep, user: LabelUser) -> FileResponse:
+@router.get(
+    "/label/scenes/{query_id}.viser",
+    response_class=FileResponse,
+    responses={
+        200: {"description": "The pair's viser recording", "content": {"application/octet-stream": {}}},
+        **refusals(401, 404, 410, 503),
+    },
+)
+def page_scene(query_id: DbId, request: Request, session: SessionDep, user: LabelUser) -> FileResponse:
     """The pair's saved viser scene (rendered on first request, then cached on disk). A plain def:
     FastAPI runs it in its thread pool, so neither the DB nor a render blocks the event loop."""
-    q = session.get(Query, query_id)
+    q = session.get(PairQuery, query_id)
     if q is None or q.user_id != user.id:
         raise HTTPException(404, f"query {query_id} not found")
     segs = [session.get(Segment, q.seg_a), session.get(Segment, q.seg_b)]

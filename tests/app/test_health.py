@@ -226,3 +226,27 @@ def test_timing_settings_out_of_bounds_are_refused(settings, bad):
 
     with pytest.raises(ValidationError):
         Settings(**{**settings.model_dump(), **bad})
+
+
+# -- moved from test_api.py's scenarios (issue 12: the API tests split per resource) ----------------
+def test_health_needs_no_token_and_says_the_database_and_the_pool_are_ready(client):
+    r = client.get("/health")
+    assert r.status_code == 200  # no auth
+    h = r.json()
+    assert h["db"] == "ok" and h["pool"]["ready"] is True and h["version"]
+
+
+def test_health_says_the_pool_is_not_ready_while_its_build_job_is_queued(unbuilt_client):
+    h = unbuilt_client.get("/health").json()
+    assert h["pool"]["ready"] is False and h["worker"]["queued_jobs"] == 1
+
+
+def test_metrics_count_requests_finished_jobs_and_fast_path_answers(served):
+    client, (uid, tok) = served.client, served.users[0]
+    m = client.get("/metrics", headers=auth(ADMIN)).text
+    assert "curripo_requests_total" in m and 'curripo_jobs{status="succeeded"} 2.0' in m  # training + traversal
+    for _ in range(2):  # the second call is warm: the fast path answers it
+        assert client.post(f"/users/{uid}/act", json={"observation": [0.0] * 17}, headers=auth(tok)).status_code == 200
+    n_fast = client.app.state.metrics.act_fast
+    assert n_fast >= 1
+    assert f"curripo_act_fast_path_total {float(n_fast)}" in client.get("/metrics", headers=auth(ADMIN)).text

@@ -11,10 +11,9 @@ import time
 
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from conftest import ADMIN, auth
+from conftest import ADMIN, TINY, auth, label, make_user, run_worker
 from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
-from test_api import TINY, label, make_user, run_worker
 
 from app.db import make_engine, upgrade
 from app.jobs import Superseded, claim, enqueue, requeue_stale, run_one
@@ -395,6 +394,32 @@ def test_the_service_commands_are_declared_where_the_cli_is_assembled_not_added_
         [sys.executable, "-m", "app.cli", "--help"], capture_output=True, text=True, timeout=120, env=os.environ
     ).stdout
     assert all(f" {cmd} " in out for cmd in ("serve", "worker", "simulate", "run", "pool", "bench"))
+
+
+# -- the jobs API ----------------------------------------------------------------------------------
+def test_jobs_are_the_admins_and_a_bad_list_limit_is_422(client):
+    _, tok = make_user(client)
+    with Session(client.app.state.engine) as s:
+        jid = enqueue(s, "noop").id
+    assert client.post(f"/jobs/{jid}/cancel", headers=auth(tok)).status_code == 403
+    assert client.get(f"/jobs/{jid}", headers=auth(tok)).status_code == 403
+    assert client.get("/jobs", headers=auth(tok)).status_code == 403
+    assert client.get("/jobs").status_code == 401
+    r = client.get("/jobs?limit=0", headers=auth(ADMIN))
+    assert r.status_code == 422 and "detail" in r.json()
+    assert [j["id"] for j in client.get("/jobs", headers=auth(ADMIN)).json()] == [jid]
+
+
+def test_a_queued_job_cancels_at_once_and_a_cancelled_one_cannot_be_cancelled_again(unbuilt_client):
+    client = unbuilt_client
+    with Session(client.app.state.engine) as s:
+        job = s.exec(select(Job).where(Job.kind == "pool_build")).one()
+    c = client.post(f"/jobs/{job.id}/cancel", headers=auth(ADMIN))
+    assert c.status_code == 200 and c.json()["status"] == "cancelled"
+    assert c.json()["finished_at"].endswith(("Z", "+00:00"))
+    assert client.post(f"/jobs/{job.id}/cancel", headers=auth(ADMIN)).status_code == 409
+    assert client.post("/jobs/999999/cancel", headers=auth(ADMIN)).status_code == 404
+    assert client.get("/jobs/999999", headers=auth(ADMIN)).status_code == 404
 
 
 def test_a_worker_that_keeps_dying_is_reaped_and_restarted_after_a_doubling_backoff(tmp_path):

@@ -21,7 +21,7 @@ from sqlmodel import Session, select
 from app.executors import Executors
 from app.jobs import work_loop
 from app.main import create_app
-from app.models import LabelSession, Query
+from app.models import LabelSession, PairQuery
 from app.pool_state import PoolState
 from app.settings import Settings
 from app.ui.scene import node_names
@@ -159,7 +159,7 @@ def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
         assert page.inner_text("#answered") == "answered: 1"
         nxt = int(page.get_attribute("body", "data-query-id"))
         with Session(live.app.state.engine) as s:
-            q = s.get(Query, nxt)
+            q = s.get(PairQuery, nxt)
             assert q.user_id == uid and q.id != qid
         scene_frame(page, live)  # the next pair's scene loads by itself
         page.keyboard.press("ArrowRight")  # the keyboard works as the buttons do

@@ -2,29 +2,28 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request, status
 
-from ...models import Segment, SegmentPublic
-from ..deps import CallerDep, SessionDep
+from ...models import DbId, Segment, SegmentPublic, pk
+from ..deps import CallerDep, SessionDep, not_found, refusals
 
 router = APIRouter(tags=["segments"])
 
 
-@router.get("/segments/{segment_id}", response_model=SegmentPublic)
-def get_segment(segment_id: int, request: Request, session: SessionDep, _: CallerDep) -> SegmentPublic:
+@router.get("/segments/{segment_id}", response_model=SegmentPublic, responses=refusals(401, 404, 503))
+def get_segment(segment_id: DbId, request: Request, session: SessionDep, _: CallerDep) -> SegmentPublic:
     seg = session.get(Segment, segment_id)
     pool_state = request.app.state.pool
     if seg is None or seg.pool_key != pool_state.key:
-        raise HTTPException(404, f"segment {segment_id} not found")
-    assert seg.id is not None  # a row read from the table has its primary key
+        raise not_found("segment", segment_id)
     pool = pool_state.get()
     if pool is None:
-        raise HTTPException(503, "the behaviour pool is not loaded yet")
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the behaviour pool is not loaded yet")
     s = pool.segments
     i = seg.pool_index
     qpos = s.qpos[i].tolist() if s.qpos is not None else []
     return SegmentPublic(
-        id=seg.id,
+        id=pk(seg),
         task=pool.task.name,
         length=s.length,
         feature_names=list(pool.task.features),

@@ -1,0 +1,134 @@
+"""Data logic more than one route module needs (the API's routes and the labelling page's): users'
+public shape, drawing a query, storing answers, a user's served checkpoint."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import HTTPException, Request, status
+from sqlalchemy import func
+from sqlalchemy.exc import IntegrityError
+from sqlmodel import Session, col, select
+
+from .models import (
+    Assignment,
+    Checkpoint,
+    PairQuery,
+    PolicyRef,
+    Preference,
+    PreferenceItem,
+    RewardModel,
+    RewardModelPublic,
+    ScriptedProfile,
+    User,
+    UserPublic,
+    pk,
+)
+
+STORE_ATTEMPTS = 5
+"""How often an answer is re-read and stored again when a concurrent request stored one of its queries first."""
+
+
+def label_count(session: Session, user_id: int) -> int:
+    """The user's answers that train (every answer but skip)."""
+    return session.exec(
+        select(func.count())
+        .select_from(Preference)
+        .where(col(Preference.user_id) == user_id, col(Preference.choice) != "skip")
+    ).one()
+
+
+def user_public(session: Session, user: User, admin: bool = False) -> UserPublic:
+    """The user's public shape; the scripted profile (its ground truth) only for the admin."""
+    user_id = pk(user)
+    rm = session.exec(
+        select(RewardModel).where(col(RewardModel.user_id) == user_id).order_by(col(RewardModel.version).desc())
+    ).first()
+    asg = session.get(Assignment, user_id)
+    return UserPublic(
+        id=user_id,
+        name=user.name,
+        label_count=label_count(session, user_id),
+        reward_model=None
+        if rm is None
+        else RewardModelPublic(version=rm.version, accuracy=rm.accuracy, label_count=rm.label_count),
+        policy=None
+        if asg is None
+        else PolicyRef(checkpoint_id=asg.checkpoint_id, competence=asg.competence, traversal_id=asg.traversal_id),
+        scripted=user.scripted is not None,
+        profile=ScriptedProfile(**user.scripted) if admin and user.scripted is not None else None,
+    )
+
+
+def draw_query(request: Request, session: Session, user_id: int) -> PairQuery:
+    """A new uniform random pair of pool segments this user has not been asked yet (503 while the
+    pool is being built)."""
+    pool_state = request.app.state.pool
+    pool = pool_state.get()
+    if pool is None:
+        info = request.app.state.pool_info(session)
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            f"the behaviour pool is still being built ({100 * info.progress:.0f}%: {info.message}); "
+            "try again when GET /health says pool.ready",
+            headers={"Retry-After": "30"},
+        )
+    ids = pool_state.segment_ids(session)
+    rng = np.random.default_rng()
+    for _ in range(20):
+        a, b = rng.choice(len(ids), size=2, replace=False)
+        q = PairQuery(user_id=user_id, seg_a=ids[int(a)], seg_b=ids[int(b)])
+        session.add(q)
+        try:
+            session.commit()
+        except IntegrityError:  # asked before: draw again
+            session.rollback()
+            continue
+        session.refresh(q)
+        return q
+    raise HTTPException(status.HTTP_409_CONFLICT, "could not find a pair this user has not been asked")
+
+
+def store_answers(session: Session, user_id: int, items: list[PreferenceItem]) -> tuple[int, int]:
+    """Store answers (each query once) to this user's queries, all or nothing: (stored, already answered
+    the same way). Unknown or another user's query: 404; a different answer to an answered query: 409.
+    A concurrent request that stores one of these queries first (the unique query_id refuses the second
+    insert) is read back: the same answer counts as already stored (idempotent), a different one is 409."""
+    ids = [it.query_id for it in items]
+    owners = dict(session.exec(select(PairQuery.id, PairQuery.user_id).where(col(PairQuery.id).in_(ids))).all())
+    for it in items:
+        if owners.get(it.query_id) != user_id:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"query {it.query_id} not found")
+    for _ in range(STORE_ATTEMPTS):
+        existing = dict(
+            session.exec(select(Preference.query_id, Preference.choice).where(col(Preference.query_id).in_(ids))).all()
+        )
+        new = []
+        for it in items:
+            old = existing.get(it.query_id)
+            if old is None:
+                new.append(Preference(query_id=it.query_id, user_id=user_id, choice=it.choice))
+            elif old != it.choice:
+                raise HTTPException(status.HTTP_409_CONFLICT, f"query {it.query_id} was already answered {old!r}")
+        if not new:
+            return 0, len(items)
+        session.add_all(new)
+        try:
+            session.commit()
+        except IntegrityError:  # a concurrent answer to one of these queries came first: read them again
+            session.rollback()
+            continue
+        return len(new), len(items) - len(new)
+    raise HTTPException(
+        status.HTTP_409_CONFLICT, "the queries of this request keep being answered concurrently; fetch and retry"
+    )
+
+
+def assigned(session: Session, user_id: int) -> tuple[Assignment, Checkpoint]:
+    """The user's served checkpoint (Eq. serve) and its assignment row; 404 before a traversal finished."""
+    asg = session.get(Assignment, user_id)
+    ck = None if asg is None else session.get(Checkpoint, asg.checkpoint_id)
+    if asg is None or ck is None:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"user {user_id} has no policy yet: a traversal must finish first"
+        )
+    return asg, ck

@@ -1,0 +1,241 @@
+"""Queries (pairs of pool segments put to a user), the segments themselves, and the user's answers."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+from conftest import ADMIN, auth, count, make_user
+from sqlmodel import Session, select
+
+from app.crud import store_answers
+from app.executors import Executors
+from app.models import PairQuery, Preference, PreferenceItem, Segment, User
+
+
+def next_query(client, uid, tok) -> dict:
+    r = client.get(f"/users/{uid}/queries/next", headers=auth(tok))
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_a_query_is_a_pair_of_pool_segments_each_replayable_by_its_features_and_qpos(client):
+    uid, tok = make_user(client)
+    q = next_query(client, uid, tok)
+    assert len(q["segments"]) == 2 and q["segments"][0] != q["segments"][1]
+    seg = client.get(f"/segments/{q['segments'][0]}", headers=auth(tok)).json()
+    assert seg["feature_names"] == ["velocity"] and len(seg["features"]) == seg["length"] == 25
+    assert len(seg["qpos"][0]) == 9
+    assert client.get("/segments/999999", headers=auth(tok)).status_code == 404
+
+
+def test_queries_and_answers_are_the_users_own_another_user_reads_them_as_unknown(client):
+    (a, ta), (b, tb) = make_user(client, "a"), make_user(client, "b")
+    for path in (f"/users/{a}/queries/next", f"/users/{a}/preferences"):
+        assert client.get(path, headers=auth(tb)).status_code == 404
+        assert client.get(path).status_code == 401
+    q = next_query(client, a, ta)
+    r = client.post(f"/users/{a}/preferences", json={"query_id": q["query_id"], "choice": "a"}, headers=auth(tb))
+    assert r.status_code == 404
+    r = client.post(f"/users/{b}/preferences", json={"query_id": q["query_id"], "choice": "a"}, headers=auth(tb))
+    assert r.status_code == 404  # b cannot answer a's query
+    assert count(client, Preference) == 0
+
+
+def test_the_same_answer_again_is_idempotent_and_a_different_one_is_409(client):
+    uid, tok = make_user(client)
+    q1 = next_query(client, uid, tok)
+    url = f"/users/{uid}/preferences"
+    assert client.post(url, json={"query_id": q1["query_id"], "choice": "equal"}, headers=auth(tok)).status_code == 201
+    again = client.post(url, json={"query_id": q1["query_id"], "choice": "equal"}, headers=auth(tok))
+    assert again.status_code == 200 and again.json()["stored"] == 0
+    clash = client.post(url, json={"query_id": q1["query_id"], "choice": "b"}, headers=auth(tok))
+    assert clash.status_code == 409 and "already answered" in clash.json()["detail"]
+
+
+def test_a_refused_preference_request_writes_nothing(client):
+    uid, tok = make_user(client)
+    q1, q2 = next_query(client, uid, tok), next_query(client, uid, tok)
+    url = f"/users/{uid}/preferences"
+    assert client.post(url, json={"query_id": q1["query_id"], "choice": "equal"}, headers=auth(tok)).status_code == 201
+    before = count(client, Preference)
+    bad = [
+        {"query_id": q2["query_id"], "choice": "maybe"},
+        {"query_id": "x", "choice": "a"},
+        {"query_id": q2["query_id"]},
+        {"query_id": 999999, "choice": "a"},
+        {"items": []},
+        {"items": [{"query_id": q2["query_id"], "choice": "a"}, {"query_id": 999999, "choice": "a"}]},
+        {"items": [{"query_id": q2["query_id"], "choice": "a"}] * 2},
+        {"items": [{"query_id": q2["query_id"], "choice": "a"}], "query_id": q2["query_id"], "choice": "a"},
+        {"query_id": q2["query_id"], "choice": "a", "extra": 1},
+        {"items": [{"query_id": i, "choice": "a"} for i in range(1, 70)]},
+        {"items": [{"query_id": q2["query_id"], "choice": "a"}, {"query_id": q1["query_id"], "choice": "b"}]},
+    ]
+    for body in bad:
+        r = client.post(url, json=body, headers=auth(tok))
+        assert 400 <= r.status_code < 500 and "detail" in r.json(), (body, r.status_code, r.text)
+    r = client.post(url, content=b"{not json", headers={**auth(tok), "Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert count(client, Preference) == before  # nothing written by a rejected request
+
+
+def test_a_skip_is_stored_but_trains_on_nothing(client):
+    uid, tok = make_user(client)
+    q1, q2 = next_query(client, uid, tok), next_query(client, uid, tok)
+    url = f"/users/{uid}/preferences"
+    assert client.post(url, json={"query_id": q1["query_id"], "choice": "equal"}, headers=auth(tok)).status_code == 201
+    ok = client.post(url, json={"items": [{"query_id": q2["query_id"], "choice": "skip"}]}, headers=auth(tok))
+    assert ok.status_code == 201 and ok.json() == {"stored": 1, "already": 0, "label_count": 1}
+    assert client.get(f"/users/{uid}", headers=auth(tok)).json()["label_count"] == 1  # skip trains on nothing
+
+
+def test_a_users_answers_list_oldest_first_with_their_pairs_a_utc_time_offset_and_limit(client):
+    uid, tok = make_user(client)
+    q1, q2 = next_query(client, uid, tok), next_query(client, uid, tok)
+    url = f"/users/{uid}/preferences"
+    client.post(url, json={"query_id": q1["query_id"], "choice": "equal"}, headers=auth(tok))
+    client.post(url, json={"items": [{"query_id": q2["query_id"], "choice": "skip"}]}, headers=auth(tok))
+    listed = client.get(url, headers=auth(tok)).json()  # the user's own answers, oldest first
+    assert [(p["query_id"], p["choice"]) for p in listed] == [(q1["query_id"], "equal"), (q2["query_id"], "skip")]
+    assert listed[0]["segments"] == q1["segments"]
+    assert all(p["created_at"].endswith(("Z", "+00:00")) for p in listed)  # explicit UTC, on SQLite too
+    assert [p["query_id"] for p in client.get(url + "?offset=1&limit=5", headers=auth(ADMIN)).json()] == [
+        q2["query_id"]
+    ]
+    for bad in (f"{url}?limit=0", f"{url}?offset=-1"):
+        r = client.get(bad, headers=auth(ADMIN))
+        assert r.status_code == 422 and "detail" in r.json(), (bad, r.text)
+
+
+def test_before_the_pool_is_built_a_query_answers_503_and_draws_nothing(unbuilt_client):
+    client = unbuilt_client
+    uid, tok = make_user(client)
+    r = client.get(f"/users/{uid}/queries/next", headers=auth(tok))
+    assert r.status_code == 503 and "still being built" in r.json()["detail"]
+    assert r.headers["retry-after"] == "30"
+    assert count(client, PairQuery) == 0 and count(client, User) == 1
+
+
+def race(client, url: str, token: str, body: dict, n: int) -> list[tuple[int, dict]]:
+    """``n`` threads post the same body at once (a barrier lines them up); their (status, json)."""
+    barrier = threading.Barrier(n)
+    out: list[tuple[int, dict]] = [(0, {})] * n
+
+    def post(i: int) -> None:
+        barrier.wait()
+        r = client.post(url, json=body, headers=auth(token))
+        out[i] = (r.status_code, r.json())
+
+    threads = [threading.Thread(target=post, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
+
+
+def test_identical_answers_racing_each_other_are_all_stored_once_and_answer_201_or_200(client):
+    """16 clients post the same answers at once (each round a new batch of queries): one stores them (201),
+    the others find them stored (200, idempotent); none answers 409."""
+    uid, tok = make_user(client)
+    url = f"/users/{uid}/preferences"
+    for _ in range(5):
+        qs = [next_query(client, uid, tok)["query_id"] for _ in range(4)]
+        body = {"items": [{"query_id": q, "choice": c} for q, c in zip(qs, ("a", "b", "equal", "skip"))]}
+        answers = race(client, url, tok, body, 16)
+        codes = sorted(code for code, _ in answers)
+        assert set(codes) <= {200, 201}, answers
+        assert sum(body["stored"] for _, body in answers) == 4
+    assert count(client, Preference) == 20
+
+
+def test_a_different_answer_racing_an_identical_one_is_409_and_the_first_stored_stays(client):
+    uid, tok = make_user(client)
+    url = f"/users/{uid}/preferences"
+    q = next_query(client, uid, tok)["query_id"]
+    barrier = threading.Barrier(2)
+    codes: dict[str, int] = {}
+
+    def post(choice: str) -> None:
+        barrier.wait()
+        codes[choice] = client.post(url, json={"query_id": q, "choice": choice}, headers=auth(tok)).status_code
+
+    threads = [threading.Thread(target=post, args=(c,)) for c in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(codes.values()) == [201, 409], codes
+    stored = client.get(url, headers=auth(tok)).json()
+    assert [p["choice"] for p in stored] == [c for c, code in codes.items() if code == 201]
+
+
+def test_an_answer_stored_concurrently_between_the_read_and_the_write_is_read_back(client):
+    """The race made certain: another session stores the query's answer after store_answers read the
+    stored ones and before it commits; the unique query_id refuses the second row and store_answers
+    reads it back: the same answer counts as already stored, a different one is 409."""
+    uid, tok = make_user(client)
+    engine = client.app.state.engine
+    for theirs, mine, want in (("a", "a", (0, 1)), ("a", "b", 409)):
+        q = next_query(client, uid, tok)["query_id"]
+        with Session(engine, expire_on_commit=False) as s:
+            real_add_all = s.add_all
+
+            def add_all_after_a_rival(rows, q=q, theirs=theirs, real_add_all=real_add_all):
+                with Session(engine) as rival:
+                    rival.add(Preference(query_id=q, user_id=uid, choice=theirs))
+                    rival.commit()
+                real_add_all(rows)
+
+            s.add_all = add_all_after_a_rival  # type: ignore[method-assign]
+            try:
+                got = store_answers(s, uid, [PreferenceItem(query_id=q, choice=mine)])
+            except Exception as e:
+                got = getattr(e, "status_code", e)
+            assert got == want, (theirs, mine, got)
+
+
+def test_answer_a_means_the_pairs_first_segment_for_the_api_the_stored_row_and_the_training_labels(client):
+    """'a' is segments[0] of the query (seg_a): stored as it was sent, and trained as 'the first segment
+    preferred' (idx1 = seg_a's pool index, y = 1: curripo_core.data.Preferences prefers idx1 at y = 1)."""
+    uid, tok = make_user(client)
+    q = next_query(client, uid, tok)
+    url = f"/users/{uid}/preferences"
+    assert client.post(url, json={"query_id": q["query_id"], "choice": "a"}, headers=auth(tok)).status_code == 201
+    st = client.app.state
+    with Session(st.engine) as s:
+        row = s.exec(select(Preference).where(Preference.query_id == q["query_id"])).one()
+        pair = s.get(PairQuery, q["query_id"])
+        index_a = s.get(Segment, q["segments"][0]).pool_index
+        index_b = s.get(Segment, q["segments"][1]).pool_index
+        assert row.choice == "a" and [pair.seg_a, pair.seg_b] == q["segments"]
+        prefs, counts = Executors(st.settings, st.engine, st.pool)._labels(s, [uid])
+    assert counts == [1]
+    assert (int(prefs.idx1[0, 0]), int(prefs.idx0[0, 0]), float(prefs.y[0, 0])) == (index_a, index_b, 1.0)
+    doc = client.get("/openapi.json").json()["components"]["schemas"]
+    assert "first segment" in doc["PreferenceItem"]["properties"]["choice"]["description"]
+    assert "segments[0]" in doc["QueryPublic"]["properties"]["segments"]["description"]
+
+
+def test_the_scripted_labeller_answers_a_when_the_first_segment_is_better():
+    """``curripo simulate`` maps label_pair's y (1.0: xi^1 better) to 'a' and passes (b, a): so xi^1 is a."""
+    from app.simulate import CHOICE
+    from curripo_core.users import Population, label_pair
+
+    pop = Population(targets=[[1.0]], eta=[[0.5]], b=[1.0], task="hc-1d")
+    near, far = np.full((25, 1), 1.0), np.full((25, 1), 3.0)  # segment a at the target, b far from it
+    y = label_pair(pop, 0, far, near, "oracle")  # (b, a), as simulate calls it
+    assert CHOICE[y] == "a"
+
+
+def test_the_labelling_page_shares_the_apis_data_logic_and_imports_no_route_module():
+    import ast
+    import inspect
+
+    import app.ui.routes as page
+
+    assert page.store_answers is store_answers and page.draw_query.__module__ == "app.crud"
+    tree = ast.parse(inspect.getsource(page))
+    imported = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    assert not [m for m in imported if "routes" in m], imported

@@ -1,0 +1,156 @@
+"""Traversals: starting one (its parameters are the core's TraversalConfig), the wake it grows, C and G
+of every checkpoint, coverage and agreement; who may see them."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from conftest import ADMIN, TINY, auth, count, label, make_user, train_and_traverse
+from sqlmodel import Session, col, select
+
+from app.models import Checkpoint, Competence, Job, TraversalParams, TraversalRun, attribute_docs
+from curripo_core.traversal import TraversalConfig
+
+
+def test_a_traversal_grows_a_wake_tree_from_pi0_and_covers_every_user(served):
+    client = served.client
+    t = client.get(f"/traversals/{served.traversal_id}", headers=auth(ADMIN)).json()
+    assert t["status"] == "succeeded"
+    assert t["stop_reason"] == "budget" and t["stage_count"] == 2 and len(t["wake"]) == 3
+    assert t["wake"][0]["parent_id"] is None
+    seen = set()
+    for node in t["wake"]:  # a tree in creation order
+        assert node["parent_id"] is None or node["parent_id"] in seen
+        seen.add(node["checkpoint_id"])
+    assert set(t["coverage"]) == {str(u) for u, _ in served.users}
+    assert t["params"] == dataclasses.asdict(TraversalConfig(**TINY))  # every field of the config, as it ran
+    listed = client.get("/traversals", headers=auth(ADMIN)).json()
+    assert listed[0]["id"] == served.traversal_id and listed[0]["stage_count"] == 2
+
+
+def test_a_traversal_of_people_only_reports_no_agreement_and_no_g(served):
+    t = served.client.get(f"/traversals/{served.traversal_id}", headers=auth(ADMIN)).json()
+    assert t["status"] == "succeeded" and t["agreement"] is None
+    cells = [cell for per in t["competence"].values() for cell in per.values()]
+    assert len(cells) == len(t["wake"]) * len(served.users) >= 1
+    assert all(cell["g"] is None and 0 <= cell["c"] <= 1 for cell in cells)
+
+
+def test_traversals_are_the_admins(served):
+    client, (_, tok) = served.client, served.users[0]
+    assert client.post("/traversals", json={}, headers=auth(tok)).status_code == 403
+    for path in ("/traversals", f"/traversals/{served.traversal_id}"):
+        assert client.get(path, headers=auth(tok)).status_code == 403
+        assert client.get(path).status_code == 401
+    assert client.get("/traversals/999999", headers=auth(ADMIN)).status_code == 404
+    r = client.get("/traversals?limit=x", headers=auth(ADMIN))
+    assert r.status_code == 422 and "detail" in r.json()
+
+
+def test_traversal_params_the_core_refuses_answer_422_and_queue_nothing(client):
+    bad = [{"c_low": 0.5}, {"q": -1}, {"q": 101}, {"c_lo": 1.5}, {"on_empty": "wait"}, {"branch": "no"}, {"q": 2.5}]
+    for params in bad:
+        r = client.post("/traversals", json={"params": params}, headers=auth(ADMIN))
+        assert r.status_code == 422, (params, r.text)
+    for huge in ("Infinity", "1e999", "NaN", "101.0"):  # a KL weight the maths cannot hold: 422, no job
+        r = client.post(
+            "/traversals",
+            content=f'{{"params": {{"beta": {huge}}}}}',
+            headers={**auth(ADMIN), "Content-Type": "application/json"},
+        )
+        assert r.status_code == 422, (huge, r.text)
+    r = client.post("/traversals", json={"params": {"beta": 101.0}}, headers=auth(ADMIN))
+    assert r.json()["detail"][0]["loc"] == ["body", "params"] and "beta" in r.json()["detail"][0]["msg"]
+    assert client.post("/traversals", json={}, headers=auth(ADMIN)).status_code == 409  # no bank yet
+    assert count(client, Job) == 0
+
+
+def test_traversal_params_are_every_field_of_the_core_config_with_its_default_and_docstring():
+    """Derived, not re-declared: a field added to TraversalConfig is a field of the API (branch too)."""
+    props = TraversalParams.model_json_schema()["properties"]
+    docs = attribute_docs(TraversalConfig)
+    fields = dataclasses.fields(TraversalConfig)
+    assert list(props) == [f.name for f in fields] and "branch" in props
+    for f in fields:
+        assert props[f.name]["default"] == f.default and props[f.name]["description"] == docs[f.name], f.name
+    assert TraversalParams().config() == TraversalConfig()
+    assert TraversalParams.model_validate({"branch": False, "q": 0}).config() == TraversalConfig(branch=False, q=0)
+
+
+OUT_OF_RANGE = (
+    '{"budget_steps": 2147483648}',
+    '{"stage_steps": 9223372036854775808}',
+    '{"probe_steps": 1000000}',
+    '{"reuse_margin": 1e999}',
+    '{"c_stop": NaN}',
+    '{"on_empty": "stop\\u0000"}',
+)
+
+
+def test_traversal_params_stay_finite_and_inside_an_integer_column(client):
+    for raw in OUT_OF_RANGE:
+        r = client.post(
+            "/traversals", content=f'{{"params": {raw}}}', headers={**auth(ADMIN), "Content-Type": "application/json"}
+        )
+        assert r.status_code == 422, (raw, r.text)
+
+
+def stored_tables(client, tid: int) -> tuple[list[int], list[int], np.ndarray, np.ndarray]:
+    """(checkpoint ids in wake order, user ids, comp, g) as the competence table stores them (NaN: no g)."""
+    with Session(client.app.state.engine) as s:
+        users = list(s.get(TraversalRun, tid).user_ids)
+        cks = [
+            c.id
+            for c in s.exec(
+                select(Checkpoint).where(Checkpoint.traversal_id == tid).order_by(col(Checkpoint.wake_index))
+            ).all()
+        ]
+        comp, g = np.full((len(cks), len(users)), np.nan), np.full((len(cks), len(users)), np.nan)
+        for row in s.exec(select(Competence).where(col(Competence.checkpoint_id).in_(cks))).all():
+            w, u = cks.index(row.checkpoint_id), users.index(row.user_id)
+            comp[w, u], g[w, u] = row.value, np.nan if row.g is None else row.g
+    return cks, users, comp, g
+
+
+def test_traversal_over_scripted_users_stores_g_of_every_checkpoint_and_reports_their_agreement(client):
+    from app.ground_truth import checkpoint_g
+    from curripo_core.metrics import policy_agreement
+    from curripo_core.policy import load_checkpoint
+    from curripo_core.tasks import get_task
+    from curripo_core.users import Population
+
+    bots = []
+    for name, target in (("bot0", 0.0), ("bot1", 1.0)):
+        uid, tok = make_user(client, name, {"target": [target], "eta": [0.5], "bandwidth": 1.0})
+        bots.append((uid, tok, target))
+    person, ptok = make_user(client, "ann")
+    for uid, tok, target in bots + [(person, ptok, 0.5)]:
+        label(client, uid, tok, 6, target)
+    tid = train_and_traverse(client)
+    t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    assert t["status"] == "succeeded" and len(t["wake"]) >= 2
+
+    cks, users, comp, g = stored_tables(client, tid)
+    cols = [users.index(b[0]) for b in bots]
+    assert np.isfinite(g[:, cols]).all() and ((g[:, cols] >= 0) & (g[:, cols] <= 1)).all()  # every checkpoint
+    assert np.isnan(g[:, users.index(person)]).all()  # a person has no ground truth
+    for w, ck in enumerate(cks):  # the API's cells are the stored rows
+        for u, uid in enumerate(users):
+            cell = t["competence"][str(ck)][str(uid)]
+            assert cell["c"] == comp[w, u] and (cell["g"] is None if np.isnan(g[w, u]) else cell["g"] == g[w, u])
+    want = policy_agreement(comp[:, cols], g[:, cols])
+    ag = t["agreement"]
+    assert ag["user_ids"] == [b[0] for b in bots] and ag["checkpoint_ids"] == cks and ag["checkpoints"] == len(cks)
+    assert ag["per_user"] == {str(b[0]): r for b, r in zip(bots, want["per_user"])}
+    assert ag["serve_regret"] == {str(b[0]): r for b, r in zip(bots, want["serve_regret"])}
+    assert (ag["mean"], ag["worst"], ag["defined"]) == (want["mean"], want["worst"], want["defined"])
+    assert ag["worst_user"] == (None if want["worst_user"] is None else bots[want["worst_user"]][0])
+
+    # G is the served file's, from a seed fixed by the traversal and the checkpoint: measured again, the same
+    with Session(client.app.state.engine) as s:
+        last = s.get(Checkpoint, cks[-1])
+    policy, _ = load_checkpoint(last.path)
+    pop = Population(targets=[[0.0], [1.0]], eta=[[0.5], [0.5]], b=[1.0, 1.0], task="hc-1d")
+    again = checkpoint_g(get_task("hc-1d"), policy, pop, TINY["probe_steps"], tid, last.wake_index)
+    np.testing.assert_array_equal(again, g[cks.index(last.id), cols])
