@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -126,8 +127,8 @@ def run_transfer(
     log: Callable[[str], None] | None = None,
 ) -> dict:
     """Run (or resume) the grid into ``out`` and return (and write ``out/transfer.json``) the result."""
+    from .batched_ppo import train_batched
     from .experiments import make_pi0
-    from .ppo import train_ppo
 
     log = log or (lambda m: print(m, flush=True))
     out = Path(out)
@@ -161,58 +162,81 @@ def run_transfer(
     cells: dict[str, dict] = {}
     t_all = time.perf_counter()
 
-    def cell(start_name: str, user: int, variant: str, index: int) -> dict:
-        key = f"{start_name}-u{user}-{variant}"
+    def load_cell(key: str) -> dict | None:
         path = out / "cells" / f"{key}.json"
-        pol_path = path.with_suffix(".safetensors")
-        if path.exists() and pol_path.exists():
-            res = json.loads(path.read_text())
-            res["_policy"], _ = load_checkpoint(pol_path)
-            return res
-        start = starts[start_name]
-        init, beta = start, cfg.beta
-        ref_: ActorCritic | None = start
-        if variant == "beta0":
-            ref_, beta = None, 0.0
-        elif variant == "plastic":
-            init = plastic_start(start, ppo_cfg, seed=cfg.seed * 1000 + index)
-        t0 = time.perf_counter()
-        r = train_ppo(
-            task,
-            user_reward(bank, stats, user),
-            cfg.stage_steps,
-            replace(ppo_cfg, kl_beta=beta),
-            seed=cfg.seed * 100_000 + index,
-            init=init,
-            ref=ref_,
-        )
-        G, se, info = evaluate_policy(
-            task, r.policy, pop, ev.episodes, ev.horizon, seed=cfg.seed * 977 + index, deterministic=ev.deterministic
-        )
-        kls = [x["kl_ref"] for x in r.logs if "kl_ref" in x]
-        res = {
-            "start": start_name,
-            "user": user,
-            "target": cfg.speeds[user],
-            "variant": variant,
-            "G": float(G[user]),
-            "G_se": float(se[user]),
-            "G_all": [float(g) for g in G],
-            "velocity": float(info["mean_velocity"]),
-            "std": float(np.exp(r.policy.log_std).mean()),
-            "kl_ref": float(np.mean(kls)) if kls else None,
-            "steps": int(r.steps),
-            "seconds": round(time.perf_counter() - t0, 1),
-        }
-        save_checkpoint(pol_path.with_name(pol_path.name + ".tmp"), r.policy, {"cell": key})
-        os.replace(pol_path.with_name(pol_path.name + ".tmp"), pol_path)
-        _atomic_json(path, res)
-        log(
-            f"{key}: target {res['target']:g} m/s, G {res['G']:.3f}, velocity {res['velocity']:.2f}, "
-            f"std {res['std']:.2f} ({res['seconds']:.0f} s)"
-        )
-        res["_policy"] = r.policy
+        if not (path.exists() and path.with_suffix(".safetensors").exists()):
+            return None
+        res = json.loads(path.read_text())
+        res["_policy"], _ = load_checkpoint(path.with_suffix(".safetensors"))
         return res
+
+    def run_cells(specs: list[tuple[str, int, str, int]], tag: str) -> None:
+        """Train the pending cells, one BatchedPPO loop per variant (one PPO config each; run k is bit
+        for bit the separate PPO run of its seed), then measure and write each; done cells are loaded."""
+        for start_name, user, variant, _ in specs:
+            got = load_cell(f"{start_name}-u{user}-{variant}")
+            if got is not None:
+                cells[f"{start_name}-u{user}-{variant}"] = got
+        for variant in dict.fromkeys(v for _, _, v, _ in specs):
+            todo = [sp for sp in specs if sp[2] == variant and f"{sp[0]}-u{sp[1]}-{sp[2]}" not in cells]
+            if not todo:
+                continue
+            beta = 0.0 if variant == "beta0" else cfg.beta
+            inits = [
+                plastic_start(starts[s_], ppo_cfg, seed=cfg.seed * 1000 + i_) if variant == "plastic" else starts[s_]
+                for s_, _, _, i_ in todo
+            ]
+            refs: list[ActorCritic | None] = [None if variant == "beta0" else starts[s_] for s_, _, _, _ in todo]
+            t0 = time.perf_counter()
+            state_dir = out / f"batch-{tag}-{variant}"
+            results = train_batched(
+                task,
+                [user_reward(bank, stats, u_) for _, u_, _, _ in todo],
+                cfg.stage_steps,
+                replace(ppo_cfg, kl_beta=beta),
+                seeds=[cfg.seed * 100_000 + i_ for _, _, _, i_ in todo],
+                inits=inits,
+                refs=refs,
+                checkpoint_dir=state_dir,
+            )
+            seconds = round((time.perf_counter() - t0) / len(todo), 1)
+            for (start_name, user, _, index), r in zip(todo, results, strict=True):
+                key = f"{start_name}-u{user}-{variant}"
+                G, se, info = evaluate_policy(
+                    task,
+                    r.policy,
+                    pop,
+                    ev.episodes,
+                    ev.horizon,
+                    seed=cfg.seed * 977 + index,
+                    deterministic=ev.deterministic,
+                )
+                kls = [x["kl_ref"] for x in r.logs if "kl_ref" in x]
+                res = {
+                    "start": start_name,
+                    "user": user,
+                    "target": cfg.speeds[user],
+                    "variant": variant,
+                    "G": float(G[user]),
+                    "G_se": float(se[user]),
+                    "G_all": [float(g) for g in G],
+                    "velocity": float(info["mean_velocity"]),
+                    "std": float(np.exp(r.policy.log_std).mean()),
+                    "kl_ref": float(np.mean(kls)) if kls else None,
+                    "steps": int(r.steps),
+                    "seconds": seconds,
+                }
+                pol_path = out / "cells" / f"{key}.safetensors"
+                save_checkpoint(pol_path.with_name(pol_path.name + ".tmp"), r.policy, {"cell": key})
+                os.replace(pol_path.with_name(pol_path.name + ".tmp"), pol_path)
+                _atomic_json(pol_path.with_suffix(".json"), res)
+                log(
+                    f"{key}: target {res['target']:g} m/s, G {res['G']:.3f}, velocity {res['velocity']:.2f}, "
+                    f"std {res['std']:.2f}"
+                )
+                res["_policy"] = r.policy
+                cells[key] = res
+            shutil.rmtree(state_dir, ignore_errors=True)
 
     # round 1: from pi_0 (the "from scratch" row; the plastic variant from pi_0 is the paper stage,
     # pi_0's critic being fresh and its normaliser empty), which also makes the slow and running starts
@@ -220,10 +244,12 @@ def run_transfer(
     scratch_variants = [v for v in cfg.variants if v != "plastic"] or ["paper"]
     if "paper" not in scratch_variants:
         scratch_variants.insert(0, "paper")
+    specs = []
     for variant in scratch_variants:
         for user in range(len(cfg.speeds)):
             index += 1
-            cells[f"{PI0}-u{user}-{variant}"] = cell(PI0, user, variant, index)
+            specs.append((PI0, user, variant, index))
+    run_cells(specs, "scratch")
     if "plastic" in cfg.variants:
         for user in range(len(cfg.speeds)):
             cells[f"{PI0}-u{user}-plastic"] = {**cells[f"{PI0}-u{user}-paper"], "variant": "plastic"}
@@ -231,11 +257,13 @@ def run_transfer(
     for c in cfg.running:
         starts[f"run{c:g}"] = cells[f"{PI0}-u{cfg.speeds.index(c)}-paper"]["_policy"]
     # round 2: every warm start x target x variant
+    specs = []
     for start_name in cfg.start_names()[1:]:
         for user in range(1, len(cfg.speeds)):
             for variant in cfg.variants:
                 index += 1
-                cells[f"{start_name}-u{user}-{variant}"] = cell(start_name, user, variant, index)
+                specs.append((start_name, user, variant, index))
+    run_cells(specs, "warm")
     start_info = {}
     for name in cfg.start_names()[1:]:
         src = cells[f"{PI0}-u{0 if name == SLOW else cfg.speeds.index(float(name[3:]))}-paper"]

@@ -12,6 +12,7 @@ from curripo_core.config import PPOConfig
 from curripo_core.experiments import make_pi0
 from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool
+from curripo_core.tasks import get_task
 from curripo_core.transfer import TransferConfig, plastic_start, run_transfer, transfer_figure
 
 TINY = TransferConfig(
@@ -100,3 +101,27 @@ def test_the_config_refuses_unknown_variants_and_running_starts_outside_the_targ
         TransferConfig(variants=("paper", "bogus"))
     with pytest.raises(ValueError, match="running"):
         TransferConfig(targets=(1.0, 2.0), running=(3.0,))
+
+
+def test_a_batched_cell_is_the_separate_stage_its_seed_start_and_anchor_say(grid):
+    """Cell (slow, user 1, paper): PPO from the slow start, KL-anchored to it, seed seed*100000 + index."""
+    from dataclasses import replace
+
+    from curripo_core.ppo import train_ppo
+    from curripo_core.reward_bank import load_bank, user_reward
+
+    out, res = grid
+    bank, stats, _ = load_bank(out / "bank.safetensors")
+    slow, _ = load_checkpoint(out / "cells" / "pi0-u0-paper.safetensors")
+    index = 2 * len(TINY.speeds) + 1 + TINY.variants.index("paper")  # round 1 has 2 variants x 3 users
+    r = train_ppo(
+        get_task("hc-1d"),
+        user_reward(bank, stats, 1),
+        TINY.stage_steps,
+        replace(PPOConfig(), kl_beta=TINY.beta),
+        seed=TINY.seed * 100_000 + index,
+        init=slow,
+        ref=slow,
+    )
+    cell, _ = load_checkpoint(out / "cells" / "slow-u1-paper.safetensors")
+    np.testing.assert_array_equal(cell.theta, r.policy.theta)
