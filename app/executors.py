@@ -22,12 +22,11 @@ from sqlmodel import Session, col, select
 
 from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
-from curripo_core.experiments import make_pi0
 from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool, file_sha256
 from curripo_core.reward_bank import compute_stats, fit_bank, load_bank, save_bank
 from curripo_core.traversal import Traversal as CoreTraversal
-from curripo_core.traversal import TraversalConfig, ppo_stage, probe_competence, serve
+from curripo_core.traversal import TraversalConfig, build_traversal, serve
 
 from .ground_truth import checkpoint_g, scripted_population
 from .jobs import Reporter
@@ -188,14 +187,17 @@ class Executors:
         def stage_progress(log: dict) -> None:  # every PPO rollout: progress, heartbeat, cancel
             rep(min(core.state.steps_used / cfg.budget_steps, 1.0), f"PPO {log['steps']:,} steps in this stage")
 
-        core = CoreTraversal(
+        core = build_traversal(
+            pool.task,
+            bank,
+            stats,
             cfg,
-            len(users),
-            make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
-            ppo_stage(pool.task, bank, stats, ppo_cfg, cfg, seed, progress=stage_progress),
-            probe_competence(pool.task, bank, stats, cfg, seed, pool.segments.length),
+            ppo_cfg,
+            seed,
+            pool.segments.length,
             out_dir=work,
             callback=callback,
+            stage_progress=stage_progress,
         )
         res = core.run()
         self._record_wake(tid, core, users, rep, measure)

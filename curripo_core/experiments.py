@@ -25,11 +25,11 @@ import numpy as np
 from .config import BankConfig, EvalConfig, PPOConfig, from_dict
 from .metrics import evaluate_policy, policy_agreement, welfare
 from .pipeline import fit_population_bank, population_for
-from .policy import ActorCritic, load_checkpoint, save_checkpoint
+from .policy import ActorCritic, load_checkpoint, make_pi0, save_checkpoint
 from .pool import build_pool
 from .reward_bank import load_bank, user_reward
 from .tasks import get_task
-from .traversal import Traversal, TraversalConfig, ppo_stage, probe_competence, serve, wake_is_tree
+from .traversal import TraversalConfig, build_traversal, ppo_stage, probe_competence, serve, wake_is_tree
 from .users import FEEDBACK, Population
 
 Log = Callable[[str], None]
@@ -91,19 +91,6 @@ METHODS = tuple(TRAVERSAL_METHODS) + tuple(BASELINE_METHODS) + ("random-order",)
 
 def run_name(task: str, users: int, feedback: str, method: str, seed: int, profile: str, tag: str = "") -> str:
     return f"{task}-n{users}-{feedback}-{method}{tag}-s{seed}-{profile}"
-
-
-def make_pi0(obs_dim: int, act_dim: int, ppo_cfg: PPOConfig, seed: int) -> ActorCritic:
-    """pi_0: a randomly initialised policy, fixed per run (the same for every method of a seed)."""
-    return ActorCritic(
-        obs_dim,
-        act_dim,
-        ppo_cfg.hidden,
-        seed=10_007 * (seed + 1),
-        init_log_std=ppo_cfg.init_log_std,
-        norm_obs=ppo_cfg.norm_obs,
-        obs_clip=ppo_cfg.obs_clip,
-    )
 
 
 def _evaluate_nodes(
@@ -180,15 +167,7 @@ def run_traversal_method(
             log(f"{warn}stop ({ev_['stop_reason']}): {ev_['stop_detail']}")
 
     t0 = time.perf_counter()
-    trav = Traversal(
-        tcfg,
-        pop.n_users,
-        make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
-        ppo_stage(task, bank, stats, ppo_cfg, tcfg, seed),
-        probe_competence(task, bank, stats, tcfg, seed, segment_len),
-        out_dir=work,
-        callback=callback,
-    )
+    trav = build_traversal(task, bank, stats, tcfg, ppo_cfg, seed, segment_len, out_dir=work, callback=callback)
     res = trav.run()
     train_s = time.perf_counter() - t0
     assert wake_is_tree(res.wake)

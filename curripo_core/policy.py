@@ -19,8 +19,12 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .config import PPOConfig
 
 SCHEMA_VERSION = 1
 LOG_2PI = math.log(2.0 * math.pi)
@@ -277,3 +281,16 @@ def load_checkpoint(path) -> tuple[ActorCritic, dict]:
         pol.obs_rms.var = f.get_tensor("obs_rms.var").astype(np.float64)
         pol.obs_rms.count = float(f.get_tensor("obs_rms.count")[0])
         return pol, json.loads(md["meta"])
+
+
+def make_pi0(obs_dim: int, act_dim: int, ppo_cfg: PPOConfig, seed: int) -> ActorCritic:
+    """pi_0: a randomly initialised policy, fixed per run (the same for every method of a seed)."""
+    return ActorCritic(
+        obs_dim,
+        act_dim,
+        ppo_cfg.hidden,
+        seed=10_007 * (seed + 1),
+        init_log_std=ppo_cfg.init_log_std,
+        norm_obs=ppo_cfg.norm_obs,
+        obs_clip=ppo_cfg.obs_clip,
+    )

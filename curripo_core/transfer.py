@@ -128,7 +128,7 @@ def run_transfer(
 ) -> dict:
     """Run (or resume) the grid into ``out`` and return (and write ``out/transfer.json``) the result."""
     from .batched_ppo import train_batched
-    from .experiments import make_pi0
+    from .policy import make_pi0
 
     log = log or (lambda m: print(m, flush=True))
     out = Path(out)

@@ -540,3 +540,31 @@ def probe_competence(task, bank, stats, cfg: TraversalConfig, seed: int, segment
         return pct.mean(axis=1), se
 
     return probe
+
+
+def build_traversal(
+    task,
+    bank,
+    stats,
+    cfg: TraversalConfig,
+    ppo_cfg: PPOConfig,
+    seed: int,
+    segment_len: int,
+    out_dir: str | os.PathLike | None = None,
+    callback: Callback | None = None,
+    stage_progress: Callable[[dict], None] | None = None,
+) -> Traversal:
+    """The real traversal of ``bank``'s users: the seed's pi_0 (policy.make_pi0), PPO stages
+    (:func:`ppo_stage`) and the batched probe (:func:`probe_competence`), wired the same way for the
+    experiment runner and the service."""
+    from .policy import make_pi0
+
+    return Traversal(
+        cfg,
+        bank.n_users,
+        make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
+        ppo_stage(task, bank, stats, ppo_cfg, cfg, seed, progress=stage_progress),
+        probe_competence(task, bank, stats, cfg, seed, segment_len),
+        out_dir=out_dir,
+        callback=callback,
+    )

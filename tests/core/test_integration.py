@@ -47,7 +47,7 @@ def test_ppo_on_a_reward_model_and_ground_truth_evaluation(setting):
 
 # ---------------------------------------------------------------------- the traversal on real MuJoCo + PPO
 def _traversal(setting, out_dir=None, callback=None):
-    from curripo_core.experiments import make_pi0
+    from curripo_core.policy import make_pi0
     from curripo_core.traversal import Traversal, TraversalConfig, ppo_stage, probe_competence
 
     pool, pop, fit, stats = setting

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from curripo_core.config import PPOConfig
-from curripo_core.experiments import make_pi0
-from curripo_core.policy import load_checkpoint
+from curripo_core.policy import load_checkpoint, make_pi0
 from curripo_core.pool import build_pool
 from curripo_core.tasks import get_task
 from curripo_core.transfer import TransferConfig, plastic_start, run_transfer, transfer_figure
