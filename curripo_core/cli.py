@@ -115,6 +115,7 @@ def pool_ship(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Path | N
     import numpy
 
     from . import pool as pool_mod
+    from .atomic import atomic_write_text
 
     try:
         p = pool_mod.build_pool(task, profile, data_dir, progress=_progress("pool"))
@@ -148,9 +149,7 @@ def pool_ship(task: str = TaskOpt, profile: str = ProfileOpt, data_dir: Path | N
         (pool_mod.SHIPPED_DIR / old).unlink(missing_ok=True)
         del manifest[old]
     manifest_path = pool_mod.SHIPPED_DIR / "MANIFEST.json"
-    tmp = manifest_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(dict(sorted(manifest.items())), indent=1) + "\n")
-    tmp.replace(manifest_path)
+    atomic_write_text(manifest_path, json.dumps(dict(sorted(manifest.items())), indent=1) + "\n")
     _emit(
         {"path": str(dest), **entry, "superseded": superseded},
         as_json,

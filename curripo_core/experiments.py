@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from .atomic import atomic_write_text
 from .config import BankConfig, EvalConfig, PPOConfig, from_dict
 from .metrics import evaluate_policy, policy_agreement, welfare
 from .pipeline import fit_population_bank, population_for
@@ -254,9 +255,7 @@ def run_baseline_method(
                 "steps": res.steps,
                 "mean_velocity": float(np.mean([x["mean_velocity"] for x in res.logs[-5:]])),
             }
-            tmp = paths[u].with_name(paths[u].name + ".tmp")
-            save_checkpoint(tmp, res.policy, meta)
-            os.replace(tmp, paths[u])
+            save_checkpoint(paths[u], res.policy, meta)
             log(f"user {u} (target {pop.targets[u, 0]:.2f}): rollout velocity {meta['mean_velocity']:.2f}")
         shutil.rmtree(state_dir, ignore_errors=True)
         log(f"users {batch[0]}-{batch[-1]}: {len(batch)} x {prof.rm_steps:,} steps in {time.perf_counter() - t1:.0f}s")
@@ -352,9 +351,7 @@ def run_random_order(
                     f"random order for user {u} ({target:.2f}): stage {k}/{len(order)} on user {v} "
                     f"({pop.targets[v, 0]:.2f})"
                 )
-            tmp = path.with_name(path.name + ".tmp")
-            save_checkpoint(tmp, pol, {"user": u, "order": order})
-            os.replace(tmp, path)
+            save_checkpoint(path, pol, {"user": u, "order": order})
         G, se, _ = evaluate_policy(task, pol, pop, ev.episodes, ev.horizon, seed=seed * 977 + 5000 + u)
         rows.append(
             {
@@ -506,8 +503,6 @@ def _claim_work_dir(work: Path, setting: dict) -> None:
 def _write_result(out: Path, name: str, result: dict, log: Log) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(result, indent=1))
     log(f"[{name}] {result['wall_time_s']:.0f}s -> {path}")
     return result

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_path
 from .config import POOL_PROFILES, PoolConfig, PPOConfig, to_dict
 from .data import Segments
 from .policy import ActorCritic
@@ -349,17 +350,15 @@ def write_compact(pool: Pool, path: Path | str) -> Path:
     if seg.start is None:
         raise ValueError(f"pool {pool.path} has no start states (built before builder version 3); rebuild it")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez_compressed(
-        tmp,
-        start=seg.start,
-        act=seg.act,
-        source=_present(seg.source, "source"),
-        velocity=segment_velocity(pool.full_features).astype(np.float32),
-        info=np.array(json.dumps({**pool.info, "compact": COMPACT_FORMAT})),
-    )
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        np.savez_compressed(
+            tmp,
+            start=seg.start,
+            act=seg.act,
+            source=_present(seg.source, "source"),
+            velocity=segment_velocity(pool.full_features).astype(np.float32),
+            info=np.array(json.dumps({**pool.info, "compact": COMPACT_FORMAT})),
+        )
     return path
 
 
@@ -400,11 +399,9 @@ def expand_compact(task: Task, compact: Path | str, out: Path | str, chunk: int 
     info = {k: v for k, v in info.items() if k != "compact"}
     info["expanded_from"] = Path(compact).name
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f"{out.stem}.{os.getpid()}.tmp.npz")
     arrays: dict[str, np.ndarray] = {"act": act, "source": source, "start": start, **full}
-    np.savez(tmp, info=np.array(json.dumps(info)), **arrays)  # type: ignore[arg-type]  # numpy's stub: **kwds vs allow_pickle
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        np.savez(tmp, info=np.array(json.dumps(info)), **arrays)  # type: ignore[arg-type]  # numpy stub: **kwds vs allow_pickle
     return out
 
 
@@ -499,20 +496,18 @@ def build_pool(
         "coverage_raw": raw_cov or kept,
         "coverage": kept,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(
-        tmp,
-        obs=seg.obs,
-        act=seg.act,
-        features=seg.features,
-        qpos=_present(seg.qpos, "qpos"),
-        qvel=_present(seg.qvel, "qvel"),
-        source=_present(seg.source, "source"),
-        start=_present(seg.start, "start"),
-        info=np.array(json.dumps(info)),
-    )
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        np.savez(
+            tmp,
+            obs=seg.obs,
+            act=seg.act,
+            features=seg.features,
+            qpos=_present(seg.qpos, "qpos"),
+            qvel=_present(seg.qvel, "qvel"),
+            source=_present(seg.source, "source"),
+            start=_present(seg.start, "start"),
+            info=np.array(json.dumps(info)),
+        )
     if progress:
         progress(1.0, f"pool written: {len(seg)} segments")
     return load_pool(task, path)

@@ -42,7 +42,7 @@ def load_results(directory: str | Path, random_order: list | None = None) -> lis
     if not d.is_dir():
         raise ValueError(f"{d} is not a directory of results (curripo run --out DIR)")
     runs = []
-    for p in sorted(d.glob("*.json")):
+    for p in sorted(x for x in d.glob("*.json") if not x.name.startswith(".")):  # not atomic_path temporaries
         try:
             r = json.loads(p.read_text())
         except json.JSONDecodeError as e:

@@ -27,7 +27,6 @@ import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .atomic import atomic_path
 from .config import BankConfig
 from .data import Preferences, Segments
 
@@ -622,10 +622,8 @@ def save_bank(
         "config": json.dumps(bank.config()),
         "meta": meta_json,
     }
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=metadata)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
 
 
 def load_bank(path: str | os.PathLike) -> tuple[RewardBank, BankStats | None, dict]:

@@ -22,7 +22,6 @@ killed run resumes at the next cell. ``transfer_figure`` draws one heatmap per v
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 from collections.abc import Callable
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from .atomic import atomic_write_text
 from .config import BankConfig, EvalConfig, PPOConfig, TeacherConfig, from_dict
 from .metrics import evaluate_policy
 from .policy import ActorCritic, load_checkpoint, save_checkpoint
@@ -115,9 +115,7 @@ def plastic_start(start: ActorCritic, ppo_cfg: PPOConfig, seed: int) -> ActorCri
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1))
 
 
 def run_transfer(
@@ -227,8 +225,7 @@ def run_transfer(
                     "seconds": seconds,
                 }
                 pol_path = out / "cells" / f"{key}.safetensors"
-                save_checkpoint(pol_path.with_name(pol_path.name + ".tmp"), r.policy, {"cell": key})
-                os.replace(pol_path.with_name(pol_path.name + ".tmp"), pol_path)
+                save_checkpoint(pol_path, r.policy, {"cell": key})
                 _atomic_json(pol_path.with_suffix(".json"), res)
                 log(
                     f"{key}: target {res['target']:g} m/s, G {res['G']:.3f}, velocity {res['velocity']:.2f}, "

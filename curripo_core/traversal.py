@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_text
 from .config import PPOConfig, _check
 from .policy import ActorCritic, load_checkpoint, save_checkpoint
 
@@ -349,17 +350,13 @@ class Traversal:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         doc = {"config": asdict(self.cfg), "state": self.state.to_dict()}
-        tmp = self.out_dir / "state.json.tmp"
-        tmp.write_text(json.dumps(doc, indent=1))
-        os.replace(tmp, self.out_dir / "state.json")
+        atomic_write_text(self.out_dir / "state.json", json.dumps(doc, indent=1))
 
     def _save_policy(self, index: int, policy: ActorCritic) -> str:
         name = self._ckpt_name(index)
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.out_dir / (name + ".tmp")
-            save_checkpoint(tmp, policy, {"wake_index": index})
-            os.replace(tmp, self.out_dir / name)
+            save_checkpoint(self.out_dir / name, policy, {"wake_index": index})
         return name
 
     def _load(self) -> None:
