@@ -1,0 +1,39 @@
+"""atomic_path: the target is replaced whole or not at all."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from curripo_core.atomic import atomic_path, atomic_write_text
+from curripo_core.config import PPOConfig
+from curripo_core.policy import load_checkpoint, make_pi0, save_checkpoint
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    path = tmp_path / "state.json"
+    atomic_write_text(path, "old")
+    with pytest.raises(RuntimeError), atomic_path(path) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("killed mid-write")
+    assert path.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["state.json"]
+
+
+def test_the_temporary_keeps_the_suffix_so_numpy_writes_where_it_is_told(tmp_path):
+    path = tmp_path / "sub" / "pool.npz"
+    with atomic_path(path) as tmp:
+        assert tmp.suffix == ".npz" and tmp.parent == path.parent
+        np.savez(tmp, a=np.arange(3))
+    np.testing.assert_array_equal(np.load(path)["a"], np.arange(3))
+    assert [p.name for p in path.parent.iterdir()] == ["pool.npz"]
+
+
+def test_save_checkpoint_replaces_a_checkpoint_whole(tmp_path):
+    path = tmp_path / "ckpt.safetensors"
+    a, b = make_pi0(5, 2, PPOConfig(), 0), make_pi0(5, 2, PPOConfig(), 1)
+    save_checkpoint(path, a, {"v": 1})
+    save_checkpoint(path, b, {"v": 2})
+    got, meta = load_checkpoint(path)
+    np.testing.assert_array_equal(got.theta, b.theta)
+    assert meta == {"v": 2} and [p.name for p in tmp_path.iterdir()] == ["ckpt.safetensors"]
