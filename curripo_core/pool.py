@@ -207,44 +207,65 @@ def pool_policies(task: Task, cfg: PoolConfig) -> list[tuple[float, float | None
     return out
 
 
-def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
-    """Train pool policy i (from ``init`` if given) and return its checkpoints' segments and the final policy."""
-    task_name, cfg_dict, i, init = args
-    task = get_task(task_name)
-    cfg = PoolConfig(**{**cfg_dict, "ppo": PPOConfig(**cfg_dict["ppo"])})
+def _pool_reward(task: Task, cfg: PoolConfig, i: int):
     target, energy = pool_policies(task, cfg)[i]
-    alive = 1.0 if task.env.terminates else 0.0
-    seed = cfg.seed + i
-    reward = target_speed_reward(target, alive_bonus=alive, energy_target=energy)
-    ppo = PPO(task, reward, cfg.ppo, seed=seed, init=init)
-    per_ckpt = max(1, cfg.steps_per_policy // cfg.n_checkpoints)
+    return target_speed_reward(target, alive_bonus=1.0 if task.env.terminates else 0.0, energy_target=energy)
+
+
+def _checkpoint_segments(task: Task, cfg: PoolConfig, policy: ActorCritic, i: int, k: int) -> list[Segments]:
+    """Checkpoint k of pool policy i: whole episodes at its own std, then one per exploration-noise std."""
     n_envs = max(1, -(-cfg.steps_per_checkpoint // cfg.episode_steps))
-    segs = []
-    for k in range(cfg.n_checkpoints):
-        ppo.learn(per_ckpt)
-        s = collect_segments(
-            task,
-            ppo.policy,
-            cfg.steps_per_checkpoint,
-            seed=10_000 * (i + 1) + k,
-            segment_len=cfg.segment_len,
-            n_envs=n_envs,
-        )
-        s.source = np.tile(np.array([[i, k]], np.int32), (len(s), 1))
-        segs.append(s)
-        for j, std in enumerate(cfg.noise_stds):  # one whole episode per exploration noise level
-            s = collect_segments(
+    s = collect_segments(
+        task, policy, cfg.steps_per_checkpoint, seed=10_000 * (i + 1) + k, segment_len=cfg.segment_len, n_envs=n_envs
+    )
+    segs = [s]
+    for j, std in enumerate(cfg.noise_stds):  # one whole episode per exploration noise level
+        segs.append(
+            collect_segments(
                 task,
-                ppo.policy,
+                policy,
                 cfg.episode_steps,
                 seed=10_000 * (i + 1) + 100 * (j + 1) + k,
                 segment_len=cfg.segment_len,
                 n_envs=1,
                 noise_std=std,
             )
-            s.source = np.tile(np.array([[i, k]], np.int32), (len(s), 1))
-            segs.append(s)
+        )
+    for s in segs:
+        s.source = np.tile(np.array([[i, k]], np.int32), (len(s), 1))
+    return segs
+
+
+def _pool_config(cfg_dict: dict) -> PoolConfig:
+    return PoolConfig(**{**cfg_dict, "ppo": PPOConfig(**cfg_dict["ppo"])})
+
+
+def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
+    """Train pool policy i alone (from ``init`` if given: the chained build); its segments and final policy."""
+    task_name, cfg_dict, i, init = args
+    task, cfg = get_task(task_name), _pool_config(cfg_dict)
+    ppo = PPO(task, _pool_reward(task, cfg, i), cfg.ppo, seed=cfg.seed + i, init=init)
+    segs = []
+    for k in range(cfg.n_checkpoints):
+        ppo.learn(max(1, cfg.steps_per_policy // cfg.n_checkpoints))
+        segs += _checkpoint_segments(task, cfg, ppo.policy, i, k)
     return segs, ppo.policy
+
+
+def _train_pool_group(args: tuple) -> dict[int, list[Segments]]:
+    """Train pool policies ``indices`` together in one BatchedPPO loop (policy i is bit for bit the one
+    ``_train_pool_policy`` trains alone: tests/core/test_pool.py) and return each one's segments."""
+    from .batched_ppo import BatchedPPO
+
+    task_name, cfg_dict, indices = args
+    task, cfg = get_task(task_name), _pool_config(cfg_dict)
+    b = BatchedPPO(task, [_pool_reward(task, cfg, i) for i in indices], cfg.ppo, seeds=[cfg.seed + i for i in indices])
+    out: dict[int, list[Segments]] = {i: [] for i in indices}
+    for k in range(cfg.n_checkpoints):
+        b.learn(max(1, cfg.steps_per_policy // cfg.n_checkpoints))
+        for i, policy in zip(indices, b.policies, strict=True):
+            out[i] += _checkpoint_segments(task, cfg, policy, i, k)
+    return out
 
 
 def concat(parts: list[Segments]) -> Segments:
@@ -531,21 +552,26 @@ def _train_policies(task: Task, cfg: PoolConfig, workers: int | None, progress: 
             parts.extend(segs)
             report(i + 1)
         return concat(parts)
-    jobs = [(task.name, to_dict(cfg), i, None) for i in range(len(specs))]
+    # batches of policies, two per worker (finer progress), each trained in one BatchedPPO loop
     workers = workers or min(2, os.cpu_count() or 1)
+    size = -(-len(specs) // (2 * workers))
+    jobs = [(task.name, to_dict(cfg), list(range(lo, min(len(specs), lo + size)))) for lo in range(0, len(specs), size)]
+    by_policy: dict[int, list[Segments]] = {}
     if workers > 1:
         import multiprocessing as mp
 
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         with mp.get_context("spawn").Pool(workers) as ex:
-            for done, (segs, _) in enumerate(ex.imap(_train_pool_policy, jobs), 1):
-                parts.extend(segs)
-                report(done)
+            for got in ex.imap_unordered(_train_pool_group, jobs):
+                by_policy.update(got)
+                report(len(by_policy))
     else:
-        for done, job in enumerate(jobs, 1):
-            parts.extend(_train_pool_policy(job)[0])
-            report(done)
+        for job in jobs:
+            by_policy.update(_train_pool_group(job))
+            report(len(by_policy))
+    for i in range(len(specs)):  # policy order, whatever order the batches finished in
+        parts.extend(by_policy[i])
     return concat(parts)
 
 

@@ -229,3 +229,19 @@ def test_a_shipped_pool_is_found_checked_and_refused_when_damaged(task, tmp_path
     compact.write_bytes(bytes(damaged))
     with pytest.raises(ValueError, match="damaged"):
         locate_pool(task, "tiny", tmp_path / "other")
+
+
+def test_policies_trained_together_are_bit_for_bit_the_policies_trained_alone():
+    """The builder trains its policies in BatchedPPO batches; the shipped pools were built one policy at
+    a time: each policy's segments must be the same either way (so pool keys stay valid)."""
+    from curripo_core.config import to_dict
+    from curripo_core.pool import _train_pool_group, _train_pool_policy
+
+    cfg = to_dict(POOL_PROFILES["tiny"])
+    together = _train_pool_group(("hc-1d", cfg, [1, 2]))  # a speed-only and an effort policy
+    for i in (1, 2):
+        alone, _ = _train_pool_policy(("hc-1d", cfg, i, None))
+        assert len(alone) == len(together[i])
+        for a, b in zip(alone, together[i]):
+            for f in ("obs", "act", "features", "qpos", "qvel", "source", "start"):
+                np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"policy {i} {f}")
