@@ -243,18 +243,10 @@ Name = Annotated[str, PField(min_length=1, max_length=200, pattern=NO_CONTROL)]
 
 
 class Problem(BaseModel):
-    """A refusal (every 4xx but 422, and 503): what went wrong, in words."""
+    """A refusal (every 4xx but 422, and 503): what went wrong, in words. A 422 has FastAPI's shape
+    (HTTPValidationError: a list of {loc, msg, type}), the service's own 422s too (``deps.unprocessable``)."""
 
     detail: str
-
-
-class ValidationProblem(BaseModel):
-    """One thing wrong with a request (the shape of FastAPI's validation errors, which the service's own
-    422 answers take too): where (``loc``), what (``msg``), of which kind (``type``)."""
-
-    loc: list[str | int]
-    msg: str
-    type: str
 
 
 TargetValue = Annotated[float, PField(ge=-100, le=100, allow_inf_nan=False)]

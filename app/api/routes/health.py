@@ -25,7 +25,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ...models import Job, utcnow
 from ...pool_state import PoolInfo
-from ..deps import CredDep, resolve_caller
+from ..deps import CredDep, refusals, resolve_caller
 
 log = logging.getLogger("curripo.health")
 MAX_AGE_S = 1.0  # an older snapshot is not served: the request checks now instead
@@ -183,7 +183,7 @@ async def health(request: Request, deep: bool = False) -> Response:
     return Response(body, media_type="application/json")
 
 
-@router.get("/metrics", response_class=Response)
+@router.get("/metrics", response_class=Response, responses=refusals(401, 403))
 def metrics(request: Request, cred: CredDep) -> Response:
     """Prometheus text: requests and latency histograms by route, jobs by status, workers. The admin
     token is needed unless the service is configured with ``CURRIPO_METRICS_PUBLIC=true``."""

@@ -1,0 +1,104 @@
+"""What every route takes: integers the database's columns hold, text without control characters, and
+the service's own 422 answers in the one documented shape (issue 12, defects 1, 3 and 7)."""
+
+from __future__ import annotations
+
+from conftest import ADMIN, auth, count, make_user
+
+from app.models import DB_INT_MAX, Job, Preference, User
+
+HUGE = (DB_INT_MAX + 1, 2**63, 2**64, 10**30)
+"""Beyond PostgreSQL's integer (2**31 - 1), beyond SQLite's (2**63 - 1), and beyond any."""
+
+
+def test_ids_beyond_an_integer_column_answer_422_never_500_on_both_databases(client):
+    """Path ids, offsets, a preference's query_id and training's user_ids: the example of the issue is
+    GET /jobs/2147483648 with the admin token on PostgreSQL, a 500 before."""
+    uid, tok = make_user(client)
+    admin, user = auth(ADMIN), auth(tok)
+    for n in HUGE:
+        for method, path, headers in (
+            ("GET", f"/users/{n}", admin),
+            ("GET", f"/jobs/{n}", admin),
+            ("POST", f"/jobs/{n}/cancel", admin),
+            ("GET", f"/traversals/{n}", admin),
+            ("GET", f"/segments/{n}", user),
+            ("GET", f"/checkpoints/{n}/weights", user),
+            ("GET", f"/users/{n}/label-link", admin),
+            ("GET", f"/users/{n}/policy", admin),
+            ("GET", f"/users/{n}/preferences", admin),
+            ("GET", f"/users/{n}/queries/next", user),
+            ("GET", f"/users/{uid}/preferences?offset={n}", admin),
+        ):
+            r = client.request(method, path, headers=headers)
+            assert r.status_code == 422, (method, path, r.status_code, r.text)
+        for path, body in (
+            (f"/users/{uid}/preferences", {"query_id": n, "choice": "a"}),
+            (f"/users/{uid}/preferences", {"items": [{"query_id": n, "choice": "a"}]}),
+            (f"/users/{n}/preferences", {"query_id": 1, "choice": "a"}),
+            (f"/users/{n}/act", {"observation": [0.0] * 17}),
+            ("/reward-models/train", {"user_ids": [n]}),
+            ("/reward-models/train", {"user_ids": [uid, n]}),
+        ):
+            r = client.post(path, json=body, headers=user if path.startswith("/users") else admin)
+            assert r.status_code == 422, (path, body, r.status_code, r.text)
+    for path in ("/users/0", "/jobs/-1", "/traversals/0"):  # no row has such an id either
+        assert client.get(path, headers=admin).status_code == 422, path
+    assert client.get(f"/jobs/{DB_INT_MAX}", headers=admin).status_code == 404  # the largest id is just unknown
+    assert client.get(f"/users/{DB_INT_MAX}", headers=admin).status_code == 404
+    assert count(client, Preference) == 0 and count(client, Job) == 0
+
+
+def test_every_id_input_of_the_openapi_document_declares_the_integer_columns_bounds(client):
+    doc = client.get("/openapi.json").json()
+    ids = []
+    for path, ops in doc["paths"].items():
+        for op in ops.values():
+            for p in op.get("parameters", []):
+                if p["name"].endswith("_id") or p["name"] == "offset":
+                    ids.append((path, p["name"], p["schema"]))
+    assert len(ids) >= 14, ids
+    for path, name, schema in ids:
+        assert schema["type"] == "integer" and schema["maximum"] == DB_INT_MAX, (path, name, schema)
+        assert schema["minimum"] == (0 if name == "offset" else 1), (path, name, schema)
+    schemas = doc["components"]["schemas"]
+    assert schemas["PreferenceItem"]["properties"]["query_id"]["maximum"] == DB_INT_MAX
+    assert schemas["TrainBody"]["properties"]["user_ids"]["anyOf"][0]["items"]["maximum"] == DB_INT_MAX
+
+
+def test_a_labelling_code_that_is_not_url_safe_base64_is_refused_with_422(client):
+    for code in ("\u0000" * 10, "abcdefgh\n", "é" * 10, "a b c d e f", "<script>x"):
+        r = client.post("/label/session", json={"code": code})
+        assert r.status_code == 422, (code, r.text)
+    r = client.post(
+        "/label/session", content=b'{"code": "\\ud800abcdefgh"}', headers={"Content-Type": "application/json"}
+    )
+    assert r.status_code == 422, r.text  # a lone surrogate (unhashable): 422, not 500
+    assert client.post("/label/session", json={"code": "a" * 20}).status_code == 401  # well-formed, unknown
+
+
+def test_the_services_own_422s_take_the_shape_of_fastapis_validation_errors(client):
+    """One documented shape for every 422: {"detail": [{"loc": [...], "msg": "...", "type": "..."}]}, also
+    where the check needs the task, the policy or the database (not a model)."""
+    uid, tok = make_user(client)
+    answers = [
+        client.post(
+            "/users",
+            json={"name": "bot", "scripted": {"target": [1.0, 2.0], "eta": [0.5, 1.0], "bandwidth": 1.0}},
+            headers=auth(ADMIN),
+        ),
+        client.post("/reward-models/train", json={"user_ids": [uid]}, headers=auth(ADMIN)),
+        client.post("/reward-models/train", json={}, headers=auth(ADMIN)),
+        client.post("/traversals", json={"params": {"beta": 101.0}}, headers=auth(ADMIN)),
+        client.post(f"/users/{uid}/preferences", json={"items": []}, headers=auth(tok)),
+        client.post(f"/users/{uid}/preferences", json={"query_id": 1}, headers=auth(tok)),
+        client.post("/users", json={"name": "a\u0000b"}, headers=auth(ADMIN)),
+    ]
+    for r in answers:
+        assert r.status_code == 422, r.text
+        errors = r.json()["detail"]
+        assert isinstance(errors, list) and errors, r.text
+        for e in errors:
+            assert isinstance(e["loc"], list) and e["loc"][0] in ("body", "query", "path"), r.text
+            assert isinstance(e["msg"], str) and isinstance(e["type"], str), r.text
+    assert count(client, User) == 1
