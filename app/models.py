@@ -600,12 +600,19 @@ class PageStatus(BaseModel):
 
 
 class PageCamera(BaseModel):
+    """viser's initial camera (open: the page's scene settings grow with it)."""
+
+    model_config = ConfigDict(extra="allow")
     position: list[float]
     look_at: list[float]
     up: list[float]
+    fov: float | None = None
 
 
 class PageQuery(PageStatus):
+    """The next pair and how to show it (open: what the page needs to show a pair may grow)."""
+
+    model_config = ConfigDict(extra="allow")
     query_id: int
     segments: list[int] = PField(description="[a, b]: a plays in the left lane, b in the right")
     task: str

@@ -1,4 +1,5 @@
-"""Annotated dependencies: the database session, the caller (admin or a user), the runtime."""
+"""Annotated dependencies: the database session, the caller (admin or a user) and who may act as a user;
+the service's own 422 (``unprocessable``) and the refusals a route declares (``refusals``)."""
 
 from __future__ import annotations
 
