@@ -130,6 +130,9 @@ def simulate_cmd(
         f"({res['stages']} stages, stop: {res['stop_reason']}, {res['env_steps']:,} env steps, "
         f"{res['wall_time_s']:.0f} s)"
     )
+    if res.get("stop_detail"):
+        warn = "WARNING: the traversal ran no stage; every user is served pi_0. " if res["stages"] == 0 else ""
+        typer.echo(f"{warn}stop: {res['stop_detail']}")
     ag = res.get("agreement")
     if ag:
         typer.echo(

@@ -219,6 +219,7 @@ class Executors:
                 s.add(row)
             trav = _traversal_row(s, tid)
             trav.status, trav.stop_reason = JobStatus.succeeded, res.state.stop_reason
+            trav.stop_detail = (res.state.stop_detail or "")[:500] or None
             trav.stage_count, trav.env_steps, trav.finished_at = len(res.wake) - 1, res.state.steps_used, utcnow()
             s.add(trav)
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
@@ -226,6 +227,7 @@ class Executors:
         return {
             "traversal_id": tid,
             "stop_reason": res.state.stop_reason,
+            "stop_detail": res.state.stop_detail,
             "stages": len(res.wake) - 1,
             "env_steps": res.state.steps_used,
         }

@@ -187,6 +187,8 @@ class TraversalRun(SQLModel, table=True):
     user_ids: list = Field(default_factory=list, sa_column=Column(JSON, nullable=False))
     bank_path: str | None = Field(default=None, max_length=500)
     stop_reason: str | None = Field(default=None, max_length=32)
+    stop_detail: str | None = Field(default=None, max_length=500)
+    """why the traversal stopped, in words (the core's ``stop_explained``); says "no stage ran" if so."""
     stage_count: int = 0
     env_steps: int = 0
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
@@ -459,6 +461,8 @@ class TraversalSummary(BaseModel):
     stage_count: int
     env_steps: int
     stop_reason: str | None
+    stop_detail: str | None = None
+    """why it stopped, in words; a traversal that ran no stage serves every user pi_0 and says so here."""
 
 
 class CompetenceCell(BaseModel):

@@ -154,6 +154,7 @@ def simulate(
         **welfare(G),
         "traversal_id": r["traversal_id"],
         "stop_reason": trav["stop_reason"],
+        "stop_detail": trav.get("stop_detail"),
         "stages": trav["stage_count"],
         "env_steps": trav["env_steps"],
         "per_user": served,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from conftest import ADMIN, TINY, auth, count, label, make_user, train_and_traverse
+from conftest import ADMIN, TINY, auth, count, label, make_user, run_worker, train_and_traverse
 from sqlmodel import Session, col, select
 
 from app.models import Checkpoint, Competence, Job, TraversalParams, TraversalRun, attribute_docs
@@ -154,3 +154,23 @@ def test_traversal_over_scripted_users_stores_g_of_every_checkpoint_and_reports_
     pop = Population(targets=[[0.0], [1.0]], eta=[[0.5], [0.5]], b=[1.0, 1.0], task="hc-1d")
     again = checkpoint_g(get_task("hc-1d"), policy, pop, TINY["probe_steps"], tid, last.wake_index)
     np.testing.assert_array_equal(again, g[cks.index(last.id), cols])
+
+
+def test_a_traversal_that_runs_no_stage_says_so_in_its_answer_and_closest_lets_it_start(client):
+    """Nobody admissible (c_lo = 1): the traversal stops at pi_0 and its answer says, in words, that no
+    stage ran and why; on_empty = "closest" starts it anyway."""
+    uid, tok = make_user(client, "far")
+    label(client, uid, tok, 6, 4.0)
+    tid = train_and_traverse(client, {**TINY, "c_lo": 1.0, "c_stop": 1.0})
+    t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    assert t["status"] == "succeeded" and t["stage_count"] == 0 and t["stop_reason"] == "no_candidate"
+    assert t["stop_detail"].startswith("no stage ran: ") and "below c_lo 1" in t["stop_detail"]
+    listed = client.get("/traversals", headers=auth(ADMIN)).json()
+    assert listed[0]["id"] == tid and listed[0]["stop_detail"] == t["stop_detail"]
+    r = client.post(
+        "/traversals", json={"params": {**TINY, "c_lo": 1.0, "c_stop": 1.0, "on_empty": "closest"}}, headers=auth(ADMIN)
+    )
+    assert r.status_code == 202, r.text
+    run_worker(client)
+    t2 = client.get(f"/traversals/{r.json()['traversal_id']}", headers=auth(ADMIN)).json()
+    assert t2["stage_count"] >= 1 and not t2["stop_detail"].startswith("no stage ran")

@@ -118,6 +118,7 @@ def traversal_summary(session: Session, trav: TraversalRun) -> TraversalSummary:
         stage_count=trav.stage_count,
         env_steps=trav.env_steps,
         stop_reason=trav.stop_reason,
+        stop_detail=trav.stop_detail,
     )
 
 
