@@ -4,8 +4,8 @@ A grid of single CurriPO stages (Eq. stage, ``stage_steps`` PPO steps on one use
 reward) over
 
 * **start points**: pi_0; a *slow* checkpoint (pi_0's stage for a ``slow_target`` = 0 m/s user: the
-  converged standing policy that trapped later stages); *running* checkpoints (pi_0's stages for the
-  1, 2 and 3 m/s users, i.e. RM policies of those users);
+  converged standing policy that trapped later stages); *running* checkpoints near 1, 2 and 3 m/s (of
+  the stages from pi_0, i.e. RM policies, the one whose measured velocity is nearest each speed);
 * **target users** at ``targets`` m/s (HalfCheetah 1..5), whose reward models are fitted on oracle
   labels over the shipped pool (the same bank recipe as every run);
 * **stage variants** (``VARIANTS``): ``paper`` (beta = 0.01 KL to the stage's frozen start),
@@ -57,7 +57,8 @@ class TransferConfig:
     slow_target: float = 0.0
     """the user whose stage from pi_0 makes the slow start point."""
     running: tuple[float, ...] = (1.0, 2.0, 3.0)
-    """targets whose pi_0 stage (paper variant) is a running start point; each must be in ``targets``."""
+    """speeds of the running start points: each is the round-1 policy (a stage from pi_0, paper or beta0)
+    whose measured velocity is nearest (``starts`` in the result says which and how fast it runs)."""
     variants: tuple[str, ...] = VARIANTS
     beta: float = 0.01
     """KL weight of the anchored variants (TraversalConfig.beta's default)."""
@@ -73,8 +74,8 @@ class TransferConfig:
         bad = sorted(set(self.variants) - set(VARIANTS))
         if bad:
             raise ValueError(f"unknown variant(s) {bad}; choose from {', '.join(VARIANTS)}")
-        if not set(self.running) <= set(self.targets):
-            raise ValueError(f"running starts {self.running} must be among the targets {self.targets}")
+        if len(set(self.running)) != len(self.running) or any(not 0.0 <= c <= 20.0 for c in self.running):
+            raise ValueError(f"running start speeds {self.running} must be distinct, in [0, 20] m/s")
         if self.stage_steps < 2048:
             raise ValueError("stage_steps must be at least one rollout (2048)")
 
@@ -179,6 +180,15 @@ def run_transfer(
             todo = [sp for sp in specs if sp[2] == variant and f"{sp[0]}-u{sp[1]}-{sp[2]}" not in cells]
             if not todo:
                 continue
+            state_dir = out / f"batch-{tag}-{variant}"
+            members = state_dir / "cells.json"  # the batch's runs, in order, fixed when it began
+            if members.exists():  # resuming (perhaps killed while its cells were being written)
+                keys = json.loads(members.read_text())
+                todo = [sp for sp in specs if f"{sp[0]}-u{sp[1]}-{sp[2]}" in keys]
+                todo.sort(key=lambda sp: keys.index(f"{sp[0]}-u{sp[1]}-{sp[2]}"))
+            else:
+                state_dir.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(members, json.dumps([f"{s_}-u{u_}-{v_}" for s_, u_, v_, _ in todo]))
             beta = 0.0 if variant == "beta0" else cfg.beta
             inits = [
                 plastic_start(starts[s_], ppo_cfg, seed=cfg.seed * 1000 + i_) if variant == "plastic" else starts[s_]
@@ -186,7 +196,6 @@ def run_transfer(
             ]
             refs: list[ActorCritic | None] = [None if variant == "beta0" else starts[s_] for s_, _, _, _ in todo]
             t0 = time.perf_counter()
-            state_dir = out / f"batch-{tag}-{variant}"
             results = train_batched(
                 task,
                 [user_reward(bank, stats, u_) for _, u_, _, _ in todo],
@@ -200,6 +209,8 @@ def run_transfer(
             seconds = round((time.perf_counter() - t0) / len(todo), 1)
             for (start_name, user, _, index), r in zip(todo, results, strict=True):
                 key = f"{start_name}-u{user}-{variant}"
+                if key in cells:  # written before a kill
+                    continue
                 G, se, info = evaluate_policy(
                     task,
                     r.policy,
@@ -251,8 +262,13 @@ def run_transfer(
         for user in range(len(cfg.speeds)):
             cells[f"{PI0}-u{user}-plastic"] = {**cells[f"{PI0}-u{user}-paper"], "variant": "plastic"}
     starts[SLOW] = cells[f"{PI0}-u0-paper"]["_policy"]
+    source = {SLOW: f"{PI0}-u0-paper"}
+    # a running start at c m/s: the round-1 policy whose measured velocity is nearest c (a user's RM
+    # policy need not run at that user's speed: it is the gait, not the label, that makes a start)
+    pool_of_starts = [k for k in cells if k != source[SLOW] and not k.endswith("-plastic")]
     for c in cfg.running:
-        starts[f"run{c:g}"] = cells[f"{PI0}-u{cfg.speeds.index(c)}-paper"]["_policy"]
+        key = min(pool_of_starts, key=lambda k: (abs(cells[k]["velocity"] - c), k))
+        starts[f"run{c:g}"], source[f"run{c:g}"] = cells[key]["_policy"], key
     # round 2: every warm start x target x variant
     specs = []
     for start_name in cfg.start_names()[1:]:
@@ -263,8 +279,8 @@ def run_transfer(
     run_cells(specs, "warm")
     start_info = {}
     for name in cfg.start_names()[1:]:
-        src = cells[f"{PI0}-u{0 if name == SLOW else cfg.speeds.index(float(name[3:]))}-paper"]
-        start_info[name] = {"velocity": src["velocity"], "std": src["std"], "G_all": src["G_all"]}
+        src = cells[source[name]]
+        start_info[name] = {"cell": source[name], "velocity": src["velocity"], "std": src["std"], "G_all": src["G_all"]}
     result = {
         "config": setting,
         "users": list(cfg.speeds),

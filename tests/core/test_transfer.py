@@ -51,13 +51,16 @@ def test_the_grid_has_every_start_target_and_variant(grid):
     assert {c["steps"] for c in res["cells"]} == {2048}
 
 
-def test_the_slow_and_running_starts_are_pi0s_stages_for_those_users(grid):
+def test_the_slow_start_is_pi0s_stage_for_the_slow_user_and_a_running_start_the_nearest_speed(grid):
     out, res = grid
     slow, _ = load_checkpoint(out / "cells" / "pi0-u0-paper.safetensors")
-    run1, _ = load_checkpoint(out / "cells" / "pi0-u1-paper.safetensors")
-    assert res["starts"]["slow"]["velocity"] == next(
-        c["velocity"] for c in res["cells"] if (c["start"], c["user"], c["variant"]) == ("pi0", 0, "paper")
-    )
+    assert res["starts"]["slow"]["cell"] == "pi0-u0-paper"
+    round1 = {f"pi0-u{c['user']}-{c['variant']}": c["velocity"] for c in res["cells"] if c["start"] == "pi0"}
+    key = res["starts"]["run1"]["cell"]
+    assert key != "pi0-u0-paper" and not key.endswith("plastic")
+    others = [v for k, v in round1.items() if k != "pi0-u0-paper" and not k.endswith("plastic")]
+    assert abs(round1[key] - 1.0) == min(abs(v - 1.0) for v in others)
+    run1, _ = load_checkpoint(out / "cells" / f"{key}.safetensors")
     # a stage from a start with beta > 0 stays close to it: its KL to the start is small but not zero
     kl = [c["kl_ref"] for c in res["cells"] if c["start"] == "slow" and c["variant"] == "paper"]
     assert all(k is not None and 0 < k < 1 for k in kl)
@@ -99,7 +102,7 @@ def test_the_config_refuses_unknown_variants_and_running_starts_outside_the_targ
     with pytest.raises(ValueError, match="variant"):
         TransferConfig(variants=("paper", "bogus"))
     with pytest.raises(ValueError, match="running"):
-        TransferConfig(targets=(1.0, 2.0), running=(3.0,))
+        TransferConfig(running=(1.0, 1.0))
 
 
 def test_a_batched_cell_is_the_separate_stage_its_seed_start_and_anchor_say(grid):
@@ -124,3 +127,24 @@ def test_a_batched_cell_is_the_separate_stage_its_seed_start_and_anchor_say(grid
     )
     cell, _ = load_checkpoint(out / "cells" / "slow-u1-paper.safetensors")
     np.testing.assert_array_equal(cell.theta, r.policy.theta)
+
+
+def test_a_grid_killed_while_writing_a_batchs_cells_resumes_to_the_same_result(grid, data_dir, tmp_path):
+    """A kill between two cells of one batch leaves the batch's state; the rerun finishes that batch
+    (only the cells not yet written) and the grid comes out as an unbroken run's."""
+    _, unbroken = grid
+    out = tmp_path / "killed"
+    written = []
+
+    def killing_log(msg: str) -> None:
+        if msg.startswith("pi0-u"):
+            written.append(msg)
+            if len(written) == 2:
+                raise KeyboardInterrupt("killed after the second cell of the first batch")
+
+    with pytest.raises(KeyboardInterrupt):
+        run_transfer(TINY, out, data_dir, log=killing_log)
+    assert (out / "batch-scratch-paper" / "cells.json").exists()
+    again = run_transfer(TINY, out, data_dir, log=lambda m: None)
+    assert again["grid"] == unbroken["grid"]
+    assert not any(p.name.startswith("batch-") for p in out.iterdir())
