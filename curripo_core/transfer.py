@@ -325,7 +325,7 @@ def transfer_figure(result: dict, path: Path | str) -> Path:
 
     grid = result["grid"]
     fig, axes = plt.subplots(1, len(grid), figsize=(4.2 * len(grid), 3.6), squeeze=False)
-    for ax, (variant, g) in zip(axes[0], grid.items()):
+    for n, (ax, (variant, g)) in enumerate(zip(axes[0], grid.items())):
         G = np.array(g["G"])
         im = ax.imshow(G, vmin=0.0, vmax=1.0, cmap="viridis")
         for i in range(G.shape[0]):
@@ -334,7 +334,8 @@ def transfer_figure(result: dict, path: Path | str) -> Path:
                 txt = f"{G[i, j]:.2f}" if i == 0 else f"{G[i, j]:.2f}\n{gain:+.2f}"
                 ax.text(j, i, txt, ha="center", va="center", fontsize=7, color="white" if G[i, j] < 0.6 else "black")
         ax.set_xticks(range(len(g["targets"])), [f"{t:g}" for t in g["targets"]])
-        ax.set_yticks(range(len(g["starts"])), g["starts"])
+        speed = {name: f" ({info['velocity']:.2f} m/s)" for name, info in result.get("starts", {}).items()}
+        ax.set_yticks(range(len(g["starts"])), [f"{s}{speed.get(s, '')}" for s in g["starts"]] if n == 0 else [])
         ax.set_xlabel("target user (m/s)")
         ax.set_title(f"{variant}: G after one stage\n(+/- vs the stage from pi0)", fontsize=9)
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="G of the target user")
