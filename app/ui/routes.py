@@ -19,7 +19,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Cookie, Depends, HTTPException, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse
-from sqlmodel import Session, select
+from sqlmodel import Session, col, select
 
 from ..api.deps import BODY, AdminDep, SessionDep, hash_token, refusals
 from ..crud import draw_query, store_answers, user_public
@@ -41,7 +41,7 @@ from ..models import (
     as_utc,
     utcnow,
 )
-from .scene import CAMERA, client_index, playback
+from .scene import ASPECT, LANES, client_index, framing, playback
 
 STATIC = Path(__file__).resolve().parent.parent.parent / "static"
 COOKIE = "curripo_label"
@@ -73,6 +73,9 @@ def open_session(body: SessionBody, request: Request, response: Response, sessio
     link = session.exec(select(LabelLink).where(LabelLink.code_hash == hash_token(body.code))).first()
     if link is None or as_utc(link.expires_at) < utcnow():
         raise HTTPException(401, "this labelling link is unknown or has expired; ask the operator for a new one")
+    user = session.get(User, link.user_id)
+    if link.id is None or user is None:  # a stored link has an id, and its user (foreign key)
+        raise HTTPException(401, "this labelling link is unknown or has expired; ask the operator for a new one")
     st = request.app.state.settings
     token = secrets.token_urlsafe(32)
     expires = utcnow() + timedelta(days=st.label_session_days)
@@ -90,19 +93,27 @@ def open_session(body: SessionBody, request: Request, response: Response, sessio
         path="/label",
         secure=secure,
     )
-    return {"user_id": link.user_id, "name": session.get(User, link.user_id).name}
+    return {"user_id": link.user_id, "name": user.name}
 
 
 def label_user(session: SessionDep, curripo_label: Annotated[str | None, Cookie()] = None) -> User:
     if not curripo_label:
         raise HTTPException(401, "no labelling session: open the link the operator gave you")
     ls = session.exec(select(LabelSession).where(LabelSession.token_hash == hash_token(curripo_label))).first()
-    if ls is None or as_utc(ls.expires_at) < utcnow():
+    user = None if ls is None or as_utc(ls.expires_at) < utcnow() else session.get(User, ls.user_id)
+    if user is None:
         raise HTTPException(401, "this labelling session is unknown or has expired; open your link again")
-    return session.get(User, ls.user_id)
+    return user
 
 
 LabelUser = Annotated[User, Depends(label_user)]
+
+
+def _uid(user: User) -> int:
+    """A stored user's id (a row read back from the database always has one)."""
+    if user.id is None:
+        raise HTTPException(500, "a labelling session points at a user without an id")
+    return user.id
 
 
 # -- the page's API (cookie) -----------------------------------------------------------------------
@@ -121,23 +132,26 @@ def _status(session: Session, user: User) -> dict:
 @router.get("/label/api/next", response_model=PageQuery, responses=refusals(401, 409, 503))
 def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
     """This user's oldest unanswered pair, else a new one; with the scene to play and how fast."""
-    answered = select(Preference.query_id).where(Preference.user_id == user.id)
+    uid = _uid(user)
+    answered = select(Preference.query_id).where(Preference.user_id == uid)
     q = session.exec(
-        select(PairQuery).where(PairQuery.user_id == user.id, PairQuery.id.not_in(answered)).order_by(PairQuery.id)
+        select(PairQuery)
+        .where(PairQuery.user_id == uid, col(PairQuery.id).not_in(answered))
+        .order_by(col(PairQuery.id))
     ).first()
     if q is None:
-        q = draw_query(request, session, user.id)
+        q = draw_query(request, session, uid)
     pool = request.app.state.pool.get()
     task = pool.task
-    renderer = request.app.state.scenes
-    pb = playback(float(renderer.model(task).opt.timestep) * task.env.frame_skip, pool.segments.length)
+    model = request.app.state.scenes.model(task)
+    pb = playback(float(model.opt.timestep) * task.env.frame_skip, pool.segments.length)
     return {
         "query_id": q.id,
         "segments": [q.seg_a, q.seg_b],
         "task": task.name,
         "scene_url": f"/label/scenes/{q.id}.viser",
         "slowdown": pb.slowdown,
-        "camera": CAMERA,
+        "camera": framing(model).camera,  # the field of view comes with the recording
         **_status(session, user),
     }
 
@@ -147,7 +161,7 @@ def page_answer(body: AnswerBody, session: SessionDep, user: LabelUser) -> dict:
     """The person's answer, stored as a preference row like any other (left = a, right = b). Only a
     JSON body is read (FastAPI refuses others with 422), which a cross-site form cannot send; the
     cookie is SameSite=Strict besides."""
-    store_answers(session, user.id, [PreferenceItem(query_id=body.query_id, choice=body.choice)])
+    store_answers(session, _uid(user), [PreferenceItem(query_id=body.query_id, choice=body.choice)])
     return _status(session, user)
 
 
@@ -165,7 +179,10 @@ def page_scene(query_id: DbId, request: Request, session: SessionDep, user: Labe
     q = session.get(PairQuery, query_id)
     if q is None or q.user_id != user.id:
         raise HTTPException(404, f"query {query_id} not found")
-    segs = [session.get(Segment, q.seg_a), session.get(Segment, q.seg_b)]
+    seg_a, seg_b = session.get(Segment, q.seg_a), session.get(Segment, q.seg_b)
+    if seg_a is None or seg_b is None:  # segments are never deleted; a foreign key holds them
+        raise HTTPException(404, f"query {query_id}'s segments are gone")
+    segs = [seg_a, seg_b]
     state = request.app.state
     pool = state.pool.get()
     if pool is None or pool.segments.qpos is None:
@@ -189,9 +206,21 @@ CSP = (
 PAGE_HEADERS = {"Content-Security-Policy": CSP, "Referrer-Policy": "no-referrer", "X-Content-Type-Options": "nosniff"}
 
 
+def page_values() -> dict[str, str]:
+    """What label.html's ``{{name}}`` placeholders stand for: each lane's colour and its name from
+    ``scene.LANES`` (the colour the robot is drawn in), and the scene's least width / height."""
+    out = {"aspect": f"{ASPECT:g}"}
+    for lane, spec in LANES.items():
+        out[f"{lane}_rgb"], out[f"{lane}_colour"] = spec.css, spec.colour
+    return out
+
+
 @router.get("/label", response_class=HTMLResponse, include_in_schema=False)
 def label_page() -> HTMLResponse:
-    return HTMLResponse((STATIC / "label.html").read_text(), headers={**PAGE_HEADERS, "Cache-Control": "no-store"})
+    html = (STATIC / "label.html").read_text()
+    for name, value in page_values().items():
+        html = html.replace("{{" + name + "}}", value)
+    return HTMLResponse(html, headers={**PAGE_HEADERS, "Cache-Control": "no-store"})
 
 
 @router.get("/label/viser/", include_in_schema=False)

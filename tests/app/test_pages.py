@@ -4,6 +4,8 @@ Screenshots go to docs/screenshots/ (the ones the docs show are from a test run)
 
 from __future__ import annotations
 
+import colorsys
+import io
 import re
 import shutil
 import socket
@@ -16,6 +18,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import ADMIN, auth
+from PIL import Image
 from sqlmodel import Session, select
 
 from app.executors import Executors
@@ -24,7 +27,7 @@ from app.main import create_app
 from app.models import LabelSession, PairQuery
 from app.pool_state import PoolState
 from app.settings import Settings
-from app.ui.scene import node_names
+from app.ui.scene import LANES, node_names
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
@@ -131,6 +134,75 @@ def prefs(live, user_id: int) -> list[tuple[int, str]]:
     return [(p["query_id"], p["choice"]) for p in r.json()]
 
 
+def dismiss_webgl_note(frame) -> None:
+    """viser's client says so when WebGL runs in software (headless here: no GPU); not the page's."""
+    note = frame.get_by_text("Software WebGL rendering detected")
+    try:
+        note.wait_for(timeout=3000)
+    except Exception:  # playwright's TimeoutError: no note this time
+        return
+    frame.locator(".mantine-Notification-root button").first.click()
+    note.wait_for(state="hidden", timeout=5000)
+
+
+def lane_pixels(png: bytes) -> dict[str, tuple[float, float]]:
+    """Per lane: the share of the picture's pixels drawn in that lane's colour, and where they sit
+    across it (mean x, 0 = left edge, 1 = right edge). A pixel counts when its hue is within 15 degrees
+    of the colour's and it is saturated: lit or in shade, but not the grey floor nor the white sky."""
+    hsv = np.asarray(Image.open(io.BytesIO(png)).convert("RGB").convert("HSV"), dtype=float)
+    hue, sat, val = hsv[..., 0] * 360 / 256, hsv[..., 1] / 255, hsv[..., 2] / 255
+    xs = np.broadcast_to(np.linspace(0, 1, hsv.shape[1]), hue.shape)
+    out = {}
+    for lane, spec in LANES.items():
+        h = colorsys.rgb_to_hsv(*(c / 255 for c in spec.rgb))[0] * 360
+        near = (np.abs((hue - h + 180) % 360 - 180) <= 15) & (sat >= 0.45) & (val >= 0.2)
+        out[lane] = (float(near.mean()), float(xs[near].mean()) if near.any() else float("nan"))
+    return out
+
+
+def test_each_robot_is_drawn_in_its_lane_colour(live, browser):
+    """What a person sees: the page names each lane's colour (from scene.LANES), and while the pair plays
+    each robot covers at least 1 % of the scene in that colour, the LEFT one on the left. The page's
+    picture for docs/labelling.md is taken here, the module's first test: in this headless Chromium
+    (software WebGL), viser's in-canvas text (the lanes' names, the ruler's numbers) draws in the first
+    scene opened and in later pairs on the same page, but often not in scenes other tests open later."""
+    _, _, link = new_user(live, "lena")
+    ctx, page = open_page(browser, link)
+    try:
+        assert "{{" not in page.content()  # every placeholder of label.html filled in by the server
+        for lane, cls in (("left", "l"), ("right", "r")):
+            spec = LANES[lane]
+            assert f"{lane.upper()} lane ({spec.colour})" in page.inner_text(f".legend .{cls}")
+            assert page.eval_on_selector(f".legend .{cls}", "e => getComputedStyle(e).color") == spec.css
+            assert page.eval_on_selector(f"#{lane}", "e => getComputedStyle(e).color") == spec.css
+        frame, _ = scene_frame(page, live)
+        dismiss_webgl_note(frame)
+        canvas = frame.locator("canvas").first
+        box = canvas.bounding_box()
+        assert box is not None and box["width"] / box["height"] >= 2.0  # the width the camera is framed for
+        shares = []
+        for _ in range(3):  # a moment apart, while the robots run
+            page.wait_for_timeout(400)
+            shares.append(lane_pixels(canvas.screenshot()))
+        for lane in LANES:
+            low = min(s[lane][0] for s in shares)
+            assert low >= 0.01, (lane, shares)
+        assert all(s["left"][1] < 0.5 < s["right"][1] for s in shares), shares  # LEFT on the left
+        # the lanes' names over the robots are text drawn in the canvas once its font has loaded (slow in
+        # software WebGL; nothing in the DOM to wait for): the picture for the docs waits for dark text
+        # pixels up there, where nothing else is dark and grey
+        for _ in range(40):
+            top = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("HSV"), dtype=float)
+            top = top[: top.shape[0] * 2 // 5]
+            if ((top[..., 2] < 90) & (top[..., 1] < 60)).sum() > 40:
+                break
+            page.wait_for_timeout(500)
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SHOTS / "label-page.png"))
+    finally:
+        ctx.close()
+
+
 def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
     uid, _, link = new_user(live, "ann")
     ctx, page = open_page(browser, link)
@@ -142,16 +214,10 @@ def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
         qid = int(page.get_attribute("body", "data-query-id"))
         frame, expected = scene_frame(page, live)
         # the robot: every geom of the MuJoCo model in both lanes (7 capsules + the floor for HalfCheetah)
-        assert {"/left/torso/torso", "/right/torso/torso", "/right/ffoot/ffoot", "/floor/floor"} <= set(expected)
+        assert {"/left/torso/torso", "/right/torso/torso", "/right/ffoot/ffoot", "/left/floor/floor"} <= set(expected)
         state = frame.evaluate("() => Object.keys(window.__viserSceneTree.getState())")
         assert set(expected) <= set(state)
         assert page.inner_text("#answered") == "answered: 0"
-        note = frame.get_by_text("Software WebGL rendering detected")  # headless here: no GPU; not the page's
-        if note.count():
-            frame.locator(".mantine-Notification-root button").first.click()
-        page.wait_for_timeout(700)  # let a few frames play before the picture
-        SHOTS.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(SHOTS / "label-page.png"))
 
         page.click("#left")
         page.wait_for_function(f"() => document.body.dataset.queryId && document.body.dataset.queryId !== '{qid}'")
