@@ -12,9 +12,8 @@ RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 COPY pyproject.toml README.md ./
 COPY curripo_core ./curripo_core
 COPY app ./app
-COPY static ./static
-# editable: app/ finds static/ beside it, as in the repository (app/migrations ships inside app/)
-RUN pip install -e .
+# the pages (app/static) and the migrations (app/migrations) are package data: a plain install serves
+RUN pip install .
 
 VOLUME /data
 EXPOSE 8000

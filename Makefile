@@ -37,6 +37,7 @@ browser:
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 ## the test suite (CI): lint first, then the tests; under 10 minutes on 2 cores
 test: $(STAMP) browser lint

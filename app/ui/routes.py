@@ -43,7 +43,8 @@ from ..models import (
 )
 from .scene import ASPECT, LANES, client_index, framing, playback
 
-STATIC = Path(__file__).resolve().parent.parent.parent / "static"
+STATIC = Path(__file__).resolve().parent.parent / "static"
+"""the pages, inside the package (package data), so an installed wheel serves them too."""
 COOKIE = "curripo_label"
 
 router = APIRouter(include_in_schema=True, tags=["labelling page"])
