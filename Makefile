@@ -33,7 +33,7 @@ browser:
 	  apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 && \
 	  apt-get install -y -q chromium >/dev/null 2>&1; } || echo "chromium could not be installed: browser tests will skip"; }
 
-## lint, format and types: ruff and mypy, configured in pyproject.toml (mypy's cache keeps it to seconds)
+## lint, format and types: ruff and mypy, configured in pyproject.toml (mypy: ~20 s cold, seconds with its cache)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .

@@ -240,6 +240,12 @@ def run_baseline_method(
             continue
         t1 = time.perf_counter()
         state_dir = work / f"batch_{lo:03d}"
+        members = state_dir / "users.json"  # the batch's users, fixed when it began
+        if members.exists():  # resuming, perhaps killed while its users' policies were being saved
+            batch = json.loads(members.read_text())
+        else:
+            state_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(members, json.dumps(batch))
         results = train_batched(
             task,
             [user_reward(bank, stats, u) for u in batch],
@@ -250,6 +256,8 @@ def run_baseline_method(
             checkpoint_dir=state_dir,
         )
         for u, res in zip(batch, results, strict=True):
+            if paths[u].exists():  # saved before a kill
+                continue
             meta = {
                 "user": u,
                 "steps": res.steps,

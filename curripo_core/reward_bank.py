@@ -27,7 +27,7 @@ import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import torch
@@ -50,7 +50,7 @@ SIGMA_FLOOR = 1e-8
 _ACT_BUDGET = 1 << 23
 """default chunking: floats in one (N, rows, width) activation tensor (32 MiB)."""
 
-ArrayLike = np.ndarray | torch.Tensor
+ArrayLike: TypeAlias = np.ndarray | torch.Tensor
 
 
 def _as_tensor(x: ArrayLike) -> torch.Tensor:

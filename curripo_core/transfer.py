@@ -14,9 +14,12 @@ reward) over
   the actor, and so the start's behaviour, is unchanged).
 
 Every cell's result is G of the stage's policy for its target user (ground truth, the run's
-``EvalConfig``), next to G of the same variant's stage from pi_0 ("from scratch"). Each cell is
-written as soon as it is trained (``cells/<start>-<user>-<variant>.json`` and its policy), so a
-killed run resumes at the next cell. ``transfer_figure`` draws one heatmap per variant.
+``EvalConfig``), next to G of the same variant's stage from pi_0 ("from scratch"). The cells of a
+round train together, one BatchedPPO loop per variant (bit for bit the separate stages),
+checkpointed every few rollouts; each cell is written when its batch ends
+(``cells/<start>-u<user>-<variant>.json`` and its policy), and a batch records its cells when it
+begins, so a run killed anywhere resumes where it stopped. ``transfer_figure`` draws one heatmap
+per variant.
 """
 
 from __future__ import annotations

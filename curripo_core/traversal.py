@@ -31,7 +31,9 @@ from .atomic import atomic_write_text
 from .config import PPOConfig, _check
 from .policy import ActorCritic, load_checkpoint, save_checkpoint
 
-STATE_VERSION = 1
+STATE_VERSION = 2
+"""2: q counts reuses after the first stage (1: every stage), and the state keeps comp_se. A version-1
+state is refused, so no saved traversal silently changes meaning."""
 MAX_BETA = 100.0
 """largest KL weight accepted: beyond it the penalty dwarfs any z-scored reward (and infinity makes NaN)."""
 ON_EMPTY = ("stop", "closest")
@@ -68,7 +70,7 @@ class TraversalConfig:
     on_empty: str = "stop"
     """when no user is admissible while some are below c_stop: "stop" (the paper; stop_reason
     "no_candidate") or "closest": optimise the unserved candidate with the highest coverage, the one
-    nearest the frontier, from the checkpoint that serves it best (docs/decisions.md)."""
+    nearest the frontier, from the checkpoint that serves it best (Chain: the newest; docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         _check(0.0 <= self.c_lo <= 1.0 and 0.0 <= self.c_stop <= 1.0, "c_lo and c_stop must be in [0, 1]")
@@ -165,12 +167,15 @@ class TraversalState:
     @classmethod
     def from_dict(cls, d: dict) -> TraversalState:
         if d.get("version") != STATE_VERSION:
-            raise ValueError(f"traversal state version {d.get('version')!r}, this code reads {STATE_VERSION}")
+            raise ValueError(
+                f"traversal state version {d.get('version')!r}, this code reads {STATE_VERSION} (version 2 "
+                "counts q as reuses after the first stage); start the traversal in a fresh directory"
+            )
         return cls(
             n_users=d["n_users"],
             wake=[WakeNode(**n) for n in d["wake"]],
             comp=d["comp"],
-            comp_se=d.get("comp_se", []),
+            comp_se=d.get("comp_se", []) + [[0.0] * d["n_users"]] * (len(d["comp"]) - len(d.get("comp_se", []))),
             uses=d["uses"],
             last_start=d["last_start"],
             last_stage=d["last_stage"],
@@ -219,14 +224,15 @@ def reuse_triggered(state: TraversalState, user: int, margin: float = 0.0) -> bo
 
 
 def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None:
-    """(u_k, w_k) by Eq. pick, or None when no admissible user can be selected.
+    """(u_k, w_k) by Eq. pick, or None when no user can be selected.
 
-    Candidates: admissible (C_k(u) >= c_lo) and either never optimised or reuse-triggered with fewer
-    than q uses (Chain: never optimised only). Users already at c_stop stay candidates, as in the
-    paper's U_k: a user "covered" by the pool-percentile measure may still be far from its target, and
-    optimising it is what moves the frontier (docs/decisions.md). u_k is the least-covered candidate
-    (ties: lowest user index); w_k the checkpoint serving it best (ties: most recent); Chain always
-    starts from the newest checkpoint.
+    Candidates: admissible (C_k(u) >= c_lo) and either never optimised or reuse-triggered with reuses
+    left (at most q after the first stage; Chain: never optimised only). Users already at c_stop stay
+    candidates, as in the paper's U_k: a user "covered" by the pool-percentile measure may still be far
+    from its target, and optimising it is what moves the frontier (docs/decisions.md). u_k is the
+    least-covered candidate (ties: lowest user index); w_k the checkpoint serving it best (ties: most
+    recent); Chain always starts from the newest checkpoint. With no candidate and on_empty =
+    "closest", the unserved selectable user with the highest coverage (``Selection.fallback``).
     """
     comp = state.comp_array
     cov = coverage(comp)
@@ -260,8 +266,9 @@ def stop_explained(state: TraversalState, cfg: TraversalConfig, reason: str) -> 
         return f"every user is covered: min coverage {cov.min():.3f} >= c_stop {cfg.c_stop:g} after {stages} stages"
     if reason == "budget":
         return f"budget used: {state.steps_used:,} of {cfg.budget_steps:,} env steps in {stages} stages"
-    below = [u for u in range(state.n_users) if cov[u] < cfg.c_lo]
-    spent = [u for u in range(state.n_users) if cov[u] >= cfg.c_lo and not _selectable(state, cfg, u)]
+    open_ = [u for u in range(state.n_users) if _selectable(state, cfg, u)]
+    below = [u for u in open_ if cov[u] < cfg.c_lo]  # could be optimised, but are not admissible
+    spent = [u for u in range(state.n_users) if u not in open_]
     head = "no stage ran: " if stages == 0 else f"after {stages} stages, "
     parts = []
     if below:
@@ -271,7 +278,7 @@ def stop_explained(state: TraversalState, cfg: TraversalConfig, reason: str) -> 
             + (" and on_empty is 'stop'" if cfg.on_empty == "stop" else "")
         )
     if spent:
-        parts.append(f"{len(spent)} admissible users have no reuse left or no better checkpoint")
+        parts.append(f"{len(spent)} users already optimised have no reuse left or no better checkpoint")
     return head + "no admissible user can be selected: " + "; ".join(parts or ["no user is open"])
 
 

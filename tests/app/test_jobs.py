@@ -104,6 +104,48 @@ def test_migration_0003_adds_ground_truth_columns_keeps_rows_and_round_trips(db_
     eng.dispose()
 
 
+def test_migration_0005_rewrites_q_to_count_reuses_and_round_trips(db_url):
+    """q counted every stage (q = 2: one reuse) and now counts reuses: 0004 -> 0005 rewrites each stored
+    traversal's q to q - 1 (a row without q gets the old default's meaning, 1); down adds 1 back."""
+    import json
+
+    import sqlalchemy as sa
+    from alembic import command
+
+    from app.db import alembic_config
+
+    upgrade(db_url, "0004")
+    eng = make_engine(db_url)
+    with eng.begin() as c:
+        c.execute(
+            sa.text(
+                "INSERT INTO job (kind, status, progress, message, params, attempts, cancel_requested, "
+                "created_at) VALUES ('traversal', 'succeeded', 1, '', '{}', 1, false, CURRENT_TIMESTAMP)"
+            )
+        )
+        jid = c.execute(sa.text("SELECT max(id) FROM job")).scalar_one()
+        for params in ({"q": 2, "c_lo": 0.5}, {"q": 1}, {"c_lo": 0.6}):
+            c.execute(
+                sa.text(
+                    "INSERT INTO traversal (job_id, status, params, user_ids, stage_count, env_steps, "
+                    "created_at) VALUES (:j, 'succeeded', :p, '[]', 0, 0, CURRENT_TIMESTAMP)"
+                ),
+                {"j": jid, "p": json.dumps(params)},
+            )
+
+    def stored() -> list[dict]:
+        with eng.connect() as c:
+            rows = c.execute(sa.text("SELECT params FROM traversal ORDER BY id")).scalars().all()
+        return [r if isinstance(r, dict) else json.loads(r) for r in rows]
+
+    upgrade(db_url, "0005")
+    assert stored() == [{"q": 1, "c_lo": 0.5}, {"q": 0}, {"c_lo": 0.6, "q": 1}]
+    command.downgrade(alembic_config(db_url), "0004")
+    assert stored() == [{"q": 2, "c_lo": 0.5}, {"q": 1}, {"c_lo": 0.6, "q": 2}]
+    upgrade(db_url)
+    eng.dispose()
+
+
 def test_two_workers_never_claim_one_job(db_url):
     upgrade(db_url)
     eng = make_engine(db_url)

@@ -35,8 +35,15 @@ def installed(tmp_path_factory) -> Path:
     import shutil
 
     tmp = tmp_path_factory.mktemp("wheel")
-    junk = (".git", ".venv", "build", "*.egg-info", "data", "runs", "__pycache__", ".mypy_cache", ".pytest_cache")
-    shutil.copytree(REPO, tmp / "src", ignore=shutil.ignore_patterns(*junk))
+    if (REPO / ".git").exists():  # exactly the files git tracks: one a commit forgot fails here, as in CI
+        listed = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True, timeout=60)
+        for name in filter(None, listed.stdout.decode().split("\0")):
+            if (REPO / name).is_file():
+                (tmp / "src" / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(REPO / name, tmp / "src" / name)
+    else:
+        junk = (".venv", "build", "*.egg-info", "data", "runs", "__pycache__", ".mypy_cache", ".pytest_cache")
+        shutil.copytree(REPO, tmp / "src", ignore=shutil.ignore_patterns(*junk))
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "--quiet"]
     subprocess.run(
         [*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp / "dist"), str(tmp / "src")],

@@ -254,3 +254,24 @@ def test_curriculum_of_follows_parents():
     assert curriculum_of(wake, 4) == [4, 2, 9]
     assert curriculum_of(wake, 3) == [7]
     assert curriculum_of(wake, 0) == []
+
+
+def test_rm_killed_while_saving_its_batch_resumes_to_the_unbroken_result(data_dir, tmp_path):
+    """A kill after the first user of a batch is saved leaves the batch's state: the rerun finishes
+    that batch (saving only the others) and gives what an unbroken run gives."""
+    from curripo_core.experiments import run_setting
+
+    def killing_log(msg: str) -> None:
+        if msg.startswith("user 0 "):
+            raise KeyboardInterrupt("killed after the first user's policy was saved")
+
+    kwargs = dict(task="hc-1d", users=3, feedback="oracle", method="rm", seed=0, profile="tiny", data_dir=data_dir)
+    with pytest.raises(KeyboardInterrupt):
+        run_setting(**kwargs, out=tmp_path / "killed", log=killing_log)
+    work = tmp_path / "killed" / "hc-1d-n3-oracle-rm-s0-tiny"
+    assert (work / "user_000.safetensors").exists() and not (work / "user_001.safetensors").exists()
+    assert json.loads((work / "batch_000" / "users.json").read_text()) == [0, 1, 2]
+    resumed = run_setting(**kwargs, out=tmp_path / "killed", log=lambda m: None)
+    unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
+    assert [u["G"] for u in resumed["per_user"]] == [u["G"] for u in unbroken["per_user"]]
+    assert not (work / "batch_000").exists()

@@ -310,3 +310,10 @@ def test_a_traversal_that_runs_no_stage_says_so_and_why():
     assert out.wake[1].user == 0 and out.wake[1].info.get("fallback") is True
     assert wake_is_tree(out.wake) and out.state.stop_detail
     assert coverage(out.state.comp_array)[:6].min() > 0.9  # every user the toy world can reach is covered
+
+
+def test_a_state_saved_when_q_counted_every_stage_is_refused_not_reread():
+    st = state_from([[0.5, 0.7]]).to_dict()
+    assert TraversalState.from_dict(st).comp_se == [[0.0, 0.0]]  # no se saved: zeros, one row per node
+    with pytest.raises(ValueError, match="fresh directory"):
+        TraversalState.from_dict({**st, "version": 1})
