@@ -80,7 +80,9 @@ class Executors:
         return {"segments": n, "path": str(p.path), "velocity": p.velocity_summary()}
 
     # ------------------------------------------------------------------ bank
-    def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int]]:
+    def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int], int]:
+        """The users' labels on the current pool's segments, and how many were on another pool's (a pool
+        shipped with a new key leaves earlier labels behind: they say nothing about the new segments)."""
         index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
         rows = s.exec(
             select(Preference.user_id, Preference.choice, PairQuery.seg_a, PairQuery.seg_b)
@@ -89,7 +91,11 @@ class Executors:
             .order_by(col(Preference.id))
         ).all()
         per: dict[int, list] = {u: [] for u in users}
+        other_pool = 0
         for uid, choice, a, b in rows:
+            if a not in index or b not in index:
+                other_pool += 1
+                continue
             per[uid].append((index[b], index[a], LABEL.get(choice, np.nan)))
         counts = [sum(1 for x in per[u] if np.isfinite(x[2])) for u in users]
         P = max(2, max(len(v) for v in per.values()))
@@ -99,7 +105,7 @@ class Executors:
         for i, u in enumerate(users):
             for j, (i0, i1, lab) in enumerate(per[u]):
                 idx0[i, j], idx1[i, j], y[i, j] = i0, i1, lab
-        return Preferences(idx0, idx1, y, y.copy()), counts
+        return Preferences(idx0, idx1, y, y.copy()), counts, other_pool
 
     def train_reward_models(self, job: Job, rep: Reporter) -> dict:
         pool = self.pool.get()
@@ -107,7 +113,7 @@ class Executors:
             raise RuntimeError("the pool is not built yet; its build job must finish first")
         users = [int(u) for u in job.params["user_ids"]]
         with Session(self.engine) as s:
-            prefs, counts = self._labels(s, users)
+            prefs, counts, other_pool = self._labels(s, users)
         cfg = BankConfig()
         rep(0.0, f"fitting {len(users)} reward models", force=True)
         fit = fit_bank(
@@ -147,6 +153,7 @@ class Executors:
             "users": users,
             "accuracy": [float(a) for a in fit.accuracy],
             "steps": fit.steps,
+            "labels_on_other_pools": other_pool,
         }
 
     # ------------------------------------------------------------------ traversal

@@ -50,3 +50,30 @@ def test_training_unknown_users_is_404_unlabelled_ones_or_a_bad_list_422_and_que
 def test_before_the_pool_is_built_training_answers_503(unbuilt_client):
     r = unbuilt_client.post("/reward-models/train", json={}, headers=auth(ADMIN))
     assert r.status_code == 503 and r.headers["retry-after"] == "30"
+
+
+def test_labels_left_on_an_earlier_pool_are_skipped_and_counted_not_a_crash(client):
+    """A pool shipped with a new key leaves a user's earlier labels on segments of the old one: the
+    bank trains on the labels of the current pool and says how many it skipped."""
+    from sqlmodel import Session
+
+    from app.models import PairQuery, Preference, Segment, pk
+
+    uid, tok = make_user(client, "kept")
+    label(client, uid, tok, 12, 1.0)
+    with Session(client.app.state.engine) as s:
+        old = [Segment(task="hc-1d", pool_key="an-earlier-pool", pool_index=i) for i in (0, 1)]
+        s.add_all(old)
+        s.flush()
+        q = PairQuery(user_id=uid, seg_a=pk(old[0]), seg_b=pk(old[1]))
+        s.add(q)
+        s.flush()
+        s.add(Preference(query_id=pk(q), user_id=uid, choice="a"))
+        s.commit()
+    r = client.post("/reward-models/train", json={"user_ids": [uid]}, headers=auth(ADMIN))
+    assert r.status_code == 202, r.text
+    run_worker(client)
+    j = client.get(f"/jobs/{r.json()['job_id']}", headers=auth(ADMIN)).json()
+    assert j["status"] == "succeeded", j
+    assert j["result"]["labels_on_other_pools"] == 1
+    assert client.get(f"/users/{uid}", headers=auth(tok)).json()["reward_model"]["version"] == 1
