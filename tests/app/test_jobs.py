@@ -355,12 +355,16 @@ def test_serve_restarts_its_sigkilled_worker_and_the_job_finishes_without_a_hand
 
         until("serve to answer", lambda: (h := health()) is not None and h["worker"]["embedded"] == "running")
         ids = {}
-        for name, target in (("a", 0.0), ("b", 1.4)):  # labels over HTTP, as a person's client sends them
+        # three users, so three stages run without needing a reuse to trigger (which depends on the drawn
+        # pairs); labels over HTTP, as a person's client sends them
+        for name, target in (("a", 0.0), ("b", 1.4), ("c", 0.7)):
             ids[name], tok = make_user(c, name)
             label(c, ids[name], tok, 8, target)
         job = c.post("/reward-models/train", json={}, headers=auth(ADMIN)).json()["job_id"]
         until("the reward models", lambda: c.get(f"/jobs/{job}", headers=auth(ADMIN)).json()["status"] == "succeeded")
-        r = c.post("/traversals", json={"params": {**TINY, "budget_steps": 3 * 2048}}, headers=auth(ADMIN))
+        # stages of 4 rollouts, so the worker is reliably caught training; c_stop 1: only the budget stops it
+        params = {**TINY, "stage_steps": 4 * 2048, "budget_steps": 3 * 4 * 2048, "c_stop": 1.0}
+        r = c.post("/traversals", json={"params": params}, headers=auth(ADMIN))
         job = r.json()["job_id"]
 
         def holder() -> int | None:  # the worker holding the job, once it trains (progress reported)
