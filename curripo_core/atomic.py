@@ -10,19 +10,38 @@ from pathlib import Path
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, fsync: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` (same directory, same suffix, so writers that append a
     suffix such as ``np.savez`` keep the name); when the block ends normally it replaces ``path`` in
     one ``os.replace``, and when it raises it is removed and ``path`` is left as it was. The name is
-    unique per process and thread, so concurrent writers never share a temporary file."""
+    unique per process and thread, so concurrent writers never share a temporary file. With ``fsync``
+    the temporary and then the directory are synced, so the new file also survives a power loss."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}-{threading.get_ident()}.tmp{path.suffix}")
     try:
         yield tmp
+        if fsync:
+            _fsync(tmp)
         os.replace(tmp, path)
+        if fsync:
+            _fsync(path.parent)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def temporaries(path: str | os.PathLike) -> list[Path]:
+    """Temporaries of ``path`` left by writers killed mid-write (SIGKILL skips the clean-up)."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{path.stem}.*.tmp{path.suffix}"))
+
+
+def _fsync(p: Path) -> None:
+    fd = os.open(p, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:

@@ -27,7 +27,7 @@ update while the others go on.
 
 Resumable: ``save(directory)`` writes the whole state (policies, Adam states, normalisers, references,
 RND, every Generator, the exact MuJoCo state of every env: qpos, qvel, qacc_warmstart, episode clocks
-and reset generators) as one ``state.npz`` (written to a temporary name, then ``os.replace``);
+and reset generators) as one ``state.npz`` (``atomic.atomic_path`` with fsync);
 ``BatchedPPO.resume`` rebuilds it and training goes on bit-identically to an unbroken run.
 ``train_batched`` is the resumable entry point: it resumes from ``checkpoint_dir`` when a state is
 there and checkpoints every few rollouts.
@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_path, temporaries
 from .config import PPOConfig, from_dict
 from .policy import ActorCritic, flat_views
 from .ppo import RND, PPOResult, RewardFn, Rollout, compute_gae, rollout_log, shape_rewards, update_log
@@ -640,19 +641,10 @@ class BatchedPPO:
             "logs": self.logs,
         }
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-        tmp = d / f".{STATE_FILE}.tmp-{os.getpid()}"
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, d / STATE_FILE)
-        for stale in d.glob(f".{STATE_FILE}.tmp-*"):  # left by a process killed while writing
+        with atomic_path(d / STATE_FILE, fsync=True) as tmp:
+            np.savez(tmp, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
+        for stale in temporaries(d / STATE_FILE):  # left by a process killed while writing
             stale.unlink(missing_ok=True)
-        fd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
         return d / STATE_FILE
 
     def _rnd_state(self) -> bytes:

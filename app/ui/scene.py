@@ -41,6 +41,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from curripo_core.atomic import atomic_write_bytes
+
 
 @dataclass(frozen=True)
 class Lane:
@@ -371,10 +373,7 @@ class SceneRenderer:
                 return path
             model = self.model(task)
             blob = self._record(model, float(model.opt.timestep) * task.env.frame_skip, qpos_a, qpos_b)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_bytes(blob)
-            tmp.replace(path)
+            atomic_write_bytes(path, blob)
         return path
 
     def _record(self, model, dt: float, qpos_a: np.ndarray, qpos_b: np.ndarray) -> bytes:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from curripo_core.atomic import atomic_path, atomic_write_text
+from curripo_core.atomic import atomic_path, atomic_write_text, temporaries
 from curripo_core.config import PPOConfig
 from curripo_core.policy import load_checkpoint, make_pi0, save_checkpoint
 
@@ -37,3 +37,14 @@ def test_save_checkpoint_replaces_a_checkpoint_whole(tmp_path):
     got, meta = load_checkpoint(path)
     np.testing.assert_array_equal(got.theta, b.theta)
     assert meta == {"v": 2} and [p.name for p in tmp_path.iterdir()] == ["ckpt.safetensors"]
+
+
+def test_an_fsynced_write_lands_and_a_killed_writers_temporary_is_found(tmp_path):
+    path = tmp_path / "state.npz"
+    with atomic_path(path, fsync=True) as tmp:
+        np.savez(tmp, a=np.arange(2))
+    np.testing.assert_array_equal(np.load(path)["a"], np.arange(2))
+    left = tmp_path / ".state.999-1.tmp.npz"  # what a SIGKILLed writer leaves behind
+    left.write_bytes(b"half")
+    (tmp_path / ".other.1-1.tmp.npz").write_bytes(b"not ours")
+    assert temporaries(path) == [left]
