@@ -79,8 +79,14 @@ class TransferConfig:
             raise ValueError(f"unknown variant(s) {bad}; choose from {', '.join(VARIANTS)}")
         if len(set(self.running)) != len(self.running) or any(not 0.0 <= c <= 20.0 for c in self.running):
             raise ValueError(f"running start speeds {self.running} must be distinct, in [0, 20] m/s")
-        if self.stage_steps < 2048:
-            raise ValueError("stage_steps must be at least one rollout (2048)")
+        if not 2048 <= self.stage_steps <= 100_000_000:
+            raise ValueError("stage_steps must be in [2048, 1e8] (at least one rollout)")
+        if not self.targets or any(not 0.0 <= c <= 20.0 for c in (*self.targets, self.slow_target)):
+            raise ValueError(f"targets {self.targets} must be a non-empty list of speeds in [0, 20] m/s")
+        if not 1 <= self.eval_episodes <= 1000 or not 25 <= self.eval_horizon <= 1000:
+            raise ValueError("eval_episodes must be in [1, 1000] and eval_horizon in [25, 1000]")
+        if not 0.0 <= self.beta <= 100.0:
+            raise ValueError("beta must be in [0, 100]")
 
     @property
     def speeds(self) -> tuple[float, ...]:

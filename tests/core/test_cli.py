@@ -236,6 +236,25 @@ def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
     assert not list(tmp_path.iterdir())  # nothing written
 
 
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (["transfer", "--variants", "paper,bogus"], "unknown variant"),
+        (["transfer", "--targets", "1,x"], "could not convert"),
+        (["transfer", "--targets", "1,99"], "in [0, 20] m/s"),
+        (["transfer", "--eval-episodes", "0"], "eval_episodes"),
+        (["transfer", "--stage-steps", "10"], "stage_steps"),
+        (["bench", "ppo", "--users", "999"], "--users must be in [1, 256]"),
+    ],
+)
+def test_transfer_and_batched_bench_refuse_bad_arguments_and_write_nothing(data_dir, tmp_path, args, msg):
+    out = tmp_path / "t"
+    extra = ["--out", str(out)] if args[0] == "transfer" else []
+    p = run(args + extra, data_dir, check=False)
+    assert p.returncode == 2 and msg in p.stderr, p.stderr
+    assert not out.exists()
+
+
 def test_report_of_an_empty_directory_fails(data_dir, tmp_path):
     p = run(["report", str(tmp_path)], data_dir, check=False)
     assert p.returncode == 2 and "no results JSON" in p.stderr
