@@ -90,14 +90,20 @@ def simulate_cmd(
     seed: int = typer.Option(0),
     budget: int = typer.Option(0, help="traversal budget in env steps (0: the service default)"),
     stage_steps: int = typer.Option(0, help="env steps per stage (0: the service default)"),
+    targets: str = typer.Option(
+        None, help="users' target speeds: LO:HI (evenly spaced) or a comma list (default: sampled from --seed)"
+    ),
+    set_: list[str] = typer.Option([], "--set", help="traversal field=value (on_empty=closest, c_lo, ...), repeatable"),
     admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
     as_json: bool = typer.Option(False, "--json"),
 ):
     """Scripted users over HTTP: label, train, traverse, then measure each served policy's satisfaction."""
     import json
 
+    from curripo_core.tasks import get_task
+
     from .settings import get_settings
-    from .simulate import simulate
+    from .simulate import parse_targets, simulate
 
     if feedback not in ("oracle", "noisy"):
         typer.echo("error: --feedback must be oracle or noisy", err=True)
@@ -105,10 +111,17 @@ def simulate_cmd(
     if users < 1 or labels < 2:
         typer.echo("error: --users must be >= 1 and --labels >= 2", err=True)
         raise typer.Exit(2)
-    token = admin_token or get_settings().ensure_admin_token()[0]
-    params = {"stage_steps": stage_steps} if stage_steps else {}
     try:
-        res = simulate(url, token, task, users, feedback, labels, seed, budget or None, params)
+        tgt = None if targets is None else parse_targets(targets, users, get_task(task))
+        params = core_cli._parse_overrides(set_)
+    except (KeyError, ValueError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from e
+    if stage_steps:
+        params["stage_steps"] = stage_steps
+    token = admin_token or get_settings().ensure_admin_token()[0]
+    try:
+        res = simulate(url, token, task, users, feedback, labels, seed, budget or None, params, targets=tgt)
     except (RuntimeError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
@@ -122,7 +135,8 @@ def simulate_cmd(
     for u in res["per_user"]:  # rho: the service's agreement of C and G over the checkpoints (policy level)
         typer.echo(
             f"user {u['user_id']:4d} target {u['target']:.2f}: checkpoint {u['checkpoint_id']} "
-            f"competence {u['competence']:.3f}  G {u['G']:.3f}  rho {num(u.get('rho'))}  "
+            f"velocity {u['velocity']:5.2f}  competence {u['competence']:.3f}  G {u['G']:.3f}  "
+            f"rho {num(u.get('rho'))}  "
             f"serve regret {num(u.get('serve_regret'))}"
         )
     typer.echo(

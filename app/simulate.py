@@ -20,10 +20,44 @@ import numpy as np
 from curripo_core.config import TeacherConfig
 from curripo_core.metrics import evaluate_policy, welfare
 from curripo_core.policy import load_checkpoint
-from curripo_core.tasks import get_task
-from curripo_core.users import label_pair, myopic_weights, sample_population, segment_returns
+from curripo_core.tasks import Task, get_task
+from curripo_core.users import Population, label_pair, myopic_weights, sample_population, segment_returns
 
 CHOICE = {1.0: "a", 0.0: "b", 0.5: "equal"}  # label_pair: 1.0 = xi^1 better; we pass (b, a) so xi^1 = a
+
+
+def parse_targets(spec: str, n: int, task: Task) -> list[float]:
+    """``--targets``: "LO:HI" (n targets evenly spaced, both ends included) or n comma-separated
+    values, each finite and inside the task's user range (the range the ground truth is defined on)."""
+    lo_r, hi_r = task.user_ranges[0]
+    try:
+        if ":" in spec:
+            lo, hi = (float(x) for x in spec.split(":"))
+            vals = [lo] if n == 1 else np.linspace(lo, hi, n).tolist()
+        else:
+            vals = [float(x) for x in spec.split(",")]
+    except ValueError as e:
+        raise ValueError(f"--targets wants LO:HI or {n} comma-separated numbers, got {spec!r}") from e
+    if len(vals) != n:
+        raise ValueError(f"--targets gives {len(vals)} targets for {n} users")
+    bad = [v for v in vals if not (np.isfinite(v) and lo_r <= v <= hi_r)]
+    if bad:
+        raise ValueError(f"--targets {bad} outside {task.name}'s user range [{lo_r:g}, {hi_r:g}]")
+    return [float(v) for v in vals]
+
+
+def population(task: Task, users: int, seed: int, targets: list[float] | None) -> Population:
+    """The scripted users: sampled as the experiments sample them (paper, User Sampling), or at the
+    given targets with the task's tolerance and bandwidth, as every sampled user has."""
+    if targets is None:
+        return sample_population(task, users, seed)
+    n = len(targets)
+    return Population(
+        targets=np.asarray(targets, dtype=np.float64)[:, None],
+        eta=np.tile(np.asarray(task.eta, dtype=np.float64), (n, 1)),
+        b=np.full(n, task.bandwidth),
+        task=task.name,
+    )
 
 
 class Client:
@@ -69,13 +103,14 @@ def simulate(
     budget: int | None = None,
     params: dict | None = None,
     episodes: int = 10,
+    targets: list[float] | None = None,
     log=lambda m: print(m, file=sys.stderr, flush=True),
 ) -> dict:
     t0 = time.perf_counter()
     t = get_task(task)
     if t.n_features > 1:
         raise ValueError("simulate samples 1-D populations; 2-D users need the pool's feasible region")
-    pop = sample_population(t, users, seed)
+    pop = population(t, users, seed, targets)
     c = Client(url, admin)
     health = c.http.get("/health").json()
     while not health["pool"]["ready"]:
@@ -133,7 +168,7 @@ def simulate(
             if not path.exists():
                 path.write_bytes(c.call("GET", f"/checkpoints/{pol['checkpoint_id']}/weights", tok).content)
             policy, _ = load_checkpoint(path)
-            g, _, _ = evaluate_policy(t, policy, pop.select(u), episodes=episodes, seed=seed * 31 + u)
+            g, _, info = evaluate_policy(t, policy, pop.select(u), episodes=episodes, seed=seed * 31 + u)
             G[u] = g[0]
             served.append(
                 {
@@ -142,6 +177,7 @@ def simulate(
                     "checkpoint_id": pol["checkpoint_id"],
                     "competence": pol["competence"],
                     "G": float(G[u]),
+                    "velocity": info["mean_velocity"],
                     "rho": agree.get("per_user", {}).get(str(uid)),
                     "serve_regret": agree.get("serve_regret", {}).get(str(uid)),
                 }

@@ -1,0 +1,103 @@
+"""``curripo simulate`` end to end: scripted users at chosen target speeds drive a live service (uvicorn on
+loopback, a worker thread claiming its jobs, the tiny pool), and each served checkpoint is measured."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+from conftest import ADMIN, TINY, make_settings
+from test_health import live_server
+
+from app.executors import Executors
+from app.jobs import work_loop
+from app.main import create_app
+from app.pool_state import PoolState
+from app.simulate import parse_targets, population, simulate
+from curripo_core.tasks import get_task
+
+HC = get_task("hc-1d")
+
+
+def test_targets_lo_hi_are_evenly_spaced_with_both_ends_and_a_list_is_taken_as_given():
+    assert parse_targets("0.5:4.5", 12, HC) == pytest.approx(np.linspace(0.5, 4.5, 12))
+    assert parse_targets("0.5:4.5", 12, HC)[0] == 0.5 and parse_targets("0.5:4.5", 12, HC)[-1] == 4.5
+    assert parse_targets("1,2.5,4", 3, HC) == [1.0, 2.5, 4.0]
+    assert parse_targets("2:9", 1, HC) == [2.0]  # one user: LO
+
+
+@pytest.mark.parametrize(
+    "spec, n, words",
+    [
+        ("1,2", 3, "2 targets for 3 users"),
+        ("0.5:9", 4, "outside hc-1d's user range"),
+        ("-1,2", 2, "outside"),
+        ("nan,1", 2, "outside"),
+        ("fast", 2, "LO:HI or 2 comma-separated"),
+        ("1:2:3", 2, "LO:HI"),
+    ],
+)
+def test_targets_out_of_range_miscounted_or_not_numbers_are_refused_in_words(spec, n, words):
+    with pytest.raises(ValueError, match=words):
+        parse_targets(spec, n, HC)
+
+
+def test_given_targets_get_the_tasks_tolerance_and_bandwidth_like_sampled_users():
+    pop = population(HC, 3, 0, [0.5, 2.0, 4.5])
+    assert pop.targets[:, 0].tolist() == [0.5, 2.0, 4.5]
+    assert np.all(pop.eta == np.asarray(HC.eta)) and np.all(pop.b == HC.bandwidth)
+    sampled = population(HC, 3, 0, None)
+    assert np.array_equal(sampled.eta, pop.eta) and np.array_equal(sampled.b, pop.b)
+
+
+def test_the_cli_refuses_bad_targets_with_exit_2_before_it_calls_the_service(tmp_path):
+    env = dict(os.environ, CURRIPO_DATA_DIR=str(tmp_path))
+    r = subprocess.run(
+        [sys.executable, "-m", "app.cli", "simulate", "--url", "http://127.0.0.1:9", "--users", "3"]
+        + ["--targets", "0.5:7"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert r.returncode == 2 and "outside hc-1d's user range" in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []  # not even an admin token was written
+
+
+def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
+    app = create_app(make_settings(f"sqlite:///{tmp_path / 'sim.db'}", data_dir, tmp_path / "artifacts"))
+    st = app.state.settings
+    stop = threading.Event()
+    worker = threading.Thread(
+        target=work_loop,
+        args=(app.state.engine, Executors(st, app.state.engine, PoolState(st)).table()),
+        kwargs={"stop": stop, "poll_s": 0.05},
+        daemon=True,
+    )
+    with live_server(app) as port:
+        worker.start()
+        try:
+            res = simulate(
+                f"http://127.0.0.1:{port}",
+                ADMIN,
+                users=2,
+                labels=10,
+                params={k: v for k, v in TINY.items() if k != "budget_steps"},
+                budget=TINY["budget_steps"],
+                episodes=2,
+                targets=[0.3, 1.2],
+                log=lambda m: None,
+            )
+        finally:
+            stop.set()
+            worker.join(60)
+    assert [u["target"] for u in res["per_user"]] == [0.3, 1.2]
+    assert res["stages"] >= 1 and res["env_steps"] >= TINY["stage_steps"]
+    G = np.array([u["G"] for u in res["per_user"]])
+    assert np.all((G >= 0) & (G <= 1)) and res["W_util"] == pytest.approx(G.mean())
+    assert all(np.isfinite(u["velocity"]) for u in res["per_user"])
+    assert res["stop_detail"]
