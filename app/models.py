@@ -418,14 +418,21 @@ class TraversalParamsBase(Strict):
         return TraversalConfig(**self.model_dump())
 
 
+SERVICE_TRAVERSAL_DEFAULTS: dict[str, Any] = {"on_empty": "closest"}
+"""Where the service's default traversal departs from the core's (which is the paper's): a person who asks
+for a traversal gets one that runs stages even when nobody is admissible at pi_0 (docs/decisions.md);
+``{"on_empty": "stop"}`` asks for the paper's rule."""
+
+
 def _traversal_params() -> type[TraversalParamsBase]:
-    """TraversalParams, field for field from TraversalConfig: name, type, default, docstring as description;
-    bounds only to keep every value finite, short and inside an integer column (the rules are the core's)."""
+    """TraversalParams, field for field from TraversalConfig: name, type, default (the core's, or the
+    service's own in SERVICE_TRAVERSAL_DEFAULTS), docstring as description; bounds only to keep every value
+    finite, short and inside an integer column (the rules are the core's)."""
     docs = attribute_docs(TraversalConfig)
     hints = get_type_hints(TraversalConfig)
     fields: dict[str, Any] = {}
     for f in dataclasses.fields(TraversalConfig):
-        t, default, doc = hints[f.name], f.default, docs.get(f.name)
+        t, default, doc = hints[f.name], SERVICE_TRAVERSAL_DEFAULTS.get(f.name, f.default), docs.get(f.name)
         if t is bool:
             fields[f.name] = (bool, PField(default, description=doc))
         elif t is int:

@@ -9,7 +9,15 @@ import numpy as np
 from conftest import ADMIN, TINY, auth, count, label, make_user, run_worker, train_and_traverse
 from sqlmodel import Session, col, select
 
-from app.models import Checkpoint, Competence, Job, TraversalParams, TraversalRun, attribute_docs
+from app.models import (
+    SERVICE_TRAVERSAL_DEFAULTS,
+    Checkpoint,
+    Competence,
+    Job,
+    TraversalParams,
+    TraversalRun,
+    attribute_docs,
+)
 from curripo_core.traversal import TraversalConfig
 
 
@@ -24,7 +32,7 @@ def test_a_traversal_grows_a_wake_tree_from_pi0_and_covers_every_user(served):
         assert node["parent_id"] is None or node["parent_id"] in seen
         seen.add(node["checkpoint_id"])
     assert set(t["coverage"]) == {str(u) for u, _ in served.users}
-    assert t["params"] == dataclasses.asdict(TraversalConfig(**TINY))  # every field of the config, as it ran
+    assert t["params"] == dataclasses.asdict(TraversalParams(**TINY).config())  # every field, as it ran
     listed = client.get("/traversals", headers=auth(ADMIN)).json()
     assert listed[0]["id"] == served.traversal_id and listed[0]["stage_count"] == 2
 
@@ -67,15 +75,19 @@ def test_traversal_params_the_core_refuses_answer_422_and_queue_nothing(client):
 
 
 def test_traversal_params_are_every_field_of_the_core_config_with_its_default_and_docstring():
-    """Derived, not re-declared: a field added to TraversalConfig is a field of the API (branch too)."""
+    """Derived, not re-declared: a field added to TraversalConfig is a field of the API (branch too), with
+    the core's default except where the service departs from it (on_empty, named in one place)."""
     props = TraversalParams.model_json_schema()["properties"]
     docs = attribute_docs(TraversalConfig)
     fields = dataclasses.fields(TraversalConfig)
     assert list(props) == [f.name for f in fields] and "branch" in props
+    assert SERVICE_TRAVERSAL_DEFAULTS == {"on_empty": "closest"} and TraversalConfig().on_empty == "stop"
     for f in fields:
-        assert props[f.name]["default"] == f.default and props[f.name]["description"] == docs[f.name], f.name
-    assert TraversalParams().config() == TraversalConfig()
-    assert TraversalParams.model_validate({"branch": False, "q": 0}).config() == TraversalConfig(branch=False, q=0)
+        default = SERVICE_TRAVERSAL_DEFAULTS.get(f.name, f.default)
+        assert props[f.name]["default"] == default and props[f.name]["description"] == docs[f.name], f.name
+    assert TraversalParams().config() == TraversalConfig(**SERVICE_TRAVERSAL_DEFAULTS)
+    got = TraversalParams.model_validate({"branch": False, "q": 0}).config()
+    assert got == TraversalConfig(branch=False, q=0, **SERVICE_TRAVERSAL_DEFAULTS)
 
 
 OUT_OF_RANGE = (
@@ -156,21 +168,32 @@ def test_traversal_over_scripted_users_stores_g_of_every_checkpoint_and_reports_
     np.testing.assert_array_equal(again, g[cks.index(last.id), cols])
 
 
-def test_a_traversal_that_runs_no_stage_says_so_in_its_answer_and_closest_lets_it_start(client):
-    """Nobody admissible (c_lo = 1): the traversal stops at pi_0 and its answer says, in words, that no
-    stage ran and why; on_empty = "closest" starts it anyway."""
+def test_a_traversal_that_runs_no_stage_says_so_in_its_answer_and_the_service_default_starts_it(client):
+    """Nobody admissible (c_lo = 1): the paper's rule (on_empty = "stop") stops at pi_0 and its answer says,
+    in words, that no stage ran and why; the service's default (on_empty = "closest") starts it anyway."""
     uid, tok = make_user(client, "far")
     label(client, uid, tok, 6, 4.0)
-    tid = train_and_traverse(client, {**TINY, "c_lo": 1.0, "c_stop": 1.0})
+    tid = train_and_traverse(client, {**TINY, "c_lo": 1.0, "c_stop": 1.0, "on_empty": "stop"})
     t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
     assert t["status"] == "succeeded" and t["stage_count"] == 0 and t["stop_reason"] == "no_candidate"
     assert t["stop_detail"].startswith("no stage ran: ") and "below c_lo 1" in t["stop_detail"]
     listed = client.get("/traversals", headers=auth(ADMIN)).json()
     assert listed[0]["id"] == tid and listed[0]["stop_detail"] == t["stop_detail"]
-    r = client.post(
-        "/traversals", json={"params": {**TINY, "c_lo": 1.0, "c_stop": 1.0, "on_empty": "closest"}}, headers=auth(ADMIN)
-    )
+    r = client.post("/traversals", json={"params": {**TINY, "c_lo": 1.0, "c_stop": 1.0}}, headers=auth(ADMIN))
     assert r.status_code == 202, r.text
     run_worker(client)
     t2 = client.get(f"/traversals/{r.json()['traversal_id']}", headers=auth(ADMIN)).json()
     assert t2["stage_count"] >= 1 and not t2["stop_detail"].startswith("no stage ran")
+
+
+def test_a_traversal_asked_for_without_params_runs_with_the_service_defaults(client):
+    uid, tok = make_user(client, "bare")
+    label(client, uid, tok, 6, 1.0)
+    assert client.post("/reward-models/train", json={}, headers=auth(ADMIN)).status_code == 202
+    run_worker(client)
+    for body in ({}, {"params": None}):
+        r = client.post("/traversals", json=body, headers=auth(ADMIN))
+        assert r.status_code == 202, r.text
+        with Session(client.app.state.engine) as s:
+            stored = s.get(TraversalRun, r.json()["traversal_id"]).params
+        assert stored == dataclasses.asdict(TraversalConfig(**SERVICE_TRAVERSAL_DEFAULTS))

@@ -9,8 +9,6 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, status
 from sqlmodel import Session, col, select
 
-from curripo_core.traversal import TraversalConfig
-
 from ...ground_truth import agreement
 from ...jobs import enqueue
 from ...models import (
@@ -27,6 +25,7 @@ from ...models import (
     TrainBody,
     TrainStarted,
     TraversalBody,
+    TraversalParams,
     TraversalPublic,
     TraversalRun,
     TraversalStarted,
@@ -87,7 +86,7 @@ def train(body: TrainBody, request: Request, session: SessionDep, _: AdminDep) -
 @router.post("/traversals", status_code=202, response_model=TraversalStarted, responses=refusals(*BODY, 401, 403, 409))
 def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> TraversalStarted:
     """CurriPO over the bank of the latest finished training job, with these TraversalConfig fields."""
-    cfg = body.params.config() if body.params is not None else TraversalConfig()
+    cfg = (body.params or TraversalParams()).config()  # no params: the service's defaults, as for each field
     rm = session.exec(select(RewardModel).order_by(col(RewardModel.id).desc())).first()
     if rm is None:
         raise HTTPException(
