@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path, temporaries
+from .atomic import atomic_path, atomic_write_text, temporaries
 from .config import PPOConfig, from_dict
 from .policy import ActorCritic, flat_views
 from .ppo import RND, PPOResult, RewardFn, Rollout, compute_gae, rollout_log, shape_rewards, update_log
@@ -749,6 +749,17 @@ class BatchedPPO:
             rnd.gen.set_state(st["gen"])
             rnd.obs_mean, rnd.obs_var = st["obs_mean"].numpy().copy(), st["obs_var"].numpy().copy()
             rnd.obs_count, rnd.r_var, rnd.r_count = st["obs_count"], st["r_var"], st["r_count"]
+
+
+def batch_members(path: Path, members: list) -> list:
+    """A batch's members (users, cells), fixed when it began: ``members`` written to ``path`` the first
+    time, and what ``path`` holds on every later call, so a batch killed while its members' results were
+    being saved resumes with the same runs in the same order (its checkpoint's rows are theirs)."""
+    if path.exists():
+        return json.loads(path.read_text())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(members))
+    return members
 
 
 def train_batched(

@@ -228,7 +228,7 @@ def run_baseline_method(
     ``prof.rm_batch`` users at a time in one batched loop (BatchedPPO: run k is bit for bit the separate
     PPO run of its seed, so batching changes the speed, never the result). A batch checkpoints every
     few rollouts and each user's policy is saved when its batch ends, so a killed run resumes mid-batch."""
-    from .batched_ppo import train_batched
+    from .batched_ppo import batch_members, train_batched
 
     cfg = replace(ppo_cfg, rnd_coef=BASELINE_METHODS[method], kl_beta=0.0)
     pi0 = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed)
@@ -241,12 +241,7 @@ def run_baseline_method(
             continue
         t1 = time.perf_counter()
         state_dir = work / f"batch_{lo:03d}"
-        members = state_dir / "users.json"  # the batch's users, fixed when it began
-        if members.exists():  # resuming, perhaps killed while its users' policies were being saved
-            batch = json.loads(members.read_text())
-        else:
-            state_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(members, json.dumps(batch))
+        batch = batch_members(state_dir / "users.json", batch)
         results = train_batched(
             task,
             [user_reward(bank, stats, u) for u in batch],
@@ -506,7 +501,7 @@ def _claim_work_dir(work: Path, setting: dict) -> None:
                 f"{work} holds a run of another setting (differs in {', '.join(diff)}); use another --out or --tag"
             )
         return
-    path.write_text(json.dumps(setting, indent=1))
+    atomic_write_text(path, json.dumps(setting, indent=1))
 
 
 def _write_result(out: Path, name: str, result: dict, log: Log) -> dict:

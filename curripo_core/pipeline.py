@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
+from .atomic import atomic_write_text
 from .config import BankConfig, TeacherConfig, to_dict
 from .pool import Pool, build_pool
 from .reward_bank import compute_stats, fit_bank, save_bank
@@ -91,5 +92,5 @@ def fit_population_bank(
         "targets": pop.targets.tolist(),
         "path": str(path),
     }
-    path.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    atomic_write_text(path.with_suffix(".json"), json.dumps(summary, indent=1))
     return summary

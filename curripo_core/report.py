@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_text
 from .metrics import policy_agreement
 from .tasks import TASKS
 
@@ -297,7 +298,7 @@ def write_report(directory: str | Path) -> dict:
                     "",
                 ]
     out = d / "report.md"
-    out.write_text("\n".join(md) + "\n")
+    atomic_write_text(out, "\n".join(md) + "\n")
     return {"report": str(out), "runs": len(runs), "figures": [str(p) for p in figures]}
 
 

@@ -135,7 +135,7 @@ def run_transfer(
     log: Callable[[str], None] | None = None,
 ) -> dict:
     """Run (or resume) the grid into ``out`` and return (and write ``out/transfer.json``) the result."""
-    from .batched_ppo import train_batched
+    from .batched_ppo import batch_members, train_batched
     from .policy import make_pi0
 
     log = log or (lambda m: print(m, flush=True))
@@ -190,14 +190,9 @@ def run_transfer(
             if not todo:
                 continue
             state_dir = out / f"batch-{tag}-{variant}"
-            members = state_dir / "cells.json"  # the batch's runs, in order, fixed when it began
-            if members.exists():  # resuming (perhaps killed while its cells were being written)
-                keys = json.loads(members.read_text())
-                todo = [sp for sp in specs if f"{sp[0]}-u{sp[1]}-{sp[2]}" in keys]
-                todo.sort(key=lambda sp: keys.index(f"{sp[0]}-u{sp[1]}-{sp[2]}"))
-            else:
-                state_dir.mkdir(parents=True, exist_ok=True)
-                atomic_write_text(members, json.dumps([f"{s_}-u{u_}-{v_}" for s_, u_, v_, _ in todo]))
+            keys = batch_members(state_dir / "cells.json", [f"{s_}-u{u_}-{v_}" for s_, u_, v_, _ in todo])
+            by_key = {f"{sp[0]}-u{sp[1]}-{sp[2]}": sp for sp in specs}
+            todo = [by_key[k] for k in keys]
             beta = 0.0 if variant == "beta0" else cfg.beta
             inits = [
                 plastic_start(starts[s_], ppo_cfg, seed=cfg.seed * 1000 + i_) if variant == "plastic" else starts[s_]

@@ -48,3 +48,20 @@ def test_an_fsynced_write_lands_and_a_killed_writers_temporary_is_found(tmp_path
     left.write_bytes(b"half")
     (tmp_path / ".other.1-1.tmp.npz").write_bytes(b"not ours")
     assert temporaries(path) == [left]
+
+
+def test_no_module_writes_a_file_in_place_but_through_atomic():
+    """Every file the package writes lands whole (curripo_core.atomic); a plain write_text / write_bytes
+    that a kill can truncate is allowed only into a temporary directory, named here."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    allowed = {"curripo_core/atomic.py", "app/simulate.py"}  # simulate: into its TemporaryDirectory
+    found = []
+    for path in sorted([*root.glob("curripo_core/**/*.py"), *root.glob("app/**/*.py")]):
+        rel = path.relative_to(root).as_posix()
+        for i, line in enumerate(path.read_text().splitlines(), 1):
+            if re.search(r"\.write_(text|bytes)\(", line) and rel not in allowed:
+                found.append(f"{rel}:{i}: {line.strip()}")
+    assert not found, "in-place writes:\n" + "\n".join(found)
