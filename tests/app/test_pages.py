@@ -11,6 +11,7 @@ import shutil
 import socket
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -28,6 +29,7 @@ from app.models import LabelSession, PairQuery
 from app.pool_state import PoolState
 from app.settings import Settings
 from app.ui.scene import LANES, node_names
+from curripo_core.pool import build_pool
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
@@ -57,16 +59,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def live(data_dir, tmp_path_factory):
+@contextmanager
+def serve_live(data_dir: Path, tmp: Path, task: str):
+    """The app for ``task`` (its tiny pool) under a real uvicorn server in a thread: SimpleNamespace(url, app,
+    client, settings)."""
     import uvicorn
 
-    tmp = tmp_path_factory.mktemp("pages")
     st = Settings(
         data_dir=data_dir,
         artifact_dir=tmp / "artifacts",
         database_url=f"sqlite:///{tmp / 'curripo.db'}",
-        task="hc-1d",
+        task=task,
         pool_profile="tiny",
         admin_token=ADMIN,
     )
@@ -80,10 +83,18 @@ def live(data_dir, tmp_path_factory):
             break
         time.sleep(0.05)
     url = f"http://127.0.0.1:{port}"
-    with httpx.Client(base_url=url, timeout=60) as client:
-        yield SimpleNamespace(url=url, app=app, client=client, settings=st)
-    server.should_exit = True
-    t.join(timeout=10)
+    try:
+        with httpx.Client(base_url=url, timeout=60) as client:
+            yield SimpleNamespace(url=url, app=app, client=client, settings=st)
+    finally:
+        server.should_exit = True
+        t.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def live(data_dir, tmp_path_factory):
+    with serve_live(data_dir, tmp_path_factory.mktemp("pages"), "hc-1d") as lv:
+        yield lv
 
 
 @pytest.fixture(scope="module")
@@ -160,6 +171,31 @@ def lane_pixels(png: bytes) -> dict[str, tuple[float, float]]:
     return out
 
 
+def assert_robots_in_lane_colours(page, live):
+    """The page names each lane's colour (scene.LANES) and, three times a moment apart while the pair plays,
+    each robot covers >= 1 % of the scene in its colour, the LEFT one on the left; the scene's canvas."""
+    assert "{{" not in page.content()  # every placeholder of label.html filled in by the server
+    for lane, cls in (("left", "l"), ("right", "r")):
+        spec = LANES[lane]
+        assert f"{lane.upper()} lane ({spec.colour})" in page.inner_text(f".legend .{cls}")
+        assert page.eval_on_selector(f".legend .{cls}", "e => getComputedStyle(e).color") == spec.css
+        assert page.eval_on_selector(f"#{lane}", "e => getComputedStyle(e).color") == spec.css
+    frame, _ = scene_frame(page, live)
+    dismiss_webgl_note(frame)
+    canvas = frame.locator("canvas").first
+    box = canvas.bounding_box()
+    assert box is not None and box["width"] / box["height"] >= 2.0  # the width the camera is framed for
+    shares = []
+    for _ in range(3):  # a moment apart, while the robots run
+        page.wait_for_timeout(400)
+        shares.append(lane_pixels(canvas.screenshot()))
+    for lane in LANES:
+        low = min(s[lane][0] for s in shares)
+        assert low >= 0.01, (lane, shares)
+    assert all(s["left"][1] < 0.5 < s["right"][1] for s in shares), shares  # LEFT on the left
+    return canvas
+
+
 def test_each_robot_is_drawn_in_its_lane_colour(live, browser):
     """What a person sees: the page names each lane's colour (from scene.LANES), and while the pair plays
     each robot covers at least 1 % of the scene in that colour, the LEFT one on the left. The page's
@@ -169,25 +205,7 @@ def test_each_robot_is_drawn_in_its_lane_colour(live, browser):
     _, _, link = new_user(live, "lena")
     ctx, page = open_page(browser, link)
     try:
-        assert "{{" not in page.content()  # every placeholder of label.html filled in by the server
-        for lane, cls in (("left", "l"), ("right", "r")):
-            spec = LANES[lane]
-            assert f"{lane.upper()} lane ({spec.colour})" in page.inner_text(f".legend .{cls}")
-            assert page.eval_on_selector(f".legend .{cls}", "e => getComputedStyle(e).color") == spec.css
-            assert page.eval_on_selector(f"#{lane}", "e => getComputedStyle(e).color") == spec.css
-        frame, _ = scene_frame(page, live)
-        dismiss_webgl_note(frame)
-        canvas = frame.locator("canvas").first
-        box = canvas.bounding_box()
-        assert box is not None and box["width"] / box["height"] >= 2.0  # the width the camera is framed for
-        shares = []
-        for _ in range(3):  # a moment apart, while the robots run
-            page.wait_for_timeout(400)
-            shares.append(lane_pixels(canvas.screenshot()))
-        for lane in LANES:
-            low = min(s[lane][0] for s in shares)
-            assert low >= 0.01, (lane, shares)
-        assert all(s["left"][1] < 0.5 < s["right"][1] for s in shares), shares  # LEFT on the left
+        canvas = assert_robots_in_lane_colours(page, live)
         # the lanes' names over the robots are text drawn in the canvas once its font has loaded (slow in
         # software WebGL; nothing in the DOM to wait for): the picture for the docs waits for dark text
         # pixels up there, where nothing else is dark and grey
@@ -201,6 +219,20 @@ def test_each_robot_is_drawn_in_its_lane_colour(live, browser):
         page.screenshot(path=str(SHOTS / "label-page.png"))
     finally:
         ctx.close()
+
+
+def test_each_hopper_is_drawn_in_its_lane_colour_too(data_dir, tmp_path, browser):
+    """The same for Hopper, whose robot is thinner than HalfCheetah's: each still covers >= 1 % of the scene."""
+    build_pool("h-1d", "tiny", data_dir)
+    with serve_live(data_dir, tmp_path, "h-1d") as hop:
+        _, _, link = new_user(hop, "hanna")
+        ctx, page = open_page(browser, link)
+        try:
+            assert_robots_in_lane_colours(page, hop)
+            SHOTS.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(SHOTS / "label-page-hopper.png"))
+        finally:
+            ctx.close()
 
 
 def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
