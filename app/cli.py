@@ -9,6 +9,7 @@ import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 
 import typer
 
@@ -95,6 +96,7 @@ def simulate_cmd(
     ),
     set_: list[str] = typer.Option([], "--set", help="traversal field=value (on_empty=closest, c_lo, ...), repeatable"),
     admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
+    out: Path = typer.Option(None, "--out", help="also write the result JSON to this file"),
     as_json: bool = typer.Option(False, "--json"),
 ):
     """Scripted users over HTTP: label, train, traverse, then measure each served policy's satisfaction."""
@@ -114,7 +116,9 @@ def simulate_cmd(
     try:
         tgt = None if targets is None else parse_targets(targets, users, get_task(task))
         params = core_cli._parse_overrides(set_)
-    except (KeyError, ValueError) as e:
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+    except (KeyError, ValueError, OSError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
     if stage_steps:
@@ -125,6 +129,10 @@ def simulate_cmd(
     except (RuntimeError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
+    if out is not None:
+        from curripo_core.atomic import atomic_write_text
+
+        atomic_write_text(out, json.dumps(res, indent=1) + "\n")
     if as_json:
         sys.stdout.write(json.dumps(res) + "\n")
         return

@@ -16,7 +16,9 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from pydantic import ValidationError
 
+from app.models import TraversalParams
 from curripo_core.config import TeacherConfig
 from curripo_core.metrics import evaluate_policy, welfare
 from curripo_core.policy import load_checkpoint
@@ -111,6 +113,13 @@ def simulate(
     if t.n_features > 1:
         raise ValueError("simulate samples 1-D populations; 2-D users need the pool's feasible region")
     pop = population(t, users, seed, targets)
+    p = dict(params or {})
+    if budget:
+        p["budget_steps"] = int(budget)
+    try:  # the service's own rules, before a user is created: a refused field costs nothing
+        TraversalParams.model_validate(p)
+    except ValidationError as e:
+        raise ValueError(f"traversal params refused: {e.errors()[0]['msg']} ({e.errors()[0]['loc']})") from e
     c = Client(url, admin)
     health = c.http.get("/health").json()
     while not health["pool"]["ready"]:
@@ -152,9 +161,6 @@ def simulate(
         log(f"user {u}: target {pop.targets[u, 0]:.2f}, {labels} labels")
     job = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
     c.wait_job(job, "reward models", log)
-    p = dict(params or {})
-    if budget:
-        p["budget_steps"] = int(budget)
     r = c.call("POST", "/traversals", json={"params": p}).json()
     c.wait_job(r["job_id"], "traversal", log)
     trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()

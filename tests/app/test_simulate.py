@@ -3,11 +3,13 @@ loopback, a worker thread claiming its jobs, the tiny pool), and each served che
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 import threading
 
+import httpx
 import numpy as np
 import pytest
 from conftest import ADMIN, TINY, make_settings
@@ -69,6 +71,8 @@ def test_the_cli_refuses_bad_targets_with_exit_2_before_it_calls_the_service(tmp
 
 
 def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
+    """The command itself (a subprocess, as a person runs it) against a live service: users at the given
+    targets, a traversal that ran stages, each served checkpoint measured; the JSON written to --out."""
     app = create_app(make_settings(f"sqlite:///{tmp_path / 'sim.db'}", data_dir, tmp_path / "artifacts"))
     st = app.state.settings
     stop = threading.Event()
@@ -78,26 +82,39 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
         kwargs={"stop": stop, "poll_s": 0.05},
         daemon=True,
     )
+    sets = [a for k, v in TINY.items() if k not in ("budget_steps", "stage_steps") for a in ("--set", f"{k}={v}")]
+    out = tmp_path / "results" / "sim.json"
     with live_server(app) as port:
         worker.start()
         try:
-            res = simulate(
-                f"http://127.0.0.1:{port}",
-                ADMIN,
-                users=2,
-                labels=10,
-                params={k: v for k, v in TINY.items() if k != "budget_steps"},
-                budget=TINY["budget_steps"],
-                episodes=2,
-                targets=[0.3, 1.2],
-                log=lambda m: None,
+            r = subprocess.run(
+                [sys.executable, "-m", "app.cli", "simulate", "--url", f"http://127.0.0.1:{port}"]
+                + ["--users", "2", "--labels", "10", "--targets", "0.3,1.2", "--admin-token", ADMIN]
+                + ["--budget", str(TINY["budget_steps"]), "--stage-steps", str(TINY["stage_steps"]), *sets]
+                + ["--out", str(out)],
+                capture_output=True,
+                text=True,
+                timeout=300,
+                env=dict(os.environ, CURRIPO_DATA_DIR=str(tmp_path / "cli")),
             )
         finally:
             stop.set()
             worker.join(60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
     assert [u["target"] for u in res["per_user"]] == [0.3, 1.2]
     assert res["stages"] >= 1 and res["env_steps"] >= TINY["stage_steps"]
     G = np.array([u["G"] for u in res["per_user"]])
     assert np.all((G >= 0) & (G <= 1)) and res["W_util"] == pytest.approx(G.mean())
-    assert all(np.isfinite(u["velocity"]) for u in res["per_user"])
-    assert res["stop_detail"]
+    assert all(np.isfinite(u["velocity"]) for u in res["per_user"]) and res["stop_detail"]
+    assert "target 0.30" in r.stdout and "target 1.20" in r.stdout and "velocity" in r.stdout
+
+
+@pytest.mark.parametrize("params", [{"c_low": 0.5}, {"c_lo": 1.5}, {"on_empty": "wait"}])
+def test_traversal_params_the_service_would_refuse_stop_the_run_before_any_user_is_created(data_dir, tmp_path, params):
+    app = create_app(make_settings(f"sqlite:///{tmp_path / 'sim.db'}", data_dir, tmp_path / "artifacts"))
+    with live_server(app) as port:
+        with pytest.raises(ValueError, match="traversal params refused"):
+            simulate(f"http://127.0.0.1:{port}", ADMIN, users=1, labels=2, params=params, log=lambda m: None)
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}") as c:
+            assert c.get("/users", headers={"Authorization": f"Bearer {ADMIN}"}).json() == []
