@@ -82,6 +82,10 @@ def worker(
     )
 
 
+SIM_MAX_USERS, SIM_MAX_LABELS = 1000, 10_000
+"""what one ``curripo simulate`` may create: every user and every label is a row in the service's database."""
+
+
 def simulate_cmd(
     url: str = typer.Option("http://127.0.0.1:8000", help="the running service"),
     task: str = typer.Option("hc-1d"),
@@ -110,8 +114,12 @@ def simulate_cmd(
     if feedback not in ("oracle", "noisy"):
         typer.echo("error: --feedback must be oracle or noisy", err=True)
         raise typer.Exit(2)
-    if users < 1 or labels < 2:
-        typer.echo("error: --users must be >= 1 and --labels >= 2", err=True)
+    if not (1 <= users <= SIM_MAX_USERS and 2 <= labels <= SIM_MAX_LABELS and 0 <= seed < 2**31):
+        typer.echo(
+            f"error: --users must be in [1, {SIM_MAX_USERS}], --labels in [2, {SIM_MAX_LABELS}] "
+            "and --seed in [0, 2^31)",
+            err=True,
+        )
         raise typer.Exit(2)
     try:
         tgt = None if targets is None else parse_targets(targets, users, get_task(task))

@@ -56,17 +56,26 @@ def test_given_targets_get_the_tasks_tolerance_and_bandwidth_like_sampled_users(
     assert np.array_equal(sampled.eta, pop.eta) and np.array_equal(sampled.b, pop.b)
 
 
-def test_the_cli_refuses_bad_targets_with_exit_2_before_it_calls_the_service(tmp_path):
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--users", "3", "--targets", "0.5:7"], "outside hc-1d's user range"),
+        (["--users", "1001"], "--users must be in [1, 1000]"),
+        (["--labels", "10001"], "--labels in [2, 10000]"),
+        (["--seed", "-1"], "--seed in [0, 2^31)"),
+        (["--set", "c_lo"], "--set wants field=value"),
+    ],
+)
+def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_path, args, words):
     env = dict(os.environ, CURRIPO_DATA_DIR=str(tmp_path))
     r = subprocess.run(
-        [sys.executable, "-m", "app.cli", "simulate", "--url", "http://127.0.0.1:9", "--users", "3"]
-        + ["--targets", "0.5:7"],
+        [sys.executable, "-m", "app.cli", "simulate", "--url", "http://127.0.0.1:9", *args],
         capture_output=True,
         text=True,
         timeout=120,
         env=env,
     )
-    assert r.returncode == 2 and "outside hc-1d's user range" in r.stderr, r.stderr
+    assert r.returncode == 2 and words in r.stderr, r.stderr
     assert list(tmp_path.iterdir()) == []  # not even an admin token was written
 
 
