@@ -8,6 +8,9 @@ read what a finished traversal serves (wake, policies, actions, weights)."""
 from __future__ import annotations
 
 import os
+import socket
+import threading
+import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -192,3 +195,29 @@ def detail(r) -> str:
     """A refusal's words: ``detail`` itself (4xx but 422), or the messages of a 422's errors, joined."""
     d = r.json()["detail"]
     return d if isinstance(d, str) else "; ".join(e["msg"] for e in d)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def live_server(app):
+    """The app under a real uvicorn server in a thread (lifespan included); yields its port."""
+    import uvicorn
+
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False))
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline and t.is_alive(), "uvicorn did not start"
+        time.sleep(0.02)
+    try:
+        yield port
+    finally:
+        server.should_exit = True
+        t.join(15)

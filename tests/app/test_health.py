@@ -7,42 +7,15 @@ import json
 import socket
 import threading
 import time
-from contextlib import contextmanager
 
 import pytest
-from conftest import ADMIN, auth
+from conftest import ADMIN, auth, live_server
 from fastapi.testclient import TestClient
 from sqlalchemy import event
 from sqlmodel import Session
 
 from app.jobs import claim, enqueue
 from app.main import create_app
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextmanager
-def live_server(app):
-    """The app under a real uvicorn server in a thread (lifespan included); yields its port."""
-    import uvicorn
-
-    port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False))
-    t = threading.Thread(target=server.run, daemon=True)
-    t.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert time.monotonic() < deadline and t.is_alive(), "uvicorn did not start"
-        time.sleep(0.02)
-    try:
-        yield port
-    finally:
-        server.should_exit = True
-        t.join(15)
 
 
 class Raw:

@@ -8,9 +8,6 @@ import colorsys
 import io
 import re
 import shutil
-import socket
-import threading
-import time
 from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
@@ -18,7 +15,7 @@ from types import SimpleNamespace
 import httpx
 import numpy as np
 import pytest
-from conftest import ADMIN, auth
+from conftest import ADMIN, auth, live_server
 from PIL import Image
 from sqlmodel import Session, select
 
@@ -53,17 +50,10 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def serve_live(data_dir: Path, tmp: Path, task: str):
     """The app for ``task`` (its tiny pool) under a real uvicorn server in a thread: SimpleNamespace(url, app,
     client, settings)."""
-    import uvicorn
 
     st = Settings(
         data_dir=data_dir,
@@ -74,21 +64,10 @@ def serve_live(data_dir: Path, tmp: Path, task: str):
         admin_token=ADMIN,
     )
     app = create_app(st)
-    port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    t = threading.Thread(target=server.run, daemon=True)
-    t.start()
-    for _ in range(200):
-        if server.started:
-            break
-        time.sleep(0.05)
-    url = f"http://127.0.0.1:{port}"
-    try:
+    with live_server(app) as port:
+        url = f"http://127.0.0.1:{port}"
         with httpx.Client(base_url=url, timeout=60) as client:
             yield SimpleNamespace(url=url, app=app, client=client, settings=st)
-    finally:
-        server.should_exit = True
-        t.join(timeout=10)
 
 
 @pytest.fixture(scope="module")

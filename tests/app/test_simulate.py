@@ -12,8 +12,7 @@ import threading
 import httpx
 import numpy as np
 import pytest
-from conftest import ADMIN, TINY, make_settings
-from test_health import live_server
+from conftest import ADMIN, TINY, live_server, make_settings
 
 from app.executors import Executors
 from app.jobs import work_loop

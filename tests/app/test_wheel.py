@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -13,14 +12,9 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _get(url: str, timeout: float = 5.0) -> tuple[int, bytes]:
@@ -74,7 +68,7 @@ def test_the_installed_wheel_serves_from_outside_the_repository(installed, tmp_p
         check=True,
     )
     assert all(line.startswith(str(installed)) for line in where.stdout.split()), where.stdout  # not the repo's
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-c", "from app.cli import app; app()", "serve", "--port", str(port)],
         cwd=tmp_path,
