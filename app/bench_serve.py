@@ -18,6 +18,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import SimpleNamespace
 
 import httpx
 import numpy as np
@@ -80,26 +83,36 @@ def _summary(lat: list[float], errors: int, seconds: float) -> dict:
     }
 
 
-def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024, log=print) -> dict:
+TINY_TRAVERSAL = {"stage_steps": 2048, "budget_steps": 2048, "c_lo": 0.0, "probe_episodes": 1, "probe_steps": 50}
+"""One stage from pi_0: seconds, and enough for a real assigned checkpoint."""
+
+
+@contextmanager
+def served_service(env: dict[str, str] | None = None, log=print) -> Iterator[SimpleNamespace]:
+    """``curripo serve`` (API and its worker, tiny pool) in a process group of its own, in a temporary
+    data directory, with one labelled user trained and served a real checkpoint (a tiny traversal):
+    SimpleNamespace(url, port, admin, user_id, token, obs_dim). ``env`` adds settings (e.g. the
+    database URL). Stopped, the whole group, on exit."""
     with tempfile.TemporaryDirectory() as tmp:
         port, admin = _free_port(), "bench-admin-token"
-        env = dict(
+        full = dict(
             os.environ,
             CURRIPO_DATA_DIR=tmp,
             CURRIPO_POOL_PROFILE="tiny",
             CURRIPO_ADMIN_TOKEN=admin,
             CURRIPO_PORT=str(port),
-            CURRIPO_MAX_BATCH=str(batch),
+            **(env or {}),
         )
         proc = subprocess.Popen(
             [sys.executable, "-m", "app.cli", "serve"],
-            env=env,
+            env=full,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
             start_new_session=True,
         )
         try:
-            c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
+            url = f"http://127.0.0.1:{port}"
+            c = httpx.Client(base_url=url, timeout=60)
             h = {"Authorization": f"Bearer {admin}"}
             for _ in range(300):
                 try:
@@ -107,6 +120,8 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
                         break
                 except httpx.HTTPError:
                     pass
+                if proc.poll() is not None:
+                    raise RuntimeError(f"curripo serve exited with {proc.returncode} before it was ready")
                 time.sleep(0.5)
             log("service up; assigning a real checkpoint (tiny traversal) ...")
             u = c.post("/users", json={"name": "bench"}, headers=h).json()
@@ -116,40 +131,35 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
                 c.post(
                     f"/users/{u['id']}/preferences", json={"query_id": q["query_id"], "choice": "ab"[i % 2]}, headers=ut
                 )
-            job = c.post("/reward-models/train", json={}, headers=h).json()["job_id"]
-            _wait(c, job, h)
-            job = c.post(
-                "/traversals",
-                json={
-                    "params": {
-                        "stage_steps": 2048,
-                        "budget_steps": 2048,
-                        "c_lo": 0.0,
-                        "probe_episodes": 1,
-                        "probe_steps": 50,
-                    }
-                },
-                headers=h,
-            ).json()["job_id"]
-            _wait(c, job, h)
+            _wait(c, c.post("/reward-models/train", json={}, headers=h).json()["job_id"], h)
+            _wait(c, c.post("/traversals", json={"params": TINY_TRAVERSAL}, headers=h).json()["job_id"], h)
             pol = c.get(f"/users/{u['id']}/policy", headers=ut).json()
-            obs = np.random.default_rng(0).standard_normal(pol["obs_dim"]).round(4).tolist()
-            act_req = _request("POST", f"/users/{u['id']}/act", u["token"], {"observation": obs})
-            health_req = _request("GET", "/health")
-            for req in (act_req, health_req):  # warm-up: the LRU load, connection set-up
-                uvloop.run(_load(port, req, 4, 1.0))
-            log(f"driving /act with {concurrency} connections for {seconds:.0f} s ...")
-            act = _summary(*uvloop.run(_load(port, act_req, concurrency, seconds)), seconds)
-            log(f"driving /health with {concurrency} connections for {seconds:.0f} s ...")
-            health = _summary(*uvloop.run(_load(port, health_req, concurrency, seconds)), seconds)
-            batch_req = _request("POST", f"/users/{u['id']}/act", u["token"], {"observations": [obs] * batch})
-            b = _summary(*uvloop.run(_load(port, batch_req, 4, min(seconds, 5.0))), min(seconds, 5.0))
+            c.close()
+            yield SimpleNamespace(
+                url=url, port=port, admin=admin, user_id=u["id"], token=u["token"], obs_dim=pol["obs_dim"]
+            )
         finally:  # the server and its worker are one process group
             os.killpg(proc.pid, signal.SIGTERM)
             try:
                 proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
+
+
+def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024, log=print) -> dict:
+    with served_service({"CURRIPO_MAX_BATCH": str(batch)}, log) as svc:
+        port = svc.port
+        obs = np.random.default_rng(0).standard_normal(svc.obs_dim).round(4).tolist()
+        act_req = _request("POST", f"/users/{svc.user_id}/act", svc.token, {"observation": obs})
+        health_req = _request("GET", "/health")
+        for req in (act_req, health_req):  # warm-up: the LRU load, connection set-up
+            uvloop.run(_load(port, req, 4, 1.0))
+        log(f"driving /act with {concurrency} connections for {seconds:.0f} s ...")
+        act = _summary(*uvloop.run(_load(port, act_req, concurrency, seconds)), seconds)
+        log(f"driving /health with {concurrency} connections for {seconds:.0f} s ...")
+        health = _summary(*uvloop.run(_load(port, health_req, concurrency, seconds)), seconds)
+        batch_req = _request("POST", f"/users/{svc.user_id}/act", svc.token, {"observations": [obs] * batch})
+        b = _summary(*uvloop.run(_load(port, batch_req, 4, min(seconds, 5.0))), min(seconds, 5.0))
     return {
         "act_rps": round(act["rps"], 1),
         "act_p50_ms": round(act["p50_ms"], 3),

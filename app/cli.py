@@ -196,6 +196,32 @@ def bench_serve_cmd(
     )
 
 
+def bench_mixed_cmd(
+    database_url: str = typer.Option(
+        None, "--database-url", help="the service's database (default: a SQLite file in a temporary directory)"
+    ),
+    seconds: float = typer.Option(20.0, min=1.0, max=600.0, help="seconds of load"),
+    timeout_s: float = typer.Option(10.0, min=0.5, max=120.0, help="a request not answered in this counts as hung"),
+    as_json: bool = typer.Option(False, "--json"),
+):
+    """Readers, actors and labellers with real and bogus tokens at once against `curripo serve`: answers by
+    status, hung requests, latencies per kind of client, and /health after the load."""
+    import json
+
+    from .bench_mixed import bench_mixed
+
+    res = bench_mixed(database_url, seconds, timeout_s, log=lambda m: typer.echo(m, err=True))
+    if as_json:
+        sys.stdout.write(json.dumps(res) + "\n")
+        return
+    for kind, s in res["clients"].items():
+        typer.echo(
+            f"{kind:16s} {s['requests']:6d} requests  {s['statuses']}  5xx {s['5xx']}  hung {s['hung']}  "
+            f"p50 {s['p50_ms']:.1f} ms  p99 {s['p99_ms']:.1f} ms  max {s['max_ms']:.1f} ms"
+        )
+    typer.echo(f"/health after the load: {res['health_after']}")
+
+
 def _die_with_parent() -> None:
     """Linux prctl(PR_SET_PDEATHSIG, SIGKILL): uvicorn re-raises SIGTERM after its graceful shutdown, so
     `serve`'s own clean-up may never run; the kernel then still takes its workers down."""
@@ -219,6 +245,7 @@ def build_cli() -> typer.Typer:
     bench = typer.Typer(no_args_is_help=True, help=core_cli.bench_app.info.help)
     bench.registered_commands.extend(core_cli.bench_app.registered_commands)
     bench.command("serve")(bench_serve_cmd)
+    bench.command("mixed")(bench_mixed_cmd)
     cli.add_typer(bench, name="bench")
     cli.command("serve")(serve)
     cli.command("worker")(worker)

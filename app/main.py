@@ -12,10 +12,14 @@ from typing import Any
 
 import numpy as np
 from fastapi import FastAPI, HTTPException, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry, Counter, Histogram
+from sqlalchemy import exc as sa_exc
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from . import __version__
 from .api.act import ActFastPath
@@ -191,6 +195,49 @@ class Guard:
                 await send(m)
 
 
+ROUTERS = (users.router, segments.router, work.router, policies.router, health.router, ui_routes.router)
+"""Every router of the service, in the order they are included."""
+DB_RETRY_AFTER_S = 2
+"""``Retry-After`` of the 503 answered while the database is away."""
+
+
+HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def allowed_methods(app, scope) -> list[str]:
+    """Every method some route serves at this path (a 405's ``Allow``): each asked of the router's
+    routes as the request itself is (``Route.matches``; FastAPI nests included routers)."""
+    return [
+        m for m in HTTP_METHODS if any(r.matches({**scope, "method": m})[0] == Match.FULL for r in app.router.routes)
+    ]
+
+
+def task_openapi(app: FastAPI) -> dict:
+    """The OpenAPI document with the bounds that depend on the service's task stated too, so that a
+    client generated from it refuses what the service refuses: a scripted profile's ``target`` and
+    ``eta`` have one entry per feature, an observation the policy's length, a batch at most
+    ``max_batch`` observations."""
+    from fastapi.openapi.utils import get_openapi
+
+    from curripo_core.tasks import get_task
+    from curripo_core.vecenv import observation_dim
+
+    if app.openapi_schema is None:
+        doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        task = get_task(app.state.settings.task)
+        comps = doc["components"]["schemas"]
+        f, d = task.n_features, observation_dim(task)
+        for name in ("target", "eta"):
+            comps["ScriptedProfile"]["properties"][name].update(minItems=f, maxItems=f)
+        obs = {"type": "array", "items": {"type": "number"}, "minItems": d, "maxItems": d}
+        act = comps["ActBody"]["properties"]
+        act["observation"] = {**obs, "title": "Observation"}
+        batch = app.state.settings.max_batch
+        act["observations"] = {"type": "array", "items": obs, "minItems": 1, "maxItems": batch, "title": "Observations"}
+        app.openapi_schema = doc
+    return app.openapi_schema
+
+
 class CurripoAPI(FastAPI):
     """FastAPI with ``Guard`` (body limit, errors) and the warm /act fast path as the outermost layers."""
 
@@ -245,11 +292,31 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.metrics.registry.register(health.ServiceCollector(app))
 
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    app.openapi = lambda: task_openapi(app)  # type: ignore[method-assign]
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
         # ServerErrorMiddleware sends this, then re-raises exc; Guard logs it and keeps the connection
         return JSONResponse(status_code=500, content={"detail": "internal server error"})
+
+    @app.exception_handler(sa_exc.OperationalError)
+    @app.exception_handler(sa_exc.InterfaceError)
+    @app.exception_handler(sa_exc.TimeoutError)
+    async def _db_away(request: Request, exc: Exception):
+        # the database cannot be reached (restarting, connections dropped), is locked past the busy
+        # timeout (SQLite), or the pool gave no connection in time: the request may simply be retried
+        log.warning("%s %s: the database is unavailable (%s)", request.method, request.url.path, type(exc).__name__)
+        return JSONResponse(
+            status_code=503,
+            content={"detail": "the database is unavailable for the moment; try again shortly"},
+            headers={"Retry-After": str(DB_RETRY_AFTER_S)},
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        if exc.status_code == 405:  # Starlette names only the first route of the path: name them all
+            exc.headers = {**(exc.headers or {}), "Allow": ", ".join(allowed_methods(request.app, request.scope))}
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
@@ -258,7 +325,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
         ]
         return JSONResponse(status_code=422, content={"detail": errs})
 
-    for r in (users.router, segments.router, work.router, policies.router, health.router, ui_routes.router):
+    for r in ROUTERS:
         app.include_router(r)
 
     return app

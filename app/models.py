@@ -15,12 +15,12 @@ from datetime import UTC, datetime
 from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol, get_type_hints, overload
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, create_model, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, create_model, model_validator
 from pydantic import Field as PField
 from sqlalchemy import JSON, Column, DateTime, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
-from curripo_core.traversal import TraversalConfig
+from curripo_core.traversal import ON_EMPTY, TRAVERSAL_BOUNDS, TraversalConfig
 
 
 def utcnow() -> datetime:
@@ -43,7 +43,18 @@ def as_utc(dt: datetime | None) -> datetime | None:
 
 DB_INT_MAX = 2**31 - 1
 """The largest value an integer column holds on every supported database (PostgreSQL's ``integer``)."""
-DbId = Annotated[int, PField(ge=1, le=DB_INT_MAX)]
+
+
+def _integral(v: Any) -> Any:
+    """A JSON number with no fraction (``7.0``) as the int it is: JSON Schema's ``integer`` is any
+    number with a zero fractional part, so a client generated from the schema may send one, and a
+    strict body would refuse it. Anything else goes on to the field's own (strict) check."""
+    return int(v) if type(v) is float and v.is_integer() and abs(v) <= 2**63 else v
+
+
+INTEGRAL = BeforeValidator(_integral)
+"""Put last in an integer's ``Annotated`` (after its ``Field`` bounds, which the schema then states)."""
+DbId = Annotated[int, PField(ge=1, le=DB_INT_MAX), INTEGRAL]
 """A row id as the API takes it (path, query or body): an id out of this range is refused with 422,
 never sent to the database (where it would overflow the column: a 500)."""
 DbOffset = Annotated[int, PField(ge=0, le=DB_INT_MAX)]
@@ -252,7 +263,10 @@ class Problem(BaseModel):
 
 
 TargetValue = Annotated[float, PField(ge=-100, le=100, allow_inf_nan=False)]
-Eta = Annotated[float, PField(gt=0, le=100, allow_inf_nan=False)]
+MIN_SCALE = 1e-3
+"""The smallest eta and bandwidth taken: below it the utility is a spike that scores 0 for any
+behaviour but the exact target, so G would measure nothing (5e-324 was accepted; docs/decisions.md)."""
+Eta = Annotated[float, PField(ge=MIN_SCALE, le=100, allow_inf_nan=False)]
 
 
 class ScriptedProfile(Strict):
@@ -261,7 +275,7 @@ class ScriptedProfile(Strict):
 
     target: list[TargetValue] = PField(min_length=1, max_length=16)
     eta: list[Eta] = PField(min_length=1, max_length=16)
-    bandwidth: float = PField(gt=0, le=100, allow_inf_nan=False)
+    bandwidth: float = PField(ge=MIN_SCALE, le=100, allow_inf_nan=False)
 
 
 # -- users
@@ -324,9 +338,13 @@ class PreferenceItem(Strict):
 class PreferenceBody(Strict):
     """One answer ``{query_id, choice}`` or a batch ``{items: [...]}`` (each query once), not both."""
 
+    model_config = ConfigDict(
+        json_schema_extra={"oneOf": [{"required": ["query_id", "choice"]}, {"required": ["items"]}]}
+    )
+
     query_id: DbId | None = None
     choice: Choice | None = None
-    items: list[PreferenceItem] | None = PField(default=None, min_length=1)
+    items: list[PreferenceItem] | None = PField(default=None, min_length=1, json_schema_extra={"uniqueItems": True})
 
     @model_validator(mode="after")
     def _one_form(self) -> PreferenceBody:
@@ -374,7 +392,7 @@ class SegmentPublic(BaseModel):
 
 # -- reward models, traversals, jobs
 class TrainBody(Strict):
-    user_ids: list[DbId] | None = PField(default=None, max_length=10_000)
+    user_ids: list[DbId] | None = PField(default=None, min_length=1, max_length=10_000)
     """the users to fit (default: every user with labels)."""
 
 
@@ -426,8 +444,9 @@ for a traversal gets one that runs stages even when nobody is admissible at pi_0
 
 def _traversal_params() -> type[TraversalParamsBase]:
     """TraversalParams, field for field from TraversalConfig: name, type, default (the core's, or the
-    service's own in SERVICE_TRAVERSAL_DEFAULTS), docstring as description; bounds only to keep every value
-    finite, short and inside an integer column (the rules are the core's)."""
+    service's own in SERVICE_TRAVERSAL_DEFAULTS), docstring as description; each field's range is the
+    core's own (TRAVERSAL_BOUNDS, ON_EMPTY) as the schema states it, and integers stay inside an integer
+    column (the rules that tie fields together are checked by the core, 422)."""
     docs = attribute_docs(TraversalConfig)
     hints = get_type_hints(TraversalConfig)
     fields: dict[str, Any] = {}
@@ -436,9 +455,15 @@ def _traversal_params() -> type[TraversalParamsBase]:
         if t is bool:
             fields[f.name] = (bool, PField(default, description=doc))
         elif t is int:
-            fields[f.name] = (int, PField(default, description=doc, ge=0, le=TRAVERSAL_CAPS.get(f.name, DB_INT_MAX)))
+            lo, hi = TRAVERSAL_BOUNDS.get(f.name, (0, None))
+            cap = min(v for v in (hi, TRAVERSAL_CAPS.get(f.name, DB_INT_MAX)) if v is not None)
+            bounded = Annotated[int, PField(ge=int(lo), le=int(cap)), INTEGRAL]
+            fields[f.name] = (bounded, PField(default, description=doc))
         elif t is float:
-            fields[f.name] = (float, PField(default, description=doc, allow_inf_nan=False))
+            lo, hi = TRAVERSAL_BOUNDS[f.name]  # every float of the core's is bounded there
+            fields[f.name] = (float, PField(default, description=doc, ge=lo, le=hi, allow_inf_nan=False))
+        elif f.name == "on_empty":
+            fields[f.name] = (Literal[ON_EMPTY], PField(default, description=doc))  # type: ignore[valid-type]
         elif t is str:
             fields[f.name] = (str, PField(default, description=doc, min_length=1, max_length=64, pattern=NO_CONTROL))
         else:
@@ -540,6 +565,10 @@ class PolicyPublic(BaseModel):
 
 class ActBody(Strict):
     """Exactly one of ``observation`` (one) or ``observations`` (a batch)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={"oneOf": [{"required": ["observation"]}, {"required": ["observations"]}]}
+    )
 
     observation: list[float] | None = None
     observations: list[list[float]] | None = None

@@ -15,12 +15,19 @@ class PolicyCache:
         self._lock = threading.Lock()
         self.loads = 0
 
-    def get(self, checkpoint_id: int, path: str) -> ServedPolicy:
+    def peek(self, checkpoint_id: int) -> ServedPolicy | None:
+        """The policy if it is loaded (memory alone: safe on the event loop), else None."""
         with self._lock:
             pol = self._items.get(checkpoint_id)
             if pol is not None:
                 self._items.move_to_end(checkpoint_id)
-                return pol
+            return pol
+
+    def get(self, checkpoint_id: int, path: str) -> ServedPolicy:
+        """The policy, read from its checkpoint file on a miss (blocking: a worker thread)."""
+        pol = self.peek(checkpoint_id)
+        if pol is not None:
+            return pol
         pol = ServedPolicy(load_checkpoint(path)[0])  # outside the lock: a slow read never blocks others
         with self._lock:
             self.loads += 1

@@ -39,6 +39,19 @@ MAX_BETA = 100.0
 ON_EMPTY = ("stop", "closest")
 """what TraversalConfig.on_empty may be."""
 MAX_REUSE_MARGIN = 10.0
+TRAVERSAL_BOUNDS: dict[str, tuple[float, float | None]] = {
+    "c_lo": (0.0, 1.0),
+    "c_stop": (0.0, 1.0),
+    "beta": (0.0, MAX_BETA),
+    "q": (0, 100),
+    "reuse_margin": (0.0, MAX_REUSE_MARGIN),
+    "stage_steps": (1, None),
+    "budget_steps": (1, None),
+    "probe_episodes": (1, None),
+    "probe_steps": (1, None),
+}
+"""[low, high] of each numeric TraversalConfig field (None: no ceiling of the core's own); the one
+source of the rules ``TraversalConfig.__post_init__`` checks and the bounds the service's schema states."""
 
 
 @dataclass(frozen=True)
@@ -73,16 +86,13 @@ class TraversalConfig:
     nearest the frontier, from the checkpoint that serves it best (Chain: the newest; docs/decisions.md)."""
 
     def __post_init__(self) -> None:
-        _check(0.0 <= self.c_lo <= 1.0 and 0.0 <= self.c_stop <= 1.0, "c_lo and c_stop must be in [0, 1]")
-        _check(0.0 <= self.beta <= MAX_BETA, f"beta must be a finite number in [0, {MAX_BETA:g}]")
-        _check(0 <= self.q <= 100, "q must be in [0, 100] (reuses per reward model; 0 = no reuse)")
-        _check(
-            0.0 <= self.reuse_margin <= MAX_REUSE_MARGIN,
-            f"reuse_margin must be in [0, {MAX_REUSE_MARGIN:g}] probe standard errors",
-        )
+        for name, (lo, hi) in TRAVERSAL_BOUNDS.items():
+            v = getattr(self, name)
+            _check(
+                lo <= v and (hi is None or v <= hi),  # NaN fails both
+                f"{name} must be in [{lo:g}, {hi:g}]" if hi is not None else f"{name} must be >= {lo:g}",
+            )
         _check(self.on_empty in ON_EMPTY, f"on_empty must be one of {', '.join(ON_EMPTY)}")
-        _check(self.stage_steps >= 1 and self.budget_steps >= 1, "stage_steps and budget_steps must be positive")
-        _check(self.probe_episodes >= 1 and self.probe_steps >= 1, "probe_episodes and probe_steps must be >= 1")
 
 
 @dataclass

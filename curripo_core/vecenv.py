@@ -50,6 +50,16 @@ class StepResult:
     """(n, obs_dim): the observation that ended the episode, where terminated | truncated; else obs."""
 
 
+def obs_dim_of(model: mujoco.MjModel) -> int:
+    """The observation's length: qpos without the root's x, then qvel (gymnasium's v5 envs)."""
+    return int(model.nq - 1 + model.nv)
+
+
+def observation_dim(spec: EnvSpec | Task) -> int:
+    """The observation's length of a task's env (its model loaded, nothing stepped)."""
+    return obs_dim_of(load_model(spec.env if isinstance(spec, Task) else spec))
+
+
 class VecEnv:
     """n_envs copies of one MuJoCo locomotion env, stepped in a tight loop."""
 
@@ -68,7 +78,7 @@ class VecEnv:
         self.dt = float(self.model.opt.timestep) * spec.frame_skip
         self.max_episode_steps = max_episode_steps or spec.max_episode_steps
         self.nq, self.nv, self.nu = self.model.nq, self.model.nv, self.model.nu
-        self.obs_dim = self.nq - 1 + self.nv
+        self.obs_dim = obs_dim_of(self.model)
         self.act_dim = self.nu
         self.init_qpos = self.model.qpos0.copy()
         self.init_qvel = np.zeros(self.nv)

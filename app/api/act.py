@@ -86,9 +86,9 @@ class ActFastPath:
     cost ~0.5 ms a request on this machine, 10x the inference); it counts its answers in /metrics.
     It answers only when every check passes on cached state: a JSON body of exactly ``observation`` or
     ``observations`` (+ optional bool ``deterministic``), a bearer token the route's own functions accept
-    for this very user from memory, an unexpired cached assignment. Anything else -- a cold cache, a bad
-    token, a malformed body, a wrong length, NaN -- is handed, body replayed, to the route, so every error
-    answer comes from one place."""
+    for this very user from memory, an unexpired cached assignment, its policy loaded. Anything else --
+    a cold cache, a bad token, a malformed body, a wrong length, NaN -- is handed, body replayed, to the
+    route, so every error answer comes from one place."""
 
     def __init__(self, app, fastapi_app):  # the inner stack, and the FastAPI app (its state)
         self.app, self.fa = app, fastapi_app
@@ -158,7 +158,7 @@ class ActFastPath:
         hit = cached_assignment(state, user_id)
         if hit is None:
             return None
-        ck_id, ck_path, obs_dim = hit
+        ck_id, _, obs_dim = hit
         try:
             data = json.loads(body)
         except ValueError:
@@ -176,6 +176,9 @@ class ActFastPath:
             obs = check_batch(batch, obs_dim, state.settings.max_batch, single)
         except HTTPException:
             return None
-        a = state.policies.get(ck_id, ck_path).act(obs, state.rng, deterministic=det)
+        pol = state.policies.peek(ck_id)
+        if pol is None:  # not loaded: the route reads its file, in a worker thread
+            return None
+        a = pol.act(obs, state.rng, deterministic=det)
         out = {"action": a[0].tolist()} if single else {"actions": a.tolist()}
         return json.dumps(out, separators=(",", ":"), allow_nan=False).encode()  # NaN: ValueError -> the route

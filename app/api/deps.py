@@ -3,17 +3,21 @@ the service's own 422 (``unprocessable``) and the refusals a route declares (``r
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import inspect
 import secrets
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
+from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlmodel import Session, col, select
+from starlette.concurrency import run_in_threadpool
 
-from ..models import DbId, Problem, User, pk
+from ..models import DbId, Problem, User
 
 bearer = HTTPBearer(auto_error=False)
 
@@ -23,11 +27,41 @@ def hash_token(token: str) -> str:
 
 
 def get_session(request: Request) -> Iterator[Session]:
+    """The request's session. It takes a pooled connection at its first query, which the endpoint
+    makes, in the endpoint's worker thread; ``SessionRoute`` closes it (the connection back to the pool)
+    in that same thread as the endpoint returns. Only endpoints may ask for it (a test checks every
+    route): a dependency that queried it would hold the connection across the await to the endpoint."""
     with Session(request.app.state.engine, expire_on_commit=False) as s:
         yield s
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def _closing_sessions(endpoint: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(endpoint)  # FastAPI reads the signature and its names through __wrapped__
+    def run(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return endpoint(*args, **kwargs)
+        finally:
+            for v in kwargs.values():
+                if isinstance(v, Session):
+                    v.close()
+
+    return run
+
+
+class SessionRoute(APIRoute):
+    """Every route of the service. A sync endpoint runs in a worker thread; its session is closed in
+    that thread when it returns, so no request holds a pooled connection across an await (FastAPI's
+    own clean-up of a yield dependency runs later, as another task on the event loop: were the loop
+    stalled, or the pool empty, the connections it would free could not come back; the measured
+    freeze of issue 18). The answer is then built from loaded attributes (``expire_on_commit=False``)."""
+
+    def __init__(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
+        if not inspect.iscoroutinefunction(endpoint):
+            endpoint = _closing_sessions(endpoint)
+        super().__init__(path, endpoint, **kwargs)
 
 
 @dataclass
@@ -39,8 +73,10 @@ class Caller:
 CredDep = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 
-def get_caller(request: Request, session: SessionDep, cred: CredDep) -> Caller:
-    return resolve_caller(request, cred, session)
+def get_caller(request: Request, cred: CredDep) -> Caller:
+    """A sync dependency (a worker thread): a token not known from memory is looked up in a session of
+    its own, opened and closed in that thread."""
+    return resolve_caller(request, cred)
 
 
 def cached_caller(state: Any, token: str) -> Caller | None:
@@ -53,29 +89,43 @@ def cached_caller(state: Any, token: str) -> Caller | None:
     return None if uid is None else Caller(admin=False, user_id=uid)
 
 
-def resolve_caller(request: Request, cred: HTTPAuthorizationCredentials | None, session: Session | None) -> Caller:
-    """Admin, or the user whose token this is (token hash -> id cached in memory; the DB only on a miss,
-    through ``session``, or a short-lived one when None)."""
+def _token(cred: HTTPAuthorizationCredentials | None) -> str:
     if cred is None or cred.scheme.lower() != "bearer" or not cred.credentials:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "missing bearer token (Authorization: Bearer <token>)",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    state = request.app.state
-    known = cached_caller(state, cred.credentials)
-    if known is not None:
-        return known
-    th = hash_token(cred.credentials)
-    if session is None:
-        with Session(state.engine) as own:
-            user = own.exec(select(User).where(col(User.token_hash) == th)).first()
-    else:
-        user = session.exec(select(User).where(col(User.token_hash) == th)).first()
-    if user is None:
+    return cred.credentials
+
+
+def _look_up(state: Any, token: str) -> Caller:
+    """The user whose token this is, from the database (a short session of its own: blocking, so never
+    on the event loop); remembered in the token cache."""
+    th = hash_token(token)
+    with Session(state.engine) as own:
+        uid = own.exec(select(User.id).where(col(User.token_hash) == th)).first()
+    if uid is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid token", headers={"WWW-Authenticate": "Bearer"})
-    state.token_cache[th] = pk(user)
-    return Caller(admin=False, user_id=pk(user))
+    state.token_cache[th] = uid
+    return Caller(admin=False, user_id=uid)
+
+
+def resolve_caller(request: Request, cred: HTTPAuthorizationCredentials | None) -> Caller:
+    """Admin, or the user whose token this is (token hash -> id cached in memory; the database only on
+    a miss). Blocking on a miss: call it from a worker thread (a sync route or dependency)."""
+    token = _token(cred)
+    state = request.app.state
+    known = cached_caller(state, token)
+    return known if known is not None else _look_up(state, token)
+
+
+async def resolve_caller_async(request: Request, cred: HTTPAuthorizationCredentials | None) -> Caller:
+    """``resolve_caller`` for the event loop: from memory there, a miss looked up in a worker thread."""
+    token = _token(cred)
+    state = request.app.state
+    known = cached_caller(state, token)
+    return known if known is not None else await run_in_threadpool(_look_up, state, token)
 
 
 CallerDep = Annotated[Caller, Depends(get_caller)]
@@ -122,9 +172,9 @@ def self_only(caller: Caller, user_id: int) -> int:
 
 
 async def acting_user(request: Request, user_id: DbId, cred: CredDep) -> int:
-    """The dependency of /act: the caller must be ``user_id`` itself. Async and with no session of its
-    own: a warm token never touches the database (a cold one is looked up in a short-lived session)."""
-    return self_only(resolve_caller(request, cred, None), user_id)
+    """The dependency of /act: the caller must be ``user_id`` itself. Async: a warm token never leaves
+    the event loop; a cold one (or a bogus one) is looked up in a worker thread, never on the loop."""
+    return self_only(await resolve_caller_async(request, cred), user_id)
 
 
 ActorDep = Annotated[int, Depends(acting_user)]

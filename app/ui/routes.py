@@ -21,7 +21,7 @@ from fastapi import APIRouter, Cookie, Depends, HTTPException, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse
 from sqlmodel import Session, col, select
 
-from ..api.deps import BODY, AdminDep, SessionDep, hash_token, refusals
+from ..api.deps import BODY, AdminDep, SessionDep, SessionRoute, hash_token, refusals
 from ..crud import draw_query, store_answers, user_public
 from ..models import (
     AnswerBody,
@@ -47,7 +47,7 @@ STATIC = Path(__file__).resolve().parent.parent / "static"
 """the pages, inside the package (package data), so an installed wheel serves them too."""
 COOKIE = "curripo_label"
 
-router = APIRouter(include_in_schema=True, tags=["labelling page"])
+router = APIRouter(include_in_schema=True, tags=["labelling page"], route_class=SessionRoute)
 
 
 # -- the link and the session ---------------------------------------------------------------------
@@ -97,11 +97,14 @@ def open_session(body: SessionBody, request: Request, response: Response, sessio
     return {"user_id": link.user_id, "name": user.name}
 
 
-def label_user(session: SessionDep, curripo_label: Annotated[str | None, Cookie()] = None) -> User:
+def label_user(request: Request, curripo_label: Annotated[str | None, Cookie()] = None) -> User:
+    """The person of this session cookie. A sync dependency (a worker thread) with a session of its own,
+    closed before it returns: the endpoint's session is the endpoint's alone (``deps.get_session``)."""
     if not curripo_label:
         raise HTTPException(401, "no labelling session: open the link the operator gave you")
-    ls = session.exec(select(LabelSession).where(LabelSession.token_hash == hash_token(curripo_label))).first()
-    user = None if ls is None or as_utc(ls.expires_at) < utcnow() else session.get(User, ls.user_id)
+    with Session(request.app.state.engine, expire_on_commit=False) as session:
+        ls = session.exec(select(LabelSession).where(LabelSession.token_hash == hash_token(curripo_label))).first()
+        user = None if ls is None or as_utc(ls.expires_at) < utcnow() else session.get(User, ls.user_id)
     if user is None:
         raise HTTPException(401, "this labelling session is unknown or has expired; open your link again")
     return user

@@ -102,3 +102,60 @@ def test_the_services_own_422s_take_the_shape_of_fastapis_validation_errors(clie
             assert isinstance(e["loc"], list) and e["loc"][0] in ("body", "query", "path"), r.text
             assert isinstance(e["msg"], str) and isinstance(e["type"], str), r.text
     assert count(client, User) == 1
+
+
+def _body_schema(doc: dict, path: str) -> dict:
+    """The request body's schema of POST ``path``, as a document of its own (its $refs resolve)."""
+    body = doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    return {**body, "components": doc["components"]}
+
+
+def test_the_openapi_document_refuses_every_body_the_service_refuses(client):
+    """A client generated from the schema must refuse what the service answers 422: each body below was
+    accepted by the schema once (issue 18) and refused by the service."""
+    import jsonschema_rs
+
+    doc = client.get("/openapi.json").json()
+    uid, tok = make_user(client)
+    one = [0.0] * 17
+    cases = [
+        ("/reward-models/train", "/reward-models/train", ADMIN, {"user_ids": []}),
+        ("/users/{user_id}/preferences", f"/users/{uid}/preferences", tok, {}),
+        ("/users/{user_id}/preferences", f"/users/{uid}/preferences", tok, {"query_id": 1, "items": []}),
+        ("/users/{user_id}/act", f"/users/{uid}/act", tok, {"observation": [], "observations": []}),
+        ("/users/{user_id}/act", f"/users/{uid}/act", tok, {}),
+        ("/users/{user_id}/act", f"/users/{uid}/act", tok, {"observation": one, "observations": [one]}),
+        ("/traversals", "/traversals", ADMIN, {"params": {"c_lo": 5.0}}),
+        ("/traversals", "/traversals", ADMIN, {"params": {"on_empty": "wait"}}),
+        ("/traversals", "/traversals", ADMIN, {"params": {"stage_steps": 0}}),
+        ("/users", "/users", ADMIN, {"name": "x", "scripted": {"target": [1.0, 2.0], "eta": [0.5], "bandwidth": 1.0}}),
+        ("/users", "/users", ADMIN, {"name": "x", "scripted": {"target": [1.0], "eta": [5e-324], "bandwidth": 1.0}}),
+        ("/users", "/users", ADMIN, {"name": "x", "scripted": {"target": [1.0], "eta": [0.5], "bandwidth": 5e-324}}),
+    ]
+    for template, path, token, body in cases:
+        assert not jsonschema_rs.is_valid(_body_schema(doc, template), body), (template, body)
+        r = client.post(path, json=body, headers=auth(token))
+        assert r.status_code == 422, (template, body, r.status_code, r.text)
+    # an observation of the wrong length (the service answers 422 once the user is served: test_act.py)
+    assert not jsonschema_rs.is_valid(_body_schema(doc, "/users/{user_id}/act"), {"observation": [0.0] * 16})
+    # and what it states as valid, it takes (the /act user has no policy yet: 404, not 422)
+    ok = [
+        ("/users", "/users", ADMIN, {"name": "y", "scripted": {"target": [1.0], "eta": [0.5], "bandwidth": 1.0}}, 201),
+        ("/users/{user_id}/act", f"/users/{uid}/act", tok, {"observation": one}, 404),
+    ]
+    for template, path, token, body, code in ok:
+        assert jsonschema_rs.is_valid(_body_schema(doc, template), body), (template, body)
+        assert client.post(path, json=body, headers=auth(token)).status_code == code, (template, body)
+    assert count(client, User) == 2  # the refused creates wrote nothing
+
+
+def test_an_integral_float_is_taken_as_the_integer_json_schema_says_it_is(client):
+    """JSON Schema's ``integer`` holds 7.0, so a generated client may send it; a fraction stays refused."""
+    uid, tok = make_user(client)
+    q = client.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()["query_id"]
+    r = client.post(f"/users/{uid}/preferences", json={"query_id": float(q), "choice": "a"}, headers=auth(tok))
+    assert r.status_code == 201, r.text
+    r = client.post(f"/users/{uid}/preferences", json={"query_id": q + 0.5, "choice": "a"}, headers=auth(tok))
+    assert r.status_code == 422
+    r = client.post(f"/users/{uid}/preferences", json={"query_id": str(q), "choice": "a"}, headers=auth(tok))
+    assert r.status_code == 422  # strict still: a string is not a number

@@ -430,8 +430,8 @@ def test_the_service_commands_are_declared_where_the_cli_is_assembled_not_added_
     service = {"serve", "worker", "simulate"}
     assert service <= names(app.cli.app) and not service & names(core.app)  # importing app.cli changed nothing
     assert names(core.app) <= names(app.cli.app)
-    assert names(group(app.cli.app, "bench")) == names(core.bench_app) | {"serve"}
-    assert "serve" not in names(core.bench_app)
+    assert names(group(app.cli.app, "bench")) == names(core.bench_app) | {"serve", "mixed"}
+    assert not {"serve", "mixed"} & names(core.bench_app)
     assert {g.name for g in app.cli.app.registered_groups} == {g.name for g in core.app.registered_groups}
     # the core's command line knows nothing of the service, and does not import it
     code = "import sys, curripo_core.cli; sys.exit(any(m == 'app' or m.startswith('app.') for m in sys.modules))"

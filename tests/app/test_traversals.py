@@ -69,7 +69,8 @@ def test_traversal_params_the_core_refuses_answer_422_and_queue_nothing(client):
         )
         assert r.status_code == 422, (huge, r.text)
     r = client.post("/traversals", json={"params": {"beta": 101.0}}, headers=auth(ADMIN))
-    assert r.json()["detail"][0]["loc"] == ["body", "params"] and "beta" in r.json()["detail"][0]["msg"]
+    # the core's bound, stated in the schema (TRAVERSAL_BOUNDS), names the field itself
+    assert r.json()["detail"][0]["loc"] == ["body", "params", "beta"] and "100" in r.json()["detail"][0]["msg"]
     assert client.post("/traversals", json={}, headers=auth(ADMIN)).status_code == 409  # no bank yet
     assert count(client, Job) == 0
 

@@ -25,7 +25,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ...models import Job, utcnow
 from ...pool_state import PoolInfo
-from ..deps import CredDep, refusals, resolve_caller
+from ..deps import CredDep, SessionRoute, refusals, resolve_caller
 
 log = logging.getLogger("curripo.health")
 MAX_AGE_S = 1.0  # an older snapshot is not served: the request checks now instead
@@ -167,7 +167,7 @@ class ServiceCollector:
         )
 
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=SessionRoute)
 
 
 @router.get("/health", response_model=dict)
@@ -187,6 +187,6 @@ async def health(request: Request, deep: bool = False) -> Response:
 def metrics(request: Request, cred: CredDep) -> Response:
     """Prometheus text: requests and latency histograms by route, jobs by status, workers. The admin
     token is needed unless the service is configured with ``CURRIPO_METRICS_PUBLIC=true``."""
-    if not request.app.state.settings.metrics_public and not resolve_caller(request, cred, None).admin:
+    if not request.app.state.settings.metrics_public and not resolve_caller(request, cred).admin:
         raise HTTPException(403, "/metrics needs the admin token (or CURRIPO_METRICS_PUBLIC=true)")
     return Response(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -5,13 +5,14 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, JSONResponse
 from sqlmodel import Session
+from starlette.concurrency import run_in_threadpool
 
 from ...crud import assigned
 from ...models import ActBody, ActionPublic, ActionsPublic, Assignment, Checkpoint, DbId, PolicyPublic, pk
 from ..act import ACT_PATH, cached_assignment, check_batch, remember_assignment
-from ..deps import BODY, ActorDep, CallerDep, SessionDep, not_found, refusals, user_or_admin
+from ..deps import BODY, ActorDep, CallerDep, SessionDep, SessionRoute, not_found, refusals, user_or_admin
 
-router = APIRouter(tags=["policies"])
+router = APIRouter(tags=["policies"], route_class=SessionRoute)
 
 
 @router.get("/users/{user_id}/policy", response_model=PolicyPublic, responses=refusals(401, 404))
@@ -51,13 +52,10 @@ def get_weights(checkpoint_id: DbId, session: SessionDep, caller: CallerDep) -> 
     return FileResponse(ck.path, media_type="application/octet-stream", filename=f"checkpoint-{ck.id}.safetensors")
 
 
-def _assigned_cached(request: Request, user_id: int) -> tuple[int, str, int]:
-    """(checkpoint id, path, obs_dim) of the user's assignment, re-read from the DB every
-    ``ASSIGNMENT_TTL_S`` at most (a finishing traversal in the worker process may reassign)."""
-    state = request.app.state
-    hit = cached_assignment(state, user_id)
-    if hit is not None:
-        return hit
+def _read_assignment(state, user_id: int) -> tuple[int, str, int]:
+    """(checkpoint id, path, obs_dim) of the user's assignment from the database, remembered for
+    ``ASSIGNMENT_TTL_S`` (a finishing traversal in the worker process may reassign). Blocking: a worker
+    thread, with a session of its own."""
     with Session(state.engine) as session:
         _, ck = assigned(session, user_id)
     remember_assignment(state, user_id, pk(ck), ck.path, ck.obs_dim)
@@ -71,18 +69,22 @@ def _assigned_cached(request: Request, user_id: int) -> tuple[int, str, int]:
 )
 async def act(user_id: ActorDep, body: ActBody, request: Request) -> JSONResponse:
     """Actions of the user's served policy: ``{observation}`` -> ``{action}``, ``{observations}`` ->
-    ``{actions}``. Async, no thread hop; a warm call reads no table (token and assignment cached) and runs
-    numpy inference on the cached policy. Warm, well-formed calls are answered by ``app.api.act.ActFastPath``
-    before they reach this route; this route is the reference for every other case (all the 4xx answers)."""
-    ck_id, ck_path, obs_dim = _assigned_cached(request, user_id)
+    ``{actions}``. Async: a warm call reads no table and no file (token, assignment and policy cached)
+    and runs numpy inference on the cached policy on the loop; each miss is read in a worker thread.
+    Warm, well-formed calls are answered by ``app.api.act.ActFastPath`` before they reach this route;
+    this route is the reference for every other case (all the 4xx answers)."""
+    state = request.app.state
+    # a miss (cold cache, or expired) reads the database in a worker thread, never on the event loop
+    hit = cached_assignment(state, user_id)
+    ck_id, ck_path, obs_dim = hit if hit is not None else await run_in_threadpool(_read_assignment, state, user_id)
     if body.observations is None:
         assert body.observation is not None  # ActBody: exactly one of the two
         batch, single = [body.observation], True
     else:
         batch, single = body.observations, False
-    obs = check_batch(batch, obs_dim, request.app.state.settings.max_batch, single)
-    pol = request.app.state.policies.get(ck_id, ck_path)
-    a = pol.act(obs, request.app.state.rng, deterministic=body.deterministic)
+    obs = check_batch(batch, obs_dim, state.settings.max_batch, single)
+    pol = state.policies.peek(ck_id) or await run_in_threadpool(state.policies.get, ck_id, ck_path)
+    a = pol.act(obs, state.rng, deterministic=body.deterministic)
     # plain floats straight to JSON (skips FastAPI's recursive jsonable_encoder on a big batch)
     if single:
         return JSONResponse({"action": a[0].tolist()})

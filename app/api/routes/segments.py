@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException, Request, status
 
 from ...models import DbId, Segment, SegmentPublic, pk
-from ..deps import CallerDep, SessionDep, not_found, refusals
+from ..deps import CallerDep, SessionDep, SessionRoute, not_found, refusals
 
-router = APIRouter(tags=["segments"])
+router = APIRouter(tags=["segments"], route_class=SessionRoute)
 
 
 @router.get("/segments/{segment_id}", response_model=SegmentPublic, responses=refusals(401, 404, 503))

@@ -25,9 +25,20 @@ from ...models import (
     UserPublic,
     pk,
 )
-from ..deps import BODY, AdminDep, CallerDep, SessionDep, hash_token, refusals, self_only, unprocessable, user_or_admin
+from ..deps import (
+    BODY,
+    AdminDep,
+    CallerDep,
+    SessionDep,
+    SessionRoute,
+    hash_token,
+    refusals,
+    self_only,
+    unprocessable,
+    user_or_admin,
+)
 
-router = APIRouter(tags=["users"])
+router = APIRouter(tags=["users"], route_class=SessionRoute)
 
 
 @router.post("/users", status_code=201, response_model=UserCreated, responses=refusals(*BODY, 401, 403))

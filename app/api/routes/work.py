@@ -34,9 +34,9 @@ from ...models import (
     pk,
     utcnow,
 )
-from ..deps import BODY, AdminDep, SessionDep, not_found, refusals, unprocessable
+from ..deps import BODY, AdminDep, SessionDep, SessionRoute, not_found, refusals, unprocessable
 
-router = APIRouter(tags=["work"])
+router = APIRouter(tags=["work"], route_class=SessionRoute)
 
 
 def job_public(job: Job) -> JobPublic:
