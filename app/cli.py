@@ -31,6 +31,7 @@ def serve(
     from .supervisor import WorkerSupervisor
 
     st = get_settings()
+    st.keep_private()
     api = create_app(st)
     if api.state.admin_token_created:
         typer.echo(
@@ -67,6 +68,7 @@ def worker(
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(message)s")
     st = get_settings()
+    st.keep_private()
     upgrade(st.db_url)
     engine = make_engine(st.db_url)
     stop = threading.Event()

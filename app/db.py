@@ -30,6 +30,47 @@ def make_engine(url: str) -> Engine:
     return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
 
 
+WRITE_CHECK_S = 0.5
+"""How long the deep health check waits for the write lock before it calls writes blocked."""
+
+
+def writes_blocked(engine: Engine) -> str | None:
+    """Why a write would wait now, or None: SQLite's database write lock (``BEGIN IMMEDIATE`` on a
+    connection of its own), PostgreSQL's read-only or recovery mode, or a lock on the job or preference
+    tables that an ordinary write would queue behind. Waits ``WRITE_CHECK_S`` at most, writes nothing."""
+    import sqlite3
+
+    from sqlalchemy import text
+
+    url = engine.url
+    if url.get_backend_name() == "sqlite":
+        path = url.database
+        if not path or path == ":memory:":
+            return None
+        con = sqlite3.connect(path, timeout=WRITE_CHECK_S, isolation_level=None)
+        try:
+            con.execute("BEGIN IMMEDIATE")
+            con.execute("ROLLBACK")
+        except sqlite3.OperationalError as e:
+            return f"writes blocked: {e}"
+        finally:
+            con.close()
+        return None
+    from sqlalchemy.exc import OperationalError
+
+    with engine.connect() as c:  # one transaction, rolled back: nothing is written
+        if c.execute(text("SELECT pg_is_in_recovery() OR current_setting('transaction_read_only') = 'on'")).scalar():
+            return "writes blocked: the server is read-only (in recovery, or read-only transactions)"
+        c.execute(text(f"SET LOCAL lock_timeout = '{int(WRITE_CHECK_S * 1000)}ms'"))
+        try:
+            c.execute(text("LOCK TABLE job, preference IN ROW EXCLUSIVE MODE"))
+        except OperationalError as e:  # lock_timeout (LockNotAvailable): a lock that ordinary writes queue behind
+            return f"writes blocked: {type(e.orig).__name__} (a lock on the job or preference table)"
+        finally:
+            c.rollback()
+    return None
+
+
 def alembic_config(url: str, script_location: Path = MIGRATIONS):
     from alembic.config import Config
 

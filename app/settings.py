@@ -87,6 +87,18 @@ class Settings(BaseSettings):
     def artifacts(self) -> Path:
         return self.artifact_dir or self.data_dir / "artifacts"
 
+    def keep_private(self) -> None:
+        """For a process of the service (``serve``, ``worker``): what it creates is its owner's alone
+        (umask 077: files 0600, folders 0700; the database holds every token hash and label, the
+        artifacts every policy), and a SQLite database left readable by an earlier version is
+        tightened to 0600. Files made before by hand elsewhere are left as they are."""
+        os.umask(0o077)
+        if self.db_url.startswith("sqlite"):
+            db = self.db_url.split("///", 1)[-1]
+            for p in (Path(db + s) for s in ("", "-wal", "-shm")) if db and db != ":memory:" else ():
+                if p.exists():
+                    p.chmod(0o600)
+
     def ensure_admin_token(self) -> tuple[str, bool]:
         """The admin token: the configured one, else the one in data_dir/admin_token (mode 0600), else a new
         one written there. Returns (token, created_now)."""

@@ -223,3 +223,25 @@ def test_metrics_count_requests_finished_jobs_and_fast_path_answers(served):
     n_fast = client.app.state.metrics.act_fast
     assert n_fast >= 1
     assert f"curripo_act_fast_path_total {float(n_fast)}" in client.get("/metrics", headers=auth(ADMIN)).text
+
+
+def test_deep_health_says_degraded_while_a_lock_blocks_every_write(client, settings):
+    """Reads still answer while another connection holds the write lock; the deep check tries the lock
+    itself (it waits half a second, writes nothing) and names the problem; released, it is ok again."""
+    import sqlalchemy as sa
+
+    assert client.get("/health", params={"deep": "true"}).json()["db"] == "ok"
+    holder = sa.create_engine(settings.db_url)
+    with holder.connect() as c:
+        if settings.db_url.startswith("sqlite"):
+            c.exec_driver_sql("BEGIN IMMEDIATE")  # SQLite's one write lock
+        else:
+            c.execute(sa.text("BEGIN"))
+            c.execute(sa.text("LOCK TABLE job IN SHARE MODE"))  # what a long migration or dump would hold
+        h = client.get("/health", params={"deep": "true"}).json()
+        assert h["status"] == "degraded" and h["db"].startswith("error: writes blocked"), h
+        assert any("database" in p for p in h["problems"])
+        c.exec_driver_sql("ROLLBACK")
+    holder.dispose()
+    h = client.get("/health", params={"deep": "true"}).json()
+    assert h["status"] == "ok" and h["db"] == "ok", h

@@ -92,7 +92,12 @@ def test_the_installed_wheel_serves_from_outside_the_repository(installed, tmp_p
         assert health and health["pool"]["ready"], health  # the shipped pool, replayed from package data
         assert _get(f"{base}/label")[0] == 200 and b"<html" in _get(f"{base}/label")[1].lower()
         assert _get(f"{base}/dashboard")[0] == 200
-        assert (tmp_path / "data" / "curripo.db").exists()  # migrated from the wheel's scripts
+        db = tmp_path / "data" / "curripo.db"
+        assert db.exists()  # migrated from the wheel's scripts
+        # nobody but the service's user reads its database, tokens or artifacts (umask 077)
+        for p in (db, tmp_path / "data" / "admin_token", *(tmp_path / "data").rglob("*")):
+            assert p.stat().st_mode & 0o077 == 0, (p, oct(p.stat().st_mode))
+        assert (tmp_path / "data").stat().st_mode & 0o077 == 0
     finally:
         proc.terminate()
         try:

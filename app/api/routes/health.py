@@ -23,6 +23,7 @@ from sqlalchemy import case, func, text
 from sqlmodel import Session, col, select
 from starlette.concurrency import run_in_threadpool
 
+from ...db import writes_blocked
 from ...models import Job, utcnow
 from ...pool_state import PoolInfo
 from ..deps import CredDep, SessionRoute, refusals, resolve_caller
@@ -68,7 +69,8 @@ class HealthMonitor:
                     extra["jobs"] = dict(s.exec(select(Job.status, func.count()).group_by(Job.status)).all())
                     oldest = s.exec(select(func.min(Job.created_at)).where(Job.status == "queued")).one()
                     extra["oldest_queued_s"] = None if oldest is None else round(_age_s(oldest), 3)
-            db = "ok"
+            blocked = writes_blocked(st.engine) if deep else None  # reads answer while writes wait on a lock
+            db = "ok" if blocked is None else f"error: {blocked}"
         except Exception as e:  # reported, not raised: health must answer
             db = f"error: {type(e).__name__}"
             info = PoolInfo(st.pool.get() is not None, 0.0, "unknown: the database did not answer")
