@@ -17,11 +17,11 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-## main job: the service with its embedded defaults (SQLite in ./data, one worker, quick HC-1D pool)
+## main job: the service with its embedded defaults (SQLite in ./data, one worker, the shipped HC-1D paper pool)
 serve: $(STAMP)
 	$(BIN)/curripo serve
 
-## the core's quick demo: build the quick pool, fit a bank of 12 scripted users, print both
+## the core's demo: load the shipped paper pool, fit a bank of 12 scripted users, print both
 demo: $(STAMP)
 	$(BIN)/curripo demo --task hc-1d --users 12
 

@@ -90,7 +90,9 @@ SIM_MAX_USERS, SIM_MAX_LABELS = 1000, 10_000
 
 def simulate_cmd(
     url: str = typer.Option("http://127.0.0.1:8000", help="the running service"),
-    task: str = typer.Option("hc-1d"),
+    task: str = typer.Option(
+        "hc-1d", help="the service's task (hc-1d, hc-2d, h-1d, h-2d): the users' profiles have one target per feature"
+    ),
     users: int = typer.Option(12, help="scripted users"),
     feedback: str = typer.Option("oracle", help="oracle | noisy"),
     labels: int = typer.Option(200, help="labels per user"),

@@ -37,6 +37,21 @@ def label_count(session: Session, user_id: int) -> int:
     ).one()
 
 
+def latest_reward_models(session: Session, user_ids: list[int] | None = None) -> dict[int, RewardModel]:
+    """Each user's latest reward model (highest version), of the users given or of every user that has
+    one: the one source of "this user's model" for a traversal, whichever training job fitted it."""
+    newest = select(RewardModel.user_id, func.max(RewardModel.version).label("v")).group_by(col(RewardModel.user_id))
+    if user_ids is not None:
+        newest = newest.where(col(RewardModel.user_id).in_(user_ids))
+    sub = newest.subquery()
+    rows = session.exec(
+        select(RewardModel).join(
+            sub, (col(RewardModel.user_id) == sub.c.user_id) & (col(RewardModel.version) == sub.c.v)
+        )
+    ).all()
+    return {r.user_id: r for r in rows}
+
+
 def user_public(session: Session, user: User, admin: bool = False) -> UserPublic:
     """The user's public shape; the scripted profile (its ground truth) only for the admin."""
     user_id = pk(user)

@@ -24,7 +24,7 @@ from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
 from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool, file_sha256
-from curripo_core.reward_bank import compute_stats, fit_bank, load_bank, save_bank
+from curripo_core.reward_bank import assemble_bank, compute_stats, fit_bank, save_bank
 from curripo_core.traversal import Traversal as CoreTraversal
 from curripo_core.traversal import TraversalConfig, build_traversal, serve
 
@@ -167,13 +167,13 @@ class Executors:
             trav.status = JobStatus.running
             s.add(trav)
             s.commit()
-            if trav.bank_path is None:
-                raise RuntimeError(f"traversal {tid} has no reward-model bank to train against")
-            bank_path, users = trav.bank_path, list(trav.user_ids)
+            if not trav.bank_members:
+                raise RuntimeError(f"traversal {tid} has no reward models to train against")
+            members, users = [(str(p), int(i)) for p, i in trav.bank_members], list(trav.user_ids)
             params = dict(trav.params)
             rows = s.exec(select(User.id, User.scripted).where(col(User.id).in_(users))).all()
             profiles = {uid: p for uid, p in rows if uid is not None}  # primary keys: never NULL, all kept
-        bank, stats, meta = load_bank(bank_path)
+        bank, stats = assemble_bank(members)  # each user's latest model, from whichever job's file
         cfg = TraversalConfig(**params)
         ppo_cfg = PPOConfig()
         measure = self._ground_truth(pool.task, tid, users, profiles, cfg.probe_steps)

@@ -197,6 +197,10 @@ class TraversalRun(SQLModel, table=True):
     params: dict = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
     user_ids: list = Field(default_factory=list, sa_column=Column(JSON, nullable=False))
     bank_path: str | None = Field(default=None, max_length=500)
+    """before migration 0006, the one bank file of every user (today: ``bank_members``)."""
+    bank_members: list | None = Field(default=None, sa_column=Column(JSON, nullable=True))
+    """per user of ``user_ids``, [bank file, index in it]: that user's latest reward model when the
+    traversal was asked for (users trained in different jobs sit in different files)."""
     stop_reason: str | None = Field(default=None, max_length=32)
     stop_detail: str | None = Field(default=None, max_length=500)
     """why the traversal stopped, in words (the core's ``stop_explained``); says "no stage ran" if so."""
@@ -479,11 +483,15 @@ else:
 
 class TraversalBody(Strict):
     params: TraversalParams | None = None
+    user_ids: list[DbId] | None = PField(default=None, min_length=1, max_length=10_000)
+    """the users to cover (default: every user with a trained reward model), each by its latest model."""
 
 
 class TraversalStarted(BaseModel):
     traversal_id: int
     job_id: int
+    user_ids: list[int]
+    """whom it covers."""
 
 
 class TraversalSummary(BaseModel):

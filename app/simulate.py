@@ -158,10 +158,10 @@ def simulate(
             items.append({"query_id": q["query_id"], "choice": CHOICE.get(y, "skip")})
         for i in range(0, len(items), 200):
             c.call("POST", f"/users/{r['id']}/preferences", r["token"], json={"items": items[i : i + 200]})
-        log(f"user {u}: target {pop.targets[u, 0]:.2f}, {labels} labels")
+        log(f"user {r['id']}: target {pop.targets[u, 0]:.2f}, {labels} labels")  # the service's id, as the table
     job = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
     c.wait_job(job, "reward models", log)
-    r = c.call("POST", "/traversals", json={"params": p}).json()
+    r = c.call("POST", "/traversals", json={"params": p, "user_ids": ids}).json()  # its own users alone
     c.wait_job(r["job_id"], "traversal", log)
     trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()
     agree = trav.get("agreement") or {}  # the service's policy-level agreement (its own G per checkpoint)

@@ -657,6 +657,55 @@ def load_bank(path: str | os.PathLike) -> tuple[RewardBank, BankStats | None, di
     return bank, stats, json.loads(metadata.get("meta", "{}"))
 
 
+def assemble_bank(members: Sequence[tuple[str | os.PathLike, int]]) -> tuple[RewardBank, BankStats]:
+    """One bank of the given members, in that order: member i is user ``index`` of the bank file
+    ``path`` (each file read once), with its pool statistics as that file stored them. Exact: every
+    member scores as it did in its own file. The files must agree on the architecture and the input
+    normalisation (fitted on the same pool); a member's stats must be stored."""
+    if not members:
+        raise ValueError("assemble_bank needs at least one member")
+    loaded: dict[str, tuple[RewardBank, BankStats | None]] = {}
+    for path, _ in members:
+        key = os.fspath(path)
+        if key not in loaded:
+            bank, stats, _meta = load_bank(key)
+            loaded[key] = (bank, stats)
+    first, _ = loaded[os.fspath(members[0][0])]
+    shape = {k: v for k, v in first.config().items() if k not in ("n_users", "seed")}
+    banks: list[RewardBank] = []
+    stats_rows: list[BankStats] = []
+    for path, index in members:
+        bank, stats = loaded[os.fspath(path)]
+        if {k: v for k, v in bank.config().items() if k not in ("n_users", "seed")} != shape:
+            raise ValueError(f"{path}: its reward models have another architecture than {members[0][0]}'s")
+        if not (torch.equal(bank.input_mean, first.input_mean) and torch.equal(bank.input_std, first.input_std)):
+            raise ValueError(f"{path}: fitted on another pool than {members[0][0]} (input normalisation differs)")
+        if stats is None:
+            raise ValueError(f"{path} holds no pool statistics")
+        if not 0 <= int(index) < bank.n_users:
+            raise ValueError(f"{path} has {bank.n_users} users, no user {index}")
+        banks.append(bank.select([int(index)]))
+        stats_rows.append(stats.select([int(index)]))
+    out = banks[0].select([0])
+    with torch.no_grad():
+        out.weights = nn.ParameterList(
+            [
+                nn.Parameter(torch.cat([b.weights[i] for b in banks]), requires_grad=False)
+                for i in range(len(out.weights))
+            ]
+        )
+        out.biases = nn.ParameterList(
+            [nn.Parameter(torch.cat([b.biases[i] for b in banks]), requires_grad=False) for i in range(len(out.biases))]
+        )
+    out.n_users = len(banks)
+    stats = BankStats(
+        np.concatenate([s.mu for s in stats_rows]),
+        np.concatenate([s.sigma for s in stats_rows]),
+        np.concatenate([s.sorted_scores for s in stats_rows]),
+    )
+    return out, stats
+
+
 def user_reward(bank: RewardBank, stats: BankStats, user: int):
     """User ``user``'s z-scored reward model r̂_u (Eq. zscore) as a PPO reward function
     ``(obs (B, D), act (B, A), features) -> (B,)``; the features are ignored: the reward sees only (s, a)."""

@@ -146,6 +146,55 @@ def test_migration_0005_rewrites_q_to_count_reuses_and_round_trips(db_url):
     eng.dispose()
 
 
+def test_migration_0006_names_each_stored_traversals_members_in_its_banks_order_and_round_trips(db_url):
+    """A traversal stored before 0006 ran over one bank file, its i-th user at index i: 0006 writes
+    exactly that as its members; down gives such a traversal its bank_path back (and only such a one)."""
+    import json
+
+    import sqlalchemy as sa
+    from alembic import command
+
+    from app.db import alembic_config
+
+    upgrade(db_url, "0005")
+    eng = make_engine(db_url)
+    with eng.begin() as c:
+        c.execute(
+            sa.text(
+                "INSERT INTO job (kind, status, progress, message, params, attempts, cancel_requested, "
+                "created_at) VALUES ('traversal', 'succeeded', 1, '', '{}', 1, false, CURRENT_TIMESTAMP)"
+            )
+        )
+        jid = c.execute(sa.text("SELECT max(id) FROM job")).scalar_one()
+        for users, path in (([4, 7, 9], "/a/bank-job3.safetensors"), ([], None)):
+            c.execute(
+                sa.text(
+                    "INSERT INTO traversal (job_id, status, params, user_ids, bank_path, stage_count, env_steps, "
+                    "created_at) VALUES (:j, 'succeeded', '{}', :u, :b, 0, 0, CURRENT_TIMESTAMP)"
+                ),
+                {"j": jid, "u": json.dumps(users), "b": path},
+            )
+
+    def stored(col: str) -> list:
+        with eng.connect() as c:
+            rows = c.execute(sa.text(f"SELECT {col} FROM traversal ORDER BY id")).scalars().all()
+        return [json.loads(r) if isinstance(r, str) and col == "bank_members" else r for r in rows]
+
+    upgrade(db_url, "0006")
+    path = "/a/bank-job3.safetensors"
+    assert stored("bank_members") == [[[path, 0], [path, 1], [path, 2]], None]
+    with eng.begin() as c:  # a traversal of today's kind: members from two files, no bank_path
+        c.execute(sa.text("UPDATE traversal SET bank_path = NULL"))
+        c.execute(
+            sa.text("UPDATE traversal SET bank_members = :m WHERE id = (SELECT max(id) FROM traversal)"),
+            {"m": json.dumps([["/b", 0], ["/c", 0]])},
+        )
+    command.downgrade(alembic_config(db_url), "0005")
+    assert stored("bank_path") == [path, None]  # the mixed one cannot be said by one file
+    upgrade(db_url)
+    eng.dispose()
+
+
 def test_two_workers_never_claim_one_job(db_url):
     upgrade(db_url)
     eng = make_engine(db_url)

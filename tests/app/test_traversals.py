@@ -198,3 +198,44 @@ def test_a_traversal_asked_for_without_params_runs_with_the_service_defaults(cli
         with Session(client.app.state.engine) as s:
             stored = s.get(TraversalRun, r.json()["traversal_id"]).params
         assert stored == dataclasses.asdict(TraversalConfig(**SERVICE_TRAVERSAL_DEFAULTS))
+
+
+def test_a_traversal_covers_every_trained_user_by_its_latest_model_whichever_job_trained_it(client):
+    """ann is trained in one job, bob in a later one of his own: the next traversal covers both (it used to
+    take only the latest job's users), says so, and serves both; asked for bob alone it covers bob."""
+    from app.models import Assignment
+
+    ann, bob, cid = make_user(client, "ann"), make_user(client, "bob"), make_user(client, "cid")
+    for (uid, tok), target in ((ann, 0.0), (bob, 1.0), (cid, 0.5)):
+        label(client, uid, tok, 8, target)
+    for uid in (ann[0], bob[0]):
+        r = client.post("/reward-models/train", json={"user_ids": [uid]}, headers=auth(ADMIN))
+        assert r.status_code == 202, r.text
+        run_worker(client)
+    r = client.post("/traversals", json={"params": TINY}, headers=auth(ADMIN))
+    assert r.status_code == 202 and r.json()["user_ids"] == [ann[0], bob[0]], r.text  # not cid: no model
+    run_worker(client)
+    tid = r.json()["traversal_id"]
+    t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    assert (
+        t["status"] == "succeeded"
+        and t["user_ids"] == [ann[0], bob[0]]
+        and set(t["coverage"])
+        == {
+            str(ann[0]),
+            str(bob[0]),
+        }
+    )
+    with Session(client.app.state.engine) as s:
+        trav = s.get(TraversalRun, tid)
+        assert trav is not None and trav.bank_members is not None
+        assert len({p for p, _ in trav.bank_members}) == 2  # two training jobs, two bank files
+        assert {a.user_id for a in s.exec(select(Assignment).where(Assignment.traversal_id == tid))} == {ann[0], bob[0]}
+    r = client.post("/traversals", json={"params": TINY, "user_ids": [bob[0]]}, headers=auth(ADMIN))
+    assert r.status_code == 202 and r.json()["user_ids"] == [bob[0]]
+    jobs_before = count(client, Job)
+    r = client.post("/traversals", json={"params": TINY, "user_ids": [cid[0]]}, headers=auth(ADMIN))
+    assert r.status_code == 409 and str(cid[0]) in r.json()["detail"]  # labelled, never trained
+    r = client.post("/traversals", json={"params": TINY, "user_ids": [999]}, headers=auth(ADMIN))
+    assert r.status_code == 422 and "999" in r.text
+    assert count(client, Job) == jobs_before  # nothing queued by a refusal

@@ -15,6 +15,7 @@ from curripo_core.data import Preferences, Segments
 from curripo_core.reward_bank import (
     BankStats,
     RewardBank,
+    assemble_bank,
     competence,
     compute_stats,
     ecdf,
@@ -361,3 +362,46 @@ def test_plateau_stop_trains_past_the_bar_and_keeps_each_users_best_weights():
 def test_bank_config_refuses_an_unknown_stop_rule():
     with pytest.raises(ValueError, match="stop"):
         BankConfig(stop="early")
+
+
+def _saved(path, n: int, seed: int, mean: float = 0.0):
+    bank = RewardBank(n, 5, 2, hidden=8, n_layers=2, seed=seed)
+    bank.set_input_stats(np.full(7, mean), np.ones(7))
+    rng = np.random.default_rng(seed)
+    stats = BankStats(rng.normal(size=n), rng.uniform(1, 2, n), np.sort(rng.normal(size=(n, 6)), 1).astype(np.float32))
+    save_bank(path, bank, stats)
+    return bank, stats
+
+
+def test_an_assembled_bank_scores_each_member_exactly_as_its_own_file_did(tmp_path):
+    """Users trained in different jobs live in different files; a traversal over all of them reads one
+    bank assembled from each user's latest model: same scores, same pool statistics, in member order."""
+    a, sa = _saved(tmp_path / "a.safetensors", 3, seed=1)
+    b, sb = _saved(tmp_path / "b.safetensors", 2, seed=2)
+    members = [(tmp_path / "b.safetensors", 1), (tmp_path / "a.safetensors", 2), (tmp_path / "a.safetensors", 0)]
+    bank, stats = assemble_bank(members)
+    x = torch.randn(32, 7)
+    with torch.no_grad():
+        want = torch.stack([b(x)[1], a(x)[2], a(x)[0]])
+        assert bank.n_users == 3 and torch.equal(bank(x), want)
+    assert np.array_equal(stats.mu, [sb.mu[1], sa.mu[2], sa.mu[0]])
+    assert np.array_equal(
+        stats.sorted_scores, np.stack([sb.sorted_scores[1], sa.sorted_scores[2], sa.sorted_scores[0]])
+    )
+    # and it round-trips like any bank
+    save_bank(tmp_path / "joined.safetensors", bank, stats)
+    again, again_stats, _ = load_bank(tmp_path / "joined.safetensors")
+    with torch.no_grad():
+        assert torch.equal(again(x), want)
+    assert np.array_equal(again_stats.sigma, stats.sigma)
+
+
+def test_assembling_banks_fitted_on_another_pool_or_a_missing_user_is_refused(tmp_path):
+    _saved(tmp_path / "a.safetensors", 2, seed=1)
+    _saved(tmp_path / "other.safetensors", 2, seed=2, mean=0.5)  # another pool's input normalisation
+    with pytest.raises(ValueError, match="another pool"):
+        assemble_bank([(tmp_path / "a.safetensors", 0), (tmp_path / "other.safetensors", 0)])
+    with pytest.raises(ValueError, match="no user 2"):
+        assemble_bank([(tmp_path / "a.safetensors", 2)])
+    with pytest.raises(ValueError, match="at least one"):
+        assemble_bank([])

@@ -9,6 +9,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, status
 from sqlmodel import Session, col, select
 
+from ...crud import latest_reward_models
 from ...ground_truth import agreement
 from ...jobs import enqueue
 from ...models import (
@@ -21,7 +22,6 @@ from ...models import (
     JobPublic,
     JobStatus,
     Preference,
-    RewardModel,
     TrainBody,
     TrainStarted,
     TraversalBody,
@@ -85,27 +85,36 @@ def train(body: TrainBody, request: Request, session: SessionDep, _: AdminDep) -
 
 @router.post("/traversals", status_code=202, response_model=TraversalStarted, responses=refusals(*BODY, 401, 403, 409))
 def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> TraversalStarted:
-    """CurriPO over the bank of the latest finished training job, with these TraversalConfig fields."""
+    """CurriPO with these TraversalConfig fields over every user with a trained reward model (or the
+    ``user_ids`` given), each by its latest model, whichever training job fitted it; says whom it covers."""
     cfg = (body.params or TraversalParams()).config()  # no params: the service's defaults, as for each field
-    rm = session.exec(select(RewardModel).order_by(col(RewardModel.id).desc())).first()
-    if rm is None:
+    latest = latest_reward_models(session, None if body.user_ids is None else sorted(set(body.user_ids)))
+    if body.user_ids is not None:
+        unknown = sorted(set(body.user_ids) - set(session.exec(select(User.id).where(col(User.id).in_(body.user_ids)))))
+        if unknown:
+            raise unprocessable(f"no user(s) {unknown}", "body", "user_ids")
+        untrained = sorted(set(body.user_ids) - set(latest))
+        if untrained:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"user(s) {untrained} have no trained reward model yet: POST /reward-models/train first",
+            )
+    if not latest:
         raise HTTPException(
             status.HTTP_409_CONFLICT, "no reward models yet: POST /reward-models/train and wait for its job"
         )
-    rows = session.exec(
-        select(RewardModel).where(RewardModel.bank_path == rm.bank_path).order_by(col(RewardModel.bank_index))
-    ).all()
-    users = [r.user_id for r in rows]
+    users = sorted(latest)
     job = Job(kind=JobKind.traversal, params={})
     session.add(job)
     session.flush()
-    trav = TraversalRun(job_id=pk(job), params=asdict(cfg), user_ids=users, bank_path=rm.bank_path)
+    members = [[latest[u].bank_path, latest[u].bank_index] for u in users]
+    trav = TraversalRun(job_id=pk(job), params=asdict(cfg), user_ids=users, bank_members=members)
     session.add(trav)
     session.flush()
     job.params = {"traversal_id": pk(trav)}
     session.add(job)
     session.commit()
-    return TraversalStarted(traversal_id=pk(trav), job_id=pk(job))
+    return TraversalStarted(traversal_id=pk(trav), job_id=pk(job), user_ids=users)
 
 
 def traversal_summary(session: Session, trav: TraversalRun) -> TraversalSummary:
