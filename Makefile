@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 # torch first, pinned: 2.13.0 is the CPU build on this disk; an unpinned torch pulls GBs of CUDA.
 TORCH   := torch==2.13.0
 
-.PHONY: venv browser serve demo lint test test-slow bench migration clean
+.PHONY: venv browser serve demo lint test test-slow bench migration screenshots clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -46,6 +46,13 @@ test: $(STAMP) browser lint
 ## long checks kept out of CI (minutes each)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
+
+## the pictures and the console capture the last test run took (test-output/, ignored), into docs/: on purpose
+screenshots:
+	@test -d test-output || { echo "no test-output/: run make test first"; exit 1; }
+	mkdir -p docs/screenshots
+	cp -v test-output/screenshots/*.png docs/screenshots/ 2>/dev/null || true
+	cp -v test-output/console.txt docs/screenshots/console.txt 2>/dev/null || true
 
 bench: $(STAMP)
 	$(BIN)/curripo bench ppo --task hc-1d --json

@@ -30,6 +30,7 @@ def serve(
     from .settings import get_settings
     from .supervisor import WorkerSupervisor
 
+    quiet_libraries()
     st = get_settings()
     st.keep_private()
     api = create_app(st)
@@ -40,13 +41,53 @@ def serve(
         )
     # started by the app's lifespan (once the API is up) and stopped by it, before uvicorn re-raises SIGTERM
     api.state.workers = supervisor = WorkerSupervisor(workers, api.state.engine, st)
+    bind_host, bind_port = host or st.host, port or st.port
+
+    class Announcing(uvicorn.Server):
+        """Says where the service is once its socket is bound (not before: a port in use fails first)."""
+
+        async def startup(self, sockets=None) -> None:
+            await super().startup(sockets)
+            if self.started:
+                typer.echo(announcement(api, bind_host, bind_port), err=True)
+
+    # no proxy-header rewriting: nothing here reads the client address, and it costs every request
+    config = uvicorn.Config(
+        api, host=bind_host, port=bind_port, log_level="warning", access_log=False, proxy_headers=False
+    )
     try:
-        # no proxy-header rewriting: nothing here reads the client address, and it costs every request
-        uvicorn.run(
-            api, host=host or st.host, port=port or st.port, log_level="warning", access_log=False, proxy_headers=False
-        )
+        Announcing(config).run()
     finally:
         supervisor.stop()
+
+
+def quiet_libraries() -> None:
+    """The console says what the service does, not what its libraries do: Alembic's nine INFO lines of
+    plugins and context at every start go (its warnings stay)."""
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+
+
+def announcement(api, host: str, port: int) -> str:
+    """The lines ``serve`` prints once it listens: where the API, the dashboard and the docs are, how a
+    person gets a labelling link, and whether the behaviour pool is ready."""
+    shown = "localhost" if host in ("127.0.0.1", "0.0.0.0", "::") else host
+    base = f"http://{shown}:{port}"
+    st = api.state.settings
+    ready = api.state.pool.exists()
+    pool = (
+        f"behaviour pool {st.task} ({st.pool_profile}): ready"
+        if ready
+        else f"behaviour pool {st.task} ({st.pool_profile}): being built by the worker (GET /health shows progress)"
+    )
+    return "\n".join(
+        [
+            f"curripo listening on {base} (bound to {host}:{port})",
+            f"  dashboard      {base}/dashboard   (paste the admin token)",
+            f"  API docs       {base}/docs",
+            f"  label link     GET {base}/users/<id>/label-link with the admin token: the page a person labels on",
+            f"  {pool}",
+        ]
+    )
 
 
 def worker(
@@ -67,6 +108,7 @@ def worker(
     from .settings import get_settings
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(message)s")
+    quiet_libraries()
     st = get_settings()
     st.keep_private()
     upgrade(st.db_url)

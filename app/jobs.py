@@ -221,6 +221,7 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
 
     t = threading.Thread(target=beat, daemon=True)
     t.start()
+    t0 = time.monotonic()
     status, result, error = "succeeded", None, None
     try:
         fn = executors.get(job.kind)
@@ -234,7 +235,6 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
         status, error = "cancelled", "cancelled on request"
     except Exception as e:  # the job fails loudly, with the reason; the worker goes on
         status, error = "failed", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
-        log.error("job %s failed: %s", job_id, e)
     finally:
         stop.set()
         t.join(timeout=5)
@@ -249,7 +249,30 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
     if _rowcount(r) != 1:
         log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
         return "superseded"
+    took = time.monotonic() - t0
+    if status == "failed":
+        log.error("job %s (%s) failed after %.1f s: %s", job_id, job.kind, took, (error or "").splitlines()[0])
+    else:
+        log.info("job %s (%s) %s in %.1f s%s", job_id, job.kind, status, took, _summary(job.kind, result))
     return status
+
+
+def _summary(kind: str, result: dict | None) -> str:
+    """What a finished job made, in a few words for the console."""
+    if not result:
+        return ""
+    if kind == "pool_build":
+        return f": behaviour pool ready, {result.get('segments')} segments"
+    if kind == "train_reward_models":
+        acc = [a for a in result.get("accuracy", []) if a == a]  # NaN: no held-out labels
+        mean = f", mean held-out accuracy {sum(acc) / len(acc):.3f}" if acc else ""
+        return f": {len(result.get('users', []))} reward model(s){mean}"
+    if kind == "traversal":
+        return (
+            f": traversal {result.get('traversal_id')}, {result.get('stages')} stage(s), "
+            f"{result.get('env_steps', 0):,} env steps, stopped: {result.get('stop_reason')}"
+        )
+    return ""
 
 
 def worker_id(pid: int | None = None) -> str:
@@ -282,5 +305,5 @@ def work_loop(
                 return
             stop.wait(poll_s)
             continue
-        log.info("worker %s runs job %s", wid, jid)
+        log.info("job %s started (worker %s)", jid, wid)
         run_one(engine, jid, executors, heartbeat_s)

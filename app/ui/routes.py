@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Cookie, Depends, HTTPException, Request, Response
-from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from sqlmodel import Session, col, select
 
 from ..api.deps import BODY, AdminDep, SessionDep, SessionRoute, hash_token, refusals
@@ -217,6 +217,12 @@ def page_values() -> dict[str, str]:
     for lane, spec in LANES.items():
         out[f"{lane}_rgb"], out[f"{lane}_colour"] = spec.css, spec.colour
     return out
+
+
+@router.get("/", include_in_schema=False)
+def root() -> RedirectResponse:
+    """People who open the service's address land on the operator's dashboard (the API's docs: /docs)."""
+    return RedirectResponse("/dashboard", status_code=307)
 
 
 @router.get("/label", response_class=HTMLResponse, include_in_schema=False)

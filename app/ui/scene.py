@@ -32,6 +32,8 @@ port, never shared, used only for its scene serialiser): viser's scene is proces
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import threading
 from dataclasses import dataclass
@@ -353,8 +355,10 @@ class SceneRenderer:
         if self._server is None:
             import viser
 
-            # loopback, a free port: nobody is meant to connect; only its serialiser is used
-            self._server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+            # loopback, a free port: nobody is meant to connect; only its serialiser is used. Its banner
+            # (printed whatever `verbose` says) would send people to that internal port: kept off the console
+            with contextlib.redirect_stdout(io.StringIO()):
+                self._server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         return self._server
 
     def model(self, task) -> mujoco.MjModel:
@@ -383,7 +387,8 @@ class SceneRenderer:
 
     def close(self) -> None:
         if self._server is not None:
-            self._server.stop()
+            with contextlib.redirect_stdout(io.StringIO()):  # its "(viser) Server stopped"
+                self._server.stop()
             self._server = None
 
 

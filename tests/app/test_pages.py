@@ -1,6 +1,7 @@
 """The comparison page and the dashboard as a person uses them: the real app served by uvicorn on
 loopback (a SQLite file), a real headless Chromium (Debian's ``chromium``) driven by Playwright.
-Screenshots go to docs/screenshots/ (the ones the docs show are from a test run)."""
+Screenshots go to test-output/screenshots/ (ignored); `make screenshots` copies them into docs/screenshots/,
+on purpose, so a test run never rewrites tracked files."""
 
 from __future__ import annotations
 
@@ -29,7 +30,8 @@ from app.ui.scene import LANES, node_names
 from curripo_core.pool import build_pool
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
+SHOTS = Path(__file__).resolve().parents[2] / "test-output" / "screenshots"
+"""Where the tests leave their screenshots (ignored by git); `make screenshots` copies them into docs/."""
 FLAGS = [
     "--no-sandbox",
     "--disable-gpu",
