@@ -43,7 +43,7 @@ lint: $(STAMP)
 test: $(STAMP) browser lint
 	$(BIN)/python -m pytest -q
 
-## long checks kept out of CI (minutes each)
+## long checks kept out of `make test` (minutes each); CI (.ci/run) runs them after it
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 

@@ -191,8 +191,9 @@ class Executors:
             else:
                 rep.check_cancel()
 
-        def stage_progress(log: dict) -> None:  # every PPO rollout: progress, heartbeat, cancel
-            rep(min(core.state.steps_used / cfg.budget_steps, 1.0), f"PPO {log['steps']:,} steps in this stage")
+        def stage_progress(log: dict) -> None:  # every PPO rollout: progress (within the stage), heartbeat, cancel
+            done = core.state.steps_used + log["steps"]  # steps_used counts finished stages only
+            rep(min(done / cfg.budget_steps, 1.0), f"PPO {log['steps']:,} steps in this stage")
 
         core = build_traversal(
             pool.task,
