@@ -503,6 +503,9 @@ class TraversalSummary(BaseModel):
     stop_reason: str | None
     stop_detail: str | None = None
     """why it stopped, in words; a traversal that ran no stage serves every user pi_0 and says so here."""
+    user_ids: list[int]
+    """whom it covers."""
+    created_at: UtcDateTime
 
 
 class CompetenceCell(BaseModel):
@@ -538,7 +541,6 @@ class AgreementPublic(BaseModel):
 
 class TraversalPublic(TraversalSummary):
     params: dict[str, Any]
-    user_ids: list[int]
     coverage: dict[str, float]
     """C_k(u) by user id: the best competence over the wake."""
     competence: dict[str, dict[str, CompetenceCell]]

@@ -28,6 +28,7 @@ from app.pool_state import PoolState
 from app.settings import Settings
 from app.ui.scene import LANES, node_names
 from curripo_core.pool import build_pool
+from curripo_core.traversal import TraversalConfig
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 SHOTS = Path(__file__).resolve().parents[2] / "test-output" / "screenshots"
@@ -421,10 +422,83 @@ def test_dashboard_shows_users_jobs_the_wake_tree_and_g_beside_c_for_scripted_us
             mean, worst = (float(re.search(rf"{k} ρ (-?\d+\.\d+)", summary).group(1)) for k in ("mean", "worst"))
             assert (mean, worst) == (pytest.approx(ag["mean"], abs=0.006), pytest.approx(ag["worst"], abs=0.006))
             assert f"(user {hana} hana)" in summary, summary
-        kind = {u: page.inner_text(f'#users tr[data-user="{u}"] td:nth-child(3)') for u in users}
+        kind = {u: page.inner_text(f'#users tr[data-user="{u}"] td.kind') for u in users}
         assert kind == {hana: "scripted, target 0.00", ivo: "person"}
         page.wait_for_timeout(300)
         SHOTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(SHOTS / "dashboard.png"), full_page=True)
+    finally:
+        ctx.close()
+
+
+def test_dashboard_trains_starts_and_cancels_from_its_buttons_lists_earlier_traversals_and_fits_1280_px(live, browser):
+    """The operator's buttons do what the API does (train the ticked users, start a traversal of them,
+    cancel a queued job), the traversals list shows the earlier ones and shows the one clicked, and at
+    1280 x 800 no table runs past its panel."""
+    c, st, eng = live.client, live.settings, live.app.state.engine
+    uid, tok, _ = new_user(live, "omar")
+    for i in range(6):
+        q = c.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()
+        c.post(f"/users/{uid}/preferences", json={"query_id": q["query_id"], "choice": "ab"[i % 2]}, headers=auth(tok))
+
+    def run_jobs() -> None:
+        work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
+
+    def last_job() -> dict:
+        return c.get("/jobs?limit=1", headers=auth(ADMIN)).json()[0]
+
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    try:
+        page.goto(live.url + "/")  # the service's address sends people to the dashboard
+        assert page.url.endswith("/dashboard")
+        page.fill("#token", ADMIN)
+        page.click("#login button")
+        page.wait_for_selector(f'#users input[data-pick="{uid}"]')
+        assert page.input_value("#stage_steps") == str(TraversalConfig.stage_steps)  # the schema's defaults
+        page.check(f'#users input[data-pick="{uid}"]')
+        assert page.inner_text("#who") == f"of users {uid}"
+        page.click("#train")
+        page.wait_for_function("() => document.getElementById('notice').textContent.includes('queued')")
+        job = last_job()
+        assert job["kind"] == "train_reward_models" and job["status"] == "queued"
+        assert f"job {job['id']} queued for users {uid}" in page.inner_text("#notice")
+        run_jobs()
+        assert c.get(f"/users/{uid}", headers=auth(ADMIN)).json()["reward_model"] is not None
+        # a traversal of the ticked user, then cancelled from its job's row while it waits
+        page.fill("#stage_steps", "2048")
+        page.fill("#budget_steps", "2048")
+        page.click("#traverse")
+        page.wait_for_function("() => document.getElementById('notice').textContent.includes('covering users')")
+        first = last_job()
+        assert first["kind"] == "traversal" and first["status"] == "queued"
+        page.click(f'#jobs button[data-cancel="{first["id"]}"]')
+        page.wait_for_function("() => document.getElementById('notice').textContent.includes('cancelled')")
+        assert c.get(f"/jobs/{first['id']}", headers=auth(ADMIN)).json()["status"] == "cancelled"
+        # a second one runs; the list holds both, the newest shown, the earlier one shown once clicked
+        page.click("#traverse")
+        page.wait_for_function(
+            "(n) => document.getElementById('notice').textContent.includes('job ' + n)", arg=first["id"] + 1
+        )
+        run_jobs()
+        travs = c.get("/traversals?limit=2", headers=auth(ADMIN)).json()
+        new, old = travs[0]["id"], travs[1]["id"]
+        assert travs[0]["status"] == "succeeded" and travs[1]["status"] == "cancelled" and travs[0]["user_ids"] == [uid]
+        page.wait_for_selector(f'#travs tr.shown[data-trav="{new}"]', timeout=15_000)
+        page.wait_for_selector("#tree g[data-node]")
+        page.click(f'#travs tr[data-trav="{old}"]')
+        page.wait_for_selector(f'#travs tr.shown[data-trav="{old}"]')
+        assert page.locator("#tree g[data-node]").count() == 0  # cancelled before its first stage: no wake
+        assert "cancelled" in page.inner_text("#trav")
+        page.click(f'#travs tr[data-trav="{new}"]')
+        page.wait_for_selector("#tree g[data-node]")
+        page.wait_for_timeout(300)
+        over = page.evaluate(
+            """() => [...document.querySelectorAll('section')].filter((s) => s.scrollWidth > s.clientWidth + 1)
+                       .map((s) => s.querySelector('h2').textContent.trim().slice(0, 40))"""
+        )
+        assert over == [] and page.evaluate("() => document.documentElement.scrollWidth") <= 1280, over
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SHOTS / "dashboard-1280x800.png"))
     finally:
         ctx.close()

@@ -127,6 +127,8 @@ def traversal_summary(session: Session, trav: TraversalRun) -> TraversalSummary:
         env_steps=trav.env_steps,
         stop_reason=trav.stop_reason,
         stop_detail=trav.stop_detail,
+        user_ids=trav.user_ids,
+        created_at=trav.created_at,
     )
 
 
