@@ -659,6 +659,14 @@ class PageCamera(BaseModel):
     fov: float | None = None
 
 
+class PageUpcoming(BaseModel):
+    """The pair after this one, so that the page loads its scene while the person watches this one."""
+
+    query_id: int
+    segments: list[int]
+    scene_url: str
+
+
 class PageQuery(PageStatus):
     """The next pair and how to show it (open: what the page needs to show a pair may grow)."""
 
@@ -666,6 +674,9 @@ class PageQuery(PageStatus):
     query_id: int
     segments: list[int] = PField(description="[a, b]: a plays in the left lane, b in the right")
     task: str
+    instruction: str
+    """what the person judges (the operator's words for this task: ``CURRIPO_LABEL_INSTRUCTION``)."""
+    upcoming: PageUpcoming
     scene_url: str
     slowdown: float
     camera: PageCamera

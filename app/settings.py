@@ -33,6 +33,13 @@ class Settings(BaseSettings):
     max_batch: int = Field(default=1024, description="largest preference or observation batch one request may carry")
     policy_cache: int = Field(default=64, description="loaded policies kept in the serving LRU")
     label_link_days: float = Field(default=7.0, gt=0, description="how long a labelling link can be opened")
+    label_instruction: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=200,
+        pattern=r"^[^\x00-\x1f\x7f]*$",
+        description="what the label page asks a person to judge (default: the task's own words)",
+    )
     label_session_days: float = Field(default=30.0, gt=0, description="how long a browser's labelling session lasts")
     public_url: str | None = Field(default=None, description="base URL for labelling links (default: the request's)")
     max_body_bytes: int = Field(

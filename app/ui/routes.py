@@ -133,18 +133,40 @@ def _status(session: Session, user: User) -> dict:
     }
 
 
+def scene_url(q: PairQuery) -> str:
+    return f"/label/scenes/{q.id}.viser"
+
+
+INSTRUCTIONS = {
+    "hc-1d": "Which robot runs the way you want?",
+    "hc-2d": "Which robot runs the way you want: its speed and how hard it works?",
+    "h-1d": "Which robot hops the way you want?",
+    "h-2d": "Which robot hops the way you want: its speed and its height?",
+}
+"""What a person judges on each task, unless the operator says it in ``CURRIPO_LABEL_INSTRUCTION``."""
+
+
+def instruction(settings) -> str:
+    return settings.label_instruction or INSTRUCTIONS.get(settings.task, "Which robot moves the way you want?")
+
+
 @router.get("/label/api/next", response_model=PageQuery, responses=refusals(401, 409, 503))
 def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
-    """This user's oldest unanswered pair, else a new one; with the scene to play and how fast."""
+    """This user's oldest unanswered pair, else a new one; with the scene to play and how fast, what to
+    judge, and the pair after it (``upcoming``, drawn now if need be) for the page to load meanwhile."""
     uid = _uid(user)
     answered = select(Preference.query_id).where(Preference.user_id == uid)
-    q = session.exec(
-        select(PairQuery)
-        .where(PairQuery.user_id == uid, col(PairQuery.id).not_in(answered))
-        .order_by(col(PairQuery.id))
-    ).first()
-    if q is None:
-        q = draw_query(request, session, uid)
+    waiting = list(
+        session.exec(
+            select(PairQuery)
+            .where(PairQuery.user_id == uid, col(PairQuery.id).not_in(answered))
+            .order_by(col(PairQuery.id))
+            .limit(2)
+        ).all()
+    )
+    while len(waiting) < 2:  # this pair and the one after it: the page loads that one's scene meanwhile
+        waiting.append(draw_query(request, session, uid))
+    q, upcoming = waiting
     pool = request.app.state.pool.get()
     task = pool.task
     model = request.app.state.scenes.model(task)
@@ -153,7 +175,13 @@ def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
         "query_id": q.id,
         "segments": [q.seg_a, q.seg_b],
         "task": task.name,
-        "scene_url": f"/label/scenes/{q.id}.viser",
+        "scene_url": scene_url(q),
+        "instruction": instruction(request.app.state.settings),
+        "upcoming": {
+            "query_id": upcoming.id,
+            "segments": [upcoming.seg_a, upcoming.seg_b],
+            "scene_url": scene_url(upcoming),
+        },
         "slowdown": pb.slowdown,
         "camera": framing(model).camera,  # the field of view comes with the recording
         **_status(session, user),

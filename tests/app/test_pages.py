@@ -502,3 +502,62 @@ def test_dashboard_trains_starts_and_cancels_from_its_buttons_lists_earlier_trav
         page.screenshot(path=str(SHOTS / "dashboard-1280x800.png"))
     finally:
         ctx.close()
+
+
+def test_the_next_pairs_scene_loads_before_the_answer_and_an_answer_shows_it_at_once(live, browser):
+    """While the person watches a pair, the page loads the next pair's scene behind it (its recording is
+    fetched before the answer is sent); the answer brings it to the front, drawn. The time from the key
+    press to the drawn pair is measured here for docs/labelling.md (never asserted)."""
+    import time
+
+    uid, _, link = new_user(live, "pia")
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900})
+    page = ctx.new_page()
+    seen: list[str] = []
+    page.on("request", lambda r: seen.append(r.method + " " + r.url))
+    timings = []
+    try:
+        page.goto(link)
+        page.wait_for_selector("body[data-upcoming]", timeout=60_000)
+        assert page.inner_text("#instruction") == "Which robot runs the way you want?"  # hc-1d's own words
+        for _ in range(3):
+            qid, nxt = (
+                int(page.get_attribute("body", "data-query-id")),
+                int(page.get_attribute("body", "data-upcoming")),
+            )
+            scene_frame(page, live)
+            behind = page.frame_locator("#scene-next").owner.element_handle().content_frame()
+            model = live.app.state.scenes.model(live.app.state.pool.get().task)
+            behind.wait_for_function(
+                """(names) => { const t = window.__viserSceneTree; if (!t) return false;
+                                const s = t.getState(); return names.every((n) => n in s); }""",
+                arg=node_names(model),
+                timeout=90_000,
+            )
+            fetched = [i for i, r in enumerate(seen) if r.endswith(f"/label/scenes/{nxt}.viser")]
+            assert fetched and not any("/label/api/answer" in r for r in seen[fetched[0] :]), seen[-6:]
+            t0 = time.perf_counter()
+            page.keyboard.press("ArrowLeft")
+            page.wait_for_function(
+                "(n) => document.getElementById('scene').dataset.queryId === String(n) && document.body.dataset.swapMs",
+                arg=nxt,
+            )
+            timings.append((time.perf_counter() - t0, float(page.get_attribute("body", "data-swap-ms"))))
+            # the pair in front is the one asked next, drawn already: the scene tree holds the robots
+            front = page.frame_locator("#scene").owner.element_handle().content_frame()
+            assert front.evaluate("() => Object.keys(window.__viserSceneTree.getState()).length") >= len(
+                node_names(model)
+            )
+            page.wait_for_function(
+                f"() => document.body.dataset.queryId === '{nxt}' && document.body.dataset.upcoming !== '{nxt}'"
+            )
+            assert prefs(live, uid)[-1] == (qid, "a")
+        OUT = SHOTS.parent
+        OUT.mkdir(parents=True, exist_ok=True)
+        (OUT / "label-timing.txt").write_text(
+            "key press -> next pair drawn (s, measured by the test; page's own ms from the key event):\n"
+            + "\n".join(f"{a:.3f} s  (page {b:.0f} ms)" for a, b in timings)
+            + "\n"
+        )
+    finally:
+        ctx.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 from conftest import ADMIN, auth, count, make_user
 from sqlmodel import Session, select
 
@@ -239,3 +240,33 @@ def test_the_labelling_page_shares_the_apis_data_logic_and_imports_no_route_modu
     tree = ast.parse(inspect.getsource(page))
     imported = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
     assert not [m for m in imported if "routes" in m], imported
+
+
+def test_the_label_page_asks_the_operators_question_and_names_the_next_pair_ahead(settings):
+    """What a person judges is the operator's setting (else the task's own words), and every pair comes
+    with the one after it, so the page can load that one's scene while the person watches; answering
+    the first makes the second the pair shown. A question with control characters is refused."""
+    import pydantic
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    st = settings.model_copy(update={"label_instruction": "Which one trots more gently?"})
+    with TestClient(create_app(st)) as c:
+        uid, _ = make_user(c)
+        url = c.get(f"/users/{uid}/label-link", headers=auth(ADMIN)).json()["url"]
+        assert c.post("/label/session", json={"code": url.split("#code=")[1]}).status_code == 200
+        first = c.get("/label/api/next").json()
+        assert first["instruction"] == "Which one trots more gently?"
+        up = first["upcoming"]
+        assert up["query_id"] != first["query_id"] and up["scene_url"] == f"/label/scenes/{up['query_id']}.viser"
+        assert c.get("/label/api/next").json()["upcoming"]["query_id"] == up["query_id"]  # asking again draws none
+        r = c.post("/label/api/answer", json={"query_id": first["query_id"], "choice": "a"})
+        assert r.status_code == 201
+        second = c.get("/label/api/next").json()
+        assert second["query_id"] == up["query_id"] and second["upcoming"]["query_id"] not in (
+            first["query_id"],
+            up["query_id"],
+        )
+    with pytest.raises(pydantic.ValidationError):
+        type(settings)(**{**settings.model_dump(), "label_instruction": "two\nlines"})
