@@ -159,3 +159,17 @@ def test_an_integral_float_is_taken_as_the_integer_json_schema_says_it_is(client
     assert r.status_code == 422
     r = client.post(f"/users/{uid}/preferences", json={"query_id": str(q), "choice": "a"}, headers=auth(tok))
     assert r.status_code == 422  # strict still: a string is not a number
+
+
+def test_a_405_names_every_method_its_path_serves(client):
+    """Starlette's 405 named the first route's methods only (OPTIONS /users -> allow: POST, though GET
+    /users exists too)."""
+    for method, path, allow in (
+        ("OPTIONS", "/users", "GET, POST"),
+        ("DELETE", "/users/1/preferences", "GET, POST"),
+        ("PUT", "/traversals", "GET, POST"),
+        ("PATCH", "/users/1", "GET"),
+        ("GET", "/users/1/act", "POST"),
+    ):
+        r = client.request(method, path, headers=auth(ADMIN))
+        assert r.status_code == 405 and r.headers["allow"] == allow, (method, path, r.headers.get("allow"))

@@ -239,3 +239,34 @@ def test_a_traversal_covers_every_trained_user_by_its_latest_model_whichever_job
     r = client.post("/traversals", json={"params": TINY, "user_ids": [999]}, headers=auth(ADMIN))
     assert r.status_code == 422 and "999" in r.text
     assert count(client, Job) == jobs_before  # nothing queued by a refusal
+
+
+def test_a_traversals_progress_moves_within_its_first_stage(client):
+    """Progress used to count finished stages only, so a one-stage traversal said 0.0 until it ended;
+    each PPO rollout now moves it. Every progress write the worker makes to the job row is read off the
+    real database connection (SQLAlchemy's cursor event), so nothing depends on polling in time."""
+    from sqlalchemy import event
+
+    uid, tok = make_user(client)
+    label(client, uid, tok, 8, 1.0)
+    assert client.post("/reward-models/train", json={}, headers=auth(ADMIN)).status_code == 202
+    run_worker(client)
+    params = {**TINY, "stage_steps": 16384, "budget_steps": 16384}  # one stage of eight PPO rollouts
+    job = client.post("/traversals", json={"params": params}, headers=auth(ADMIN)).json()["job_id"]
+    writes: list[tuple[float, str]] = []
+
+    def grab(conn, cursor, statement, parameters, context, executemany) -> None:
+        if statement.lstrip().upper().startswith("UPDATE JOB") and context.compiled is not None:
+            p = context.compiled_parameters[0]
+            if "progress" in p and "message" in p:
+                writes.append((p["progress"], p["message"]))
+
+    engine = client.app.state.engine
+    event.listen(engine, "after_cursor_execute", grab)
+    try:
+        run_worker(client)
+    finally:
+        event.remove(engine, "after_cursor_execute", grab)
+    within = [p for p, m in writes if "in this stage" in m]
+    assert any(0 < p < 1 for p in within), writes
+    assert client.get(f"/jobs/{job}", headers=auth(ADMIN)).json()["status"] == "succeeded"
