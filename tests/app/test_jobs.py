@@ -104,6 +104,19 @@ def test_migration_0003_adds_ground_truth_columns_keeps_rows_and_round_trips(db_
     eng.dispose()
 
 
+def _raw_traversal_job(c) -> int:
+    """A finished traversal job row written in SQL (an old revision's schema has no models); its id."""
+    import sqlalchemy as sa
+
+    c.execute(
+        sa.text(
+            "INSERT INTO job (kind, status, progress, message, params, attempts, cancel_requested, "
+            "created_at) VALUES ('traversal', 'succeeded', 1, '', '{}', 1, false, CURRENT_TIMESTAMP)"
+        )
+    )
+    return c.execute(sa.text("SELECT max(id) FROM job")).scalar_one()
+
+
 def test_migration_0005_rewrites_q_to_count_reuses_and_round_trips(db_url):
     """q counted every stage (q = 2: one reuse) and now counts reuses: 0004 -> 0005 rewrites each stored
     traversal's q to q - 1 (a row without q gets the old default's meaning, 1); down adds 1 back."""
@@ -117,13 +130,7 @@ def test_migration_0005_rewrites_q_to_count_reuses_and_round_trips(db_url):
     upgrade(db_url, "0004")
     eng = make_engine(db_url)
     with eng.begin() as c:
-        c.execute(
-            sa.text(
-                "INSERT INTO job (kind, status, progress, message, params, attempts, cancel_requested, "
-                "created_at) VALUES ('traversal', 'succeeded', 1, '', '{}', 1, false, CURRENT_TIMESTAMP)"
-            )
-        )
-        jid = c.execute(sa.text("SELECT max(id) FROM job")).scalar_one()
+        jid = _raw_traversal_job(c)
         for params in ({"q": 2, "c_lo": 0.5}, {"q": 1}, {"c_lo": 0.6}):
             c.execute(
                 sa.text(
@@ -159,13 +166,7 @@ def test_migration_0006_names_each_stored_traversals_members_in_its_banks_order_
     upgrade(db_url, "0005")
     eng = make_engine(db_url)
     with eng.begin() as c:
-        c.execute(
-            sa.text(
-                "INSERT INTO job (kind, status, progress, message, params, attempts, cancel_requested, "
-                "created_at) VALUES ('traversal', 'succeeded', 1, '', '{}', 1, false, CURRENT_TIMESTAMP)"
-            )
-        )
-        jid = c.execute(sa.text("SELECT max(id) FROM job")).scalar_one()
+        jid = _raw_traversal_job(c)
         for users, path in (([4, 7, 9], "/a/bank-job3.safetensors"), ([], None)):
             c.execute(
                 sa.text(

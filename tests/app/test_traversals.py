@@ -251,7 +251,8 @@ def test_a_traversals_progress_moves_within_its_first_stage(client):
     label(client, uid, tok, 8, 1.0)
     assert client.post("/reward-models/train", json={}, headers=auth(ADMIN)).status_code == 202
     run_worker(client)
-    params = {**TINY, "stage_steps": 16384, "budget_steps": 16384}  # one stage of eight PPO rollouts
+    # one stage of eight PPO rollouts; c_stop 1: a model that rates pi_0 covered cannot stop it before it starts
+    params = {**TINY, "stage_steps": 16384, "budget_steps": 16384, "c_stop": 1.0}
     job = client.post("/traversals", json={"params": params}, headers=auth(ADMIN)).json()["job_id"]
     writes: list[tuple[float, str]] = []
 
@@ -267,6 +268,7 @@ def test_a_traversals_progress_moves_within_its_first_stage(client):
         run_worker(client)
     finally:
         event.remove(engine, "after_cursor_execute", grab)
+    final = client.get(f"/jobs/{job}", headers=auth(ADMIN)).json()
+    assert final["status"] == "succeeded", final  # and run here, by this worker
     within = [p for p, m in writes if "in this stage" in m]
-    assert any(0 < p < 1 for p in within), writes
-    assert client.get(f"/jobs/{job}", headers=auth(ADMIN)).json()["status"] == "succeeded"
+    assert any(0 < p < 1 for p in within), (writes, final)
