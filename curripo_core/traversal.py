@@ -36,7 +36,7 @@ STATE_VERSION = 2
 state is refused, so no saved traversal silently changes meaning."""
 MAX_BETA = 100.0
 """largest KL weight accepted: beyond it the penalty dwarfs any z-scored reward (and infinity makes NaN)."""
-ON_EMPTY = ("stop", "closest")
+ON_EMPTY = ("stop", "closest", "fresh")
 """what TraversalConfig.on_empty may be."""
 MAX_REUSE_MARGIN = 10.0
 TRAVERSAL_BOUNDS: dict[str, tuple[float, float | None]] = {
@@ -82,8 +82,10 @@ class TraversalConfig:
     standard errors (of both comps together); 0 = any improvement, the paper (docs/decisions.md)."""
     on_empty: str = "stop"
     """when no user is admissible while some are below c_stop: "stop" (the paper; stop_reason
-    "no_candidate") or "closest": optimise the unserved candidate with the highest coverage, the one
-    nearest the frontier, from the checkpoint that serves it best (Chain: the newest; docs/decisions.md)."""
+    "no_candidate"), "closest": optimise the unserved candidate with the highest coverage, the one
+    nearest the frontier, from the checkpoint that serves it best (Chain: the newest; docs/decisions.md),
+    or "fresh": the same user, from pi_0, the wake's root (a warm start is a trap for a long hop:
+    shared/DESIGN.md; Chain: still the newest)."""
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in TRAVERSAL_BOUNDS.items():
@@ -242,7 +244,8 @@ def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None
     from its target, and optimising it is what moves the frontier (docs/decisions.md). u_k is the
     least-covered candidate (ties: lowest user index); w_k the checkpoint serving it best (ties: most
     recent); Chain always starts from the newest checkpoint. With no candidate and on_empty =
-    "closest", the unserved selectable user with the highest coverage (``Selection.fallback``).
+    "closest" or "fresh", the unserved selectable user with the highest coverage (``Selection.fallback``),
+    from its best checkpoint ("closest") or from pi_0 ("fresh").
     """
     comp = state.comp_array
     cov = coverage(comp)
@@ -251,12 +254,17 @@ def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None
     if cands:
         u = min(cands, key=lambda i: (cov[i], i))
         fallback = False
-    elif cfg.on_empty == "closest" and (unserved := [u for u in open_ if cov[u] < cfg.c_stop]):
+    elif cfg.on_empty != "stop" and (unserved := [u for u in open_ if cov[u] < cfg.c_stop]):
         u = min(unserved, key=lambda i: (-cov[i], i))
         fallback = True
     else:
         return None
-    w = best_checkpoint(comp, u) if cfg.branch else len(state.wake) - 1
+    if not cfg.branch:
+        w = len(state.wake) - 1
+    elif fallback and cfg.on_empty == "fresh":
+        w = 0  # the wake's root, pi_0: a far user's stage does not start from a slow gait
+    else:
+        w = best_checkpoint(comp, u)
     return Selection(user=u, start=w, reuse=state.uses[u] > 0, fallback=fallback)
 
 

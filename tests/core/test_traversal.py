@@ -290,6 +290,26 @@ def test_an_empty_admissible_set_stops_or_falls_back_to_the_closest_unserved_use
     assert (sel.user, sel.start, sel.fallback) == (2, 1, False)
 
 
+def test_on_empty_fresh_starts_a_far_user_from_pi0_and_a_near_one_from_its_best_checkpoint():
+    """Issue 17 part 3: a user below c_lo (nobody admissible) gets a stage from the wake's root, not
+    from the slow gait that serves it best; an admissible user still starts where Eq. pick says."""
+    st = state_from(
+        [[0.2, 0.3, 0.1], [0.1, 0.5, 0.4], [0.3, 0.2, 0.45]],
+        users=[None, 0, 0],
+        parents=[None, 0, 1],
+        uses=[1, 0, 0],
+        last_start=[1, None, None],
+        last_stage=[2, None, None],
+    )
+    far = select_next(st, replace(CFG, on_empty="fresh"))  # user 1 is the closest (.5), best at checkpoint 1
+    assert (far.user, far.start, far.fallback) == (1, 0, True)
+    assert select_next(st, replace(CFG, on_empty="closest")).start == 1  # the warm start it replaces
+    assert select_next(st, replace(CFG, on_empty="fresh", branch=False)).start == 2  # Chain: the newest, always
+    st.comp[1][2] = 0.65  # user 2 admissible at checkpoint 1: a short hop, warm as the paper does
+    near = select_next(st, replace(CFG, on_empty="fresh"))
+    assert (near.user, near.start, near.fallback) == (2, 1, False)
+
+
 def test_a_hopper_like_start_where_every_competence_is_zero_still_starts_with_closest():
     st = state_from([[0.0, 0.0, 0.0]], users=[None])
     assert select_next(st, CFG) is None
