@@ -235,6 +235,9 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
         status, error = "cancelled", "cancelled on request"
     except Exception as e:  # the job fails loudly, with the reason; the worker goes on
         status, error = "failed", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
+        log.error(
+            "job %s (%s) failed after %.1f s: %s: %s", job_id, job.kind, time.monotonic() - t0, type(e).__name__, e
+        )
     finally:
         stop.set()
         t.join(timeout=5)
@@ -249,10 +252,8 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
     if _rowcount(r) != 1:
         log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
         return "superseded"
-    took = time.monotonic() - t0
-    if status == "failed":
-        log.error("job %s (%s) failed after %.1f s: %s", job_id, job.kind, took, (error or "").splitlines()[0])
-    else:
+    if status != "failed":  # a failure was logged where it happened (even if this write fails)
+        took = time.monotonic() - t0
         log.info("job %s (%s) %s in %.1f s%s", job_id, job.kind, status, took, _summary(job.kind, result))
     return status
 

@@ -21,6 +21,9 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
+from curripo_core.tasks import get_task
+from curripo_core.vecenv import observation_dim
+
 from . import __version__
 from .api.act import ActFastPath
 from .api.routes import health, policies, segments, users, work
@@ -199,6 +202,29 @@ ROUTERS = (users.router, segments.router, work.router, policies.router, health.r
 """Every router of the service, in the order they are included."""
 DB_RETRY_AFTER_S = 2
 """``Retry-After`` of the 503 answered while the database is away."""
+SQLITE_AWAY = ("database is locked", "unable to open database file", "disk i/o error", "database is busy")
+PG_AWAY_CLASSES = ("08", "53", "57P")
+"""SQLSTATE prefixes of a PostgreSQL that is away or overloaded: connection exceptions, insufficient
+resources (too many connections), operator intervention (shutting down, starting up)."""
+
+
+def db_unavailable(exc: Exception) -> bool:
+    """Whether a database error says the database is away for the moment (retry later: 503), not that
+    a statement is wrong (a defect: 500). A connection that failed or was cut, the pool's timeout, a
+    SQLite database locked past its busy timeout, PostgreSQL's connection and shutdown states."""
+    if isinstance(exc, (sa_exc.TimeoutError, sa_exc.InterfaceError)):
+        return True
+    if not isinstance(exc, sa_exc.DBAPIError):
+        return False
+    if exc.connection_invalidated:
+        return True
+    orig = exc.orig
+    state = getattr(orig, "sqlstate", None)
+    if state is not None:
+        return str(state).startswith(PG_AWAY_CLASSES) or str(state) == "55P03"  # lock_not_available
+    if type(orig).__module__.startswith("sqlite3"):
+        return any(m in str(orig).lower() for m in SQLITE_AWAY)
+    return type(orig).__module__.startswith("psycopg")  # no SQLSTATE: failed before the server answered
 
 
 HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
@@ -217,16 +243,10 @@ def task_openapi(app: FastAPI) -> dict:
     client generated from it refuses what the service refuses: a scripted profile's ``target`` and
     ``eta`` have one entry per feature, an observation the policy's length, a batch at most
     ``max_batch`` observations."""
-    from fastapi.openapi.utils import get_openapi
-
-    from curripo_core.tasks import get_task
-    from curripo_core.vecenv import observation_dim
-
-    if app.openapi_schema is None:
-        doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
-        task = get_task(app.state.settings.task)
+    if not getattr(app.state, "openapi_task_bounds", False):
+        doc = FastAPI.openapi(app)  # FastAPI's own document (its servers, tags, ...), cached on the app
         comps = doc["components"]["schemas"]
-        f, d = task.n_features, observation_dim(task)
+        f, d = app.state.task_shape
         for name in ("target", "eta"):
             comps["ScriptedProfile"]["properties"][name].update(minItems=f, maxItems=f)
         obs = {"type": "array", "items": {"type": "number"}, "minItems": d, "maxItems": d}
@@ -234,8 +254,8 @@ def task_openapi(app: FastAPI) -> dict:
         act["observation"] = {**obs, "title": "Observation"}
         batch = app.state.settings.max_batch
         act["observations"] = {"type": "array", "items": obs, "minItems": 1, "maxItems": batch, "title": "Observations"}
-        app.openapi_schema = doc
-    return app.openapi_schema
+        app.state.openapi_task_bounds = True
+    return FastAPI.openapi(app)  # the cached, patched document
 
 
 class CurripoAPI(FastAPI):
@@ -292,6 +312,9 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.metrics.registry.register(health.ServiceCollector(app))
 
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    # the task's shape, read once here (loading the MuJoCo model is blocking: never on the event loop)
+    task = get_task(settings.task)
+    app.state.task_shape = (task.n_features, observation_dim(task))
     app.openapi = lambda: task_openapi(app)  # type: ignore[method-assign]
 
     @app.exception_handler(Exception)
@@ -303,8 +326,9 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     @app.exception_handler(sa_exc.InterfaceError)
     @app.exception_handler(sa_exc.TimeoutError)
     async def _db_away(request: Request, exc: Exception):
-        # the database cannot be reached (restarting, connections dropped), is locked past the busy
-        # timeout (SQLite), or the pool gave no connection in time: the request may simply be retried
+        if not db_unavailable(exc):  # e.g. "no such table": a defect, answered as every other one
+            log.error("%s %s raised %s", request.method, request.url.path, type(exc).__name__, exc_info=exc)
+            return JSONResponse(status_code=500, content={"detail": "internal server error"})
         log.warning("%s %s: the database is unavailable (%s)", request.method, request.url.path, type(exc).__name__)
         return JSONResponse(
             status_code=503,

@@ -676,7 +676,8 @@ class PageQuery(PageStatus):
     task: str
     instruction: str
     """what the person judges (the operator's words for this task: ``CURRIPO_LABEL_INSTRUCTION``)."""
-    upcoming: PageUpcoming
+    upcoming: PageUpcoming | None
+    """None when no further pair can be drawn for this user."""
     scene_url: str
     slowdown: float
     camera: PageCamera

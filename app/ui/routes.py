@@ -164,9 +164,15 @@ def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
             .limit(2)
         ).all()
     )
-    while len(waiting) < 2:  # this pair and the one after it: the page loads that one's scene meanwhile
-        waiting.append(draw_query(request, session, uid))
-    q, upcoming = waiting
+    if not waiting:
+        waiting.append(draw_query(request, session, uid))  # none left to draw: its 409 is the page's answer
+    if len(waiting) < 2:  # the pair after this one, whose scene the page loads meanwhile (none left: None)
+        try:
+            waiting.append(draw_query(request, session, uid))
+        except HTTPException as e:
+            if e.status_code != 409:
+                raise
+    q, upcoming = waiting[0], (waiting[1] if len(waiting) > 1 else None)
     pool = request.app.state.pool.get()
     task = pool.task
     model = request.app.state.scenes.model(task)
@@ -177,11 +183,9 @@ def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
         "task": task.name,
         "scene_url": scene_url(q),
         "instruction": instruction(request.app.state.settings),
-        "upcoming": {
-            "query_id": upcoming.id,
-            "segments": [upcoming.seg_a, upcoming.seg_b],
-            "scene_url": scene_url(upcoming),
-        },
+        "upcoming": None
+        if upcoming is None
+        else {"query_id": upcoming.id, "segments": [upcoming.seg_a, upcoming.seg_b], "scene_url": scene_url(upcoming)},
         "slowdown": pb.slowdown,
         "camera": framing(model).camera,  # the field of view comes with the recording
         **_status(session, user),
@@ -222,6 +226,7 @@ def page_scene(query_id: DbId, request: Request, session: SessionDep, user: Labe
     if any(s.pool_key != state.pool.key for s in segs):
         raise HTTPException(410, f"query {query_id} is from another behaviour pool than the one loaded")
     qa, qb = (pool.segments.qpos[s.pool_index] for s in segs)
+    session.close()  # its connection back to the pool before the render waits on the renderer's lock
     path = state.scenes.pair(pool.task, f"{segs[0].pool_key}/{segs[0].pool_index}-{segs[1].pool_index}", qa, qb)
     return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
 

@@ -177,3 +177,33 @@ def test_while_postgresql_is_away_requests_get_503_with_retry_after_then_recover
                 time.sleep(0.2)
             assert r.status_code == 200 and [u["name"] for u in r.json()] == ["ann"]  # bob's create was refused
         proxy.down()
+
+
+def test_a_broken_statement_is_a_500_and_only_an_unavailable_database_a_503(client, tmp_path):
+    """503 says "the database is away, retry"; a table gone (a defect, e.g. a migration not run) must
+    not hide behind it. And the predicate itself on real SQLite errors: locked past the busy timeout
+    is away, a statement on a table that does not exist is not."""
+    import sqlite3
+
+    import sqlalchemy as sa
+
+    from app.main import db_unavailable
+
+    uid, tok = make_user(client)
+    with client.app.state.engine.begin() as c:
+        c.execute(sa.text("ALTER TABLE preference RENAME TO preference_gone"))
+    r = client.get(f"/users/{uid}/preferences", headers=auth(tok))
+    assert r.status_code == 500 and "retry-after" not in r.headers, r.text
+
+    path = tmp_path / "locked.db"
+    eng = sa.create_engine(f"sqlite:///{path}", connect_args={"timeout": 0})
+    holder = sqlite3.connect(path, isolation_level=None)
+    holder.execute("BEGIN EXCLUSIVE")
+    with pytest.raises(sa.exc.OperationalError) as locked, eng.connect() as c:
+        c.execute(sa.text("CREATE TABLE t (x INTEGER)"))
+    holder.execute("ROLLBACK")
+    holder.close()
+    with pytest.raises(sa.exc.OperationalError) as missing, eng.connect() as c:
+        c.execute(sa.text("SELECT * FROM no_such_table"))
+    eng.dispose()
+    assert db_unavailable(locked.value) and not db_unavailable(missing.value)

@@ -237,7 +237,7 @@ def test_a_traversal_covers_every_trained_user_by_its_latest_model_whichever_job
     r = client.post("/traversals", json={"params": TINY, "user_ids": [cid[0]]}, headers=auth(ADMIN))
     assert r.status_code == 409 and str(cid[0]) in r.json()["detail"]  # labelled, never trained
     r = client.post("/traversals", json={"params": TINY, "user_ids": [999]}, headers=auth(ADMIN))
-    assert r.status_code == 422 and "999" in r.text
+    assert r.status_code == 404 and "999" in r.text  # as /reward-models/train answers it
     assert count(client, Job) == jobs_before  # nothing queued by a refusal
 
 

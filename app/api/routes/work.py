@@ -83,7 +83,9 @@ def train(body: TrainBody, request: Request, session: SessionDep, _: AdminDep) -
     return TrainStarted(job_id=pk(job), user_ids=users)
 
 
-@router.post("/traversals", status_code=202, response_model=TraversalStarted, responses=refusals(*BODY, 401, 403, 409))
+@router.post(
+    "/traversals", status_code=202, response_model=TraversalStarted, responses=refusals(*BODY, 401, 403, 404, 409)
+)
 def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> TraversalStarted:
     """CurriPO with these TraversalConfig fields over every user with a trained reward model (or the
     ``user_ids`` given), each by its latest model, whichever training job fitted it; says whom it covers."""
@@ -92,7 +94,7 @@ def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> Tr
     if body.user_ids is not None:
         unknown = sorted(set(body.user_ids) - set(session.exec(select(User.id).where(col(User.id).in_(body.user_ids)))))
         if unknown:
-            raise unprocessable(f"no user(s) {unknown}", "body", "user_ids")
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"unknown user id(s) {unknown}")
         untrained = sorted(set(body.user_ids) - set(latest))
         if untrained:
             raise HTTPException(
