@@ -12,11 +12,20 @@ MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 """the Alembic scripts, inside the package (package data), so an installed wheel migrates too."""
 
 
+def sqlite_file(url: str) -> Path | None:
+    """The database file of a SQLite URL (None: another database, or SQLite in memory)."""
+    from sqlalchemy.engine import make_url
+
+    u = make_url(url)
+    if u.get_backend_name() != "sqlite" or not u.database or u.database == ":memory:":
+        return None
+    return Path(u.database)
+
+
 def make_engine(url: str) -> Engine:
     if url.startswith("sqlite"):
-        path = url.split("///", 1)[-1]
-        if path and path != ":memory:":
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        if (path := sqlite_file(url)) is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
 
         @event.listens_for(engine, "connect")
@@ -42,10 +51,9 @@ def writes_blocked(engine: Engine) -> str | None:
 
     from sqlalchemy import text
 
-    url = engine.url
-    if url.get_backend_name() == "sqlite":
-        path = url.database
-        if not path or path == ":memory:":
+    if engine.url.get_backend_name() == "sqlite":
+        path = sqlite_file(engine.url.render_as_string(hide_password=False))
+        if path is None:
             return None
         con = sqlite3.connect(path, timeout=WRITE_CHECK_S, isolation_level=None)
         try:

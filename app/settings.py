@@ -99,12 +99,13 @@ class Settings(BaseSettings):
         (umask 077: files 0600, folders 0700; the database holds every token hash and label, the
         artifacts every policy), and a SQLite database left readable by an earlier version is
         tightened to 0600. Files made before by hand elsewhere are left as they are."""
+        from .db import sqlite_file
+
         os.umask(0o077)
-        if self.db_url.startswith("sqlite"):
-            db = self.db_url.split("///", 1)[-1]
-            for p in (Path(db + s) for s in ("", "-wal", "-shm")) if db and db != ":memory:" else ():
-                if p.exists():
-                    p.chmod(0o600)
+        db = sqlite_file(self.db_url)
+        for p in () if db is None else (Path(f"{db}{s}") for s in ("", "-wal", "-shm")):
+            if p.exists():
+                p.chmod(0o600)
 
     def ensure_admin_token(self) -> tuple[str, bool]:
         """The admin token: the configured one, else the one in data_dir/admin_token (mode 0600), else a new

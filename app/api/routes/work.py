@@ -39,6 +39,14 @@ from ..deps import BODY, AdminDep, SessionDep, SessionRoute, not_found, refusals
 router = APIRouter(tags=["work"], route_class=SessionRoute)
 
 
+def refuse_unknown_users(session: Session, users: list[int]) -> None:
+    """404 naming the ids of ``users`` (sorted, distinct) that no user has."""
+    known = set(session.exec(select(User.id).where(col(User.id).in_(users))).all())
+    missing = [u for u in users if u not in known]
+    if missing:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"unknown user id(s) {missing}")
+
+
 def job_public(job: Job) -> JobPublic:
     return JobPublic(
         id=pk(job),
@@ -70,10 +78,7 @@ def train(body: TrainBody, request: Request, session: SessionDep, _: AdminDep) -
         users = sorted(labelled)
     else:
         users = sorted(set(body.user_ids))
-        known = set(session.exec(select(User.id).where(col(User.id).in_(users))).all())
-        missing = [u for u in users if u not in known]
-        if missing:
-            raise HTTPException(status.HTTP_404_NOT_FOUND, f"unknown user id(s) {missing}")
+        refuse_unknown_users(session, users)
         unlabelled = [u for u in users if u not in labelled]
         if unlabelled:
             raise unprocessable(f"user(s) {unlabelled} have no labels yet", "body", "user_ids")
@@ -92,9 +97,7 @@ def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> Tr
     cfg = (body.params or TraversalParams()).config()  # no params: the service's defaults, as for each field
     latest = latest_reward_models(session, None if body.user_ids is None else sorted(set(body.user_ids)))
     if body.user_ids is not None:
-        unknown = sorted(set(body.user_ids) - set(session.exec(select(User.id).where(col(User.id).in_(body.user_ids)))))
-        if unknown:
-            raise HTTPException(status.HTTP_404_NOT_FOUND, f"unknown user id(s) {unknown}")
+        refuse_unknown_users(session, sorted(set(body.user_ids)))
         untrained = sorted(set(body.user_ids) - set(latest))
         if untrained:
             raise HTTPException(
