@@ -192,7 +192,7 @@ class Executors:
                 rep.check_cancel()
 
         def stage_progress(log: dict) -> None:  # every PPO rollout: progress (within the stage), heartbeat, cancel
-            done = core.state.steps_used + log["steps"]  # steps_used counts finished stages only
+            done = core.state.steps_used + core.steps_in_stage + log["steps"]  # finished stages, a race's first run
             rep(min(done / cfg.budget_steps, 1.0), f"PPO {log['steps']:,} steps in this stage")
 
         core = build_traversal(

@@ -20,7 +20,7 @@ from pydantic import Field as PField
 from sqlalchemy import JSON, Column, DateTime, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
-from curripo_core.traversal import ON_EMPTY, TRAVERSAL_BOUNDS, TraversalConfig
+from curripo_core.traversal import CHOICES, TRAVERSAL_BOUNDS, TraversalConfig
 
 
 def utcnow() -> datetime:
@@ -449,7 +449,7 @@ for a traversal gets one that runs stages even when nobody is admissible at pi_0
 def _traversal_params() -> type[TraversalParamsBase]:
     """TraversalParams, field for field from TraversalConfig: name, type, default (the core's, or the
     service's own in SERVICE_TRAVERSAL_DEFAULTS), docstring as description; each field's range is the
-    core's own (TRAVERSAL_BOUNDS, ON_EMPTY) as the schema states it, and integers stay inside an integer
+    core's own (TRAVERSAL_BOUNDS, CHOICES) as the schema states it, and integers stay inside an integer
     column (the rules that tie fields together are checked by the core, 422)."""
     docs = attribute_docs(TraversalConfig)
     hints = get_type_hints(TraversalConfig)
@@ -466,8 +466,8 @@ def _traversal_params() -> type[TraversalParamsBase]:
         elif t is float:
             lo, hi = TRAVERSAL_BOUNDS[f.name]  # every float of the core's is bounded there
             fields[f.name] = (float, PField(default, description=doc, ge=lo, le=hi, allow_inf_nan=False))
-        elif f.name == "on_empty":
-            fields[f.name] = (Literal[ON_EMPTY], PField(default, description=doc))  # type: ignore[valid-type]
+        elif f.name in CHOICES:
+            fields[f.name] = (Literal[CHOICES[f.name]], PField(default, description=doc))  # type: ignore[valid-type]
         elif t is str:
             fields[f.name] = (str, PField(default, description=doc, min_length=1, max_length=64, pattern=NO_CONTROL))
         else:

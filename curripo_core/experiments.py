@@ -349,7 +349,7 @@ def run_random_order(
         else:
             pol = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed)
             for k, v in enumerate(order, start=1):
-                pol, steps, _ = stage(pol, v, 1000 * (u + 1) + k)
+                pol, steps, _ = stage(pol, v, 1000 * (u + 1) + k, tcfg.stage_steps)
                 steps_all += steps
                 log(
                     f"random order for user {u} ({target:.2f}): stage {k}/{len(order)} on user {v} "

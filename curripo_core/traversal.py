@@ -38,6 +38,11 @@ MAX_BETA = 100.0
 """largest KL weight accepted: beyond it the penalty dwarfs any z-scored reward (and infinity makes NaN)."""
 ON_EMPTY = ("stop", "closest", "fresh")
 """what TraversalConfig.on_empty may be."""
+START_RULES = ("best", "race")
+"""what TraversalConfig.start_rule may be."""
+CHOICES: dict[str, tuple[str, ...]] = {"on_empty": ON_EMPTY, "start_rule": START_RULES}
+"""the values each string field of TraversalConfig may take: the one source of the core's check and the
+service's schema."""
 MAX_REUSE_MARGIN = 10.0
 TRAVERSAL_BOUNDS: dict[str, tuple[float, float | None]] = {
     "c_lo": (0.0, 1.0),
@@ -86,6 +91,13 @@ class TraversalConfig:
     nearest the frontier, from the checkpoint that serves it best (Chain: the newest; docs/decisions.md),
     or "fresh": the same user, from pi_0, the wake's root (a warm start is a trap for a long hop:
     shared/DESIGN.md; Chain: still the newest)."""
+    start_rule: str = "best"
+    """where a selected user's stage starts: "best" (the paper: the checkpoint serving it best), or
+    "race": when that checkpoint is not pi_0, a warm stage from it and a fresh one from pi_0 of
+    stage_steps // 2 env steps each (both count toward the budget), the one whose probe rates the user
+    higher joins the wake (ties: the warm one); a warm start is a trap for a long hop and a help for a
+    short one (shared/DESIGN.md), and the race lets the user's own model tell which this hop is. Chain
+    never races."""
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in TRAVERSAL_BOUNDS.items():
@@ -94,7 +106,8 @@ class TraversalConfig:
                 lo <= v and (hi is None or v <= hi),  # NaN fails both
                 f"{name} must be in [{lo:g}, {hi:g}]" if hi is not None else f"{name} must be >= {lo:g}",
             )
-        _check(self.on_empty in ON_EMPTY, f"on_empty must be one of {', '.join(ON_EMPTY)}")
+        for name, allowed in CHOICES.items():
+            _check(getattr(self, name) in allowed, f"{name} must be one of {', '.join(allowed)}")
 
 
 @dataclass
@@ -321,8 +334,8 @@ def wake_is_tree(wake: list[WakeNode]) -> bool:
 
 
 # ====================================================================== the loop
-StageFn = Callable[[ActorCritic, int, int], tuple[ActorCritic, int, dict]]
-"""(start policy, user, stage index) -> (new policy, env steps used, info with optional 'kl_ref')."""
+StageFn = Callable[[ActorCritic, int, int, int], tuple[ActorCritic, int, dict]]
+"""(start policy, user, stage index, env steps) -> (new policy, env steps used, info with optional 'kl_ref')."""
 ProbeFn = Callable[[ActorCritic, int], "np.ndarray | tuple[np.ndarray, np.ndarray]"]
 """(policy, wake index) -> comp row (N,) in [0, 1], or (comp row, its standard errors (N,))."""
 Callback = Callable[[dict], None]
@@ -363,6 +376,8 @@ class Traversal:
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.state = TraversalState(n_users=n_users)
         self.policies: list[ActorCritic] = []
+        self.steps_in_stage = 0
+        """env steps of the running stage's finished PPO runs (a race runs two), for progress reports."""
         if self.out_dir is not None and (self.out_dir / "state.json").exists():
             self._load()
 
@@ -416,13 +431,39 @@ class Traversal:
                 }
             )
 
-    def _add(self, policy: ActorCritic, node: WakeNode) -> None:
-        out = self.probe_fn(policy, node.index)
+    def _probe(self, policy: ActorCritic, index: int) -> tuple[np.ndarray, np.ndarray]:
+        out = self.probe_fn(policy, index)
         row, se = out if isinstance(out, tuple) else (out, np.zeros(self.n_users))
         row, se = np.asarray(row, dtype=np.float64), np.asarray(se, dtype=np.float64)
         for name, a in (("comp", row), ("standard-error", se)):
             if a.shape != (self.n_users,) or not np.all(np.isfinite(a)):
                 raise ValueError(f"probe returned a {name} row of shape {a.shape} (want ({self.n_users},), finite)")
+        return row, se
+
+    def _race(self, sel: Selection, k: int) -> tuple[ActorCritic, int, dict, int, tuple[np.ndarray, np.ndarray]]:
+        """start_rule "race": a warm and a fresh stage of half the steps each; the user's probe keeps one.
+        Both use the stage's seed (common random numbers) and are probed with the stage's probe seed."""
+        half = max(1, self.cfg.stage_steps // 2)
+        racers = {}
+        for name, start in (("warm", sel.start), ("fresh", 0)):
+            policy, steps, info = self.stage_fn(self.policies[start], sel.user, k, half)
+            racers[name] = (policy, int(steps), info, start, self._probe(policy, k))
+            self.steps_in_stage += int(steps)
+        cw, cf = (float(racers[n][4][0][sel.user]) for n in ("warm", "fresh"))
+        kept = "fresh" if cf > cw else "warm"
+        policy, _, info, start, probed = racers[kept]
+        race = {
+            "kept": kept,
+            "warm_start": sel.start,
+            **{f"{n}_{key}": v for n in racers for key, v in (("comp", float(racers[n][4][0][sel.user])),)},
+            **{f"{n}_velocity": racers[n][2].get("mean_velocity") for n in racers},
+            **{f"{n}_steps": racers[n][1] for n in racers},
+        }
+        steps = sum(r[1] for r in racers.values())
+        return policy, steps, {**info, "race": race}, start, probed
+
+    def _add(self, policy: ActorCritic, node: WakeNode, probed: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        row, se = probed if probed is not None else self._probe(policy, node.index)
         node.checkpoint = self._save_policy(node.index, policy)
         self.state.wake.append(node)
         self.state.comp.append([float(x) for x in row])
@@ -451,11 +492,16 @@ class Traversal:
             k = len(st.wake)
             self._emit("stage_start", stage=k, user=sel.user, start=sel.start, reuse=sel.reuse, fallback=sel.fallback)
             t0 = time.perf_counter()
-            policy, steps, info = self.stage_fn(self.policies[sel.start], sel.user, k)
+            self.steps_in_stage = 0
+            probed, start = None, sel.start
+            if self.cfg.start_rule == "race" and self.cfg.branch and sel.start != 0:
+                policy, steps, info, start, probed = self._race(sel, k)
+            else:
+                policy, steps, info = self.stage_fn(self.policies[sel.start], sel.user, k, self.cfg.stage_steps)
             kl = info.get("kl_ref")
             node = WakeNode(
                 index=k,
-                parent=sel.start,
+                parent=start,
                 user=sel.user,
                 stage=k,
                 steps=int(steps),
@@ -466,18 +512,19 @@ class Traversal:
                     **({"fallback": True} if sel.fallback else {}),
                 },
             )
-            self._add(policy, node)
+            self._add(policy, node, probed)
             node.wall_time_s = time.perf_counter() - t0
             st.uses[sel.user] += 1
-            st.last_start[sel.user] = sel.start
+            st.last_start[sel.user] = sel.start  # a race's fresh win: reuse still asks to beat the warm start
             st.last_stage[sel.user] = k
             st.steps_used += int(steps)
+            self.steps_in_stage = 0
             self._save()
             self._emit(
                 "stage_done",
                 user=sel.user,
-                start=sel.start,
-                comp_gain=float(st.comp[k][sel.user] - st.comp[sel.start][sel.user]),
+                start=start,
+                comp_gain=float(st.comp[k][sel.user] - st.comp[start][sel.user]),
             )
         self._emit("done", stop_reason=st.stop_reason, stop_detail=st.stop_detail)
         return TraversalResult(st, self.policies, serve(st.comp_array))
@@ -500,11 +547,11 @@ def ppo_stage(
 
     pcfg = replace(ppo_cfg, kl_beta=cfg.beta)
 
-    def stage(start: ActorCritic, user: int, k: int) -> tuple[ActorCritic, int, dict]:
+    def stage(start: ActorCritic, user: int, k: int, steps: int) -> tuple[ActorCritic, int, dict]:
         res = train_ppo(
             task,
             user_reward(bank, stats, user),
-            cfg.stage_steps,
+            steps,
             pcfg,
             seed=seed * 1000 + k,
             init=start,

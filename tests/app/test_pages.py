@@ -363,7 +363,14 @@ def test_dashboard_shows_users_jobs_the_wake_tree_and_g_beside_c_for_scripted_us
     st, eng = live.settings, live.app.state.engine
     work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
     # c_stop 1: only the budget ends it (two stages), however well pi_0 or stage 1 already rates
-    tiny = {"stage_steps": 2048, "budget_steps": 4096, "probe_episodes": 2, "probe_steps": 100, "c_lo": 0.0, "c_stop": 1.0}
+    tiny = {
+        "stage_steps": 2048,
+        "budget_steps": 4096,
+        "probe_episodes": 2,
+        "probe_steps": 100,
+        "c_lo": 0.0,
+        "c_stop": 1.0,
+    }
     tid = c.post("/traversals", json={"params": tiny}, headers=auth(ADMIN)).json()["traversal_id"]
     work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
     trav = c.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()

@@ -114,11 +114,11 @@ def speed(p: ActorCritic) -> float:
     return float(p.p["log_std"][0])
 
 
-def toy_stage(start: ActorCritic, user: int, k: int):
+def toy_stage(start: ActorCritic, user: int, k: int, steps: int = 10):
     s = speed(start)
     new = start.copy()
     new.p["log_std"][0] = s + float(np.clip(TARGETS[user] - s, -1.0, 1.0))
-    return new, 10, {"kl_ref": abs(speed(new) - s)}
+    return new, steps, {"kl_ref": abs(speed(new) - s)}
 
 
 def toy_probe(policy: ActorCritic, index: int) -> np.ndarray:
@@ -337,3 +337,70 @@ def test_a_state_saved_when_q_counted_every_stage_is_refused_not_reread():
     assert TraversalState.from_dict(st).comp_se == [[0.0, 0.0]]  # no se saved: zeros, one row per node
     with pytest.raises(ValueError, match="fresh directory"):
         TraversalState.from_dict({**st, "version": 1})
+
+
+# ---------------------------------------------------------------------- start_rule "race" in a trap world
+TRAP_TARGETS = np.array([2.0, 2.4, 6.0])
+
+
+def trap_stage(start: ActorCritic, user: int, k: int, steps: int):
+    """From pi_0 (speed 0) a stage moves up to 0.6 a step but stops 0.1 short of the target (a young
+    gait is rough); from any other start, whose gait is a trap for a long hop, it moves up to 0.1 a step
+    divided by the hop still to go (at least 1), and lands exactly."""
+    s = speed(start)
+    d = TRAP_TARGETS[user] - s
+    if s == 0.0:
+        d = d - 0.1 * np.sign(d)
+    move = 0.6 * steps if s == 0.0 else 0.1 * steps / max(1.0, abs(d))
+    new = start.copy()
+    new.p["log_std"][0] = s + float(np.clip(d, -move, move))
+    return new, steps, {"mean_velocity": speed(new)}
+
+
+def trap_probe(policy: ActorCritic, index: int) -> np.ndarray:
+    return np.exp(-(((speed(policy) - TRAP_TARGETS) / 2.0) ** 2))
+
+
+def test_race_gives_a_far_user_the_fresh_stage_and_a_near_one_the_warm_stage(tmp_path):
+    cfg = TraversalConfig(c_lo=0.03, c_stop=1.0, q=0, stage_steps=10, budget_steps=30, start_rule="race")
+    res = Traversal(cfg, 3, pi0(), trap_stage, trap_probe, out_dir=tmp_path).run()
+    assert [(n.user, n.parent) for n in res.wake[1:]] == [(1, 0), (2, 0), (0, 1)]
+    # stage 1 starts at pi_0 itself: no race, the whole stage_steps
+    assert res.wake[1].steps == 10 and "race" not in res.wake[1].info
+    assert speed(res.policies[1]) == pytest.approx(2.3)
+    # stage 2, user 2 (wants 6.0), best served by checkpoint 1 (2.3): warm crawls to 2.435, fresh runs to 3.0
+    far = res.wake[2].info["race"]
+    assert far["kept"] == "fresh" and far["warm_start"] == 1 and far["warm_steps"] == far["fresh_steps"] == 5
+    assert far["warm_velocity"] == pytest.approx(2.4351, abs=1e-3) and far["fresh_velocity"] == pytest.approx(3.0)
+    assert far["fresh_comp"] > far["warm_comp"] and res.wake[2].steps == 10
+    # stage 3, user 0 (wants 2.0), best served by checkpoint 1: warm lands on 2.0, fresh stops at 1.9
+    near = res.wake[3].info["race"]
+    assert near["kept"] == "warm" and near["warm_start"] == 1 and near["warm_comp"] > near["fresh_comp"]
+    assert speed(res.policies[3]) == pytest.approx(2.0)
+    assert res.state.steps_used == 30 and res.state.stop_reason == "budget" and wake_is_tree(res.wake)
+    # the comp row on record is the kept racer's own probe, and reuse still asks to beat the warm start
+    assert res.state.comp[2] == pytest.approx(trap_probe(res.policies[2], 2).tolist())
+    assert res.state.last_start[2] == 1
+    # the paper's rule in the same world: the far user gets the warm crawl
+    paper = Traversal(replace(cfg, start_rule="best"), 3, pi0(), trap_stage, trap_probe).run()
+    assert paper.wake[2].user == 2 and paper.wake[2].parent == 1
+    assert speed(paper.policies[2]) < speed(res.policies[2])
+    # a race resumes like any stage: killed before stage 3, the rerun gives the same wake
+    d = tmp_path / "killed"
+
+    def kill_at_stage_3(ev):
+        if ev["event"] == "stage_start" and ev["stage"] == 3:
+            raise Killed
+
+    with pytest.raises(Killed):
+        Traversal(cfg, 3, pi0(), trap_stage, trap_probe, out_dir=d, callback=kill_at_stage_3).run()
+    again = Traversal(cfg, 3, pi0(), trap_stage, trap_probe, out_dir=d).run()
+    assert [(n.user, n.parent, n.info) for n in again.wake] == [(n.user, n.parent, n.info) for n in res.wake]
+
+
+def test_race_is_not_run_by_chain_and_bad_rules_are_refused():
+    cfg = TraversalConfig(c_lo=0.03, c_stop=1.0, stage_steps=10, budget_steps=30, start_rule="race", branch=False)
+    res = Traversal(cfg, 3, pi0(), trap_stage, trap_probe).run()
+    assert len(res.wake) == 4 and all(n.parent == n.index - 1 and "race" not in n.info for n in res.wake[1:])
+    with pytest.raises(ValueError, match="start_rule must be one of best, race"):
+        TraversalConfig(start_rule="fastest")
