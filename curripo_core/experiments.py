@@ -198,6 +198,7 @@ def run_traversal_method(
                 "target": None if n.user is None else float(targets[n.user]),
                 "mean_velocity": n.info.get("mean_velocity"),
                 "fallback": bool(n.info.get("fallback")),
+                "race": n.info.get("race"),
                 "G_user": None if n.user is None else float(G_nodes[n.index, n.user]),
                 "G_user_at_parent": None if n.user is None else float(G_nodes[n.parent, n.user]),
             }
