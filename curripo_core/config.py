@@ -189,6 +189,10 @@ class TeacherConfig:
     """probability of flipping a hard label."""
 
 
+MAX_ENSEMBLE = 16
+"""most reward models per user a bank holds (each costs a member of the batched network)."""
+
+
 @dataclass(frozen=True)
 class BankConfig:
     """Bradley-Terry reward-model bank, one MLP per user, trained as one batched network."""
@@ -219,12 +223,17 @@ class BankConfig:
     level); 'target': freeze a user at the first evaluation that reaches target_accuracy (the paper's rule)."""
     patience: int = 5
     """evaluations without a held-out improvement before a user is frozen under stop='plateau'."""
+    ensemble: int = 1
+    """reward models per user (K): each fitted on the same labels from its own initialisation, held-out
+    split and batches, in the same batched network (member u*K + k is user u's k-th); their spread is
+    where a user's labels say nothing (TraversalConfig.lcb_kappa reads it). 1: the paper's single model."""
 
     def __post_init__(self) -> None:
         _check(0 < self.held_out < 1, "held_out must be in (0, 1)")
         _check(self.stop in ("target", "plateau"), "stop must be 'target' or 'plateau'")
         _check(self.patience >= 1, "patience must be at least 1")
         _check(self.hidden > 0 and self.n_layers > 0, "hidden and n_layers must be positive")
+        _check(1 <= self.ensemble <= MAX_ENSEMBLE, f"ensemble must be in [1, {MAX_ENSEMBLE}]")
 
 
 @dataclass(frozen=True)

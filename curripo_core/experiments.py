@@ -140,6 +140,7 @@ def run_traversal_method(
     log: Log,
     ppo_cfg: PPOConfig,
     segment_len: int,
+    members: int = 1,
 ) -> dict:
     fields: dict[str, Any] = {
         "stage_steps": prof.stage_steps,
@@ -168,7 +169,9 @@ def run_traversal_method(
             log(f"{warn}stop ({ev_['stop_reason']}): {ev_['stop_detail']}")
 
     t0 = time.perf_counter()
-    trav = build_traversal(task, bank, stats, tcfg, ppo_cfg, seed, segment_len, out_dir=work, callback=callback)
+    trav = build_traversal(
+        task, bank, stats, tcfg, ppo_cfg, seed, segment_len, out_dir=work, callback=callback, members=members
+    )
     res = trav.run()
     train_s = time.perf_counter() - t0
     assert wake_is_tree(res.wake)
@@ -224,6 +227,7 @@ def run_baseline_method(
     log: Log,
     ppo_cfg: PPOConfig,
     segment_len: int,
+    members: int = 1,
 ) -> dict:
     """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model, trained
     ``prof.rm_batch`` users at a time in one batched loop (BatchedPPO: run k is bit for bit the separate
@@ -245,7 +249,7 @@ def run_baseline_method(
         batch = batch_members(state_dir / "users.json", batch)
         results = train_batched(
             task,
-            [user_reward(bank, stats, u) for u in batch],
+            [user_reward(bank, stats, u, members) for u in batch],
             prof.rm_steps,
             cfg,
             seeds=[seed * 1000 + 500 + u for u in batch],
@@ -274,7 +278,7 @@ def run_baseline_method(
     own = np.arange(pop.n_users)
     # the "served from own pool" variant (Tables 3/4): Eq. serve over the method's own policies
     tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
-    probe = probe_competence(task, bank, stats, tcfg, seed, segment_len)
+    probe = probe_competence(task, bank, stats, tcfg, seed, segment_len, members)
     comp = np.stack([probe(p, i)[0] for i, p in enumerate(policies)])
     pooled = serve(comp)
     G_table, se_table = _evaluate_nodes(task, policies, pop, ev, seed)
@@ -317,13 +321,14 @@ def run_random_order(
     log: Log,
     ppo_cfg: PPOConfig,
     n_targets: int = 3,
+    members: int = 1,
 ) -> dict:
     """Random Order (Appendix, Analysis on Ordering): for the hardest users CurriPO served through a
     curriculum of at least two stages, permute the curriculum's intermediate reward models (the final
     stage's stays last), run the same number of KL-anchored stages of the same budget, each from the
     preceding checkpoint, and measure the target user's G at the end against CurriPO's."""
     tcfg = TraversalConfig(**curripo["config"]["traversal"])
-    stage = ppo_stage(task, bank, stats, ppo_cfg, tcfg, seed + 7777)
+    stage = ppo_stage(task, bank, stats, ppo_cfg, tcfg, seed + 7777, members=members)
     wake = curripo["wake"]
     cands = []
     for u, row in enumerate(curripo["per_user"]):
@@ -433,7 +438,7 @@ def run_setting(
     assert pop == population_for(pool, users, seed)
     log(
         f"[{name}] bank: mean held-out accuracy {np.mean(summary['accuracy']):.3f}, "
-        f"{summary['below_90']} of {users} below 0.9"
+        f"{summary['below_90']} of {len(summary['accuracy'])} models below 0.9"
     )
     ev = EvalConfig(episodes=prof.eval_episodes, horizon=prof.eval_horizon)
     ppo_cfg = PPOConfig()
@@ -442,7 +447,9 @@ def run_setting(
         work, {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides, "profile": asdict(prof)}
     )
     if method == "random-order":
-        body = run_random_order(t, rbank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg)
+        body = run_random_order(
+            t, rbank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg, members=bank_cfg.ensemble
+        )
         result = {
             "method": "random-order" + tag,
             "task": t.name,
@@ -455,9 +462,13 @@ def run_setting(
         }
         return _write_result(out, name, result, log)
     if method in TRAVERSAL_METHODS:
-        body = run_traversal_method(t, rbank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L)
+        body = run_traversal_method(
+            t, rbank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L, bank_cfg.ensemble
+        )
     else:
-        body = run_baseline_method(t, rbank, stats, pop, method, seed, prof, work, ev, log, ppo_cfg, L)
+        body = run_baseline_method(
+            t, rbank, stats, pop, method, seed, prof, work, ev, log, ppo_cfg, L, bank_cfg.ensemble
+        )
     G = np.array([r["G"] for r in body["per_user"]])
     result = {
         "method": method + tag,

@@ -15,7 +15,7 @@ from pathlib import Path
 from .atomic import atomic_write_text
 from .config import BankConfig, TeacherConfig, to_dict
 from .pool import Pool, build_pool
-from .reward_bank import compute_stats, fit_bank, save_bank
+from .reward_bank import compute_stats, ensemble_preferences, fit_bank, save_bank
 from .tasks import get_task
 from .users import FEEDBACK, Population, make_preferences, sample_population
 
@@ -24,6 +24,15 @@ def population_for(pool: Pool, n_users: int, seed: int) -> Population:
     """The seeded scripted population of a task (2-D tasks: only where the pool has behaviour)."""
     feats = pool.segments.features if pool.task.n_features > 1 else None
     return sample_population(pool.task, n_users, seed, pool_features=feats)
+
+
+def bank_cfg_key(cfg: BankConfig) -> str:
+    """The 8 hex digits of a bank file's name that stand for its BankConfig. ``ensemble`` 1 (the default)
+    is left out, so every bank fitted before the field existed keeps its name and its cache."""
+    d = to_dict(cfg)
+    if d.get("ensemble") == 1:
+        del d["ensemble"]
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def fit_population_bank(
@@ -52,7 +61,7 @@ def fit_population_bank(
         cfg = replace(cfg, pairs_per_user=pairs)
     pool = build_pool(task, profile, data_dir, progress=progress)
     out_dir = pool.path.parent.parent / "banks"
-    cfg_key = hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:8]
+    cfg_key = bank_cfg_key(cfg)
     path = out_dir / f"{task.name}-n{n_users}-{feedback}-s{seed}-{pool.info['key']}-{cfg_key}.safetensors"
     if use_cache and path.exists() and path.with_suffix(".json").exists():
         return json.loads(path.with_suffix(".json").read_text())
@@ -64,7 +73,7 @@ def fit_population_bank(
         if progress:
             progress(step / max_steps, f"step {step}, mean held-out accuracy {acc:.3f}")
 
-    fit = fit_bank(pool.segments, prefs, cfg, seed, progress=fit_progress)
+    fit = fit_bank(pool.segments, ensemble_preferences(prefs, cfg.ensemble), cfg, seed, progress=fit_progress)
     stats = compute_stats(fit.bank, pool.segments)
     seconds = time.perf_counter() - t0
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -77,7 +86,7 @@ def fit_population_bank(
         "config": to_dict(cfg),
     }
     save_bank(path, fit.bank, stats, meta)
-    acc = [float(a) for a in fit.accuracy]
+    acc = [float(a) for a in fit.accuracy]  # one per model: user u's K members at u*K .. u*K + K - 1
     summary = {
         "task": task.name,
         "users": n_users,

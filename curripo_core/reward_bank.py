@@ -706,14 +706,56 @@ def assemble_bank(members: Sequence[tuple[str | os.PathLike, int]]) -> tuple[Rew
     return out, stats
 
 
-def user_reward(bank: RewardBank, stats: BankStats, user: int):
+# ====================================================================== ensembles (K models per user)
+def ensemble_preferences(prefs: Preferences, members: int) -> Preferences:
+    """User u's pairs once for each of its K members: row u*K + k is user u's, so :func:`fit_bank` fits K
+    models per user on the same labels, each from its own initialisation (seed, row), held-out split and
+    batches. ``members`` 1 returns ``prefs`` itself."""
+    if members < 1:
+        raise ValueError(f"members must be at least 1, got {members}")
+    if members == 1:
+        return prefs
+
+    def rep(a: np.ndarray) -> np.ndarray:
+        return np.repeat(np.asarray(a), members, axis=0)
+
+    return Preferences(rep(prefs.idx0), rep(prefs.idx1), rep(prefs.y), rep(prefs.y_oracle))
+
+
+def n_users_of(bank: RewardBank, members: int) -> int:
+    """Users in a bank of ``members`` models per user (its rows in user-major order)."""
+    if members < 1 or bank.n_users % members:
+        raise ValueError(f"a bank of {bank.n_users} models does not hold {members} models per user")
+    return bank.n_users // members
+
+
+def member_rows(user: int, members: int) -> list[int]:
+    """The bank rows of user ``user``'s K members."""
+    return list(range(user * members, (user + 1) * members))
+
+
+def member_bound(values: np.ndarray, members: int, kappa: float) -> np.ndarray:
+    """(N*K, ...) values of every member -> (N, ...) mean - kappa * std over each user's K members
+    (std with ddof 1: K is small; one member: the value itself)."""
+    v = np.asarray(values, dtype=np.float64)
+    if members == 1:
+        return v
+    g = v.reshape(v.shape[0] // members, members, *v.shape[1:])
+    return g.mean(axis=1) - kappa * g.std(axis=1, ddof=1)
+
+
+def user_reward(bank: RewardBank, stats: BankStats, user: int, members: int = 1, kappa: float = 0.0):
     """User ``user``'s z-scored reward model r̂_u (Eq. zscore) as a PPO reward function
-    ``(obs (B, D), act (B, A), features) -> (B,)``; the features are ignored: the reward sees only (s, a)."""
-    if not 0 <= user < bank.n_users:
-        raise ValueError(f"user {user} is not in this bank of {bank.n_users} users")
-    sub, sub_stats = bank.select([user]), stats.select([user])
+    ``(obs (B, D), act (B, A), features) -> (B,)``; the features are ignored: the reward sees only (s, a).
+    With K ``members`` per user: the mean of its K members' z-scored rewards minus ``kappa`` times their
+    std (a step none of them has been taught about is worth less where they disagree)."""
+    if not 0 <= user < n_users_of(bank, members):
+        raise ValueError(f"user {user} is not in this bank of {n_users_of(bank, members)} users")
+    rows = member_rows(user, members)
+    sub, sub_stats = bank.select(rows), stats.select(rows)
 
     def reward(obs: np.ndarray, act: np.ndarray, features: np.ndarray) -> np.ndarray:
-        return zscore(sub, sub_stats, np.asarray(obs, np.float32), np.asarray(act, np.float32))[0].astype(np.float64)
+        z = zscore(sub, sub_stats, np.asarray(obs, np.float32), np.asarray(act, np.float32))
+        return z[0].astype(np.float64) if members == 1 else member_bound(z, members, kappa)[0]
 
     return reward

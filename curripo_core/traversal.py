@@ -44,12 +44,16 @@ CHOICES: dict[str, tuple[str, ...]] = {"on_empty": ON_EMPTY, "start_rule": START
 """the values each string field of TraversalConfig may take: the one source of the core's check and the
 service's schema."""
 MAX_REUSE_MARGIN = 10.0
+MAX_KAPPA = 10.0
+"""largest weight of an ensemble's spread (lcb_kappa, reward_kappa)."""
 TRAVERSAL_BOUNDS: dict[str, tuple[float, float | None]] = {
     "c_lo": (0.0, 1.0),
     "c_stop": (0.0, 1.0),
     "beta": (0.0, MAX_BETA),
     "q": (0, 100),
     "reuse_margin": (0.0, MAX_REUSE_MARGIN),
+    "lcb_kappa": (0.0, MAX_KAPPA),
+    "reward_kappa": (0.0, MAX_KAPPA),
     "stage_steps": (1, None),
     "budget_steps": (1, None),
     "probe_episodes": (1, None),
@@ -98,6 +102,14 @@ class TraversalConfig:
     higher joins the wake (ties: the warm one); a warm start is a trap for a long hop and a help for a
     short one (shared/DESIGN.md), and the race lets the user's own model tell which this hop is. Chain
     never races."""
+    lcb_kappa: float = 0.0
+    """with K reward models per user (BankConfig.ensemble), a checkpoint's competence for a user, which
+    every rule and Eq. serve read, is the mean over its members' competences minus lcb_kappa times their
+    std: a lower confidence bound, low where the members disagree about the checkpoint. With one model per
+    user (the paper; the service's banks) it is that model's competence, whatever lcb_kappa."""
+    reward_kappa: float = 0.0
+    """with K models per user, a stage's reward is their mean z-scored reward minus reward_kappa times
+    their std (0: the mean). No effect with one model per user."""
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in TRAVERSAL_BOUNDS.items():
@@ -539,9 +551,10 @@ def ppo_stage(
     cfg: TraversalConfig,
     seed: int,
     progress: Callable[[dict], None] | None = None,
+    members: int = 1,
 ) -> StageFn:
     """Eq. stage: PPO from pi_{w_k} on r̂_{u_k}, beta * KL to the frozen pi_{w_k} (ppo_cfg.kl_mode's form),
-    cfg.stage_steps env steps, seeded by (seed, stage)."""
+    the steps it is given, seeded by (seed, stage); ``members`` models per user (cfg.reward_kappa)."""
     from .ppo import train_ppo
     from .reward_bank import user_reward
 
@@ -550,7 +563,7 @@ def ppo_stage(
     def stage(start: ActorCritic, user: int, k: int, steps: int) -> tuple[ActorCritic, int, dict]:
         res = train_ppo(
             task,
-            user_reward(bank, stats, user),
+            user_reward(bank, stats, user, members, cfg.reward_kappa),
             steps,
             pcfg,
             seed=seed * 1000 + k,
@@ -593,22 +606,34 @@ def probe_segments(task, policy: ActorCritic, episodes: int, steps: int, seed: i
     return obs, act, seg_alive
 
 
-def probe_competence(task, bank, stats, cfg: TraversalConfig, seed: int, segment_len: int) -> ProbeFn:
-    """Eq. comp for every user at once: the probe's segments scored by every reward model in one batched
-    call, mapped through each user's pool ECDF; segments after a fall count percentile 0."""
-    from .reward_bank import ecdf
+def probe_competence(task, bank, stats, cfg: TraversalConfig, seed: int, segment_len: int, members: int = 1) -> ProbeFn:
+    """Eq. comp for every user at once on a checkpoint's probe rollouts (:func:`segment_competence`)."""
 
     def probe(policy: ActorCritic, index: int) -> tuple[np.ndarray, np.ndarray]:
         obs, act, seg_alive = probe_segments(
             task, policy, cfg.probe_episodes, cfg.probe_steps, seed * 7919 + index, segment_len
         )
-        scores = bank.segment_scores(obs, act)  # (N, K)
-        pct = ecdf(stats, scores) * seg_alive[None, :]
-        k = pct.shape[1]
-        se = pct.std(axis=1, ddof=1) / np.sqrt(k) if k > 1 else np.zeros(pct.shape[0])
-        return pct.mean(axis=1), se
+        return segment_competence(bank, stats, obs, act, seg_alive, members, cfg.lcb_kappa)
 
     return probe
+
+
+def segment_competence(
+    bank, stats, obs: np.ndarray, act: np.ndarray, alive: np.ndarray, members: int = 1, kappa: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Competence (N,) and its standard error (N,) of S segments, obs (S, L, D), act (S, L, A), alive (S,):
+    every model scores every segment in one batched call, each score is mapped through that model's pool
+    ECDF, a segment after a fall counts percentile 0, and the percentiles are averaged (Eq. comp). With K
+    ``members`` per user: each member's competence, then their mean minus ``kappa`` times their std,
+    clipped to [0, 1]; the standard error is over the segments of the members' mean percentile."""
+    from .reward_bank import ecdf, member_bound
+
+    pct = ecdf(stats, bank.segment_scores(obs, act)) * np.asarray(alive)[None, :]  # (N*K, S)
+    comp = np.clip(member_bound(pct.mean(axis=1), members, kappa), 0.0, 1.0)
+    pct = member_bound(pct, members, 0.0)  # (N, S): the members' mean percentile of each segment
+    s = pct.shape[1]
+    se = pct.std(axis=1, ddof=1) / np.sqrt(s) if s > 1 else np.zeros(pct.shape[0])
+    return comp, se
 
 
 def build_traversal(
@@ -622,18 +647,20 @@ def build_traversal(
     out_dir: str | os.PathLike | None = None,
     callback: Callback | None = None,
     stage_progress: Callable[[dict], None] | None = None,
+    members: int = 1,
 ) -> Traversal:
     """The real traversal of ``bank``'s users: the seed's pi_0 (policy.make_pi0), PPO stages
     (:func:`ppo_stage`) and the batched probe (:func:`probe_competence`), wired the same way for the
-    experiment runner and the service."""
+    experiment runner and the service; ``members`` reward models per user in ``bank``."""
     from .policy import make_pi0
+    from .reward_bank import n_users_of
 
     return Traversal(
         cfg,
-        bank.n_users,
+        n_users_of(bank, members),
         make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
-        ppo_stage(task, bank, stats, ppo_cfg, cfg, seed, progress=stage_progress),
-        probe_competence(task, bank, stats, cfg, seed, segment_len),
+        ppo_stage(task, bank, stats, ppo_cfg, cfg, seed, progress=stage_progress, members=members),
+        probe_competence(task, bank, stats, cfg, seed, segment_len, members),
         out_dir=out_dir,
         callback=callback,
     )

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 CLI = [sys.executable, "-m", "curripo_core.cli"]
@@ -294,3 +295,24 @@ def test_rm_killed_while_saving_its_batch_resumes_to_the_unbroken_result(data_di
     unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
     assert [u["G"] for u in resumed["per_user"]] == [u["G"] for u in unbroken["per_user"]]
     assert not (work / "batch_000").exists()
+
+
+def test_a_run_with_an_ensemble_bank_reads_each_user_through_its_members_bound(data_dir, tmp_path):
+    """--bank ensemble=2: a bank of 2 models per user; the traversal covers the 3 users (not 6), its
+    competences are the members' lower bound, and a race is recorded in the wake."""
+    from curripo_core.experiments import run_setting
+    from curripo_core.reward_bank import load_bank
+
+    over = {"c_lo": 0.0, "c_stop": 1.0, "lcb_kappa": 1.0, "start_rule": "race"}
+    res = run_setting(
+        task="hc-1d", users=3, feedback="oracle", method="curripo", profile="tiny", data_dir=data_dir,
+        out=tmp_path, log=lambda m: None, overrides=over, bank={"ensemble": 2},
+    )  # fmt: skip
+    bank, stats, _ = load_bank(res["bank"]["path"])
+    assert bank.n_users == 6 and len(res["bank"]["accuracy"]) == 6 and res["config"]["bank"]["ensemble"] == 2
+    assert len(res["per_user"]) == 3 and len(res["coverage"]) == 3
+    comp = np.array(res["comp"])
+    assert comp.shape == (len(res["wake"]), 3) and ((comp >= 0) & (comp <= 1)).all()
+    assert res["stop_reason"] == "budget" and len(res["wake"]) >= 3
+    races = [w["race"] for w in res["wake"] if w["race"]]
+    assert races and all(r["kept"] in ("warm", "fresh") for r in races)
