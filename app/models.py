@@ -20,7 +20,7 @@ from pydantic import Field as PField
 from sqlalchemy import JSON, Column, DateTime, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
-from curripo_core.traversal import CHOICES, TRAVERSAL_BOUNDS, TraversalConfig
+from curripo_core.traversal import CHOICES, SERVICE_TRAVERSAL_DEFAULTS, TRAVERSAL_BOUNDS, TraversalConfig
 
 
 def utcnow() -> datetime:
@@ -438,12 +438,6 @@ class TraversalParamsBase(Strict):
 
     def config(self) -> TraversalConfig:
         return TraversalConfig(**self.model_dump())
-
-
-SERVICE_TRAVERSAL_DEFAULTS: dict[str, Any] = {"on_empty": "closest"}
-"""Where the service's default traversal departs from the core's (which is the paper's): a person who asks
-for a traversal gets one that runs stages even when nobody is admissible at pi_0 (docs/decisions.md);
-``{"on_empty": "stop"}`` asks for the paper's rule."""
 
 
 def _traversal_params() -> type[TraversalParamsBase]:

@@ -30,7 +30,15 @@ from .policy import ActorCritic, load_checkpoint, make_pi0, save_checkpoint
 from .pool import build_pool
 from .reward_bank import load_bank, user_reward
 from .tasks import get_task
-from .traversal import TraversalConfig, build_traversal, ppo_stage, probe_competence, serve, wake_is_tree
+from .traversal import (
+    SERVICE_TRAVERSAL_DEFAULTS,
+    TraversalConfig,
+    build_traversal,
+    ppo_stage,
+    probe_competence,
+    serve,
+    wake_is_tree,
+)
 from .users import FEEDBACK, Population
 
 Log = Callable[[str], None]
@@ -82,6 +90,7 @@ PROFILES: dict[str, RunProfile] = {
 
 TRAVERSAL_METHODS: dict[str, dict[str, Any]] = {
     "curripo": {},
+    "curripo-service": SERVICE_TRAVERSAL_DEFAULTS,  # what a user of the service gets, at the profile's budgets
     "chain": {"branch": False},
     "no-reuse": {"q": 0},
     "no-kl": {"beta": 0.0},

@@ -29,6 +29,7 @@ LABEL = {
     "cpl": "CPL",
     "ipl": "IPL",
     "curripo": "CurriPO",
+    "curripo-service": "CurriPO (service)",
     "chain": "Chain",
     "no-reuse": "No reuse",
     "no-kl": "No KL",

@@ -62,6 +62,12 @@ TRAVERSAL_BOUNDS: dict[str, tuple[float, float | None]] = {
 """[low, high] of each numeric TraversalConfig field (None: no ceiling of the core's own); the one
 source of the rules ``TraversalConfig.__post_init__`` checks and the bounds the service's schema states."""
 
+SERVICE_TRAVERSAL_DEFAULTS: dict[str, str | float | int | bool] = {"on_empty": "closest"}
+"""Where the service's default traversal departs from the core's (which is the paper's): a person who asks
+for a traversal gets one that runs stages even when nobody is admissible at pi_0 (docs/decisions.md);
+``{"on_empty": "stop"}`` asks for the paper's rule. The one source of the service's defaults and of
+``curripo run --method curripo-service`` (the profile still sets the budgets)."""
+
 
 @dataclass(frozen=True)
 class TraversalConfig:
