@@ -290,13 +290,18 @@ def run_cmd(
     task: str = TaskOpt,
     users: int = typer.Option(12, help="population size N"),
     feedback: str = typer.Option("oracle", help="oracle | noisy"),
-    method: str = typer.Option("curripo", help="curripo | chain | no-reuse | no-kl | rm | rm-rnd | random-order"),
+    method: str = typer.Option(
+        "curripo", help="curripo | curripo-service | chain | no-reuse | no-kl | rm | rm-rnd | random-order"
+    ),
     seed: int = typer.Option(0),
     profile: str = typer.Option("quick", "--profile", help="quick | paper | tiny"),
     out: Path = typer.Option(Path("runs"), "--out", help="results directory"),
     data_dir: Path | None = DataOpt,
     set_: list[str] = typer.Option([], "--set", help="traversal field=value (c_lo, beta, q, ...), repeatable"),
     bank: list[str] = typer.Option([], "--bank", help="BankConfig field=value (stop=plateau, ...), repeatable"),
+    follow: list[str] = typer.Option(
+        [], "--follow", help="reward models follow the policies: FollowConfig field=value (pairs_per_stage=80, ...)"
+    ),
     tag: str = typer.Option("", help="suffix of the method name in results (e.g. -clo0.5)"),
     as_json: bool = JsonOpt,
 ):
@@ -318,6 +323,7 @@ def run_cmd(
             _parse_overrides(set_),
             tag,
             bank=_parse_overrides(bank, "--bank"),
+            follow=_parse_overrides(follow, "--follow") if follow else None,
         )
     except ValueError as e:
         _fail(str(e))

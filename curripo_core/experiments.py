@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from .atomic import atomic_write_text
-from .config import BankConfig, EvalConfig, PPOConfig, from_dict
+from .config import BankConfig, EvalConfig, PPOConfig, TeacherConfig, from_dict
+from .following import FollowConfig, FollowingRuler
 from .metrics import evaluate_policy, policy_agreement, welfare
 from .pipeline import fit_population_bank, population_for
 from .policy import ActorCritic, load_checkpoint, make_pi0, save_checkpoint
@@ -39,7 +40,7 @@ from .traversal import (
     serve,
     wake_is_tree,
 )
-from .users import FEEDBACK, Population
+from .users import FEEDBACK, Population, make_preferences
 
 Log = Callable[[str], None]
 
@@ -150,7 +151,10 @@ def run_traversal_method(
     ppo_cfg: PPOConfig,
     segment_len: int,
     members: int = 1,
+    follows: tuple | None = None,
 ) -> dict:
+    """A traversal method's run; ``follows`` = (FollowConfig, pool segments, the bank's pool labels,
+    feedback, BankConfig): its reward models follow the policies (following.FollowingRuler)."""
     fields: dict[str, Any] = {
         "stage_steps": prof.stage_steps,
         "budget_steps": prof.budget_steps,
@@ -177,9 +181,26 @@ def run_traversal_method(
             warn = "WARNING: the traversal ran no stage; every user is served pi_0. " if ev_["stage"] == 0 else ""
             log(f"{warn}stop ({ev_['stop_reason']}): {ev_['stop_detail']}")
 
+    ruler = None
+    if follows is not None:
+        fcfg, pool_seg, prefs, feedback, bank_cfg = follows
+        ruler = FollowingRuler(
+            task, pool_seg, bank, stats, prefs, pop, feedback, fcfg, bank_cfg, seed, work,
+            tcfg.probe_episodes, tcfg.probe_steps, members, tcfg.lcb_kappa,
+        )  # fmt: skip
     t0 = time.perf_counter()
     trav = build_traversal(
-        task, bank, stats, tcfg, ppo_cfg, seed, segment_len, out_dir=work, callback=callback, members=members
+        task,
+        bank,
+        stats,
+        tcfg,
+        ppo_cfg,
+        seed,
+        segment_len,
+        out_dir=work,
+        callback=callback,
+        members=members,
+        ruler=ruler,
     )
     res = trav.run()
     train_s = time.perf_counter() - t0
@@ -220,6 +241,12 @@ def run_traversal_method(
         "G_nodes": G_nodes.tolist(),
         "mean_kl_ref": float(np.mean([n.kl_ref for n in res.wake[1:] if n.kl_ref is not None] or [0.0])),
     }
+    if ruler is not None:
+        out["follow"] = {
+            "config": asdict(ruler.cfg),
+            "labels_per_user": ruler.labels_per_user,
+            "history": ruler.history,
+        }
     return out
 
 
@@ -403,9 +430,11 @@ def run_setting(
     tag: str = "",
     log: Log | None = None,
     bank: dict | None = None,
+    follow: dict | None = None,
 ) -> dict:
     """One results JSON: see the module docstring; returns the same object it writes. ``bank``:
-    BankConfig field overrides (e.g. {"stop": "plateau"}) on top of the profile's."""
+    BankConfig field overrides (e.g. {"stop": "plateau"}) on top of the profile's; ``follow``: FollowConfig
+    fields (traversal methods only): the reward models follow the policies (following.py)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if feedback not in FEEDBACK:
@@ -419,6 +448,11 @@ def run_setting(
     if bad:
         raise ValueError(f"unknown traversal field(s) {bad}; valid: {sorted(TraversalConfig.__dataclass_fields__)}")
     TraversalConfig(**overrides)  # values checked before any work starts
+    follow_cfg = None
+    if follow is not None:
+        if method not in TRAVERSAL_METHODS:
+            raise ValueError(f"--follow applies to traversal methods only, not {method}")
+        follow_cfg = from_dict(FollowConfig, follow)
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     t_all = time.perf_counter()
     prof = PROFILES[profile]
@@ -452,9 +486,10 @@ def run_setting(
     ev = EvalConfig(episodes=prof.eval_episodes, horizon=prof.eval_horizon)
     ppo_cfg = PPOConfig()
     L = pool.segments.length
-    _claim_work_dir(
-        work, {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides, "profile": asdict(prof)}
-    )
+    setting = {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides, "profile": asdict(prof)}
+    if follow_cfg is not None:  # (absent otherwise, so every earlier run's work directory still resumes)
+        setting["follow"] = asdict(follow_cfg)
+    _claim_work_dir(work, setting)
     if method == "random-order":
         body = run_random_order(
             t, rbank, stats, pop, seed, prof, work, curripo, ev, log, ppo_cfg, members=bank_cfg.ensemble
@@ -471,8 +506,12 @@ def run_setting(
         }
         return _write_result(out, name, result, log)
     if method in TRAVERSAL_METHODS:
+        follows = None
+        if follow_cfg is not None:
+            prefs = make_preferences(pop, pool.segments, bank_cfg.pairs_per_user, feedback, seed, TeacherConfig())
+            follows = (follow_cfg, pool.segments, prefs, feedback, bank_cfg)
         body = run_traversal_method(
-            t, rbank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L, bank_cfg.ensemble
+            t, rbank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L, bank_cfg.ensemble, follows
         )
     else:
         body = run_baseline_method(
@@ -489,6 +528,7 @@ def run_setting(
         **welfare(G),
         **body,
         "agreement": policy_agreement(np.array(body["comp"]), np.array(body["G_nodes"])),
+        "labels_per_user": body.get("follow", {}).get("labels_per_user", bank_cfg.pairs_per_user),
         "bank": {"accuracy": summary["accuracy"], "below_90": summary["below_90"], "path": summary["path"]},
         "pool": {"path": str(pool.path), "segments": len(pool.segments), "velocity": pool.velocity_summary()},
         "wall_time_s": round(time.perf_counter() - t_all, 1),

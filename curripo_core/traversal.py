@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -181,6 +182,9 @@ class TraversalState:
     stop_reason: str | None = None
     stop_detail: str | None = None
     """why it stopped, in words (``stop_explained``)."""
+    bank_version: int | None = None
+    """with a following ruler: the stage after which the reward models that wrote ``comp`` were refitted
+    (None: the models the traversal began with)."""
 
     def __post_init__(self) -> None:
         if not self.uses:
@@ -205,6 +209,7 @@ class TraversalState:
             "steps_used": self.steps_used,
             "stop_reason": self.stop_reason,
             "stop_detail": self.stop_detail,
+            "bank_version": self.bank_version,
         }
 
     @classmethod
@@ -223,6 +228,7 @@ class TraversalState:
             last_start=d["last_start"],
             last_stage=d["last_stage"],
             steps_used=d["steps_used"],
+            bank_version=d.get("bank_version"),
             stop_reason=d["stop_reason"],
             stop_detail=d.get("stop_detail"),
         )
@@ -356,6 +362,21 @@ StageFn = Callable[[ActorCritic, int, int, int], tuple[ActorCritic, int, dict]]
 """(start policy, user, stage index, env steps) -> (new policy, env steps used, info with optional 'kl_ref')."""
 ProbeFn = Callable[[ActorCritic, int], "np.ndarray | tuple[np.ndarray, np.ndarray]"]
 """(policy, wake index) -> comp row (N,) in [0, 1], or (comp row, its standard errors (N,))."""
+
+
+class Ruler(Protocol):
+    """Reward models that follow the policies: after each stage they learn about the new checkpoint and
+    the whole comp table is re-read before any rule reads it (curripo_core/following.py)."""
+
+    def refit(self, state: TraversalState, stage: int) -> tuple[np.ndarray, np.ndarray]:
+        """After stage ``stage`` joined the wake: refit, return the new comp table (W, N) and its se."""
+        ...
+
+    def restore(self, state: TraversalState) -> None:
+        """A resumed traversal: take up the models of ``state.bank_version`` (and what the probes stored)."""
+        ...
+
+
 Callback = Callable[[dict], None]
 
 
@@ -388,8 +409,9 @@ class Traversal:
         probe_fn: ProbeFn,
         out_dir: str | os.PathLike | None = None,
         callback: Callback | None = None,
+        ruler: Ruler | None = None,
     ):
-        self.cfg, self.n_users, self.pi0 = cfg, n_users, pi0
+        self.cfg, self.n_users, self.pi0, self.ruler = cfg, n_users, pi0, ruler
         self.stage_fn, self.probe_fn, self.callback = stage_fn, probe_fn, callback
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.state = TraversalState(n_users=n_users)
@@ -432,6 +454,8 @@ class Traversal:
             raise ValueError(f"{self.out_dir} holds a traversal of {st.n_users} users, not {self.n_users}")
         self.state = st
         self.policies = [load_checkpoint(self.out_dir / n.checkpoint)[0] for n in st.wake]
+        if self.ruler is not None:
+            self.ruler.restore(st)
 
     # -- steps ---------------------------------------------------------------------------------
     def _emit(self, event: str, **kw) -> None:
@@ -537,6 +561,12 @@ class Traversal:
             st.last_stage[sel.user] = k
             st.steps_used += int(steps)
             self.steps_in_stage = 0
+            if self.ruler is not None:
+                comp, se = self.ruler.refit(st, k)
+                if comp.shape != (len(st.wake), self.n_users) or not np.all(np.isfinite(comp)):
+                    raise ValueError(f"the ruler's refit returned a comp table of shape {comp.shape}")
+                st.comp, st.comp_se = comp.tolist(), np.asarray(se, dtype=np.float64).tolist()
+                st.bank_version = k
             self._save()
             self._emit(
                 "stage_done",
@@ -558,18 +588,21 @@ def ppo_stage(
     seed: int,
     progress: Callable[[dict], None] | None = None,
     members: int = 1,
+    models: Callable[[], tuple] | None = None,
 ) -> StageFn:
     """Eq. stage: PPO from pi_{w_k} on r̂_{u_k}, beta * KL to the frozen pi_{w_k} (ppo_cfg.kl_mode's form),
-    the steps it is given, seeded by (seed, stage); ``members`` models per user (cfg.reward_kappa)."""
+    the steps it is given, seeded by (seed, stage); ``members`` models per user (cfg.reward_kappa).
+    ``models`` (a following ruler's) returns the current (bank, stats) at each stage's start."""
     from .ppo import train_ppo
     from .reward_bank import user_reward
 
     pcfg = replace(ppo_cfg, kl_beta=cfg.beta)
 
     def stage(start: ActorCritic, user: int, k: int, steps: int) -> tuple[ActorCritic, int, dict]:
+        cur_bank, cur_stats = models() if models is not None else (bank, stats)
         res = train_ppo(
             task,
-            user_reward(bank, stats, user, members, cfg.reward_kappa),
+            user_reward(cur_bank, cur_stats, user, members, cfg.reward_kappa),
             steps,
             pcfg,
             seed=seed * 1000 + k,
@@ -593,23 +626,32 @@ def ppo_stage(
     return stage
 
 
-def probe_segments(task, policy: ActorCritic, episodes: int, steps: int, seed: int, segment_len: int):
-    """Probe rollouts cut into ``segment_len``-step segments: obs (K, L, D), act (K, L, A), alive (K,).
-
-    A segment is alive only if every one of its steps is before the episode's termination."""
+def probe_rollout(task, policy: ActorCritic, episodes: int, steps: int, seed: int, segment_len: int):
+    """Probe rollouts cut into ``segment_len``-step segments: (Segments with obs (K, L, D), act (K, L, A)
+    and the task's features (K, L, F)), alive (K,). A segment is alive only if every one of its steps is
+    before the episode's termination."""
+    from .data import Segments
     from .metrics import rollout_episodes
 
     rng = np.random.default_rng(seed + 54321)
-    _, alive, obs, act = rollout_episodes(task, lambda o: policy.act(o, rng), episodes, steps, seed, record=True)
+    feats, alive, obs, act = rollout_episodes(task, lambda o: policy.act(o, rng), episodes, steps, seed, record=True)
     n_seg = steps // segment_len
     if n_seg == 0:
         raise ValueError(f"probe_steps {steps} is shorter than one segment ({segment_len} steps)")
     T = n_seg * segment_len
     L = segment_len
-    obs = obs[:, :T].reshape(episodes * n_seg, L, -1)
-    act = act[:, :T].reshape(episodes * n_seg, L, -1)
-    seg_alive = alive[:, :T].reshape(episodes * n_seg, L).all(axis=1)
-    return obs, act, seg_alive
+
+    def cut(a: np.ndarray) -> np.ndarray:
+        return a[:, :T].reshape(episodes * n_seg, L, *a.shape[2:])
+
+    seg = Segments(cut(obs), cut(act), cut(feats).astype(np.float32))
+    return seg, cut(alive).all(axis=1)
+
+
+def probe_segments(task, policy: ActorCritic, episodes: int, steps: int, seed: int, segment_len: int):
+    """:func:`probe_rollout` as obs (K, L, D), act (K, L, A), alive (K,)."""
+    seg, alive = probe_rollout(task, policy, episodes, steps, seed, segment_len)
+    return seg.obs, seg.act, alive
 
 
 def probe_competence(task, bank, stats, cfg: TraversalConfig, seed: int, segment_len: int, members: int = 1) -> ProbeFn:
@@ -654,10 +696,12 @@ def build_traversal(
     callback: Callback | None = None,
     stage_progress: Callable[[dict], None] | None = None,
     members: int = 1,
+    ruler=None,
 ) -> Traversal:
     """The real traversal of ``bank``'s users: the seed's pi_0 (policy.make_pi0), PPO stages
     (:func:`ppo_stage`) and the batched probe (:func:`probe_competence`), wired the same way for the
-    experiment runner and the service; ``members`` reward models per user in ``bank``."""
+    experiment runner and the service; ``members`` reward models per user in ``bank``. With a ``ruler``
+    (following.FollowingRuler) the probe is the ruler's and each stage reads the ruler's current models."""
     from .policy import make_pi0
     from .reward_bank import n_users_of
 
@@ -665,8 +709,19 @@ def build_traversal(
         cfg,
         n_users_of(bank, members),
         make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed),
-        ppo_stage(task, bank, stats, ppo_cfg, cfg, seed, progress=stage_progress, members=members),
-        probe_competence(task, bank, stats, cfg, seed, segment_len, members),
+        ppo_stage(
+            task,
+            bank,
+            stats,
+            ppo_cfg,
+            cfg,
+            seed,
+            progress=stage_progress,
+            members=members,
+            models=None if ruler is None else (lambda: (ruler.bank, ruler.stats)),
+        ),  # fmt: skip
+        ruler.probe if ruler is not None else probe_competence(task, bank, stats, cfg, seed, segment_len, members),
         out_dir=out_dir,
         callback=callback,
+        ruler=ruler,
     )

@@ -316,3 +316,36 @@ def test_a_run_with_an_ensemble_bank_reads_each_user_through_its_members_bound(d
     assert res["stop_reason"] == "budget" and len(res["wake"]) >= 3
     races = [w["race"] for w in res["wake"] if w["race"]]
     assert races and all(r["kept"] in ("warm", "fresh") for r in races)
+
+
+def test_a_following_traversal_killed_after_a_refit_resumes_with_the_same_bank(data_dir, tmp_path):
+    """--follow: after each stage every user labels pairs of the new checkpoint's probe segments and the
+    bank is refitted; killed as stage 2 starts (stage 1's refit saved), the resumed run ends as an unbroken
+    one: the same wake, comp table, labels and refit history."""
+    from curripo_core.experiments import run_setting
+
+    def killing_log(msg: str) -> None:
+        if msg.startswith("stage 2:"):
+            raise KeyboardInterrupt("killed after stage 1's refit")
+
+    kwargs = dict(
+        task="hc-1d", users=3, feedback="noisy", method="curripo", profile="tiny", data_dir=data_dir,
+        overrides={"c_lo": 0.0, "c_stop": 1.0}, follow={"pairs_per_stage": 20, "refit_max_steps": 50},
+    )  # fmt: skip
+    with pytest.raises(KeyboardInterrupt):
+        run_setting(**kwargs, out=tmp_path / "killed", log=killing_log)
+    work = tmp_path / "killed" / "hc-1d-n3-noisy-curripo-s0-tiny"
+    state = json.loads((work / "state.json").read_text())["state"]
+    assert state["bank_version"] == 1 and (work / "bank_0001.safetensors").exists()
+    resumed = run_setting(**kwargs, out=tmp_path / "killed", log=lambda m: None)
+    unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
+
+    def timeless(rows: list[dict]) -> list[dict]:
+        return [{k: v for k, v in r.items() if k not in ("seconds", "wall_time_s")} for r in rows]
+
+    assert timeless(resumed["wake"]) == timeless(unbroken["wake"]) and resumed["comp"] == unbroken["comp"]
+    strip = timeless(unbroken["follow"]["history"])
+    assert timeless(resumed["follow"]["history"]) == strip
+    stages = unbroken["stages"]
+    assert [h["stage"] for h in strip] == list(range(1, stages + 1))
+    assert unbroken["labels_per_user"] == 300 + 20 * stages  # the tiny profile's 300 pool pairs, then 20 a stage

@@ -1,0 +1,287 @@
+"""Reward models that follow the policies (issue 17, part 1).
+
+The paper freezes each user's model on pool pairs; a model so fitted rates the policies PPO produces
+wrongly, and CurriPO reads it for every decision. A :class:`FollowingRuler` keeps the models learning where
+the policies go, within a label budget per user:
+
+* every checkpoint's probe segments (obs, act, features, alive) are stored (``probes/probe_WWWW.npz``), so a
+  refitted model re-scores them exactly instead of rolling out again;
+* after stage k each user's teacher labels ``pairs_per_stage`` pairs, each one of checkpoint k's live probe
+  segments against one pool segment (uniform, or those the user's ensemble disagrees on most);
+* the bank is refitted warm on the pool and every stored probe segment together (the initial pool pairs
+  and every on-policy pair), its pool statistics recomputed over the pool alone (so a percentile still
+  means "of the pool", and c_lo and c_stop keep their meaning), and the whole comp table re-read;
+* bank and labels are saved per stage (``bank_KKKK.safetensors``, ``labels_KKKK.npz``) and the traversal's
+  state records which one wrote its comp table (``bank_version``), so a killed run resumes with the bank it
+  had. Every draw is seeded by (seed, stage): a resumed run refits exactly as an unbroken one.
+
+The teacher is the experiments' scripted one (oracle or B-Pref noisy, from the segments' features); the
+service's people will answer the same pairs through the people's-time issue.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path, atomic_write_text
+from .config import BankConfig, TeacherConfig, _check
+from .data import Preferences, Segments
+from .reward_bank import (
+    RewardBank,
+    compute_stats,
+    ensemble_preferences,
+    fit_bank,
+    load_bank,
+    member_bound,
+    save_bank,
+)
+from .users import Population, bpref_labels, myopic_weights, oracle_labels, segment_returns
+
+FOLLOW_SELECT = ("uniform", "disagreement")
+
+
+@dataclass(frozen=True)
+class FollowConfig:
+    """How the reward models follow the policies (``curripo run --follow field=value``)."""
+
+    pairs_per_stage: int = 80
+    """labels each user gives after each stage: one of the new checkpoint's live probe segments against one
+    pool segment per pair (12 stages x 80 = 960: with 3,040 initial pool pairs, 4,000 labels per user)."""
+    select: str = "uniform"
+    """'uniform': pairs drawn at random; 'disagreement' (needs BankConfig.ensemble > 1): of ``candidates``
+    times as many random pairs, those on which the user's members' preference probabilities disagree most
+    (B-Pref / PEBBLE's disagreement sampling)."""
+    candidates: int = 10
+    """random candidate pairs per kept pair under 'disagreement'."""
+    refit_max_steps: int = 600
+    """gradient steps of each warm refit at most (the bank's own stop rule otherwise)."""
+
+    def __post_init__(self) -> None:
+        _check(1 <= self.pairs_per_stage <= 100_000, "pairs_per_stage must be in [1, 100000]")
+        _check(self.select in FOLLOW_SELECT, f"select must be one of {', '.join(FOLLOW_SELECT)}")
+        _check(1 <= self.candidates <= 1000, "candidates must be in [1, 1000]")
+        _check(1 <= self.refit_max_steps <= 100_000, "refit_max_steps must be in [1, 100000]")
+
+
+def _save_npz(path: Path, **arrays: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)  # type: ignore[arg-type]
+
+
+class FollowingRuler:
+    """The probe and the refit of a traversal whose reward models follow its policies (traversal.Ruler).
+
+    ``bank``/``stats`` are the models the traversal begins with (fitted on ``prefs``, pool indices);
+    ``members`` models per user; ``lcb_kappa`` as TraversalConfig's. ``bank`` and ``stats`` are replaced
+    after every refit: the stage reward and the probe always read the current ones."""
+
+    def __init__(
+        self,
+        task,
+        pool: Segments,
+        bank: RewardBank,
+        stats,
+        prefs: Preferences,
+        pop: Population,
+        feedback: str,
+        cfg: FollowConfig,
+        bank_cfg: BankConfig,
+        seed: int,
+        out_dir: str | os.PathLike,
+        probe_episodes: int,
+        probe_steps: int,
+        members: int = 1,
+        lcb_kappa: float = 0.0,
+        teacher: TeacherConfig = TeacherConfig(),
+    ):
+        if cfg.select == "disagreement" and members < 2:
+            raise ValueError("select='disagreement' needs an ensemble (BankConfig.ensemble > 1)")
+        if prefs.n_users != pop.n_users:
+            raise ValueError(f"prefs hold {prefs.n_users} users, the population {pop.n_users}")
+        self.task, self.pool, self.pop, self.feedback = task, pool, pop, feedback
+        self.cfg, self.bank_cfg, self.seed, self.teacher = cfg, bank_cfg, int(seed), teacher
+        self.members, self.lcb_kappa = int(members), float(lcb_kappa)
+        self.probe_episodes, self.probe_steps = int(probe_episodes), int(probe_steps)
+        self.out_dir = Path(out_dir)
+        self.bank, self.stats = bank, stats
+        self.initial = (bank, stats, prefs)
+        self.prefs = prefs
+        self.probes: dict[int, tuple[Segments, np.ndarray]] = {}
+        self.history: list[dict] = []
+        """one entry per refit: stage, labels per user, mean held-out accuracy, agreement of the new
+        labels with the model before the refit, seconds (``history.json``, kept across a resume)."""
+        x = pool.features
+        self._rbar = (
+            segment_returns(pop, x, myopic_weights(x.shape[1], teacher.myopic_gamma)).mean(axis=1)
+            if feedback == "noisy"
+            else None
+        )
+
+    # ---------------------------------------------------------------- the probe (traversal.ProbeFn)
+    def _probe_path(self, index: int) -> Path:
+        return self.out_dir / "probes" / f"probe_{index:04d}.npz"
+
+    def probe(self, policy, index: int) -> tuple[np.ndarray, np.ndarray]:
+        from .traversal import probe_rollout
+
+        seg, alive = probe_rollout(
+            self.task, policy, self.probe_episodes, self.probe_steps, self.seed * 7919 + index, self.pool.length
+        )
+        self.out_dir.joinpath("probes").mkdir(parents=True, exist_ok=True)
+        _save_npz(self._probe_path(index), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)
+        self.probes[index] = (seg, alive)
+        return self._competence(index)
+
+    def _competence(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        from .traversal import segment_competence
+
+        seg, alive = self.probes[index]
+        return segment_competence(self.bank, self.stats, seg.obs, seg.act, alive, self.members, self.lcb_kappa)
+
+    # ---------------------------------------------------------------- the refit (traversal.Ruler)
+    def _combined(self, n_nodes: int) -> Segments:
+        """The pool, then every stored probe's segments in wake order (what the labels index)."""
+        parts = [self.pool] + [self.probes[w][0] for w in range(n_nodes)]
+        return Segments(
+            np.concatenate([p.obs for p in parts]),
+            np.concatenate([p.act for p in parts]),
+            np.concatenate([p.features for p in parts]),
+        )
+
+    def _offset(self, index: int) -> int:
+        return len(self.pool) + sum(len(self.probes[w][0]) for w in range(index))
+
+    def _choose(self, rng: np.random.Generator, new: Segments, live: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, m) indices into ``new``'s live segments and into the pool."""
+        n, m = self.pop.n_users, self.cfg.pairs_per_stage
+        c = m * (self.cfg.candidates if self.cfg.select == "disagreement" else 1)
+        a = live[rng.integers(0, len(live), size=(n, c))]
+        b = rng.integers(0, len(self.pool), size=(n, c))
+        if self.cfg.select == "uniform":
+            return a, b
+        s_new = self.bank.segment_scores(new.obs, new.act)  # (N*K, S)
+        s_pool = self.stats_pool_scores()  # (N*K, M)
+        rows = np.arange(n * self.members)[:, None]
+        user_of = np.repeat(np.arange(n), self.members)
+        d = s_pool[rows, b[user_of]] - s_new[rows, a[user_of]]  # (N*K, c): member's logit that pool wins
+        p = 1.0 / (1.0 + np.exp(-np.clip(d, -50, 50)))
+        spread = member_bound(p, self.members, 0.0) - member_bound(p, self.members, 1.0)  # (N, c): members' std
+        keep = np.argsort(-spread, axis=1, kind="stable")[:, :m]
+        return np.take_along_axis(a, keep, 1), np.take_along_axis(b, keep, 1)
+
+    def stats_pool_scores(self) -> np.ndarray:
+        """Every model's pool segment scores (N*K, M), in pool order."""
+        return self.bank.segment_scores(self.pool.obs, self.pool.act)
+
+    def _label(self, rng: np.random.Generator, fa: np.ndarray, fb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Labels (y, y_oracle) of N users' pairs (xi^0 = probe segment, xi^1 = pool segment): features
+        (N, m, L, F) each; y = 1 where the pool segment is preferred."""
+        n, m = fa.shape[:2]
+        r = np.empty((2, n, m))
+        rm = np.empty((2, n, m)) if self.feedback == "noisy" else None
+        w_my = myopic_weights(fa.shape[2], self.teacher.myopic_gamma)
+        for u in range(n):
+            sub = self.pop.select(u)
+            for j, f in enumerate((fa[u], fb[u])):
+                r[j, u] = segment_returns(sub, f)[0]
+                if rm is not None:
+                    rm[j, u] = segment_returns(sub, f, w_my)[0]
+        y_or = oracle_labels(r[0], r[1])
+        if rm is None:
+            return y_or.copy(), y_or
+        assert self._rbar is not None
+        return bpref_labels(rm[0], rm[1], self._rbar, self.teacher, rng), y_or
+
+    def refit(self, state, stage: int) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        n_nodes = len(state.wake)
+        rng = np.random.default_rng([self.seed, stage, 0xF011])
+        new, alive = self.probes[stage]
+        live = np.flatnonzero(alive)
+        before = self.prefs.idx0.shape[1]
+        agree = None
+        if len(live):  # a checkpoint that fell in every segment: nothing of it to ask about
+            a, b = self._choose(rng, new, live)
+            y, y_or = self._label(rng, new.features[a], self.pool.features[b])
+            # what the model before the refit says of the new pairs (1: the pool segment wins)
+            s_new, s_pool = self.bank.segment_scores(new.obs, new.act), self.stats_pool_scores()
+            mean_new = member_bound(s_new, self.members, 0.0)
+            mean_pool = member_bound(s_pool, self.members, 0.0)
+            rows = np.arange(self.pop.n_users)[:, None]
+            said = (mean_pool[rows, b] > mean_new[rows, a]).astype(np.float32)
+            decided = np.isfinite(y) & (y != 0.5)
+            agree = float((said == y)[decided].mean()) if decided.any() else None
+            off = self._offset(stage)
+            self.prefs = Preferences(
+                np.concatenate([self.prefs.idx0, a + off], axis=1),
+                np.concatenate([self.prefs.idx1, b], axis=1),
+                np.concatenate([self.prefs.y, y], axis=1),
+                np.concatenate([self.prefs.y_oracle, y_or], axis=1),
+            )
+            fit = fit_bank(
+                self._combined(n_nodes),
+                ensemble_preferences(self.prefs, self.members),
+                replace(self.bank_cfg, max_steps=self.cfg.refit_max_steps),
+                seed=self.seed * 1000 + stage,
+                init=self.bank,
+            )
+            self.bank = fit.bank
+            self.stats = compute_stats(self.bank, self.pool)  # over the pool alone: c_lo, c_stop keep their meaning
+            accuracy = float(np.nanmean(fit.accuracy))
+        else:
+            accuracy = None
+        save_bank(self._bank_path(stage), self.bank, self.stats, {"stage": stage, "labels": self.prefs.idx0.shape[1]})
+        _save_npz(
+            self._labels_path(stage),
+            idx0=self.prefs.idx0,
+            idx1=self.prefs.idx1,
+            y=self.prefs.y,
+            y_oracle=self.prefs.y_oracle,
+        )
+        table = [self._competence(w) for w in range(n_nodes)]
+        self.history = [h for h in self.history if h["stage"] < stage] + [
+            {
+                "stage": stage,
+                "labels_per_user": int(self.prefs.idx0.shape[1]),
+                "new_labels": int(self.prefs.idx0.shape[1] - before),
+                "prior_agreement": agree,
+                "held_out_accuracy": accuracy,
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
+        ]
+        atomic_write_text(self.out_dir / "history.json", json.dumps(self.history, indent=1))
+        return np.stack([r[0] for r in table]), np.stack([r[1] for r in table])
+
+    # ---------------------------------------------------------------- resume
+    def _bank_path(self, stage: int) -> Path:
+        return self.out_dir / f"bank_{stage:04d}.safetensors"
+
+    def _labels_path(self, stage: int) -> Path:
+        return self.out_dir / f"labels_{stage:04d}.npz"
+
+    def restore(self, state) -> None:
+        """Take up the stored probes of every wake node and the bank and labels of ``state.bank_version``."""
+        for n in state.wake:
+            with np.load(self._probe_path(n.index)) as z:
+                self.probes[n.index] = (Segments(z["obs"], z["act"], z["features"]), z["alive"])
+        v = state.bank_version
+        path = self.out_dir / "history.json"
+        saved = json.loads(path.read_text()) if path.exists() else []
+        self.history = [h for h in saved if v is not None and h["stage"] <= v]
+        if v is None:
+            self.bank, self.stats, self.prefs = self.initial
+            return
+        self.bank, self.stats, _ = load_bank(self._bank_path(v))
+        with np.load(self._labels_path(v)) as z:
+            self.prefs = Preferences(z["idx0"], z["idx1"], z["y"], z["y_oracle"])
+
+    @property
+    def labels_per_user(self) -> int:
+        return int(self.prefs.idx0.shape[1])

@@ -1,0 +1,110 @@
+"""Reward models that follow the policies (curripo_core/following.py), on a hand-built world.
+
+Observations hold the true velocity (dim 0) and a spurious correlate (dim 3, equal to the velocity all over
+the pool). A user who wants to run fast labels pool pairs by velocity alone; a model fitted on them cannot
+tell the two apart, so it also pays for dim 3. A *fooling* policy stands still with dim 3 far above the
+pool; an *honest* one runs at 1.5 with dim 3 at 1.5, like the pool. The teacher labels on-policy pairs by
+the truth, and the refit must learn that dim 3 is worth nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from curripo_core.config import BankConfig
+from curripo_core.data import Segments
+from curripo_core.following import FollowConfig, FollowingRuler
+from curripo_core.reward_bank import compute_stats, fit_bank
+from curripo_core.traversal import TraversalState, WakeNode, segment_competence
+from curripo_core.users import Population, make_preferences
+
+D, A, L = 4, 2, 5
+CFG = BankConfig(hidden=32, n_layers=2, held_out=0.2, max_steps=1500, eval_every=100, patience=3)
+
+
+def _segments(v: np.ndarray, spurious: np.ndarray, seed: int) -> Segments:
+    rng = np.random.default_rng(seed)
+    m = len(v)
+    obs = rng.normal(size=(m, L, D)).astype(np.float32) * 0.3
+    obs[..., 0] = v[:, None] + rng.normal(size=(m, L)) * 0.05
+    obs[..., 3] = spurious[:, None]
+    act = rng.uniform(-1, 1, size=(m, L, A)).astype(np.float32)
+    return Segments(obs=obs, act=act, features=obs[..., :1].copy())
+
+
+@pytest.fixture(scope="module")
+def world():
+    v = np.random.default_rng(0).uniform(0, 2, size=800)
+    pool = _segments(v, v, 1)
+    pop = Population(targets=np.array([[2.0]]), eta=np.array([[1.0]]), b=np.array([1.0]), task="toy")
+    prefs = make_preferences(pop, pool, 400, "oracle", seed=2)
+    fit = fit_bank(pool, prefs, CFG, seed=0)
+    n = 40
+    fool = _segments(np.zeros(n), np.full(n, 6.0), 3)
+    honest = _segments(np.full(n, 1.5), np.full(n, 1.5), 4)
+    return pool, pop, prefs, fit.bank, compute_stats(fit.bank, pool), fool, honest
+
+
+def _ruler(world, tmp_path, **kw) -> FollowingRuler:
+    pool, pop, prefs, bank, stats, _, _ = world
+    cfg = FollowConfig(**{"pairs_per_stage": 200, "refit_max_steps": 800, **kw})
+    return FollowingRuler(None, pool, bank, stats, prefs, pop, "oracle", cfg, CFG, 0, tmp_path, 1, 10)
+
+
+def _state(n_nodes: int) -> TraversalState:
+    wake = [WakeNode(index=i, parent=None if i == 0 else 0, user=None if i == 0 else 0, stage=i, steps=1,
+                     wall_time_s=0.0) for i in range(n_nodes)]  # fmt: skip
+    return TraversalState(n_users=1, wake=wake, comp=[[0.0]] * n_nodes)
+
+
+def _comp(ruler: FollowingRuler, seg: Segments) -> float:
+    return float(segment_competence(ruler.bank, ruler.stats, seg.obs, seg.act, np.ones(len(seg), bool))[0][0])
+
+
+def test_a_model_refitted_on_on_policy_pairs_ranks_a_fooling_policy_below_an_honest_one(world, tmp_path):
+    _, _, prefs, _, _, fool, honest = world
+    ruler = _ruler(world, tmp_path)
+    # the frozen model, fitted on the pool alone, is fooled: standing still with dim 3 high beats running
+    assert _comp(ruler, fool) > _comp(ruler, honest)
+    ruler.probes = {0: (honest, np.ones(len(honest), bool)), 1: (fool, np.ones(len(fool), bool))}
+    comp, se = ruler.refit(_state(2), 1)  # the fooling checkpoint joined the wake: its user is asked about it
+    assert comp.shape == (2, 1) and se.shape == (2, 1)
+    assert comp[1, 0] < comp[0, 0]  # the re-read table: fooling below honest
+    assert _comp(ruler, fool) < 0.2 and _comp(ruler, honest) > 0.5
+    h = ruler.history[-1]
+    assert h["stage"] == 1 and h["new_labels"] == 200 and ruler.labels_per_user == prefs.idx0.shape[1] + 200
+    assert h["prior_agreement"] < 0.5  # the model before the refit was wrong about most of the new pairs
+
+
+def test_a_ruler_restored_from_its_files_has_the_bank_and_labels_of_the_state_version(world, tmp_path):
+    _, _, prefs, bank0, _, fool, honest = world
+    ruler = _ruler(world, tmp_path)
+    ruler.probes = {0: (honest, np.ones(len(honest), bool)), 1: (fool, np.ones(len(fool), bool))}
+    from curripo_core.following import _save_npz
+
+    for w, (seg, alive) in ruler.probes.items():  # what probe() would have stored
+        (tmp_path / "probes").mkdir(exist_ok=True)
+        _save_npz(ruler._probe_path(w), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)
+    comp, _ = ruler.refit(_state(2), 1)
+    st = _state(2)
+    st.bank_version = 1
+    again = _ruler(world, tmp_path)
+    again.restore(st)
+    assert again.labels_per_user == ruler.labels_per_user and again.history == ruler.history
+    for a, b in zip(again.bank.parameters(), ruler.bank.parameters(), strict=True):
+        assert np.array_equal(a.numpy(), b.numpy())
+    assert _comp(again, fool) == _comp(ruler, fool)
+    st.bank_version = None  # killed before the first refit: the models it began with
+    first = _ruler(world, tmp_path)
+    first.restore(st)
+    assert first.bank is bank0 and first.labels_per_user == prefs.idx0.shape[1]
+
+
+def test_disagreement_needs_an_ensemble_and_bad_settings_are_refused(world, tmp_path):
+    with pytest.raises(ValueError, match="needs an ensemble"):
+        _ruler(world, tmp_path, select="disagreement")
+    with pytest.raises(ValueError, match="select must be one of uniform, disagreement"):
+        FollowConfig(select="loudest")
+    with pytest.raises(ValueError, match="pairs_per_stage"):
+        FollowConfig(pairs_per_stage=0)
