@@ -264,17 +264,23 @@ def run_baseline_method(
     ppo_cfg: PPOConfig,
     segment_len: int,
     members: int = 1,
+    follows: tuple | None = None,
 ) -> dict:
     """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model, trained
     ``prof.rm_batch`` users at a time in one batched loop (BatchedPPO: run k is bit for bit the separate
     PPO run of its seed, so batching changes the speed, never the result). A batch checkpoints every
-    few rollouts and each user's policy is saved when its batch ends, so a killed run resumes mid-batch."""
+    few rollouts and each user's policy is saved when its batch ends, so a killed run resumes mid-batch.
+    With ``follows`` (as :func:`run_traversal_method`'s): :func:`_train_following`."""
     from .batched_ppo import batch_members, train_batched
 
     cfg = replace(ppo_cfg, rnd_coef=BASELINE_METHODS[method], kl_beta=0.0)
     pi0 = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed)
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    ruler = None
+    if follows is not None:
+        ruler = _train_following(task, bank, stats, pop, seed, prof, work, log, cfg, pi0, segment_len, members, follows)
+        bank, stats = ruler.bank, ruler.stats  # served and probed by the models as they ended
     paths = [work / f"user_{u:03d}.safetensors" for u in range(pop.n_users)]
     for lo in range(0, pop.n_users, prof.rm_batch):
         batch = [u for u in range(lo, min(pop.n_users, lo + prof.rm_batch)) if not paths[u].exists()]
@@ -331,7 +337,89 @@ def run_baseline_method(
         "comp": comp.tolist(),
         "G_nodes": G_table.tolist(),
         "rollout_velocity": velocities,
+        **(
+            {
+                "follow": {
+                    "config": asdict(ruler.cfg),
+                    "labels_per_user": ruler.labels_per_user,
+                    "history": ruler.history,
+                }
+            }
+            if ruler is not None
+            else {}
+        ),
     }
+
+
+def _train_following(
+    task, bank, stats, pop, seed: int, prof: RunProfile, work: Path, log: Log, cfg: PPOConfig, pi0,
+    segment_len: int, members: int, follows: tuple,
+):  # fmt: skip
+    """RM with the following bank, the fair peer of a following traversal: every user's PPO from pi_0 in
+    ``FollowConfig.rm_rounds`` rounds of rm_steps / rounds env steps (all users batched), each round from the
+    last one's policies on the current models; after each round every user labels pairs of its *own*
+    policy's probe segments against the pool, as many labels in all as a traversal of the profile's
+    budget_steps // stage_steps stages asks for, and the bank is refitted (following.FollowingRuler.ask).
+    Each round's policies, probes, bank and labels are saved, so a killed run resumes at its last round.
+    Writes user_UUU.safetensors (the last round's policies) and returns the ruler."""
+    from .batched_ppo import train_batched
+    from .traversal import probe_rollout
+
+    fcfg, pool_seg, prefs, feedback, bank_cfg = follows
+    rounds = fcfg.rm_rounds
+    stages = max(1, prof.budget_steps // prof.stage_steps)
+    per_round = max(1, fcfg.pairs_per_stage * stages // rounds)
+    rcfg = replace(fcfg, pairs_per_stage=per_round)
+    tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
+    ruler = FollowingRuler(
+        task, pool_seg, bank, stats, prefs, pop, feedback, rcfg, bank_cfg, seed, work,
+        tcfg.probe_episodes, tcfg.probe_steps, members, 0.0,
+    )  # fmt: skip
+    n = pop.n_users
+    steps = max(1, prof.rm_steps // rounds)
+
+    def round_paths(r: int) -> list[Path]:
+        return [work / f"round_{r:02d}" / f"user_{u:03d}.safetensors" for u in range(n)]
+
+    done = [r for r in range(rounds) if all(p.exists() for p in round_paths(r)) and ruler._bank_path(r).exists()]
+    last = max(done) if done else None  # rounds finish in order, so the last complete one is where to go on
+    if last is not None:
+        ruler.take_up(list(range((last + 1) * n)), last)
+    policies = [load_checkpoint(p)[0] for p in round_paths(last)] if last is not None else [pi0] * n
+    for r in range(0 if last is None else last + 1, rounds):
+        t1 = time.perf_counter()
+        results = train_batched(
+            task,
+            [user_reward(ruler.bank, ruler.stats, u, members) for u in range(n)],
+            steps,
+            cfg,
+            seeds=[seed * 1000 + 500 + u + 7919 * r for u in range(n)],
+            inits=policies,
+            checkpoint_dir=work / f"round_{r:02d}" / "batch",
+        )
+        policies = [res.policy for res in results]
+        for u, pol in enumerate(policies):
+            seg, alive = probe_rollout(
+                task, pol, tcfg.probe_episodes, tcfg.probe_steps, seed * 7919 + 100_000 + r * n + u, segment_len
+            )
+            ruler.store(r * n + u, seg, alive)
+        ruler.ask(r, [r * n + u for u in range(n)])
+        for u, (pol, res) in enumerate(zip(policies, results, strict=True)):
+            vel = float(np.mean([x["mean_velocity"] for x in res.logs[-5:]]))
+            before = load_checkpoint(round_paths(r - 1)[u])[1]["steps"] if r else 0
+            meta = {"user": u, "round": r, "mean_velocity": vel, "steps": before + res.steps}
+            save_checkpoint(round_paths(r)[u], pol, meta)
+        shutil.rmtree(work / f"round_{r:02d}" / "batch", ignore_errors=True)
+        h = ruler.history[-1]
+        log(
+            f"round {r + 1}/{rounds}: {n} x {steps:,} steps, {h['new_labels']} labels a user "
+            f"(prior agreement {h['prior_agreement']}), refit held-out {h['held_out_accuracy']}, "
+            f"{time.perf_counter() - t1:.0f}s"
+        )
+    for u, path in enumerate(round_paths(rounds - 1)):
+        pol, meta = load_checkpoint(path)
+        save_checkpoint(work / f"user_{u:03d}.safetensors", pol, meta)  # meta["steps"]: its env steps, all rounds
+    return ruler
 
 
 def curriculum_of(wake: list[dict], checkpoint: int) -> list[int]:
@@ -450,8 +538,8 @@ def run_setting(
     TraversalConfig(**overrides)  # values checked before any work starts
     follow_cfg = None
     if follow is not None:
-        if method not in TRAVERSAL_METHODS:
-            raise ValueError(f"--follow applies to traversal methods only, not {method}")
+        if method == "random-order":
+            raise ValueError("--follow applies to the traversal methods and RM / RM+RND, not random-order")
         follow_cfg = from_dict(FollowConfig, follow)
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     t_all = time.perf_counter()
@@ -505,17 +593,17 @@ def run_setting(
             "wall_time_s": round(time.perf_counter() - t_all, 1),
         }
         return _write_result(out, name, result, log)
+    follows = None
+    if follow_cfg is not None:
+        prefs = make_preferences(pop, pool.segments, bank_cfg.pairs_per_user, feedback, seed, TeacherConfig())
+        follows = (follow_cfg, pool.segments, prefs, feedback, bank_cfg)
     if method in TRAVERSAL_METHODS:
-        follows = None
-        if follow_cfg is not None:
-            prefs = make_preferences(pop, pool.segments, bank_cfg.pairs_per_user, feedback, seed, TeacherConfig())
-            follows = (follow_cfg, pool.segments, prefs, feedback, bank_cfg)
         body = run_traversal_method(
             t, rbank, stats, pop, method, seed, prof, work, overrides, ev, log, ppo_cfg, L, bank_cfg.ensemble, follows
         )
     else:
         body = run_baseline_method(
-            t, rbank, stats, pop, method, seed, prof, work, ev, log, ppo_cfg, L, bank_cfg.ensemble
+            t, rbank, stats, pop, method, seed, prof, work, ev, log, ppo_cfg, L, bank_cfg.ensemble, follows
         )
     G = np.array([r["G"] for r in body["per_user"]])
     result = {

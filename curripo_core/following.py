@@ -61,12 +61,16 @@ class FollowConfig:
     """random candidate pairs per kept pair under 'disagreement'."""
     refit_max_steps: int = 600
     """gradient steps of each warm refit at most (the bank's own stop rule otherwise)."""
+    rm_rounds: int = 4
+    """RM / RM+RND with --follow: rounds of each user's PPO, a refit after each, asking in all as many labels
+    as a traversal of the profile's budget_steps // stage_steps stages (experiments._train_following)."""
 
     def __post_init__(self) -> None:
         _check(1 <= self.pairs_per_stage <= 100_000, "pairs_per_stage must be in [1, 100000]")
         _check(self.select in FOLLOW_SELECT, f"select must be one of {', '.join(FOLLOW_SELECT)}")
         _check(1 <= self.candidates <= 1000, "candidates must be in [1, 1000]")
         _check(1 <= self.refit_max_steps <= 100_000, "refit_max_steps must be in [1, 100000]")
+        _check(1 <= self.rm_rounds <= 100, "rm_rounds must be in [1, 100]")
 
 
 def _save_npz(path: Path, **arrays: np.ndarray) -> None:
@@ -134,9 +138,7 @@ class FollowingRuler:
         seg, alive = probe_rollout(
             self.task, policy, self.probe_episodes, self.probe_steps, self.seed * 7919 + index, self.pool.length
         )
-        self.out_dir.joinpath("probes").mkdir(parents=True, exist_ok=True)
-        _save_npz(self._probe_path(index), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)
-        self.probes[index] = (seg, alive)
+        self.store(index, seg, alive)
         return self._competence(index)
 
     def _competence(self, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -146,87 +148,107 @@ class FollowingRuler:
         return segment_competence(self.bank, self.stats, seg.obs, seg.act, alive, self.members, self.lcb_kappa)
 
     # ---------------------------------------------------------------- the refit (traversal.Ruler)
-    def _combined(self, n_nodes: int) -> Segments:
-        """The pool, then every stored probe's segments in wake order (what the labels index)."""
-        parts = [self.pool] + [self.probes[w][0] for w in range(n_nodes)]
+    def _combined(self) -> Segments:
+        """The pool, then every stored probe's segments in key order (what the labels index)."""
+        parts = [self.pool] + [self.probes[w][0] for w in sorted(self.probes)]
         return Segments(
             np.concatenate([p.obs for p in parts]),
             np.concatenate([p.act for p in parts]),
             np.concatenate([p.features for p in parts]),
         )
 
-    def _offset(self, index: int) -> int:
-        return len(self.pool) + sum(len(self.probes[w][0]) for w in range(index))
+    def _offset(self, key: int) -> int:
+        """Where probe ``key``'s segments begin in the combined set (keys are added in increasing order,
+        so an offset never moves once labels point at it)."""
+        return len(self.pool) + sum(len(self.probes[w][0]) for w in sorted(self.probes) if w < key)
 
-    def _choose(self, rng: np.random.Generator, new: Segments, live: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, m) indices into ``new``'s live segments and into the pool."""
-        n, m = self.pop.n_users, self.cfg.pairs_per_stage
+    def _choose(self, rng: np.random.Generator, sources: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For each user u: m pairs of one live segment of probe ``sources[u]`` and one pool segment.
+        Returns (active users (n,), (n, m) indices into the combined set, (n, m) pool indices); a user
+        whose source fell in every segment is asked nothing this time."""
+        m = self.cfg.pairs_per_stage
         c = m * (self.cfg.candidates if self.cfg.select == "disagreement" else 1)
-        a = live[rng.integers(0, len(live), size=(n, c))]
-        b = rng.integers(0, len(self.pool), size=(n, c))
-        if self.cfg.select == "uniform":
-            return a, b
-        s_new = self.bank.segment_scores(new.obs, new.act)  # (N*K, S)
-        s_pool = self.stats_pool_scores()  # (N*K, M)
-        rows = np.arange(n * self.members)[:, None]
-        user_of = np.repeat(np.arange(n), self.members)
-        d = s_pool[rows, b[user_of]] - s_new[rows, a[user_of]]  # (N*K, c): member's logit that pool wins
-        p = 1.0 / (1.0 + np.exp(-np.clip(d, -50, 50)))
-        spread = member_bound(p, self.members, 0.0) - member_bound(p, self.members, 1.0)  # (N, c): members' std
+        users = np.array([u for u, k in enumerate(sources) if self.probes[k][1].any()], dtype=np.int64)
+        a = np.zeros((len(users), c), dtype=np.int64)
+        for i, u in enumerate(users):
+            live = np.flatnonzero(self.probes[sources[u]][1])
+            a[i] = self._offset(sources[u]) + live[rng.integers(0, len(live), size=c)]
+        b = rng.integers(0, len(self.pool), size=(len(users), c))
+        if self.cfg.select == "uniform" or not len(users):
+            return users, a, b
+        p = self._members_prefer_pool(users, a, b)
+        spread = member_bound(p, self.members, 0.0) - member_bound(p, self.members, 1.0)  # (n, c): members' std
         keep = np.argsort(-spread, axis=1, kind="stable")[:, :m]
-        return np.take_along_axis(a, keep, 1), np.take_along_axis(b, keep, 1)
+        return users, np.take_along_axis(a, keep, 1), np.take_along_axis(b, keep, 1)
 
-    def stats_pool_scores(self) -> np.ndarray:
-        """Every model's pool segment scores (N*K, M), in pool order."""
-        return self.bank.segment_scores(self.pool.obs, self.pool.act)
+    def _members_prefer_pool(self, users: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(n*K, c): each member of each of ``users``' probability that the pool segment b beats segment a."""
+        comb = self._combined()
+        rows = np.concatenate([member_rows_of(u, self.members) for u in users])
+        sa = _pair_scores(self.bank, comb, a, rows, self.members)
+        sb = _pair_scores(self.bank, comb, b, rows, self.members)
+        return 1.0 / (1.0 + np.exp(-np.clip(sb - sa, -50, 50)))
 
-    def _label(self, rng: np.random.Generator, fa: np.ndarray, fb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Labels (y, y_oracle) of N users' pairs (xi^0 = probe segment, xi^1 = pool segment): features
-        (N, m, L, F) each; y = 1 where the pool segment is preferred."""
+    def _label(self, rng: np.random.Generator, users: np.ndarray, fa: np.ndarray, fb: np.ndarray):
+        """Labels (y, y_oracle) of the given users' pairs (xi^0 = probe segment, xi^1 = pool segment):
+        features (n, m, L, F) each; y = 1 where the pool segment is preferred."""
         n, m = fa.shape[:2]
         r = np.empty((2, n, m))
         rm = np.empty((2, n, m)) if self.feedback == "noisy" else None
         w_my = myopic_weights(fa.shape[2], self.teacher.myopic_gamma)
-        for u in range(n):
-            sub = self.pop.select(u)
-            for j, f in enumerate((fa[u], fb[u])):
-                r[j, u] = segment_returns(sub, f)[0]
+        for i, u in enumerate(users):
+            sub = self.pop.select(int(u))
+            for j, f in enumerate((fa[i], fb[i])):
+                r[j, i] = segment_returns(sub, f)[0]
                 if rm is not None:
-                    rm[j, u] = segment_returns(sub, f, w_my)[0]
+                    rm[j, i] = segment_returns(sub, f, w_my)[0]
         y_or = oracle_labels(r[0], r[1])
         if rm is None:
             return y_or.copy(), y_or
         assert self._rbar is not None
-        return bpref_labels(rm[0], rm[1], self._rbar, self.teacher, rng), y_or
+        return bpref_labels(rm[0], rm[1], self._rbar[users], self.teacher, rng), y_or
 
-    def refit(self, state, stage: int) -> tuple[np.ndarray, np.ndarray]:
+    def store(self, key: int, seg: Segments, alive: np.ndarray) -> None:
+        """Keep probe ``key``'s segments (in memory and in ``probes/``): a later refit may ask about them."""
+        if self.probes and key <= max(self.probes) and key not in self.probes:
+            raise ValueError(f"probe {key} comes after probe {max(self.probes)}: keys are added in increasing order")
+        self.out_dir.joinpath("probes").mkdir(parents=True, exist_ok=True)
+        _save_npz(self._probe_path(key), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)
+        self.probes[key] = (seg, alive)
+
+    def ask(self, stage: int, sources: list[int]) -> None:
+        """Each user u labels ``pairs_per_stage`` pairs of probe ``sources[u]``'s live segments against pool
+        segments; the bank is refitted warm on everything labelled so far and its pool statistics
+        recomputed; bank and labels are saved as stage ``stage``'s. Seeded by (seed, stage)."""
         t0 = time.perf_counter()
-        n_nodes = len(state.wake)
+        n = self.pop.n_users
+        if len(sources) != n:
+            raise ValueError(f"ask needs one source per user ({n}), got {len(sources)}")
         rng = np.random.default_rng([self.seed, stage, 0xF011])
-        new, alive = self.probes[stage]
-        live = np.flatnonzero(alive)
         before = self.prefs.idx0.shape[1]
-        agree = None
-        if len(live):  # a checkpoint that fell in every segment: nothing of it to ask about
-            a, b = self._choose(rng, new, live)
-            y, y_or = self._label(rng, new.features[a], self.pool.features[b])
+        users, a, b = self._choose(rng, sources)
+        agree, accuracy = None, None
+        if len(users):
+            comb = self._combined()
+            y, y_or = self._label(rng, users, comb.features[a], self.pool.features[b])
             # what the model before the refit says of the new pairs (1: the pool segment wins)
-            s_new, s_pool = self.bank.segment_scores(new.obs, new.act), self.stats_pool_scores()
-            mean_new = member_bound(s_new, self.members, 0.0)
-            mean_pool = member_bound(s_pool, self.members, 0.0)
-            rows = np.arange(self.pop.n_users)[:, None]
-            said = (mean_pool[rows, b] > mean_new[rows, a]).astype(np.float32)
+            said = (member_bound(self._members_prefer_pool(users, a, b), self.members, 0.0) > 0.5).astype(np.float32)
             decided = np.isfinite(y) & (y != 0.5)
             agree = float((said == y)[decided].mean()) if decided.any() else None
-            off = self._offset(stage)
+            # a user whose source fell in every segment has nothing to answer: its row gets skipped queries
+            m = self.cfg.pairs_per_stage
+            full = {"a": np.zeros((n, m), dtype=np.int64), "b": np.ones((n, m), dtype=np.int64)}
+            fy = np.full((n, m), np.nan, dtype=np.float32)
+            fyo = np.full((n, m), np.nan, dtype=np.float32)
+            full["a"][users], full["b"][users], fy[users], fyo[users] = a, b, y, y_or
             self.prefs = Preferences(
-                np.concatenate([self.prefs.idx0, a + off], axis=1),
-                np.concatenate([self.prefs.idx1, b], axis=1),
-                np.concatenate([self.prefs.y, y], axis=1),
-                np.concatenate([self.prefs.y_oracle, y_or], axis=1),
+                np.concatenate([self.prefs.idx0, full["a"]], axis=1),
+                np.concatenate([self.prefs.idx1, full["b"]], axis=1),
+                np.concatenate([self.prefs.y, fy], axis=1),
+                np.concatenate([self.prefs.y_oracle, fyo], axis=1),
             )
             fit = fit_bank(
-                self._combined(n_nodes),
+                comb,
                 ensemble_preferences(self.prefs, self.members),
                 replace(self.bank_cfg, max_steps=self.cfg.refit_max_steps),
                 seed=self.seed * 1000 + stage,
@@ -235,8 +257,6 @@ class FollowingRuler:
             self.bank = fit.bank
             self.stats = compute_stats(self.bank, self.pool)  # over the pool alone: c_lo, c_stop keep their meaning
             accuracy = float(np.nanmean(fit.accuracy))
-        else:
-            accuracy = None
         save_bank(self._bank_path(stage), self.bank, self.stats, {"stage": stage, "labels": self.prefs.idx0.shape[1]})
         _save_npz(
             self._labels_path(stage),
@@ -245,7 +265,6 @@ class FollowingRuler:
             y=self.prefs.y,
             y_oracle=self.prefs.y_oracle,
         )
-        table = [self._competence(w) for w in range(n_nodes)]
         self.history = [h for h in self.history if h["stage"] < stage] + [
             {
                 "stage": stage,
@@ -257,6 +276,11 @@ class FollowingRuler:
             }
         ]
         atomic_write_text(self.out_dir / "history.json", json.dumps(self.history, indent=1))
+
+    def refit(self, state, stage: int) -> tuple[np.ndarray, np.ndarray]:
+        """traversal.Ruler: every user asked about checkpoint ``stage``, then the whole wake re-read."""
+        self.ask(stage, [stage] * self.pop.n_users)
+        table = [self._competence(w) for w in range(len(state.wake))]
         return np.stack([r[0] for r in table]), np.stack([r[1] for r in table])
 
     # ---------------------------------------------------------------- resume
@@ -267,11 +291,16 @@ class FollowingRuler:
         return self.out_dir / f"labels_{stage:04d}.npz"
 
     def restore(self, state) -> None:
-        """Take up the stored probes of every wake node and the bank and labels of ``state.bank_version``."""
-        for n in state.wake:
-            with np.load(self._probe_path(n.index)) as z:
-                self.probes[n.index] = (Segments(z["obs"], z["act"], z["features"]), z["alive"])
-        v = state.bank_version
+        """traversal.Ruler: the stored probes of every wake node, the bank and labels of ``state.bank_version``."""
+        self.take_up([n.index for n in state.wake], state.bank_version)
+
+    def take_up(self, keys: list[int], v: int | None) -> None:
+        """A resumed run: the stored probes ``keys`` and the bank and labels saved as stage ``v`` (None: the
+        models the run began with)."""
+        self.probes = {}
+        for key in sorted(keys):
+            with np.load(self._probe_path(key)) as z:
+                self.probes[key] = (Segments(z["obs"], z["act"], z["features"]), z["alive"])
         path = self.out_dir / "history.json"
         saved = json.loads(path.read_text()) if path.exists() else []
         self.history = [h for h in saved if v is not None and h["stage"] <= v]
@@ -285,3 +314,17 @@ class FollowingRuler:
     @property
     def labels_per_user(self) -> int:
         return int(self.prefs.idx0.shape[1])
+
+
+def member_rows_of(user: int, members: int) -> np.ndarray:
+    return np.arange(user * members, (user + 1) * members)
+
+
+def _pair_scores(bank: RewardBank, comb: Segments, idx: np.ndarray, rows: np.ndarray, members: int) -> np.ndarray:
+    """(n*K, c): member row r's segment score of combined segment idx[r // K] (each user's own pairs)."""
+    out = np.empty((len(rows), idx.shape[1]), dtype=np.float64)
+    for i in range(idx.shape[0]):
+        uniq, inv = np.unique(idx[i], return_inverse=True)
+        sc = bank.segment_scores(comb.obs[uniq], comb.act[uniq], users=rows[i * members : (i + 1) * members].tolist())
+        out[i * members : (i + 1) * members] = sc[:, inv]
+    return out

@@ -349,3 +349,30 @@ def test_a_following_traversal_killed_after_a_refit_resumes_with_the_same_bank(d
     stages = unbroken["stages"]
     assert [h["stage"] for h in strip] == list(range(1, stages + 1))
     assert unbroken["labels_per_user"] == 300 + 20 * stages  # the tiny profile's 300 pool pairs, then 20 a stage
+
+
+def test_rm_with_the_following_bank_asks_a_traversals_labels_in_rounds_and_resumes_at_its_last_round(
+    data_dir, tmp_path
+):
+    """--method rm --follow: each user's PPO in rm_rounds rounds, each user asked about its own policy after
+    each; as many labels as a traversal of the profile's budget would ask (tiny: 3 stages x 20 = 60, so 30 a
+    round in 2 rounds); killed after round 1, the resumed run ends as an unbroken one."""
+    from curripo_core.experiments import run_setting
+
+    def killing_log(msg: str) -> None:
+        if msg.startswith("round 1/2"):
+            raise KeyboardInterrupt("killed after round 1")
+
+    kwargs = dict(
+        task="hc-1d", users=3, feedback="oracle", method="rm", profile="tiny", data_dir=data_dir,
+        follow={"pairs_per_stage": 20, "refit_max_steps": 50, "rm_rounds": 2},
+    )  # fmt: skip
+    with pytest.raises(KeyboardInterrupt):
+        run_setting(**kwargs, out=tmp_path / "killed", log=killing_log)
+    resumed = run_setting(**kwargs, out=tmp_path / "killed", log=lambda m: None)
+    unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
+    assert resumed["labels_per_user"] == unbroken["labels_per_user"] == 300 + 60
+    assert [h["stage"] for h in unbroken["follow"]["history"]] == [0, 1]
+    assert all(h["new_labels"] == 30 for h in unbroken["follow"]["history"])
+    assert resumed["comp"] == unbroken["comp"] and resumed["G_nodes"] == unbroken["G_nodes"]
+    assert unbroken["env_steps"] == 3 * 2048
