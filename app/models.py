@@ -440,6 +440,11 @@ class TraversalParamsBase(Strict):
         return TraversalConfig(**self.model_dump())
 
 
+SERVICE_HIDDEN_FIELDS = frozenset({"lcb_kappa", "reward_kappa"})
+"""TraversalConfig fields the service does not offer: they read an ensemble of reward models per user, and the
+service's banks hold one model per user (a request naming one is refused, 422, not silently ignored)."""
+
+
 def _traversal_params() -> type[TraversalParamsBase]:
     """TraversalParams, field for field from TraversalConfig: name, type, default (the core's, or the
     service's own in SERVICE_TRAVERSAL_DEFAULTS), docstring as description; each field's range is the
@@ -449,6 +454,8 @@ def _traversal_params() -> type[TraversalParamsBase]:
     hints = get_type_hints(TraversalConfig)
     fields: dict[str, Any] = {}
     for f in dataclasses.fields(TraversalConfig):
+        if f.name in SERVICE_HIDDEN_FIELDS:
+            continue
         t, default, doc = hints[f.name], SERVICE_TRAVERSAL_DEFAULTS.get(f.name, f.default), docs.get(f.name)
         if t is bool:
             fields[f.name] = (bool, PField(default, description=doc))

@@ -245,6 +245,7 @@ def run_traversal_method(
         out["follow"] = {
             "config": asdict(ruler.cfg),
             "labels_per_user": ruler.labels_per_user,
+            "labels_given": ruler.labels_given,
             "history": ruler.history,
         }
     return out
@@ -312,10 +313,12 @@ def run_baseline_method(
         log(f"users {batch[0]}-{batch[-1]}: {len(batch)} x {prof.rm_steps:,} steps in {time.perf_counter() - t1:.0f}s")
     policies: list[ActorCritic] = []
     velocities = []
+    real_steps = 0
     for path in paths:
         pol, meta = load_checkpoint(path)
         policies.append(pol)
         velocities.append(meta.get("mean_velocity"))
+        real_steps += int(meta.get("steps", prof.rm_steps))
     train_s = time.perf_counter() - t0
     own = np.arange(pop.n_users)
     # the "served from own pool" variant (Tables 3/4): Eq. serve over the method's own policies
@@ -328,7 +331,7 @@ def run_baseline_method(
     return {
         "config": {"ppo": asdict(cfg), "rm_steps": prof.rm_steps},
         "per_user": _per_user(pop, G, se_table[own, own], own, comp),
-        "env_steps": int(prof.rm_steps * pop.n_users),
+        "env_steps": real_steps if ruler is not None else int(prof.rm_steps * pop.n_users),  # rounds: as they ran
         "train_time_s": round(train_s, 1),
         "served_from_pool": {
             **welfare(G_pool),
@@ -342,6 +345,7 @@ def run_baseline_method(
                 "follow": {
                     "config": asdict(ruler.cfg),
                     "labels_per_user": ruler.labels_per_user,
+                    "labels_given": ruler.labels_given,
                     "history": ruler.history,
                 }
             }

@@ -37,6 +37,7 @@ from .reward_bank import (
     compute_stats,
     ensemble_preferences,
     fit_bank,
+    held_out_mask,
     load_bank,
     member_bound,
     save_bank,
@@ -115,8 +116,11 @@ class FollowingRuler:
         self.probe_episodes, self.probe_steps = int(probe_episodes), int(probe_steps)
         self.out_dir = Path(out_dir)
         self.bank, self.stats = bank, stats
-        self.initial = (bank, stats, prefs)
         self.prefs = prefs
+        self.hold = held_out_mask(prefs.n_users * self.members, prefs.idx0.shape[1], bank_cfg.held_out, self.seed)
+        """(N*K, P) each model's held-out pairs: the initial fit's own split (fit_bank's for the run seed), then
+        every refit keeps each pair in its fold and holds out the same share of the new ones."""
+        self.initial = (bank, stats, prefs, self.hold)
         self.probes: dict[int, tuple[Segments, np.ndarray]] = {}
         self.history: list[dict] = []
         """one entry per refit: stage, labels per user, mean held-out accuracy, agreement of the new
@@ -247,12 +251,17 @@ class FollowingRuler:
                 np.concatenate([self.prefs.y, fy], axis=1),
                 np.concatenate([self.prefs.y_oracle, fyo], axis=1),
             )
+            k_new = int(round(self.bank_cfg.held_out * m))
+            new_hold = np.zeros((self.hold.shape[0], m), dtype=bool)
+            np.put_along_axis(new_hold, np.argsort(rng.random(new_hold.shape), axis=1)[:, :k_new], True, axis=1)
+            self.hold = np.concatenate([self.hold, new_hold], axis=1)
             fit = fit_bank(
                 comb,
                 ensemble_preferences(self.prefs, self.members),
                 replace(self.bank_cfg, max_steps=self.cfg.refit_max_steps),
                 seed=self.seed * 1000 + stage,
                 init=self.bank,
+                held_out=self.hold,
             )
             self.bank = fit.bank
             self.stats = compute_stats(self.bank, self.pool)  # over the pool alone: c_lo, c_stop keep their meaning
@@ -264,6 +273,7 @@ class FollowingRuler:
             idx1=self.prefs.idx1,
             y=self.prefs.y,
             y_oracle=self.prefs.y_oracle,
+            hold=self.hold,
         )
         self.history = [h for h in self.history if h["stage"] < stage] + [
             {
@@ -305,15 +315,23 @@ class FollowingRuler:
         saved = json.loads(path.read_text()) if path.exists() else []
         self.history = [h for h in saved if v is not None and h["stage"] <= v]
         if v is None:
-            self.bank, self.stats, self.prefs = self.initial
+            self.bank, self.stats, self.prefs, self.hold = self.initial
             return
         self.bank, self.stats, _ = load_bank(self._bank_path(v))
         with np.load(self._labels_path(v)) as z:
             self.prefs = Preferences(z["idx0"], z["idx1"], z["y"], z["y_oracle"])
+            self.hold = z["hold"]
 
     @property
     def labels_per_user(self) -> int:
+        """Labels asked of each user (the initial pool pairs and every refit's; some may be skipped queries)."""
         return int(self.prefs.idx0.shape[1])
+
+    @property
+    def labels_given(self) -> dict:
+        """Labels each user actually gave (not skipped, not asked of a checkpoint that fell everywhere)."""
+        got = np.isfinite(self.prefs.y).sum(axis=1)
+        return {"mean": float(got.mean()), "min": int(got.min())}
 
 
 def member_rows_of(user: int, members: int) -> np.ndarray:

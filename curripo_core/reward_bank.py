@@ -319,6 +319,17 @@ def _agreement(diff: torch.Tensor, y: torch.Tensor) -> np.ndarray:
     return acc.numpy()
 
 
+def held_out_mask(n: int, p: int, held_out: float, seed: int) -> np.ndarray:
+    """(n, p) bool: the pairs :func:`fit_bank` holds out of n rows of p pairs for this seed by default."""
+    s_split, _ = np.random.SeedSequence([int(seed), 0x5EED]).generate_state(2)
+    rng = np.random.default_rng(int(s_split))
+    n_hold = min(max(int(round(held_out * p)), 1), p - 1)
+    perm = np.argsort(rng.random((n, p)), axis=1)
+    mask = np.zeros((n, p), dtype=bool)
+    np.put_along_axis(mask, perm[:, :n_hold], True, axis=1)
+    return mask
+
+
 def fit_bank(
     pool: Segments,
     prefs: Preferences,
@@ -327,12 +338,14 @@ def fit_bank(
     progress: Callable[[int, int, float], Any] | None = None,
     init: RewardBank | None = None,
     threads: int | None = None,
+    held_out: np.ndarray | None = None,
 ) -> FitResult:
     """Fit every user's f_u by Bradley-Terry cross-entropy (Eq. bcce) with soft labels, all users at once.
 
     * Split: per user, a seeded random ``round(cfg.held_out * P)`` of its P pairs (at least 1, at
-      most P-1) is held out. Held-out accuracy is against ``prefs.y_oracle`` on every held-out pair
-      whose oracle label is decided (finite and != 0.5); a tie f̄(ξ1) == f̄(ξ0) counts as wrong.
+      most P-1) is held out (:func:`held_out_mask`), or the caller's ``held_out`` mask (N, P).
+      Held-out accuracy is against ``prefs.y_oracle`` on every held-out pair whose oracle label is
+      decided (finite and != 0.5); a tie f̄(ξ1) == f̄(ξ0) counts as wrong.
     * Training pairs with a NaN label (skipped queries) are dropped; a user with none trains on
       nothing (zero gradient, its weights stay as initialised) and is always in ``below_target``.
     * Each step draws ``cfg.batch_pairs`` pairs per user, with replacement, from that user's own
@@ -383,9 +396,17 @@ def fit_bank(
     # ---- split (numpy, seeded), valid training pairs first in each row
     s_split, s_torch = np.random.SeedSequence([int(seed), 0x5EED]).generate_state(2)
     rng = np.random.default_rng(int(s_split))
-    n_hold = min(max(int(round(cfg.held_out * p)), 1), p - 1)
-    perm = np.argsort(rng.random((n, p)), axis=1)
-    hold, train = perm[:, :n_hold], perm[:, n_hold:]
+    if held_out is None:
+        n_hold = min(max(int(round(cfg.held_out * p)), 1), p - 1)
+        perm = np.argsort(rng.random((n, p)), axis=1)
+        hold, train = perm[:, :n_hold], perm[:, n_hold:]
+    else:  # the caller's split (a refit keeps every pair in the fold it had)
+        mask = np.asarray(held_out, dtype=bool)
+        counts = mask.sum(axis=1)
+        if mask.shape != (n, p) or counts.min() != counts.max() or not 1 <= counts[0] <= p - 1:
+            raise ValueError(f"held_out must be an ({n}, {p}) mask holding out the same 1..{p - 1} pairs in every row")
+        order = np.argsort(~mask, axis=1, kind="stable")
+        hold, train = order[:, : counts[0]], order[:, counts[0] :]
     ty = np.take_along_axis(y, train, axis=1)
     labelled = np.isfinite(ty)
     order = np.argsort(~labelled, axis=1, kind="stable")

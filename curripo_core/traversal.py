@@ -502,6 +502,10 @@ class Traversal:
             **{f"{n}_steps": racers[n][1] for n in racers},
         }
         steps = sum(r[1] for r in racers.values())
+        if self.ruler is not None and kept == "warm":
+            # a ruler's probe keeps what it saw (what the next refit asks about): the fresh racer was probed
+            # last, so the kept one is probed again; the probe's seed is the stage's, so the same rollouts
+            probed = self._probe(policy, k)
         return policy, steps, {**info, "race": race}, start, probed
 
     def _add(self, policy: ActorCritic, node: WakeNode, probed: tuple[np.ndarray, np.ndarray] | None = None) -> None:

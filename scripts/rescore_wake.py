@@ -42,6 +42,8 @@ def main() -> None:
     a = ap.parse_args()
     t0 = time.perf_counter()
     run = json.loads(a.run_json.read_text())
+    if run["config"]["bank"].get("ensemble", 1) != 1 or "follow" in run:
+        raise SystemExit("rescore_wake reads runs of one frozen model per user (no --bank ensemble, no --follow)")
     prof = PROFILES[run["profile"]]
     tcfg = TraversalConfig(**run["config"]["traversal"])
     bank_cfg = from_dict(BankConfig, run["config"]["bank"])

@@ -6,10 +6,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 from conftest import ADMIN, TINY, auth, count, label, make_user, run_worker, train_and_traverse
 from sqlmodel import Session, col, select
 
 from app.models import (
+    SERVICE_HIDDEN_FIELDS,
     SERVICE_TRAVERSAL_DEFAULTS,
     Checkpoint,
     Competence,
@@ -77,11 +79,15 @@ def test_traversal_params_the_core_refuses_answer_422_and_queue_nothing(client):
 
 def test_traversal_params_are_every_field_of_the_core_config_with_its_default_and_docstring():
     """Derived, not re-declared: a field added to TraversalConfig is a field of the API (branch too), with
-    the core's default except where the service departs from it (on_empty, named in one place)."""
+    the core's default except where the service departs from it (on_empty, named in one place), and
+    but for the ensemble's fields, which the service's one-model banks cannot read."""
     props = TraversalParams.model_json_schema()["properties"]
     docs = attribute_docs(TraversalConfig)
-    fields = dataclasses.fields(TraversalConfig)
-    assert list(props) == [f.name for f in fields] and "branch" in props
+    fields = [f for f in dataclasses.fields(TraversalConfig) if f.name not in SERVICE_HIDDEN_FIELDS]
+    assert list(props) == [f.name for f in fields] and "branch" in props and "start_rule" in props
+    assert SERVICE_HIDDEN_FIELDS == {"lcb_kappa", "reward_kappa"} and not SERVICE_HIDDEN_FIELDS & set(props)
+    with pytest.raises(ValueError, match="lcb_kappa"):
+        TraversalParams.model_validate({"lcb_kappa": 1.0})  # extra fields are refused: 422 over HTTP
     assert SERVICE_TRAVERSAL_DEFAULTS == {"on_empty": "closest"} and TraversalConfig().on_empty == "stop"
     for f in fields:
         default = SERVICE_TRAVERSAL_DEFAULTS.get(f.name, f.default)

@@ -298,12 +298,12 @@ def test_rm_killed_while_saving_its_batch_resumes_to_the_unbroken_result(data_di
 
 
 def test_a_run_with_an_ensemble_bank_reads_each_user_through_its_members_bound(data_dir, tmp_path):
-    """--bank ensemble=2: a bank of 2 models per user; the traversal covers the 3 users (not 6), its
-    competences are the members' lower bound, and a race is recorded in the wake."""
+    """--bank ensemble=2: a bank of 2 models per user; the traversal covers the 3 users (not 6) and its
+    competences are the members' lower bound."""
     from curripo_core.experiments import run_setting
     from curripo_core.reward_bank import load_bank
 
-    over = {"c_lo": 0.0, "c_stop": 1.0, "lcb_kappa": 1.0, "start_rule": "race"}
+    over = {"c_lo": 0.0, "c_stop": 1.0, "lcb_kappa": 1.0}
     res = run_setting(
         task="hc-1d", users=3, feedback="oracle", method="curripo", profile="tiny", data_dir=data_dir,
         out=tmp_path, log=lambda m: None, overrides=over, bank={"ensemble": 2},
@@ -314,8 +314,6 @@ def test_a_run_with_an_ensemble_bank_reads_each_user_through_its_members_bound(d
     comp = np.array(res["comp"])
     assert comp.shape == (len(res["wake"]), 3) and ((comp >= 0) & (comp <= 1)).all()
     assert res["stop_reason"] == "budget" and len(res["wake"]) >= 3
-    races = [w["race"] for w in res["wake"] if w["race"]]
-    assert races and all(r["kept"] in ("warm", "fresh") for r in races)
 
 
 def test_a_following_traversal_killed_after_a_refit_resumes_with_the_same_bank(data_dir, tmp_path):
@@ -330,7 +328,8 @@ def test_a_following_traversal_killed_after_a_refit_resumes_with_the_same_bank(d
 
     kwargs = dict(
         task="hc-1d", users=3, feedback="noisy", method="curripo", profile="tiny", data_dir=data_dir,
-        overrides={"c_lo": 0.0, "c_stop": 1.0}, follow={"pairs_per_stage": 20, "refit_max_steps": 50},
+        overrides={"c_lo": 0.0, "c_stop": 1.0, "start_rule": "race"},
+        follow={"pairs_per_stage": 20, "refit_max_steps": 50},
     )  # fmt: skip
     with pytest.raises(KeyboardInterrupt):
         run_setting(**kwargs, out=tmp_path / "killed", log=killing_log)
@@ -349,6 +348,19 @@ def test_a_following_traversal_killed_after_a_refit_resumes_with_the_same_bank(d
     stages = unbroken["stages"]
     assert [h["stage"] for h in strip] == list(range(1, stages + 1))
     assert unbroken["labels_per_user"] == 300 + 20 * stages  # the tiny profile's 300 pool pairs, then 20 a stage
+    # what each stage's users were asked about is the kept checkpoint's own probe, whichever racer won
+    from curripo_core.policy import load_checkpoint
+    from curripo_core.pool import build_pool
+    from curripo_core.traversal import probe_rollout
+
+    pool = build_pool("hc-1d", "tiny", data_dir)
+    udir = tmp_path / "unbroken" / "hc-1d-n3-noisy-curripo-s0-tiny"
+    assert any(w["race"] for w in unbroken["wake"])
+    for w in unbroken["wake"][1:]:
+        pol, _ = load_checkpoint(udir / f"ckpt_{w['checkpoint']:04d}.safetensors")
+        seg, _ = probe_rollout(pool.task, pol, 2, 100, 0 * 7919 + w["checkpoint"], pool.segments.length)
+        with np.load(udir / "probes" / f"probe_{w['checkpoint']:04d}.npz") as z:
+            assert np.array_equal(z["obs"], seg.obs), w
 
 
 def test_rm_with_the_following_bank_asks_a_traversals_labels_in_rounds_and_resumes_at_its_last_round(
@@ -375,4 +387,4 @@ def test_rm_with_the_following_bank_asks_a_traversals_labels_in_rounds_and_resum
     assert [h["stage"] for h in unbroken["follow"]["history"]] == [0, 1]
     assert all(h["new_labels"] == 30 for h in unbroken["follow"]["history"])
     assert resumed["comp"] == unbroken["comp"] and resumed["G_nodes"] == unbroken["G_nodes"]
-    assert unbroken["env_steps"] == 3 * 2048
+    assert unbroken["env_steps"] == 3 * 2 * 2048  # as run: each round's 1,024 steps are one whole 2,048 rollout

@@ -15,7 +15,7 @@ import pytest
 from curripo_core.config import BankConfig
 from curripo_core.data import Segments
 from curripo_core.following import FollowConfig, FollowingRuler
-from curripo_core.reward_bank import compute_stats, fit_bank
+from curripo_core.reward_bank import compute_stats, fit_bank, held_out_mask
 from curripo_core.traversal import TraversalState, WakeNode, segment_competence
 from curripo_core.users import Population, make_preferences
 
@@ -72,6 +72,10 @@ def test_a_model_refitted_on_on_policy_pairs_ranks_a_fooling_policy_below_an_hon
     assert comp.shape == (2, 1) and se.shape == (2, 1)
     assert comp[1, 0] < comp[0, 0]  # the re-read table: fooling below honest
     assert _comp(ruler, fool) < 0.2 and _comp(ruler, honest) > 0.5
+    # every pair stays in its fold: the initial fit's held-out pairs, then 20 % of the new ones a row
+    p0 = prefs.idx0.shape[1]
+    assert ruler.hold.shape == (1, p0 + 200) and ruler.hold[:, p0:].sum() == 40
+    np.testing.assert_array_equal(ruler.hold[:, :p0], held_out_mask(1, p0, CFG.held_out, 0))
     h = ruler.history[-1]
     assert h["stage"] == 1 and h["new_labels"] == 200 and ruler.labels_per_user == prefs.idx0.shape[1] + 200
     assert h["prior_agreement"] < 0.5  # the model before the refit was wrong about most of the new pairs
@@ -108,3 +112,13 @@ def test_disagreement_needs_an_ensemble_and_bad_settings_are_refused(world, tmp_
         FollowConfig(select="loudest")
     with pytest.raises(ValueError, match="pairs_per_stage"):
         FollowConfig(pairs_per_stage=0)
+
+
+def test_a_held_out_mask_that_is_not_rectangular_is_refused(world):
+    pool, _, prefs, _, _, _, _ = world
+    mask = held_out_mask(1, prefs.idx0.shape[1], 0.2, 0)
+    np.testing.assert_array_equal(mask.sum(axis=1), [round(0.2 * prefs.idx0.shape[1])])
+    with pytest.raises(ValueError, match="held_out must be"):
+        fit_bank(pool, prefs, CFG, seed=0, held_out=mask[:, :-1])
+    with pytest.raises(ValueError, match="held_out must be"):
+        fit_bank(pool, prefs, CFG, seed=0, held_out=np.zeros_like(mask))
