@@ -38,6 +38,7 @@ from .traversal import (
     ppo_stage,
     probe_competence,
     serve,
+    stage_ppo_config,
     wake_is_tree,
 )
 from .users import FEEDBACK, Population, make_preferences
@@ -211,7 +212,7 @@ def run_traversal_method(
     idx = np.arange(pop.n_users)
     G, se = G_nodes[res.assignment, idx], se_nodes[res.assignment, idx]
     out = {
-        "config": {"traversal": asdict(tcfg), "ppo": asdict(replace(ppo_cfg, kl_beta=tcfg.beta))},
+        "config": {"traversal": asdict(tcfg), "ppo": asdict(stage_ppo_config(ppo_cfg, tcfg))},
         "per_user": _per_user(pop, G, se, res.assignment, comp),
         "env_steps": int(res.state.steps_used),
         "train_time_s": round(train_s, 1),

@@ -41,7 +41,9 @@ ON_EMPTY = ("stop", "closest", "fresh")
 """what TraversalConfig.on_empty may be."""
 START_RULES = ("best", "race")
 """what TraversalConfig.start_rule may be."""
-CHOICES: dict[str, tuple[str, ...]] = {"on_empty": ON_EMPTY, "start_rule": START_RULES}
+KL_MODES = ("logratio", "loss")
+"""what TraversalConfig.stage_kl_mode may be (PPOConfig.kl_mode's forms)."""
+CHOICES: dict[str, tuple[str, ...]] = {"on_empty": ON_EMPTY, "start_rule": START_RULES, "stage_kl_mode": KL_MODES}
 """the values each string field of TraversalConfig may take: the one source of the core's check and the
 service's schema."""
 MAX_REUSE_MARGIN = 10.0
@@ -55,6 +57,7 @@ TRAVERSAL_BOUNDS: dict[str, tuple[float, float | None]] = {
     "reuse_margin": (0.0, MAX_REUSE_MARGIN),
     "lcb_kappa": (0.0, MAX_KAPPA),
     "reward_kappa": (0.0, MAX_KAPPA),
+    "stage_target_kl": (0.0, 1.0),
     "stage_steps": (1, None),
     "budget_steps": (1, None),
     "probe_episodes": (1, None),
@@ -117,6 +120,13 @@ class TraversalConfig:
     reward_kappa: float = 0.0
     """with K models per user, a stage's reward is their mean z-scored reward minus reward_kappa times
     their std (0: the mean). No effect with one model per user."""
+    stage_target_kl: float = 0.02
+    """a stage's PPO stops its epoch loop once a minibatch's approx KL to the policy before the update
+    exceeds 1.5 x this (SB3's rule; not in the paper; 0 = never). The stages' own knob: the pool's and RM's
+    PPO keep PPOConfig.target_kl."""
+    stage_kl_mode: str = "logratio"
+    """the form of a stage's beta * KL to its start (PPOConfig.kl_mode): "logratio", a reward-side
+    per-step log-ratio penalty, or "loss", a KL term in the policy loss."""
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in TRAVERSAL_BOUNDS.items():
@@ -583,6 +593,12 @@ class Traversal:
 
 
 # ====================================================================== the real stage and probe
+def stage_ppo_config(ppo_cfg: PPOConfig, cfg: TraversalConfig) -> PPOConfig:
+    """The PPO settings of a traversal's stages: the run's, with the traversal's KL weight, KL form and
+    early-stopping threshold (the one place they are put together; results record what this returns)."""
+    return replace(ppo_cfg, kl_beta=cfg.beta, kl_mode=cfg.stage_kl_mode, target_kl=cfg.stage_target_kl or None)
+
+
 def ppo_stage(
     task,
     bank,
@@ -600,7 +616,7 @@ def ppo_stage(
     from .ppo import train_ppo
     from .reward_bank import user_reward
 
-    pcfg = replace(ppo_cfg, kl_beta=cfg.beta)
+    pcfg = stage_ppo_config(ppo_cfg, cfg)
 
     def stage(start: ActorCritic, user: int, k: int, steps: int) -> tuple[ActorCritic, int, dict]:
         cur_bank, cur_stats = models() if models is not None else (bank, stats)

@@ -404,3 +404,18 @@ def test_race_is_not_run_by_chain_and_bad_rules_are_refused():
     assert len(res.wake) == 4 and all(n.parent == n.index - 1 and "race" not in n.info for n in res.wake[1:])
     with pytest.raises(ValueError, match="start_rule must be one of best, race"):
         TraversalConfig(start_rule="fastest")
+
+
+def test_a_stages_ppo_takes_the_traversals_kl_weight_form_and_early_stop_and_defaults_change_nothing():
+    from curripo_core.config import PPOConfig
+    from curripo_core.traversal import stage_ppo_config
+
+    base = PPOConfig()
+    assert stage_ppo_config(base, TraversalConfig()) == replace(base, kl_beta=0.01)  # the paper's stage as before
+    got = stage_ppo_config(base, TraversalConfig(beta=0.1, stage_kl_mode="loss", stage_target_kl=0.0))
+    assert (got.kl_beta, got.kl_mode, got.target_kl) == (0.1, "loss", None)
+    assert stage_ppo_config(base, TraversalConfig(stage_target_kl=0.05)).target_kl == 0.05
+    with pytest.raises(ValueError, match="stage_kl_mode must be one of logratio, loss"):
+        TraversalConfig(stage_kl_mode="l2")
+    with pytest.raises(ValueError, match="stage_target_kl must be in"):
+        TraversalConfig(stage_target_kl=2.0)
