@@ -316,6 +316,7 @@ def test_a_run_with_an_ensemble_bank_reads_each_user_through_its_members_bound(d
     assert res["stop_reason"] == "budget" and len(res["wake"]) >= 3
 
 
+@pytest.mark.slow  # three tiny runs with refits: ~15 s
 def test_a_following_traversal_killed_after_a_refit_resumes_with_the_same_bank(data_dir, tmp_path):
     """--follow: after each stage every user labels pairs of the new checkpoint's probe segments and the
     bank is refitted; killed as stage 2 starts (stage 1's refit saved), the resumed run ends as an unbroken
@@ -363,6 +364,7 @@ def test_a_following_traversal_killed_after_a_refit_resumes_with_the_same_bank(d
             assert np.array_equal(z["obs"], seg.obs), w
 
 
+@pytest.mark.slow  # three tiny runs with refits: ~15 s
 def test_rm_with_the_following_bank_asks_a_traversals_labels_in_rounds_and_resumes_at_its_last_round(
     data_dir, tmp_path
 ):
