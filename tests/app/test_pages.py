@@ -236,7 +236,8 @@ def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
         page.click("#left")
         page.wait_for_function(f"() => document.body.dataset.queryId && document.body.dataset.queryId !== '{qid}'")
         assert prefs(live, uid) == [(qid, "a")]  # exactly that preference, for that user
-        assert page.inner_text("#answered") == "answered: 1"
+        # the counter is its own DOM update, after the next pair's id: waited for, not raced (a loaded machine)
+        page.wait_for_function("() => document.getElementById('answered').textContent === 'answered: 1'")
         nxt = int(page.get_attribute("body", "data-query-id"))
         with Session(live.app.state.engine) as s:
             q = s.get(PairQuery, nxt)
