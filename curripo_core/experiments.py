@@ -243,12 +243,7 @@ def run_traversal_method(
         "mean_kl_ref": float(np.mean([n.kl_ref for n in res.wake[1:] if n.kl_ref is not None] or [0.0])),
     }
     if ruler is not None:
-        out["follow"] = {
-            "config": asdict(ruler.cfg),
-            "labels_per_user": ruler.labels_per_user,
-            "labels_given": ruler.labels_given,
-            "history": ruler.history,
-        }
+        out["follow"] = ruler.summary()
     return out
 
 
@@ -341,18 +336,7 @@ def run_baseline_method(
         "comp": comp.tolist(),
         "G_nodes": G_table.tolist(),
         "rollout_velocity": velocities,
-        **(
-            {
-                "follow": {
-                    "config": asdict(ruler.cfg),
-                    "labels_per_user": ruler.labels_per_user,
-                    "labels_given": ruler.labels_given,
-                    "history": ruler.history,
-                }
-            }
-            if ruler is not None
-            else {}
-        ),
+        **({"follow": ruler.summary()} if ruler is not None else {}),
     }
 
 
@@ -386,7 +370,7 @@ def _train_following(
     def round_paths(r: int) -> list[Path]:
         return [work / f"round_{r:02d}" / f"user_{u:03d}.safetensors" for u in range(n)]
 
-    done = [r for r in range(rounds) if all(p.exists() for p in round_paths(r)) and ruler._bank_path(r).exists()]
+    done = [r for r in range(rounds) if all(p.exists() for p in round_paths(r)) and ruler.bank_path(r).exists()]
     last = max(done) if done else None  # rounds finish in order, so the last complete one is where to go on
     if last is not None:
         ruler.take_up(list(range((last + 1) * n)), last)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,7 @@ from .reward_bank import (
     held_out_mask,
     load_bank,
     member_bound,
+    member_rows,
     save_bank,
 )
 from .users import Population, bpref_labels, myopic_weights, oracle_labels, segment_returns
@@ -166,7 +167,9 @@ class FollowingRuler:
         so an offset never moves once labels point at it)."""
         return len(self.pool) + sum(len(self.probes[w][0]) for w in sorted(self.probes) if w < key)
 
-    def _choose(self, rng: np.random.Generator, sources: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _choose(
+        self, rng: np.random.Generator, sources: list[int], comb: Segments
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For each user u: m pairs of one live segment of probe ``sources[u]`` and one pool segment.
         Returns (active users (n,), (n, m) indices into the combined set, (n, m) pool indices); a user
         whose source fell in every segment is asked nothing this time."""
@@ -180,15 +183,14 @@ class FollowingRuler:
         b = rng.integers(0, len(self.pool), size=(len(users), c))
         if self.cfg.select == "uniform" or not len(users):
             return users, a, b
-        p = self._members_prefer_pool(users, a, b)
+        p = self._members_prefer_pool(users, a, b, comb)
         spread = member_bound(p, self.members, 0.0) - member_bound(p, self.members, 1.0)  # (n, c): members' std
         keep = np.argsort(-spread, axis=1, kind="stable")[:, :m]
         return users, np.take_along_axis(a, keep, 1), np.take_along_axis(b, keep, 1)
 
-    def _members_prefer_pool(self, users: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def _members_prefer_pool(self, users: np.ndarray, a: np.ndarray, b: np.ndarray, comb: Segments) -> np.ndarray:
         """(n*K, c): each member of each of ``users``' probability that the pool segment b beats segment a."""
-        comb = self._combined()
-        rows = np.concatenate([member_rows_of(u, self.members) for u in users])
+        rows = np.array([r for u in users for r in member_rows(int(u), self.members)], dtype=np.int64)
         sa = _pair_scores(self.bank, comb, a, rows, self.members)
         sb = _pair_scores(self.bank, comb, b, rows, self.members)
         return 1.0 / (1.0 + np.exp(-np.clip(sb - sa, -50, 50)))
@@ -230,13 +232,14 @@ class FollowingRuler:
             raise ValueError(f"ask needs one source per user ({n}), got {len(sources)}")
         rng = np.random.default_rng([self.seed, stage, 0xF011])
         before = self.prefs.idx0.shape[1]
-        users, a, b = self._choose(rng, sources)
+        comb = self._combined()
+        users, a, b = self._choose(rng, sources, comb)
         agree, accuracy = None, None
         if len(users):
-            comb = self._combined()
             y, y_or = self._label(rng, users, comb.features[a], self.pool.features[b])
             # what the model before the refit says of the new pairs (1: the pool segment wins)
-            said = (member_bound(self._members_prefer_pool(users, a, b), self.members, 0.0) > 0.5).astype(np.float32)
+            prior = member_bound(self._members_prefer_pool(users, a, b, comb), self.members, 0.0)
+            said = (prior > 0.5).astype(np.float32)
             decided = np.isfinite(y) & (y != 0.5)
             agree = float((said == y)[decided].mean()) if decided.any() else None
             # a user whose source fell in every segment has nothing to answer: its row gets skipped queries
@@ -266,7 +269,7 @@ class FollowingRuler:
             self.bank = fit.bank
             self.stats = compute_stats(self.bank, self.pool)  # over the pool alone: c_lo, c_stop keep their meaning
             accuracy = float(np.nanmean(fit.accuracy))
-        save_bank(self._bank_path(stage), self.bank, self.stats, {"stage": stage, "labels": self.prefs.idx0.shape[1]})
+        save_bank(self.bank_path(stage), self.bank, self.stats, {"stage": stage, "labels": self.prefs.idx0.shape[1]})
         _save_npz(
             self._labels_path(stage),
             idx0=self.prefs.idx0,
@@ -294,7 +297,8 @@ class FollowingRuler:
         return np.stack([r[0] for r in table]), np.stack([r[1] for r in table])
 
     # ---------------------------------------------------------------- resume
-    def _bank_path(self, stage: int) -> Path:
+    def bank_path(self, stage: int) -> Path:
+        """Where the bank of stage (or round) ``stage`` is saved: its presence means that refit finished."""
         return self.out_dir / f"bank_{stage:04d}.safetensors"
 
     def _labels_path(self, stage: int) -> Path:
@@ -317,7 +321,7 @@ class FollowingRuler:
         if v is None:
             self.bank, self.stats, self.prefs, self.hold = self.initial
             return
-        self.bank, self.stats, _ = load_bank(self._bank_path(v))
+        self.bank, self.stats, _ = load_bank(self.bank_path(v))
         with np.load(self._labels_path(v)) as z:
             self.prefs = Preferences(z["idx0"], z["idx1"], z["y"], z["y_oracle"])
             self.hold = z["hold"]
@@ -333,9 +337,14 @@ class FollowingRuler:
         got = np.isfinite(self.prefs.y).sum(axis=1)
         return {"mean": float(got.mean()), "min": int(got.min())}
 
-
-def member_rows_of(user: int, members: int) -> np.ndarray:
-    return np.arange(user * members, (user + 1) * members)
+    def summary(self) -> dict:
+        """What a results JSON records of the following: its settings, the labels, every refit."""
+        return {
+            "config": asdict(self.cfg),
+            "labels_per_user": self.labels_per_user,
+            "labels_given": self.labels_given,
+            "history": self.history,
+        }
 
 
 def _pair_scores(bank: RewardBank, comb: Segments, idx: np.ndarray, rows: np.ndarray, members: int) -> np.ndarray:

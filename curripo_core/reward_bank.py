@@ -777,6 +777,6 @@ def user_reward(bank: RewardBank, stats: BankStats, user: int, members: int = 1,
 
     def reward(obs: np.ndarray, act: np.ndarray, features: np.ndarray) -> np.ndarray:
         z = zscore(sub, sub_stats, np.asarray(obs, np.float32), np.asarray(act, np.float32))
-        return z[0].astype(np.float64) if members == 1 else member_bound(z, members, kappa)[0]
+        return member_bound(z, members, kappa)[0]  # one member: its own z-scored reward, as float64
 
     return reward

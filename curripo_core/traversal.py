@@ -507,7 +507,7 @@ class Traversal:
         race = {
             "kept": kept,
             "warm_start": sel.start,
-            **{f"{n}_{key}": v for n in racers for key, v in (("comp", float(racers[n][4][0][sel.user])),)},
+            **{f"{n}_comp": float(racers[n][4][0][sel.user]) for n in racers},
             **{f"{n}_velocity": racers[n][2].get("mean_velocity") for n in racers},
             **{f"{n}_steps": racers[n][1] for n in racers},
         }

@@ -225,6 +225,13 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
         (["--method", "random-order"], "run --method curripo first"),
         (["--bank", "widht=3"], "unknown BankConfig field"),
         (["--bank", "stop=early"], "stop must be"),
+        (["--bank", "ensemble=0"], "ensemble must be in"),
+        (["--set", "start_rule=fastest"], "start_rule must be one of best, race"),
+        (["--set", "lcb_kappa=-1"], "lcb_kappa must be in"),
+        (["--follow", "select=loudest"], "select must be one of uniform, disagreement"),
+        (["--follow", "pairs_per_stage=0"], "pairs_per_stage must be in"),
+        (["--follow", "spread=1"], "unknown FollowConfig field"),
+        (["--method", "random-order", "--follow", "pairs_per_stage=8"], "not random-order"),
     ],
 )
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
