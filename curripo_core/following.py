@@ -29,9 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path, atomic_write_text
+from .atomic import atomic_save_npz, atomic_write_text
 from .config import BankConfig, TeacherConfig, _check
 from .data import Preferences, Segments
+from .probes import load_probe, save_probe
 from .reward_bank import (
     RewardBank,
     compute_stats,
@@ -73,12 +74,6 @@ class FollowConfig:
         _check(1 <= self.candidates <= 1000, "candidates must be in [1, 1000]")
         _check(1 <= self.refit_max_steps <= 100_000, "refit_max_steps must be in [1, 100000]")
         _check(1 <= self.rm_rounds <= 100, "rm_rounds must be in [1, 100]")
-
-
-def _save_npz(path: Path, **arrays: np.ndarray) -> None:
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)  # type: ignore[arg-type]
 
 
 class FollowingRuler:
@@ -134,9 +129,6 @@ class FollowingRuler:
         )
 
     # ---------------------------------------------------------------- the probe (traversal.ProbeFn)
-    def _probe_path(self, index: int) -> Path:
-        return self.out_dir / "probes" / f"probe_{index:04d}.npz"
-
     def probe(self, policy, index: int) -> tuple[np.ndarray, np.ndarray]:
         from .traversal import probe_rollout
 
@@ -218,8 +210,7 @@ class FollowingRuler:
         """Keep probe ``key``'s segments (in memory and in ``probes/``): a later refit may ask about them."""
         if self.probes and key <= max(self.probes) and key not in self.probes:
             raise ValueError(f"probe {key} comes after probe {max(self.probes)}: keys are added in increasing order")
-        self.out_dir.joinpath("probes").mkdir(parents=True, exist_ok=True)
-        _save_npz(self._probe_path(key), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)
+        save_probe(self.out_dir, key, seg, alive)
         self.probes[key] = (seg, alive)
 
     def ask(self, stage: int, sources: list[int]) -> None:
@@ -270,7 +261,7 @@ class FollowingRuler:
             self.stats = compute_stats(self.bank, self.pool)  # over the pool alone: c_lo, c_stop keep their meaning
             accuracy = float(np.nanmean(fit.accuracy))
         save_bank(self.bank_path(stage), self.bank, self.stats, {"stage": stage, "labels": self.prefs.idx0.shape[1]})
-        _save_npz(
+        atomic_save_npz(
             self._labels_path(stage),
             idx0=self.prefs.idx0,
             idx1=self.prefs.idx1,
@@ -313,8 +304,7 @@ class FollowingRuler:
         models the run began with)."""
         self.probes = {}
         for key in sorted(keys):
-            with np.load(self._probe_path(key)) as z:
-                self.probes[key] = (Segments(z["obs"], z["act"], z["features"]), z["alive"])
+            self.probes[key] = load_probe(self.out_dir, key)
         path = self.out_dir / "history.json"
         saved = json.loads(path.read_text()) if path.exists() else []
         self.history = [h for h in saved if v is not None and h["stage"] <= v]

@@ -512,9 +512,10 @@ class Traversal:
             **{f"{n}_steps": racers[n][1] for n in racers},
         }
         steps = sum(r[1] for r in racers.values())
-        if self.ruler is not None and kept == "warm":
-            # a ruler's probe keeps what it saw (what the next refit asks about): the fresh racer was probed
-            # last, so the kept one is probed again; the probe's seed is the stage's, so the same rollouts
+        if kept == "warm":
+            # a probe that stores what it saw (a ruler's, for its next refit; the service's, for onboarding)
+            # must hold the kept racer's segments, and the fresh racer was probed last: the kept one is probed
+            # again (the probe's seed is the stage's, so the same rollouts and the same row)
             probed = self._probe(policy, k)
         return policy, steps, {**info, "race": race}, start, probed
 
@@ -674,14 +675,28 @@ def probe_segments(task, policy: ActorCritic, episodes: int, steps: int, seed: i
     return seg.obs, seg.act, alive
 
 
-def probe_competence(task, bank, stats, cfg: TraversalConfig, seed: int, segment_len: int, members: int = 1) -> ProbeFn:
-    """Eq. comp for every user at once on a checkpoint's probe rollouts (:func:`segment_competence`)."""
+def probe_competence(
+    task,
+    bank,
+    stats,
+    cfg: TraversalConfig,
+    seed: int,
+    segment_len: int,
+    members: int = 1,
+    store: str | os.PathLike | None = None,
+) -> ProbeFn:
+    """Eq. comp for every user at once on a checkpoint's probe rollouts (:func:`segment_competence`). With
+    ``store`` (a traversal's directory) every probe's segments are kept there (probes.save_probe): the last
+    probe of a wake index is always of the checkpoint the wake keeps (Traversal._race)."""
+    from .probes import save_probe
 
     def probe(policy: ActorCritic, index: int) -> tuple[np.ndarray, np.ndarray]:
-        obs, act, seg_alive = probe_segments(
+        seg, seg_alive = probe_rollout(
             task, policy, cfg.probe_episodes, cfg.probe_steps, seed * 7919 + index, segment_len
         )
-        return segment_competence(bank, stats, obs, act, seg_alive, members, cfg.lcb_kappa)
+        if store is not None:
+            save_probe(store, index, seg, seg_alive)
+        return segment_competence(bank, stats, seg.obs, seg.act, seg_alive, members, cfg.lcb_kappa)
 
     return probe
 
@@ -717,11 +732,15 @@ def build_traversal(
     stage_progress: Callable[[dict], None] | None = None,
     members: int = 1,
     ruler=None,
+    store_probes: bool = False,
 ) -> Traversal:
     """The real traversal of ``bank``'s users: the seed's pi_0 (policy.make_pi0), PPO stages
     (:func:`ppo_stage`) and the batched probe (:func:`probe_competence`), wired the same way for the
     experiment runner and the service; ``members`` reward models per user in ``bank``. With a ``ruler``
-    (following.FollowingRuler) the probe is the ruler's and each stage reads the ruler's current models."""
+    (following.FollowingRuler) the probe is the ruler's and each stage reads the ruler's current models (it
+    stores its probes); ``store_probes`` keeps the plain probe's segments in ``out_dir`` (probes.py)."""
+    if store_probes and out_dir is None:
+        raise ValueError("store_probes needs an out_dir to store the probes in")
     from .policy import make_pi0
     from .reward_bank import n_users_of
 
@@ -740,7 +759,11 @@ def build_traversal(
             members=members,
             models=None if ruler is None else (lambda: (ruler.bank, ruler.stats)),
         ),  # fmt: skip
-        ruler.probe if ruler is not None else probe_competence(task, bank, stats, cfg, seed, segment_len, members),
+        ruler.probe
+        if ruler is not None
+        else probe_competence(
+            task, bank, stats, cfg, seed, segment_len, members, store=out_dir if store_probes else None
+        ),
         out_dir=out_dir,
         callback=callback,
         ruler=ruler,

@@ -85,11 +85,10 @@ def test_a_ruler_restored_from_its_files_has_the_bank_and_labels_of_the_state_ve
     _, _, prefs, bank0, _, fool, honest = world
     ruler = _ruler(world, tmp_path)
     ruler.probes = {0: (honest, np.ones(len(honest), bool)), 1: (fool, np.ones(len(fool), bool))}
-    from curripo_core.following import _save_npz
+    from curripo_core.probes import save_probe
 
     for w, (seg, alive) in ruler.probes.items():  # what probe() would have stored
-        (tmp_path / "probes").mkdir(exist_ok=True)
-        _save_npz(ruler._probe_path(w), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)
+        save_probe(tmp_path, w, seg, alive)
     comp, _ = ruler.refit(_state(2), 1)
     st = _state(2)
     st.bank_version = 1

@@ -109,3 +109,34 @@ def test_probe_counts_segments_after_a_fall_as_zero():
     for ep in alive.reshape(2, 200):
         k = int(ep.sum())
         assert ep[:k].all() and not ep[k:].any()
+
+
+@pytest.mark.parametrize("start_rule", ["best", "race"])
+def test_stored_probes_read_again_give_the_traversals_own_comp_table(setting, tmp_path, start_rule):
+    """Onboarding's premise: the wake re-read from its stored probe segments, with no rollout, is exactly the
+    comp table the traversal wrote, a race's row included (the kept racer's segments are the ones stored)."""
+    from curripo_core.probes import stored_indices, wake_competence
+    from curripo_core.traversal import TraversalConfig, build_traversal
+
+    pool, pop, fit, stats = setting
+    cfg = TraversalConfig(
+        c_lo=0.0, stage_steps=512, budget_steps=1536, probe_episodes=2, probe_steps=100, start_rule=start_rule
+    )
+    core = build_traversal(
+        pool.task, fit.bank, stats, cfg, PPOConfig(n_steps=64), 0, pool.segments.length, tmp_path, store_probes=True
+    )
+    res = core.run()
+    assert stored_indices(tmp_path) == [n.index for n in res.wake]
+    again = wake_competence(fit.bank, stats, tmp_path, stored_indices(tmp_path))
+    assert again.shape == res.state.comp_array.shape
+    assert np.array_equal(again, res.state.comp_array)
+    if start_rule == "race":
+        assert any("race" in n.info for n in res.wake[1:])  # a race ran (from the second stage on)
+
+
+def test_store_probes_needs_a_directory(setting):
+    from curripo_core.traversal import TraversalConfig, build_traversal
+
+    pool, _, fit, stats = setting
+    with pytest.raises(ValueError, match="needs an out_dir"):
+        build_traversal(pool.task, fit.bank, stats, TraversalConfig(), PPOConfig(), 0, 25, store_probes=True)

@@ -1,0 +1,50 @@
+"""A traversal's stored probe segments: every checkpoint's probe rollouts (obs, act, features, alive) as
+``probes/probe_WWWW.npz`` in the traversal's directory, so that any reward model can read the wake again
+without a rollout (a following ruler's refit; a user who joins after the traversal, served by Eq. serve
+over the stored segments: the service's onboarding)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_save_npz
+from .data import Segments
+
+PROBE_DIR = "probes"
+
+
+def probe_path(out_dir: str | os.PathLike, index: int) -> Path:
+    return Path(out_dir) / PROBE_DIR / f"probe_{index:04d}.npz"
+
+
+def save_probe(out_dir: str | os.PathLike, index: int, seg: Segments, alive: np.ndarray) -> Path:
+    return atomic_save_npz(probe_path(out_dir, index), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)
+
+
+def load_probe(out_dir: str | os.PathLike, index: int) -> tuple[Segments, np.ndarray]:
+    """Checkpoint ``index``'s probe segments and their alive flags (FileNotFoundError if never stored)."""
+    with np.load(probe_path(out_dir, index)) as z:
+        return Segments(z["obs"], z["act"], z["features"]), z["alive"]
+
+
+def stored_indices(out_dir: str | os.PathLike) -> list[int]:
+    """The wake indices whose probes are stored, in order."""
+    d = Path(out_dir) / PROBE_DIR
+    return sorted(int(p.stem.split("_")[1]) for p in d.glob("probe_[0-9][0-9][0-9][0-9].npz")) if d.is_dir() else []
+
+
+def wake_competence(
+    bank, stats, out_dir: str | os.PathLike, indices: list[int], members: int = 1, kappa: float = 0.0
+) -> np.ndarray:
+    """Eq. comp of every checkpoint ``indices`` for every user of ``bank``, read from the stored probes
+    (one batched reward-model pass per checkpoint, no rollout): (W, N)."""
+    from .traversal import segment_competence
+
+    rows = []
+    for w in indices:
+        seg, alive = load_probe(out_dir, w)
+        rows.append(segment_competence(bank, stats, seg.obs, seg.act, alive, members, kappa)[0])
+    return np.stack(rows) if rows else np.zeros((0, 0))
