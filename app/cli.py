@@ -22,6 +22,11 @@ def serve(
     host: str = typer.Option(None, help="bind address (default CURRIPO_HOST, 127.0.0.1)"),
     port: int = typer.Option(None, help="port (default CURRIPO_PORT, 8000)"),
     workers: int = typer.Option(1, help="worker processes started beside the API (0: none)"),
+    short_workers: int = typer.Option(
+        1,
+        help="workers beside those that run only reward-model training (a person's model never waits behind "
+        "a traversal); none when --workers is 0",
+    ),
 ):
     """Start the API (uvicorn) and its worker process(es), restarted when they die; migrations run first."""
     import uvicorn
@@ -40,7 +45,9 @@ def serve(
             err=True,
         )
     # started by the app's lifespan (once the API is up) and stopped by it, before uvicorn re-raises SIGTERM
-    api.state.workers = supervisor = WorkerSupervisor(workers, api.state.engine, st)
+    api.state.workers = supervisor = WorkerSupervisor(
+        workers, api.state.engine, st, short=short_workers if workers > 0 else 0
+    )
     bind_host, bind_port = host or st.host, port or st.port
 
     class Announcing(uvicorn.Server):
@@ -97,8 +104,13 @@ def worker(
         help="the kernel kills this worker when its parent exits "
         "(how `serve` starts it; a job it held resumes in the next worker)",
     ),
+    lane: str = typer.Option("any", help="which jobs it claims: any, or short (reward-model training only)"),
 ):
     """Claim and run jobs (pool build, reward-model training, traversals) until stopped."""
+    from .jobs import LANES
+
+    if lane not in LANES:
+        raise typer.BadParameter(f"one of {', '.join(LANES)}, not {lane!r}", param_hint="--lane")
     if die_with_parent:
         _die_with_parent()
     from .db import make_engine, upgrade
@@ -123,6 +135,7 @@ def worker(
         once=once,
         heartbeat_s=st.heartbeat_s,
         stale_s=st.stale_s,
+        lane=lane,
     )
 
 

@@ -10,6 +10,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, col, select
 
 from .models import (
+    AssignedBy,
     Assignment,
     Checkpoint,
     PairQuery,
@@ -68,7 +69,12 @@ def user_public(session: Session, user: User, admin: bool = False) -> UserPublic
         else RewardModelPublic(version=rm.version, accuracy=rm.accuracy, label_count=rm.label_count),
         policy=None
         if asg is None
-        else PolicyRef(checkpoint_id=asg.checkpoint_id, competence=asg.competence, traversal_id=asg.traversal_id),
+        else PolicyRef(
+            checkpoint_id=asg.checkpoint_id,
+            competence=asg.competence,
+            traversal_id=asg.traversal_id,
+            how=AssignedBy(asg.how),
+        ),
         scripted=user.scripted is not None,
         profile=ScriptedProfile(**user.scripted) if admin and user.scripted is not None else None,
     )

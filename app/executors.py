@@ -2,7 +2,9 @@
 
 * ``pool_build``: build (or load) the configured pool and register its segments.
 * ``train_reward_models``: the users' labels -> ``Preferences`` -> one batched bank; a new
-  ``RewardModel`` version per user with its held-out accuracy (against its own labels).
+  ``RewardModel`` version per user with its held-out accuracy (against its own labels); a user no
+  traversal has covered is onboarded: served at once by Eq. serve over the newest finished wake's stored
+  probe segments, read by its new model.
 * ``traversal``: CurriPO over the bank of the latest training job; the wake, competences and
   assignments (Eq. serve) written as rows, and for its scripted users the ground truth G of every
   checkpoint (``competence.g``). Its state lives in the artifact directory, so a job taken up
@@ -24,6 +26,7 @@ from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
 from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool, file_sha256
+from curripo_core.probes import stored_indices, wake_competence
 from curripo_core.reward_bank import assemble_bank, compute_stats, fit_bank, save_bank
 from curripo_core.traversal import Traversal as CoreTraversal
 from curripo_core.traversal import TraversalConfig, build_traversal, serve
@@ -31,6 +34,7 @@ from curripo_core.traversal import TraversalConfig, build_traversal, serve
 from .ground_truth import checkpoint_g, scripted_population
 from .jobs import Reporter
 from .models import (
+    AssignedBy,
     Assignment,
     Checkpoint,
     Competence,
@@ -131,7 +135,9 @@ class Executors:
         save_bank(
             path, fit.bank, stats, {"user_ids": users, "pool": str(pool.path), "job_id": job.id, "config": asdict(cfg)}
         )
+        onboard = self._onboarding(users, fit.bank, stats)
         with Session(self.engine) as s:
+            onboarded = self._write_onboarding(s, users, onboard)
             for i, u in enumerate(users):
                 prev = s.exec(select(func.max(RewardModel.version)).where(RewardModel.user_id == u)).one() or 0
                 acc = float(fit.accuracy[i])
@@ -154,7 +160,64 @@ class Executors:
             "accuracy": [float(a) for a in fit.accuracy],
             "steps": fit.steps,
             "labels_on_other_pools": other_pool,
+            "onboarded": onboarded,
         }
+
+    # ------------------------------------------------------------------ onboarding
+    def _onboarding(self, users: list[int], bank, stats) -> tuple[int, dict[int, tuple[int, float]]] | None:
+        """Eq. serve over the wake of the newest finished traversal whose probe segments are stored, read by
+        the new models (one batched pass per checkpoint, no rollout): (traversal id, {user id: (checkpoint
+        id, competence)}) for every trained user; None when no such traversal exists. Whom it is written
+        for is decided at the write (``_write_onboarding``)."""
+        with Session(self.engine) as s:
+            done = s.exec(
+                select(TraversalRun.id)
+                .where(col(TraversalRun.status) == JobStatus.succeeded)
+                .order_by(col(TraversalRun.id).desc())
+                .limit(20)
+            ).all()
+            for tid in (t for t in done if t is not None):  # primary keys: never NULL
+                work = self._traversal_dir(tid)
+                ck: dict[int, int] = {
+                    w: c
+                    for w, c in s.exec(
+                        select(Checkpoint.wake_index, Checkpoint.id).where(Checkpoint.traversal_id == tid)
+                    ).all()
+                    if c is not None
+                }
+                if ck and set(stored_indices(work)).issuperset(ck):
+                    break
+            else:
+                return None
+        indices = sorted(ck)
+        comp = wake_competence(bank, stats, work, indices)  # (W, N)
+        pick = serve(comp)
+        return tid, {u: (ck[indices[int(pick[i])]], float(comp[pick[i], i])) for i, u in enumerate(users)}
+
+    @staticmethod
+    def _write_onboarding(
+        s: Session, users: list[int], onboard: tuple[int, dict[int, tuple[int, float]]] | None
+    ) -> dict[str, dict]:
+        """Assignments for the users no traversal has covered (none yet, or an earlier onboarding's), in the
+        caller's transaction; a traversal's own assignment is never replaced (read under a row lock)."""
+        if onboard is None:
+            return {}
+        tid, picks = onboard
+        out: dict[str, dict] = {}
+        for u in users:
+            row = s.get(Assignment, u, with_for_update=True)
+            if row is not None and row.how != AssignedBy.onboarding:
+                continue
+            ck_id, c = picks[u]
+            row = row or Assignment(user_id=u, checkpoint_id=ck_id, traversal_id=tid, competence=c)
+            row.checkpoint_id, row.traversal_id, row.competence, row.how = ck_id, tid, c, AssignedBy.onboarding
+            row.updated_at = utcnow()
+            s.add(row)
+            out[str(u)] = {"checkpoint_id": ck_id, "traversal_id": tid, "competence": c}
+        return out
+
+    def _traversal_dir(self, tid: int) -> Path:
+        return self.settings.artifacts / "traversals" / f"t{tid}"
 
     # ------------------------------------------------------------------ traversal
     def traversal(self, job: Job, rep: Reporter) -> dict:
@@ -179,7 +242,7 @@ class Executors:
         measure = self._ground_truth(pool.task, tid, users, profiles, cfg.probe_steps)
 
         seed = tid
-        work = self.settings.artifacts / "traversals" / f"t{tid}"
+        work = self._traversal_dir(tid)
 
         def callback(ev: dict) -> None:
             frac = min(ev["steps_used"] / cfg.budget_steps, 1.0)
@@ -206,6 +269,7 @@ class Executors:
             out_dir=work,
             callback=callback,
             stage_progress=stage_progress,
+            store_probes=True,  # every checkpoint's probe segments: users who join later are served from them
         )
         res = core.run()
         self._record_wake(tid, core, users, rep, measure)
@@ -218,10 +282,11 @@ class Executors:
                 row = s.get(Assignment, u) or Assignment(
                     user_id=u, checkpoint_id=pk(ck[w]), traversal_id=tid, competence=0.0
                 )
-                row.checkpoint_id, row.traversal_id, row.competence, row.updated_at = (
+                row.checkpoint_id, row.traversal_id, row.competence, row.how, row.updated_at = (
                     pk(ck[w]),
                     tid,
                     float(comp[w, i]),
+                    AssignedBy.traversal,
                     utcnow(),
                 )
                 s.add(row)

@@ -33,7 +33,7 @@ from sqlalchemy import ColumnElement, DateTime, bindparam, text, update
 from sqlalchemy.engine import CursorResult, Engine, Result
 from sqlmodel import Session, col, select
 
-from .models import Job, JobStatus, pk, utcnow
+from .models import Job, JobKind, JobStatus, pk, utcnow
 
 log = logging.getLogger("curripo.jobs")
 MAX_ATTEMPTS = 3
@@ -63,17 +63,29 @@ def enqueue(session: Session, kind: str, params: dict | None = None) -> Job:
     return job
 
 
-def claim(engine: Engine, worker_id: str) -> int | None:
-    """Atomically mark the oldest queued job running for ``worker_id``; its id, or None."""
+LANES: dict[str, tuple[str, ...] | None] = {"any": None, "short": (JobKind.train_reward_models,)}
+"""The job kinds a worker of each lane claims (None: every kind). A ``short`` worker runs only reward-model
+training, so a person's own model never waits behind a traversal or a pool build (``serve`` starts one
+beside its general workers)."""
+
+
+def claim(engine: Engine, worker_id: str, kinds: tuple[str, ...] | None = None) -> int | None:
+    """Atomically mark the oldest queued job (of ``kinds``, default any) running for ``worker_id``; its id, or None."""
     params: dict = {"w": worker_id, "now": utcnow()}
     lock = " FOR UPDATE SKIP LOCKED" if engine.dialect.name == "postgresql" else ""
+    only = ""
+    if kinds is not None:
+        only = " AND kind IN :kinds"
+        params["kinds"] = [str(k) for k in kinds]
     sql = text(
         "UPDATE job SET status = 'running', worker_id = :w, started_at = COALESCE(started_at, :now), "
         "heartbeat_at = :now, attempts = attempts + 1 "
-        f"WHERE id = (SELECT id FROM job WHERE status = 'queued' ORDER BY id LIMIT 1{lock}) "
+        f"WHERE id = (SELECT id FROM job WHERE status = 'queued'{only} ORDER BY id LIMIT 1{lock}) "
         "AND status = 'queued' RETURNING id"
     )
     sql = sql.bindparams(bindparam("now", type_=DateTime(timezone=True)))
+    if kinds is not None:
+        sql = sql.bindparams(bindparam("kinds", expanding=True))
     with engine.begin() as conn:
         row = conn.execute(sql, params).first()
     return None if row is None else int(row[0])
@@ -289,9 +301,12 @@ def work_loop(
     once: bool = False,
     heartbeat_s: float = HEARTBEAT_S,
     stale_s: float = STALE_S,
+    lane: str = "any",
 ) -> None:
-    """Claim and run jobs until ``stop`` is set (or the queue is empty, with ``once``); every
+    """Claim and run jobs of ``lane`` (LANES) until ``stop`` is set (or none is queued, with ``once``); every
     ``stale_s / 4`` (at most 5 s) between jobs, re-queue the jobs of workers that stopped heartbeating."""
+    if lane not in LANES:
+        raise ValueError(f"lane must be one of {', '.join(LANES)}, not {lane!r}")
     wid = worker_id()
     stop = stop or threading.Event()
     last_sweep = 0.0
@@ -300,11 +315,11 @@ def work_loop(
         if time.monotonic() - last_sweep > sweep_s:
             requeue_stale(engine, stale_s)
             last_sweep = time.monotonic()
-        jid = claim(engine, wid)
+        jid = claim(engine, wid, LANES[lane])
         if jid is None:
             if once:
                 return
             stop.wait(poll_s)
             continue
-        log.info("job %s started (worker %s)", jid, wid)
+        log.info("job %s started (worker %s, lane %s)", jid, wid, lane)
         run_one(engine, jid, executors, heartbeat_s)

@@ -235,11 +235,23 @@ class Competence(SQLModel, table=True):
     """Ground-truth satisfaction G(w, u) of a scripted user (None for a person, who has none)."""
 
 
+class AssignedBy(StrEnum):
+    """How a user's served checkpoint was chosen (Eq. serve both times); stored as these strings."""
+
+    traversal = "traversal"
+    """by the traversal that covered the user, over its own probes."""
+    onboarding = "onboarding"
+    """for a user who joined after that traversal: over the wake's stored probe segments, read by the
+    user's own newest model the moment it was trained (no rollout, no stage)."""
+
+
 class Assignment(SQLModel, table=True):
     user_id: int = Field(foreign_key="user.id", primary_key=True)
     checkpoint_id: int = Field(foreign_key="checkpoint.id")
     traversal_id: int = Field(foreign_key="traversal.id")
     competence: float
+    how: str = Field(default=AssignedBy.traversal, max_length=16)
+    """an AssignedBy (a plain string column)."""
     updated_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 
 
@@ -305,6 +317,9 @@ class PolicyRef(BaseModel):
     checkpoint_id: int
     competence: float
     traversal_id: int
+    how: AssignedBy
+    """traversal: chosen by the traversal that covered this user; onboarding: the user joined after it, and
+    its own model chose from that traversal's wake."""
 
 
 class UserPublic(BaseModel):
@@ -566,10 +581,7 @@ class JobPublic(BaseModel):
 
 
 # -- policies and actions
-class PolicyPublic(BaseModel):
-    checkpoint_id: int
-    competence: float
-    traversal_id: int
+class PolicyPublic(PolicyRef):
     obs_dim: int
     act_dim: int
 
@@ -639,6 +651,7 @@ class PageRewardModel(BaseModel):
 class PagePolicy(BaseModel):
     checkpoint_id: int
     competence: float
+    how: AssignedBy
 
 
 class PageStatus(BaseModel):

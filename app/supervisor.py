@@ -29,10 +29,21 @@ WORKER_CMD = [sys.executable, "-m", "app.cli", "worker", "--die-with-parent"]
 
 class WorkerSupervisor:
     def __init__(
-        self, count: int, engine: Engine, settings: Settings, poll_s: float = 0.1, cmd: list[str] | None = None
+        self,
+        count: int,
+        engine: Engine,
+        settings: Settings,
+        poll_s: float = 0.1,
+        cmd: list[str] | None = None,
+        short: int = 0,
     ):
-        self.count, self.engine, self.settings, self.poll_s = max(count, 0), engine, settings, poll_s
-        self.cmd = cmd or WORKER_CMD
+        """``count`` workers of every job kind and ``short`` more of the short lane (jobs.LANES)."""
+        self.count, self.engine, self.settings, self.poll_s = max(count, 0) + max(short, 0), engine, settings, poll_s
+        base = cmd or WORKER_CMD
+        self.lanes = ["any"] * max(count, 0) + ["short"] * max(short, 0)
+        """each slot's lane (jobs.LANES)"""
+        self.cmds = [base if lane == "any" else [*base, "--lane", lane] for lane in self.lanes]
+        """each slot's command line"""
         self.events: deque[tuple[float, int, str, int, int | None]] = deque(maxlen=200)
         """(monotonic time, slot, "started" | "exited", pid, exit code): the recent history"""
         self._procs: list[subprocess.Popen | None] = [None] * self.count
@@ -49,9 +60,12 @@ class WorkerSupervisor:
     def pids(self) -> list[int]:
         return [p.pid for p in self._procs if p is not None]
 
-    def alive(self) -> int:
-        """Workers alive at the last poll (at most ``poll_s`` ago)."""
-        return sum(p is not None for p in self._procs)
+    def alive(self, lane: str | None = None) -> int:
+        """Workers (of ``lane``, default every lane) alive at the last poll (at most ``poll_s`` ago)."""
+        return sum(p is not None for p, ln in zip(self._procs, self.lanes) if lane is None or ln == lane)
+
+    def slots(self, lane: str) -> int:
+        return self.lanes.count(lane)
 
     def status(self) -> str:
         """none (serve --workers 0) | running (all alive) | restarting (some dead, waiting for their backoff)."""
@@ -74,10 +88,10 @@ class WorkerSupervisor:
             self._thread.join(timeout_s)
 
     def _spawn(self, i: int) -> None:
-        p = self._procs[i] = subprocess.Popen(self.cmd)
+        p = self._procs[i] = subprocess.Popen(self.cmds[i])
         self._started[i] = time.monotonic()
         self.events.append((self._started[i], i, "started", p.pid, None))
-        log.info("worker %d started (pid %d)", i, p.pid)
+        log.info("worker %d (lane %s) started (pid %d)", i, self.lanes[i], p.pid)
 
     def _watch(self) -> None:
         try:

@@ -129,7 +129,9 @@ def _status(session: Session, user: User) -> dict:
         "user": {"id": up.id, "name": up.name},
         "answered": up.label_count,
         "reward_model": None if rm is None else {"version": rm.version, "accuracy": rm.accuracy},
-        "policy": None if pol is None else {"checkpoint_id": pol.checkpoint_id, "competence": pol.competence},
+        "policy": None
+        if pol is None
+        else {"checkpoint_id": pol.checkpoint_id, "competence": pol.competence, "how": pol.how},
     }
 
 

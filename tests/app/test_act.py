@@ -22,7 +22,8 @@ def test_the_served_policy_is_the_users_best_checkpoint_over_the_wake(served):
     assert pol["competence"] == pytest.approx(t["coverage"][str(uid)])
     assert client.get(f"/users/{uid}/policy", headers=auth(ADMIN)).json() == pol
     me = client.get(f"/users/{uid}", headers=auth(tok)).json()
-    assert me["policy"] == {k: pol[k] for k in ("checkpoint_id", "competence", "traversal_id")}
+    assert me["policy"] == {k: pol[k] for k in ("checkpoint_id", "competence", "traversal_id", "how")}
+    assert pol["how"] == "traversal"
 
 
 def test_a_policy_and_its_actions_are_the_users_own_another_user_reads_them_as_unknown(served):

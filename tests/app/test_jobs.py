@@ -196,6 +196,82 @@ def test_migration_0006_names_each_stored_traversals_members_in_its_banks_order_
     eng.dispose()
 
 
+def test_migration_0007_says_every_stored_assignment_was_a_traversals_and_round_trips(db_url):
+    import sqlalchemy as sa
+    from alembic import command
+
+    from app.db import alembic_config
+
+    upgrade(db_url, "0006")
+    eng = make_engine(db_url)
+    with eng.begin() as c:
+        jid = _raw_traversal_job(c)
+        c.execute(sa.text("INSERT INTO \"user\" (name, token_hash, created_at) VALUES ('u', 'h', CURRENT_TIMESTAMP)"))
+        c.execute(
+            sa.text(
+                "INSERT INTO traversal (job_id, status, params, user_ids, stage_count, env_steps, created_at) "
+                "VALUES (:j, 'succeeded', '{}', '[1]', 0, 0, CURRENT_TIMESTAMP)"
+            ),
+            {"j": jid},
+        )
+        tid = c.execute(sa.text("SELECT max(id) FROM traversal")).scalar()
+        c.execute(
+            sa.text(
+                "INSERT INTO checkpoint (traversal_id, wake_index, stage, path, sha256, obs_dim, act_dim, created_at)"
+                " VALUES (:t, 0, 0, 'p', 's', 17, 6, CURRENT_TIMESTAMP)"
+            ),
+            {"t": tid},
+        )
+        ck = c.execute(sa.text("SELECT max(id) FROM checkpoint")).scalar()
+        uid = c.execute(sa.text('SELECT max(id) FROM "user"')).scalar()
+        c.execute(
+            sa.text(
+                "INSERT INTO assignment (user_id, checkpoint_id, traversal_id, competence, updated_at) "
+                "VALUES (:u, :c, :t, 0.5, CURRENT_TIMESTAMP)"
+            ),
+            {"u": uid, "c": ck, "t": tid},
+        )
+    upgrade(db_url, "0007")
+    with eng.connect() as c:
+        assert c.execute(sa.text("SELECT how, competence FROM assignment")).all() == [("traversal", 0.5)]
+    command.downgrade(alembic_config(db_url), "0006")
+    with eng.connect() as c:
+        assert c.execute(sa.text("SELECT competence FROM assignment")).scalars().all() == [0.5]
+        assert "how" not in {col["name"] for col in inspect(c).get_columns("assignment")}
+    upgrade(db_url)
+    eng.dispose()
+
+
+def test_a_short_lane_worker_claims_training_before_an_older_traversal_and_nothing_else(db_url):
+    """A person's own training never waits behind a traversal: a short-lane worker takes the training job
+    queued after a traversal job, and leaves the traversal (and a pool build) to a worker of any kind."""
+    from app.jobs import LANES
+    from app.models import JobKind
+
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        trav = enqueue(s, JobKind.traversal).id
+        build = enqueue(s, JobKind.pool_build).id
+        train = enqueue(s, JobKind.train_reward_models).id
+    assert claim(eng, "short-1", LANES["short"]) == train
+    assert claim(eng, "short-1", LANES["short"]) is None  # the rest are not its kind
+    assert claim(eng, "any-1", LANES["any"]) == trav
+    assert claim(eng, "any-1") == build
+    eng.dispose()
+
+
+def test_a_worker_of_an_unknown_lane_is_refused_before_it_starts(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "app.cli", "worker", "--lane", "fast"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "CURRIPO_DATA_DIR": str(tmp_path)},
+    )
+    assert r.returncode == 2 and "--lane" in r.stderr and "short" in r.stderr
+
+
 def test_two_workers_never_claim_one_job(db_url):
     upgrade(db_url)
     eng = make_engine(db_url)
@@ -425,7 +501,10 @@ def test_serve_restarts_its_sigkilled_worker_and_the_job_finishes_without_a_hand
 
         pid = until("the traversal to train", holder)
         h = health()
-        assert h is not None and h["worker"]["embedded_pids"] == [pid] and h["status"] == "ok", h
+        # serve's default: one general worker (it holds the traversal) and one of the short lane
+        assert h is not None and h["status"] == "ok", h
+        assert pid in h["worker"]["embedded_pids"] and len(h["worker"]["embedded_pids"]) == 2, h
+        assert h["worker"]["embedded_alive"] == {"any": 1, "short": 1}, h
         with open(f"/proc/{pid}/stat") as f:
             assert int(f.read().rsplit(")", 1)[1].split()[1]) == serve.pid  # serve's own child
         os.kill(pid, signal.SIGKILL)
@@ -433,16 +512,19 @@ def test_serve_restarts_its_sigkilled_worker_and_the_job_finishes_without_a_hand
         degraded = until(
             "/health to say degraded", lambda: (h := health()) is not None and h["status"] == "degraded" and h
         )
-        assert degraded["worker"]["embedded"] == "restarting" and degraded["worker"]["live"] is False, degraded
+        assert degraded["worker"]["embedded"] == "restarting", degraded
+        assert degraded["worker"]["embedded_alive"] == {"any": 0, "short": 1}, degraded
         assert degraded["worker"]["queued_jobs"] == 1, degraded  # given back at once, not after stale_s
-        assert "waiting and no live worker" in degraded["problems"][0]
+        # the short-lane worker lives, but it never runs a traversal: still degraded, and it says why
+        assert "waiting for a general worker and none lives" in degraded["problems"][0], degraded
         try:  # reaped: gone, not a zombie
             with open(f"/proc/{pid}/stat") as f:
                 assert f.read().rsplit(")", 1)[1].split()[0] != "Z", "the killed worker was left a zombie"
         except FileNotFoundError:
             pass
         back = until("/health ok again", lambda: (h := health()) is not None and h["status"] == "ok" and h)
-        assert back["worker"]["restarts"] == 1 and back["worker"]["embedded_pids"] not in ([], [pid]), back
+        assert back["worker"]["restarts"] == 1 and pid not in back["worker"]["embedded_pids"], back
+        assert back["worker"]["embedded_alive"] == {"any": 1, "short": 1}, back
 
         final = until(
             "the traversal to finish",

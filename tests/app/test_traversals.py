@@ -278,3 +278,53 @@ def test_a_traversals_progress_moves_within_its_first_stage(client):
     assert final["status"] == "succeeded", final  # and run here, by this worker
     within = [p for p, m in writes if "in this stage" in m]
     assert any(0 < p < 1 for p in within), (writes, final)
+
+
+def test_a_user_who_joins_after_a_traversal_is_served_from_its_wake_by_its_own_model(client):
+    """Onboarding: dan labels after the traversal over ann and bob finished; his first training serves him
+    at once (``how`` = onboarding) the checkpoint his own model rates best over the wake's stored probes,
+    recomputed here outside the service; ann's traversal assignment survives her retraining."""
+    from app.models import Assignment, RewardModel
+    from curripo_core.probes import stored_indices, wake_competence
+    from curripo_core.reward_bank import assemble_bank
+
+    ann, bob, dan = make_user(client, "ann"), make_user(client, "bob"), make_user(client, "dan")
+    label(client, dan[0], dan[1], 6, 2.0)  # labelled early, trained only after the traversal
+    for (uid, tok), target in ((ann, 0.0), (bob, 1.0)):
+        label(client, uid, tok, 8, target)
+    r = client.post("/reward-models/train", json={"user_ids": [ann[0], bob[0]]}, headers=auth(ADMIN))
+    assert r.status_code == 202
+    run_worker(client)
+    assert client.get(f"/users/{ann[0]}/policy", headers=auth(ann[1])).status_code == 404  # no traversal yet
+    r = client.post("/traversals", json={"params": TINY, "user_ids": [ann[0], bob[0]]}, headers=auth(ADMIN))
+    run_worker(client)
+    tid = r.json()["traversal_id"]
+    assert client.get(f"/users/{ann[0]}/policy", headers=auth(ann[1])).json()["how"] == "traversal"
+
+    label(client, dan[0], dan[1], 6, 2.0)
+    r = client.post("/reward-models/train", json={"user_ids": [dan[0], ann[0]]}, headers=auth(ADMIN))
+    run_worker(client)
+    job = client.get(f"/jobs/{r.json()['job_id']}", headers=auth(ADMIN)).json()
+    assert job["status"] == "succeeded" and set(job["result"]["onboarded"]) == {str(dan[0])}
+    pol = client.get(f"/users/{dan[0]}/policy", headers=auth(dan[1])).json()
+    assert pol["how"] == "onboarding" and pol["traversal_id"] == tid
+    with Session(client.app.state.engine) as s:
+        rm = s.exec(select(RewardModel).where(RewardModel.user_id == dan[0])).one()
+        cks = s.exec(
+            select(Checkpoint).where(Checkpoint.traversal_id == tid).order_by(col(Checkpoint.wake_index))
+        ).all()
+        ann_row = s.get(Assignment, ann[0])
+        assert ann_row is not None and ann_row.how == "traversal" and ann_row.traversal_id == tid
+    work = client.app.state.settings.artifacts / "traversals" / f"t{tid}"
+    assert stored_indices(work) == [c.wake_index for c in cks]
+    bank, stats = assemble_bank([(rm.bank_path, rm.bank_index)])
+    comp = wake_competence(bank, stats, work, [c.wake_index for c in cks])[:, 0]
+    assert pol["checkpoint_id"] == cks[int(np.argmax(comp))].id and pol["competence"] == pytest.approx(comp.max())
+    r = client.post(f"/users/{dan[0]}/act", json={"observation": [0.0] * pol["obs_dim"]}, headers=auth(dan[1]))
+    assert r.status_code == 200 and len(r.json()["action"]) == pol["act_dim"]
+
+    label(client, dan[0], dan[1], 4, 2.0)  # a later training re-onboards dan, still from the newest wake
+    client.post("/reward-models/train", json={"user_ids": [dan[0]]}, headers=auth(ADMIN))
+    run_worker(client)
+    again = client.get(f"/users/{dan[0]}/policy", headers=auth(dan[1])).json()
+    assert again["how"] == "onboarding" and again["traversal_id"] == tid

@@ -24,9 +24,12 @@ from sqlmodel import Session, col, select
 from starlette.concurrency import run_in_threadpool
 
 from ...db import writes_blocked
+from ...jobs import LANES
 from ...models import Job, utcnow
 from ...pool_state import PoolInfo
 from ..deps import CredDep, SessionRoute, refusals, resolve_caller
+
+SHORT_KINDS = [str(k) for k in LANES["short"] or ()]
 
 log = logging.getLogger("curripo.health")
 MAX_AGE_S = 1.0  # an older snapshot is not served: the request checks now instead
@@ -46,20 +49,21 @@ class HealthMonitor:
         st = self.app.state
         settings, sup = st.settings, st.workers
         t0 = time.perf_counter()
-        counts = {"queued": 0, "running": 0, "stale": 0}
+        counts = {"queued": 0, "running": 0, "stale": 0, "queued_general": 0}
         extra: dict = {}
         try:
             with Session(st.engine) as s:
                 cutoff = utcnow() - timedelta(seconds=settings.stale_s)
                 fresh = func.sum(case((col(Job.heartbeat_at) >= cutoff, 1), else_=0))
+                general = func.sum(case((col(Job.kind).in_(SHORT_KINDS), 0), else_=1))  # no short worker runs
                 rows = s.exec(
-                    select(Job.status, func.count(), fresh)
+                    select(Job.status, func.count(), fresh, general)
                     .where(col(Job.status).in_(("queued", "running")))
                     .group_by(Job.status)
                 ).all()
-                for status, n, n_fresh in rows:
+                for status, n, n_fresh, n_general in rows:
                     if status == "queued":
-                        counts["queued"] = int(n)
+                        counts["queued"], counts["queued_general"] = int(n), int(n_general or 0)
                     else:
                         counts["running"], counts["stale"] = int(n_fresh or 0), int(n) - int(n_fresh or 0)
                 info = st.pool.info(s)
@@ -85,6 +89,11 @@ class HealthMonitor:
             problems.append(f"the database: {db}")
         if waiting and not live:
             problems.append(f"{waiting} job(s) waiting and no live worker")
+        elif counts["queued_general"] and sup is not None and sup.slots("any") and not sup.alive("any"):
+            problems.append(
+                f"{counts['queued_general']} job(s) waiting for a general worker and none lives "
+                "(the short lane runs reward-model training only)"
+            )
         return {
             "status": "degraded" if problems else "ok",
             "problems": problems,
@@ -94,6 +103,7 @@ class HealthMonitor:
             "worker": {
                 "embedded": "external" if sup is None else sup.status(),
                 "embedded_pids": [] if sup is None else sup.pids(),
+                "embedded_alive": {} if sup is None else {lane: sup.alive(lane) for lane in LANES},
                 "restarts": 0 if sup is None else sup.restarts,
                 "live": live,
                 "running_jobs": counts["running"],

@@ -8,7 +8,7 @@ from sqlmodel import Session
 from starlette.concurrency import run_in_threadpool
 
 from ...crud import assigned
-from ...models import ActBody, ActionPublic, ActionsPublic, Assignment, Checkpoint, DbId, PolicyPublic, pk
+from ...models import ActBody, ActionPublic, ActionsPublic, AssignedBy, Assignment, Checkpoint, DbId, PolicyPublic, pk
 from ..act import ACT_PATH, cached_assignment, check_batch, remember_assignment
 from ..deps import BODY, ActorDep, CallerDep, SessionDep, SessionRoute, not_found, refusals, user_or_admin
 
@@ -17,13 +17,15 @@ router = APIRouter(tags=["policies"], route_class=SessionRoute)
 
 @router.get("/users/{user_id}/policy", response_model=PolicyPublic, responses=refusals(401, 404))
 def get_policy(user_id: DbId, session: SessionDep, caller: CallerDep) -> PolicyPublic:
-    """The user's served checkpoint (Eq. serve: its best over the wake of the last traversal it was in)."""
+    """The user's served checkpoint (Eq. serve: its best over the wake of the last traversal it was in, or, for
+    a user who joined after it, over that traversal's wake by the user's own model: ``how``)."""
     user_or_admin(caller, session, user_id)
     asg, ck = assigned(session, user_id)
     return PolicyPublic(
         checkpoint_id=pk(ck),
         competence=asg.competence,
         traversal_id=asg.traversal_id,
+        how=AssignedBy(asg.how),
         obs_dim=ck.obs_dim,
         act_dim=ck.act_dim,
     )
