@@ -139,7 +139,7 @@ def worker(
     )
 
 
-SIM_MAX_USERS, SIM_MAX_LABELS = 1000, 10_000
+SIM_MAX_USERS, SIM_MAX_LABELS, SIM_MAX_JOIN = 1000, 10_000, 100
 """what one ``curripo simulate`` may create: every user and every label is a row in the service's database."""
 
 
@@ -158,6 +158,11 @@ def simulate_cmd(
         None, help="users' target speeds: LO:HI (evenly spaced) or a comma list (default: sampled from --seed)"
     ),
     set_: list[str] = typer.Option([], "--set", help="traversal field=value (on_empty=closest, c_lo, ...), repeatable"),
+    join: str = typer.Option(
+        None,
+        help="after the traversal, users who join at these target speeds (a comma list), one at a time while a "
+        "second traversal runs: the seconds until each is served (onboarding), and its G against a fresh traversal",
+    ),
     admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
     out: Path = typer.Option(None, "--out", help="also write the result JSON to this file"),
     as_json: bool = typer.Option(False, "--json"),
@@ -182,6 +187,9 @@ def simulate_cmd(
         raise typer.Exit(2)
     try:
         tgt = None if targets is None else parse_targets(targets, users, get_task(task))
+        joining = None if join is None else parse_targets(join, len(join.split(",")), get_task(task))
+        if joining is not None and len(joining) > SIM_MAX_JOIN:
+            raise ValueError(f"--join takes at most {SIM_MAX_JOIN} users, got {len(joining)}")
         params = core_cli._parse_overrides(set_)
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -192,7 +200,9 @@ def simulate_cmd(
         params["stage_steps"] = stage_steps
     token = admin_token or get_settings().ensure_admin_token()[0]
     try:
-        res = simulate(url, token, task, users, feedback, labels, seed, budget or None, params, targets=tgt)
+        res = simulate(
+            url, token, task, users, feedback, labels, seed, budget or None, params, targets=tgt, join_targets=joining
+        )
     except (RuntimeError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
@@ -222,6 +232,13 @@ def simulate_cmd(
     if res.get("stop_detail"):
         warn = "WARNING: the traversal ran no stage; every user is served pi_0. " if res["stages"] == 0 else ""
         typer.echo(f"{warn}stop: {res['stop_detail']}")
+    for j in res.get("joined", {}).get("users", []):
+        o, f = j["onboarded"], j["fresh"]
+        typer.echo(
+            f"joined {j['user_id']:4d} target {j['target']:.2f}: served {j['seconds_to_act']:.1f} s after its last "
+            f"label ({o['how']}{', a traversal running' if j['traversal_running'] else ''}): G {o['G']:.3f} "
+            f"(velocity {o['velocity']:.2f}); a fresh traversal over everyone: G {f['G']:.3f} ({f['velocity']:.2f})"
+        )
     ag = res.get("agreement")
     if ag:
         typer.echo(

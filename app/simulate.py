@@ -25,6 +25,8 @@ from curripo_core.policy import load_checkpoint
 from curripo_core.tasks import Task, get_task
 from curripo_core.users import Population, label_pair, myopic_weights, sample_population, segment_returns
 
+ONBOARD_TIMEOUT_S = 600.0
+"""how long a joining user may wait for its onboarded policy before the run fails (loudly)."""
 CHOICE = {1.0: "a", 0.0: "b", 0.5: "equal"}  # label_pair: 1.0 = xi^1 better; we pass (b, a) so xi^1 = a
 
 
@@ -67,8 +69,11 @@ class Client:
         self.http = httpx.Client(base_url=url.rstrip("/"), timeout=timeout)
         self.admin = admin
 
+    def auth(self, token: str | None = None) -> dict:
+        return {"Authorization": f"Bearer {token or self.admin}"}
+
     def call(self, method: str, path: str, token: str | None = None, **kw):
-        r = self.http.request(method, path, headers={"Authorization": f"Bearer {token or self.admin}"}, **kw)
+        r = self.http.request(method, path, headers=self.auth(token), **kw)
         if r.status_code >= 400:
             raise RuntimeError(f"{method} {path} -> {r.status_code}: {r.text[:300]}")
         return r
@@ -106,13 +111,26 @@ def simulate(
     params: dict | None = None,
     episodes: int = 10,
     targets: list[float] | None = None,
+    join_targets: list[float] | None = None,
     log=lambda m: print(m, file=sys.stderr, flush=True),
 ) -> dict:
+    """With ``join_targets``: after the traversal, one user per target joins (while a second traversal over the
+    first users runs), labels as many pairs and trains alone; each one's seconds from its last label to an
+    ``/act`` answer from its onboarded checkpoint, that checkpoint's G, and the G a fresh traversal over
+    everyone then serves it (``joined`` in the result)."""
     t0 = time.perf_counter()
     t = get_task(task)
     if t.n_features > 1:
         raise ValueError("simulate samples 1-D populations; 2-D users need the pool's feasible region")
     pop = population(t, users, seed, targets)
+    if join_targets:
+        extra = population(t, len(join_targets), seed, join_targets)
+        pop = Population(
+            targets=np.concatenate([pop.targets, extra.targets]),
+            eta=np.concatenate([pop.eta, extra.eta]),
+            b=np.concatenate([pop.b, extra.b]),
+            task=pop.task,
+        )
     p = dict(params or {})
     if budget:
         p["budget_steps"] = int(budget)
@@ -135,16 +153,12 @@ def simulate(
             seg_cache[sid] = np.asarray(c.call("GET", f"/segments/{sid}", token).json()["features"], dtype=np.float64)
         return seg_cache[sid]
 
-    ids, tokens = [], []
-    for u in range(users):
+    def join(u: int, name: str) -> tuple[int, str, float]:
+        """Scripted user ``u`` of ``pop`` created and labelling ``labels`` pairs: (id, token, monotonic time of
+        its last label's answer)."""
         profile = {"target": pop.targets[u].tolist(), "eta": pop.eta[u].tolist(), "bandwidth": float(pop.b[u])}
-        r = c.call(
-            "POST",
-            "/users",
-            json={"name": f"scripted-{seed}-{u} (target {pop.targets[u, 0]:.2f})", "scripted": profile},
-        ).json()
-        ids.append(r["id"])
-        tokens.append(r["token"])
+        r = c.call("POST", "/users", json={"name": f"{name} (target {pop.targets[u, 0]:.2f})", "scripted": profile})
+        r = r.json()
         queries = [c.call("GET", f"/users/{r['id']}/queries/next", r["token"]).json() for _ in range(labels)]
         rbar = None
         if feedback == "noisy":  # the teacher's mean myopic return over the segments it was shown
@@ -159,35 +173,85 @@ def simulate(
         for i in range(0, len(items), 200):
             c.call("POST", f"/users/{r['id']}/preferences", r["token"], json={"items": items[i : i + 200]})
         log(f"user {r['id']}: target {pop.targets[u, 0]:.2f}, {labels} labels")  # the service's id, as the table
-    job = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
-    c.wait_job(job, "reward models", log)
-    r = c.call("POST", "/traversals", json={"params": p, "user_ids": ids}).json()  # its own users alone
-    c.wait_job(r["job_id"], "traversal", log)
-    trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()
-    agree = trav.get("agreement") or {}  # the service's policy-level agreement (its own G per checkpoint)
-    G = np.zeros(users)
-    served = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for u, (uid, tok) in enumerate(zip(ids, tokens)):
+        return r["id"], r["token"], time.monotonic()
+
+    def served(cols: list[int], ids: list[int], tokens: list[str], agree: dict, tmp: str) -> list[dict]:
+        """Each user's served checkpoint, downloaded and driven: its G by the user's own ground truth."""
+        out = []
+        for u, uid, tok in zip(cols, ids, tokens):
             pol = c.call("GET", f"/users/{uid}/policy", tok).json()
             path = Path(tmp) / f"{pol['checkpoint_id']}.safetensors"
             if not path.exists():
                 path.write_bytes(c.call("GET", f"/checkpoints/{pol['checkpoint_id']}/weights", tok).content)
             policy, _ = load_checkpoint(path)
             g, _, info = evaluate_policy(t, policy, pop.select(u), episodes=episodes, seed=seed * 31 + u)
-            G[u] = g[0]
-            served.append(
+            out.append(
                 {
                     "user_id": uid,
                     "target": float(pop.targets[u, 0]),
                     "checkpoint_id": pol["checkpoint_id"],
+                    "how": pol["how"],
                     "competence": pol["competence"],
-                    "G": float(G[u]),
+                    "G": float(g[0]),
                     "velocity": info["mean_velocity"],
                     "rho": agree.get("per_user", {}).get(str(uid)),
                     "serve_regret": agree.get("serve_regret", {}).get(str(uid)),
                 }
             )
+        return out
+
+    def onboarding(ids: list[int], tmp: str) -> dict:
+        assert join_targets is not None
+        load = c.call("POST", "/traversals", json={"params": p, "user_ids": ids}).json()  # runs meanwhile
+        new_ids, new_tokens, rows = [], [], []
+        for j in range(len(join_targets)):
+            uid, tok, t_last = join(users + j, f"joined-{seed}-{j}")
+            c.call("POST", "/reward-models/train", json={"user_ids": [uid]})
+            while (r := c.http.get(f"/users/{uid}/policy", headers=c.auth(tok))).status_code == 404:
+                if time.monotonic() - t_last > ONBOARD_TIMEOUT_S:
+                    raise RuntimeError(f"user {uid} was not served within {ONBOARD_TIMEOUT_S:.0f} s of its last label")
+                time.sleep(0.2)
+            if r.status_code != 200:
+                raise RuntimeError(f"GET /users/{uid}/policy -> {r.status_code}: {r.text[:300]}")
+            c.call("POST", f"/users/{uid}/act", tok, json={"observation": [0.0] * r.json()["obs_dim"]})
+            seconds = time.monotonic() - t_last
+            running = c.call("GET", f"/jobs/{load['job_id']}").json()["status"] == "running"
+            log(f"user {uid} joined: served ({r.json()['how']}) {seconds:.1f} s after its last label")
+            rows.append({"seconds_to_act": round(seconds, 2), "traversal_running": running})
+            new_ids.append(uid)
+            new_tokens.append(tok)
+        # it was there to be running while users joined; its wake is not measured (409: it finished already)
+        if (r := c.http.post(f"/jobs/{load['job_id']}/cancel", headers=c.auth())).status_code not in (200, 409):
+            raise RuntimeError(f"POST /jobs/{load['job_id']}/cancel -> {r.status_code}: {r.text[:300]}")
+        cols = [users + j for j in range(len(join_targets))]
+        onboarded = served(cols, new_ids, new_tokens, {}, tmp)
+        fresh = c.call("POST", "/traversals", json={"params": p, "user_ids": ids + new_ids}).json()
+        c.wait_job(fresh["job_id"], "a fresh traversal over everyone", log)
+        again = served(cols, new_ids, new_tokens, {}, tmp)
+        for row, o, f in zip(rows, onboarded, again):
+            row.update(
+                user_id=o["user_id"],
+                target=o["target"],
+                onboarded={k: o[k] for k in ("checkpoint_id", "how", "competence", "G", "velocity")},
+                fresh={k: f[k] for k in ("checkpoint_id", "how", "competence", "G", "velocity")},
+            )
+        return {"load_traversal_id": load["traversal_id"], "fresh_traversal_id": fresh["traversal_id"], "users": rows}
+
+    ids, tokens = [], []
+    for u in range(users):
+        uid, tok, _ = join(u, f"scripted-{seed}-{u}")
+        ids.append(uid)
+        tokens.append(tok)
+    job = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
+    c.wait_job(job, "reward models", log)
+    r = c.call("POST", "/traversals", json={"params": p, "user_ids": ids}).json()  # its own users alone
+    c.wait_job(r["job_id"], "traversal", log)
+    trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()
+    agree = trav.get("agreement") or {}  # the service's policy-level agreement (its own G per checkpoint)
+    with tempfile.TemporaryDirectory() as tmp:
+        per_user = served(list(range(users)), ids, tokens, agree, tmp)
+        joined = None if not join_targets else onboarding(ids, tmp)
+    G = np.array([x["G"] for x in per_user])
     return {
         "task": task,
         "users": users,
@@ -199,7 +263,8 @@ def simulate(
         "stop_detail": trav.get("stop_detail"),
         "stages": trav["stage_count"],
         "env_steps": trav["env_steps"],
-        "per_user": served,
+        "per_user": per_user,
         "agreement": trav.get("agreement"),
+        **({} if joined is None else {"joined": joined}),
         "wall_time_s": round(time.perf_counter() - t0, 1),
     }

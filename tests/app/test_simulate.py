@@ -63,6 +63,9 @@ def test_given_targets_get_the_tasks_tolerance_and_bandwidth_like_sampled_users(
         (["--labels", "10001"], "--labels in [2, 10000]"),
         (["--seed", "-1"], "--seed in [0, 2^31)"),
         (["--set", "c_lo"], "--set wants field=value"),
+        (["--join", "9.5"], "outside hc-1d's user range"),
+        (["--join", "1,fast"], "comma-separated"),
+        (["--join", ",".join(["1"] * 101)], "--join takes at most 100"),
     ],
 )
 def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_path, args, words):
@@ -80,26 +83,31 @@ def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_p
 
 def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
     """The command itself (a subprocess, as a person runs it) against a live service: users at the given
-    targets, a traversal that ran stages, each served checkpoint measured; the JSON written to --out."""
+    targets, a traversal that ran stages, each served checkpoint measured; the JSON written to --out. A user
+    who joins afterwards (--join) is served by onboarding, then by a fresh traversal over everyone."""
     app = create_app(make_settings(f"sqlite:///{tmp_path / 'sim.db'}", data_dir, tmp_path / "artifacts"))
     st = app.state.settings
     stop = threading.Event()
-    worker = threading.Thread(
-        target=work_loop,
-        args=(app.state.engine, Executors(st, app.state.engine, PoolState(st)).table()),
-        kwargs={"stop": stop, "poll_s": 0.05},
-        daemon=True,
-    )
+    workers = [  # serve's two lanes: one worker of any kind, one for training alone
+        threading.Thread(
+            target=work_loop,
+            args=(app.state.engine, Executors(st, app.state.engine, PoolState(st)).table()),
+            kwargs={"stop": stop, "poll_s": 0.05, "lane": lane},
+            daemon=True,
+        )
+        for lane in ("any", "short")
+    ]
     sets = [a for k, v in TINY.items() if k not in ("budget_steps", "stage_steps") for a in ("--set", f"{k}={v}")]
     out = tmp_path / "results" / "sim.json"
     with live_server(app) as port:
-        worker.start()
+        for w in workers:
+            w.start()
         try:
             r = subprocess.run(
                 [sys.executable, "-m", "app.cli", "simulate", "--url", f"http://127.0.0.1:{port}"]
                 + ["--users", "2", "--labels", "10", "--targets", "0.3,1.2", "--admin-token", ADMIN]
                 + ["--budget", str(TINY["budget_steps"]), "--stage-steps", str(TINY["stage_steps"]), *sets]
-                + ["--out", str(out)],
+                + ["--join", "0.8", "--out", str(out)],
                 capture_output=True,
                 text=True,
                 timeout=300,
@@ -107,7 +115,8 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
             )
         finally:
             stop.set()
-            worker.join(60)
+            for w in workers:
+                w.join(60)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
     assert [u["target"] for u in res["per_user"]] == [0.3, 1.2]
@@ -116,6 +125,11 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
     assert np.all((G >= 0) & (G <= 1)) and res["W_util"] == pytest.approx(G.mean())
     assert all(np.isfinite(u["velocity"]) for u in res["per_user"]) and res["stop_detail"]
     assert "target 0.30" in r.stdout and "target 1.20" in r.stdout and "velocity" in r.stdout
+    (j,) = res["joined"]["users"]
+    assert j["target"] == 0.8 and j["onboarded"]["how"] == "onboarding" and j["fresh"]["how"] == "traversal"
+    assert j["seconds_to_act"] > 0 and 0 <= j["onboarded"]["G"] <= 1 and 0 <= j["fresh"]["G"] <= 1
+    assert j["user_id"] not in [u["user_id"] for u in res["per_user"]]
+    assert "joined" in r.stdout and "fresh traversal over everyone" in r.stdout
 
 
 @pytest.mark.parametrize("params", [{"c_low": 0.5}, {"c_lo": 1.5}, {"on_empty": "wait"}])
