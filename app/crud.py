@@ -3,10 +3,14 @@ public shape, drawing a query, storing answers, a user's served checkpoint."""
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
 from fastapi import HTTPException, Request, status
-from sqlalchemy import func
+from sqlalchemy import delete, func
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import aliased
 from sqlmodel import Session, col, select
 
 from .models import (
@@ -20,8 +24,10 @@ from .models import (
     RewardModel,
     RewardModelPublic,
     ScriptedProfile,
+    Segment,
     User,
     UserPublic,
+    as_utc,
     pk,
 )
 
@@ -142,6 +148,66 @@ def store_answers(session: Session, user_id: int, items: list[PreferenceItem]) -
     raise HTTPException(
         status.HTTP_409_CONFLICT, "the queries of this request keep being answered concurrently; fetch and retry"
     )
+
+
+def undo_last(session: Session, user_id: int) -> tuple[PairQuery, Preference, bool]:
+    """Remove the user's latest answer (its query stays, unanswered, so it is the next pair asked again):
+    (its query, the removed answer, whether the user's newest reward model was trained with it). A model
+    keeps what it learned from an undone answer until the user's next training, which leaves it out.
+    Nothing to undo: 409. Two undos at once remove two answers, each its own latest at that moment."""
+    for _ in range(STORE_ATTEMPTS):
+        row = session.exec(
+            select(Preference, PairQuery)
+            .join(PairQuery, col(PairQuery.id) == Preference.query_id)
+            .where(col(Preference.user_id) == user_id)
+            .order_by(col(Preference.id).desc())
+            .limit(1)
+        ).first()
+        if row is None:
+            raise HTTPException(status.HTTP_409_CONFLICT, f"user {user_id} has no answer to undo")
+        pref, q = row
+        rm = session.exec(
+            select(RewardModel).where(col(RewardModel.user_id) == user_id).order_by(col(RewardModel.version).desc())
+        ).first()
+        trained_on = rm is not None and as_utc(rm.created_at) >= as_utc(pref.created_at)
+        session.expunge(pref)
+        removed = session.execute(delete(Preference).where(col(Preference.id) == pref.id))
+        session.commit()
+        if cast(CursorResult[Any], removed).rowcount == 1:
+            return q, pref, trained_on
+        # a concurrent undo removed this one first: read the latest again
+    raise HTTPException(status.HTTP_409_CONFLICT, "this user's answers keep being undone concurrently; retry")
+
+
+def export_jsonl(session: Session, user_id: int) -> str:
+    """Every answer of the user, oldest first, one JSON object a line: query id, choice ('a' = the first
+    segment), time, the segment ids and, for each, its pool key and index in that pool."""
+    import json
+
+    sa, sb = aliased(Segment), aliased(Segment)
+    rows = session.exec(
+        select(Preference, PairQuery, sa, sb)
+        .join(PairQuery, col(PairQuery.id) == Preference.query_id)
+        .join(sa, col(sa.id) == PairQuery.seg_a)
+        .join(sb, col(sb.id) == PairQuery.seg_b)
+        .where(col(Preference.user_id) == user_id)
+        .order_by(col(Preference.id))
+    ).all()
+    lines = [
+        json.dumps(
+            {
+                "query_id": q.id,
+                "choice": p.choice,
+                "created_at": as_utc(p.created_at).isoformat(),
+                "segments": [q.seg_a, q.seg_b],
+                "task": a.task,
+                "pool_key": [a.pool_key, b.pool_key],
+                "pool_index": [a.pool_index, b.pool_index],
+            }
+        )
+        for p, q, a, b in rows
+    ]
+    return "".join(line + "\n" for line in lines)
 
 
 def assigned(session: Session, user_id: int) -> tuple[Assignment, Checkpoint]:

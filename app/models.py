@@ -400,6 +400,20 @@ class PreferencePublic(BaseModel):
     created_at: UtcDateTime
 
 
+class UndonePublic(BaseModel):
+    """The answer an undo removed; its pair is the next one asked again."""
+
+    query_id: int
+    segments: list[int] = PField(description="the pair's segment ids [a, b]")
+    choice: Choice
+    created_at: UtcDateTime
+    trained_on: bool
+    """whether the user's newest reward model was trained with this answer: that model keeps what it learned
+    from it until the user's next training, which leaves it out."""
+    label_count: int
+    """the user's answers that train (all but skip), after the undo."""
+
+
 class SegmentPublic(BaseModel):
     id: int
     task: str
@@ -661,6 +675,12 @@ class PageStatus(BaseModel):
     answered: int
     reward_model: PageRewardModel | None
     policy: PagePolicy | None
+
+
+class PageUndone(PageStatus):
+    """The status after an undo, and what it removed (its pair is the next one shown again)."""
+
+    undone: UndonePublic
 
 
 class PageCamera(BaseModel):

@@ -22,7 +22,7 @@ from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from sqlmodel import Session, col, select
 
 from ..api.deps import BODY, AdminDep, SessionDep, SessionRoute, hash_token, refusals
-from ..crud import draw_query, store_answers, user_public
+from ..crud import draw_query, label_count, store_answers, undo_last, user_public
 from ..models import (
     AnswerBody,
     DbId,
@@ -32,6 +32,7 @@ from ..models import (
     LabelSessionPublic,
     PageQuery,
     PageStatus,
+    PageUndone,
     PairQuery,
     Preference,
     PreferenceItem,
@@ -201,6 +202,23 @@ def page_answer(body: AnswerBody, session: SessionDep, user: LabelUser) -> dict:
     cookie is SameSite=Strict besides."""
     store_answers(session, _uid(user), [PreferenceItem(query_id=body.query_id, choice=body.choice)])
     return _status(session, user)
+
+
+@router.post("/label/api/undo", response_model=PageUndone, responses=refusals(401, 409))
+def page_undo(session: SessionDep, user: LabelUser) -> dict:
+    """Undo the person's latest answer (``u`` on the page): the answer is removed and its pair is the next
+    one shown (the oldest unanswered). Nothing to undo: 409."""
+    uid = _uid(user)
+    q, pref, trained_on = undo_last(session, uid)
+    undone = {
+        "query_id": q.id,
+        "segments": [q.seg_a, q.seg_b],
+        "choice": pref.choice,
+        "created_at": pref.created_at,
+        "trained_on": trained_on,
+        "label_count": label_count(session, uid),
+    }
+    return {**_status(session, user), "undone": undone}
 
 
 @router.get(

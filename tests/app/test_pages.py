@@ -246,6 +246,11 @@ def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
         page.keyboard.press("ArrowRight")  # the keyboard works as the buttons do
         page.wait_for_function(f"() => document.body.dataset.queryId !== '{nxt}'")
         assert prefs(live, uid) == [(qid, "a"), (nxt, "b")]
+        page.keyboard.press("u")  # undo: the last answer is gone and its pair is shown again
+        page.wait_for_function(f"() => document.body.dataset.undone === '{nxt}'")
+        page.wait_for_function(f"() => document.body.dataset.queryId === '{nxt}'")
+        assert prefs(live, uid) == [(qid, "a")] and "shown again" in page.inner_text("#notice")
+        page.wait_for_function("() => document.getElementById('answered').textContent === 'answered: 1'")
     finally:
         ctx.close()
 
@@ -337,6 +342,13 @@ def test_label_api_unhappy_paths(live):
     assert sa.post("/label/api/answer", json={"query_id": qa, "choice": "equal"}).status_code == 201
     assert sa.post("/label/api/answer", json={"query_id": qa, "choice": "a"}).status_code == 409
     assert prefs(live, ua) == [(qa, "equal")]
+    # undo: only one's own latest answer; nothing to undo is a 409; the undone pair is the next one shown
+    assert httpx.post(live.url + "/label/api/undo").status_code == 401
+    r = sb.post("/label/api/undo")
+    assert r.status_code == 409 and "no answer to undo" in r.json()["detail"]
+    r = sa.post("/label/api/undo")
+    assert r.status_code == 200 and r.json()["undone"]["query_id"] == qa and r.json()["answered"] == 0, r.text
+    assert prefs(live, ua) == [] and sa.get("/label/api/next").json()["query_id"] == qa
     sa.close()
     sb.close()
 

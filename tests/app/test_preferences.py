@@ -270,3 +270,73 @@ def test_the_label_page_asks_the_operators_question_and_names_the_next_pair_ahea
         )
     with pytest.raises(pydantic.ValidationError):
         type(settings)(**{**settings.model_dump(), "label_instruction": "two\nlines"})
+
+
+def _answer(client, uid, tok, choice="a") -> dict:
+    q = next_query(client, uid, tok)
+    r = client.post(f"/users/{uid}/preferences", json={"query_id": q["query_id"], "choice": choice}, headers=auth(tok))
+    assert r.status_code == 201, r.text
+    return q
+
+
+def test_undo_removes_the_latest_answer_only_and_its_pair_can_be_answered_again(client):
+    uid, tok = make_user(client)
+    first, last = _answer(client, uid, tok, "a"), _answer(client, uid, tok, "b")
+    r = client.delete(f"/users/{uid}/preferences/last", headers=auth(tok))
+    assert r.status_code == 200, r.text
+    u = r.json()
+    assert u["query_id"] == last["query_id"] and u["choice"] == "b" and u["segments"] == last["segments"]
+    assert u["label_count"] == 1 and u["trained_on"] is False
+    left = client.get(f"/users/{uid}/preferences", headers=auth(tok)).json()
+    assert [p["query_id"] for p in left] == [first["query_id"]]
+    # the undone query is unanswered again: a different answer now stores (it was a 409 before the undo)
+    r = client.post(f"/users/{uid}/preferences", json={"query_id": last["query_id"], "choice": "a"}, headers=auth(tok))
+    assert r.status_code == 201 and r.json()["label_count"] == 2
+
+
+def test_undo_with_nothing_to_undo_or_by_anyone_else_is_refused_and_removes_nothing(client):
+    (a, ta), (b, tb) = make_user(client, "a"), make_user(client, "b")
+    assert client.delete(f"/users/{a}/preferences/last", headers=auth(ta)).status_code == 409  # nothing yet
+    _answer(client, a, ta)
+    before = count(client, Preference)
+    for headers, status in ((auth(tb), 404), (auth(ADMIN), 403), (auth("not-a-real-token"), 401), ({}, 401)):
+        assert client.delete(f"/users/{a}/preferences/last", headers=headers).status_code == status
+    assert client.delete("/users/0/preferences/last", headers=auth(ta)).status_code == 422
+    assert client.delete(f"/users/{a}/preferences/last", headers=auth(ta)).status_code == 200
+    assert count(client, Preference) == before - 1
+    r = client.delete(f"/users/{a}/preferences/last", headers=auth(ta))
+    assert r.status_code == 409 and "no answer to undo" in r.json()["detail"]
+
+
+def test_undo_says_whether_the_newest_model_was_trained_with_the_answer(client):
+    from conftest import label, run_worker
+
+    uid, tok = make_user(client)
+    label(client, uid, tok, 8, 1.0)
+    assert client.post("/reward-models/train", json={"user_ids": [uid]}, headers=auth(ADMIN)).status_code == 202
+    run_worker(client)
+    _answer(client, uid, tok)  # after the training
+    assert client.delete(f"/users/{uid}/preferences/last", headers=auth(tok)).json()["trained_on"] is False
+    assert client.delete(f"/users/{uid}/preferences/last", headers=auth(tok)).json()["trained_on"] is True
+
+
+def test_the_jsonl_export_holds_every_answer_with_its_segments_pool_key_and_indices(client):
+    import json
+
+    uid, tok = make_user(client)
+    asked = [_answer(client, uid, tok, c) for c in ("a", "b", "equal", "skip")] + [_answer(client, uid, tok)]
+    r = client.get(f"/users/{uid}/preferences?format=jsonl&limit=2", headers=auth(tok))  # limit: json pages only
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/x-ndjson")
+    rows = [json.loads(line) for line in r.text.splitlines()]
+    assert [x["query_id"] for x in rows] == [q["query_id"] for q in asked]
+    assert [x["choice"] for x in rows] == ["a", "b", "equal", "skip", "a"]
+    key = client.app.state.pool.key
+    with Session(client.app.state.engine) as s:
+        for x in rows:
+            segs = [s.get(Segment, i) for i in x["segments"]]
+            assert x["pool_key"] == [key, key] and x["pool_index"] == [g.pool_index for g in segs if g is not None]
+            assert x["task"] == "hc-1d" and x["created_at"].endswith("+00:00")
+    assert client.get(f"/users/{uid}/preferences?format=jsonl", headers=auth(ADMIN)).text == r.text
+    assert client.get(f"/users/{uid}/preferences?format=csv", headers=auth(tok)).status_code == 422
+    (other, otok) = make_user(client, "other")
+    assert client.get(f"/users/{uid}/preferences?format=jsonl", headers=auth(otok)).status_code == 404

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import secrets
+from typing import Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from sqlmodel import col, select
 
 from curripo_core.tasks import get_task
 
-from ...crud import draw_query, label_count, store_answers, user_public
+from ...crud import draw_query, export_jsonl, label_count, store_answers, undo_last, user_public
 from ...models import (
     DbId,
     DbOffset,
@@ -19,6 +20,7 @@ from ...models import (
     PreferencePublic,
     PreferencesStored,
     QueryPublic,
+    UndonePublic,
     User,
     UserCreate,
     UserCreated,
@@ -112,16 +114,53 @@ def post_preferences(
     return PreferencesStored(stored=new, already=already, label_count=label_count(session, user_id))
 
 
-@router.get("/users/{user_id}/preferences", response_model=list[PreferencePublic], responses=refusals(401, 404))
+@router.delete("/users/{user_id}/preferences/last", response_model=UndonePublic, responses=refusals(401, 403, 404, 409))
+def undo_preference(user_id: DbId, session: SessionDep, caller: CallerDep) -> UndonePublic:
+    """Undo the user's latest answer (the user itself): it no longer trains, and its pair is the next one
+    asked again. A model already trained with it keeps what it learned until the user's next training
+    (``trained_on`` says whether it was). Nothing to undo: 409."""
+    self_only(caller, user_id)
+    q, pref, trained_on = undo_last(session, user_id)
+    return UndonePublic(
+        query_id=pk(q),
+        segments=[q.seg_a, q.seg_b],
+        choice=pref.choice,  # type: ignore[arg-type]  # stored by the Choice-checked API only
+        created_at=pref.created_at,
+        trained_on=trained_on,
+        label_count=label_count(session, user_id),
+    )
+
+
+EXPORT_MEDIA = "application/x-ndjson"
+
+
+@router.get(
+    "/users/{user_id}/preferences",
+    response_model=list[PreferencePublic],
+    responses={
+        200: {
+            "content": {EXPORT_MEDIA: {"schema": {"type": "string"}}},
+            "description": "with format=jsonl: every answer, one JSON object a line",
+        },
+        **refusals(401, 404),
+    },
+)
 def list_preferences(
     user_id: DbId,
     session: SessionDep,
     caller: CallerDep,
     limit: int = Query(100, ge=1, le=1000),
     offset: DbOffset = 0,
-) -> list[PreferencePublic]:
-    """This user's answers, oldest first (that user or admin): query, its two segments [a, b], the choice."""
+    format: Literal["json", "jsonl"] = Query(
+        "json", description="json: a page (limit, offset); jsonl: the export of every answer, a line each"
+    ),
+) -> list[PreferencePublic] | Response:
+    """This user's answers, oldest first (that user or admin): query, its two segments [a, b], the choice.
+    ``format=jsonl`` exports all of them (limit and offset do not apply), each line with the segments'
+    pool key and their indices in that pool, so the labels can be read without this service."""
     user_or_admin(caller, session, user_id)
+    if format == "jsonl":
+        return Response(export_jsonl(session, user_id), media_type=EXPORT_MEDIA)
     rows = session.exec(
         select(Preference, PairQuery)
         .join(PairQuery, col(PairQuery.id) == Preference.query_id)
