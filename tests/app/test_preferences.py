@@ -295,7 +295,7 @@ def test_undo_removes_the_latest_answer_only_and_its_pair_can_be_answered_again(
 
 
 def test_undo_with_nothing_to_undo_or_by_anyone_else_is_refused_and_removes_nothing(client):
-    (a, ta), (b, tb) = make_user(client, "a"), make_user(client, "b")
+    (a, ta), (_, tb) = make_user(client, "a"), make_user(client, "b")
     assert client.delete(f"/users/{a}/preferences/last", headers=auth(ta)).status_code == 409  # nothing yet
     _answer(client, a, ta)
     before = count(client, Preference)
@@ -338,5 +338,5 @@ def test_the_jsonl_export_holds_every_answer_with_its_segments_pool_key_and_indi
             assert x["task"] == "hc-1d" and x["created_at"].endswith("+00:00")
     assert client.get(f"/users/{uid}/preferences?format=jsonl", headers=auth(ADMIN)).text == r.text
     assert client.get(f"/users/{uid}/preferences?format=csv", headers=auth(tok)).status_code == 422
-    (other, otok) = make_user(client, "other")
+    _, otok = make_user(client, "other")
     assert client.get(f"/users/{uid}/preferences?format=jsonl", headers=auth(otok)).status_code == 404
