@@ -677,6 +677,14 @@ class PageStatus(BaseModel):
     policy: PagePolicy | None
 
 
+class PageRobot(PageStatus):
+    """The "my robot" view: the person's served robot beside the pool segment their own model rates best."""
+
+    checkpoint_id: int
+    how: AssignedBy
+    scene_url: str
+
+
 class PageUndone(PageStatus):
     """The status after an undo, and what it removed (its pair is the next one shown again)."""
 

@@ -17,20 +17,24 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, Cookie, Depends, HTTPException, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from sqlmodel import Session, col, select
 
 from ..api.deps import BODY, AdminDep, SessionDep, SessionRoute, hash_token, refusals
-from ..crud import draw_query, label_count, store_answers, undo_last, user_public
+from ..crud import draw_query, label_count, latest_reward_models, store_answers, undo_last, user_public
 from ..models import (
     AnswerBody,
+    Assignment,
+    Checkpoint,
     DbId,
     LabelLink,
     LabelLinkPublic,
     LabelSession,
     LabelSessionPublic,
     PageQuery,
+    PageRobot,
     PageStatus,
     PageUndone,
     PairQuery,
@@ -248,6 +252,82 @@ def page_scene(query_id: DbId, request: Request, session: SessionDep, user: Labe
     qa, qb = (pool.segments.qpos[s.pool_index] for s in segs)
     session.close()  # its connection back to the pool before the render waits on the renderer's lock
     path = state.scenes.pair(pool.task, f"{segs[0].pool_key}/{segs[0].pool_index}-{segs[1].pool_index}", qa, qb)
+    return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
+
+
+ROBOT_WARMUP_SEGMENTS = 3
+"""Segments the served robot runs from its reset before the stretch the "my robot" view replays (past the start)."""
+
+
+def robot_stretch(task, ck_path: str, segment_len: int) -> tuple[np.ndarray, float]:
+    """The qpos of one segment of the checkpoint's deterministic gait after ``ROBOT_WARMUP_SEGMENTS`` (L, nq),
+    and its mean velocity. Seeded: the same checkpoint always replays the same stretch."""
+    from curripo_core.policy import load_checkpoint
+    from curripo_core.pool import collect_segments
+
+    policy, _ = load_checkpoint(ck_path)
+    segs = collect_segments(
+        task, policy, (ROBOT_WARMUP_SEGMENTS + 1) * segment_len, 0, segment_len, n_envs=1, deterministic=True
+    )
+    if len(segs) == 0 or segs.qpos is None:
+        raise HTTPException(409, "your robot falls before it has run one segment; there is nothing to replay")
+    last = len(segs) - 1
+    return segs.qpos[last], float(segs.features[last, :, 0].mean())
+
+
+@router.get("/label/api/robot", response_model=PageRobot, responses=refusals(401, 404))
+def page_robot(session: SessionDep, user: LabelUser) -> dict:
+    """Where the "my robot" view's scene is: the person's served robot (left lane) beside the pool segment
+    their own newest reward model rates best (right lane). 404 while no robot is served to them."""
+    uid = _uid(user)
+    asg = session.get(Assignment, uid)
+    rm = latest_reward_models(session, [uid]).get(uid)
+    if asg is None or rm is None:
+        raise HTTPException(404, "no robot is served to you yet: it comes once your answers have trained a model")
+    return {
+        "checkpoint_id": asg.checkpoint_id,
+        "how": asg.how,
+        "scene_url": f"/label/robots/{asg.checkpoint_id}.viser",
+        **_status(session, user),
+    }
+
+
+@router.get(
+    "/label/robots/{checkpoint_id}.viser",
+    response_class=FileResponse,
+    responses={
+        200: {
+            "description": "The served robot beside the best-rated pool segment",
+            "content": {"application/octet-stream": {}},
+        },
+        **refusals(401, 404, 409, 503),
+    },
+)
+def robot_scene(checkpoint_id: DbId, request: Request, session: SessionDep, user: LabelUser) -> FileResponse:
+    """The "my robot" recording: the person's served checkpoint (only their own; another id reads as unknown)
+    replayed for one segment of its gait, beside the pool segment their newest model rates best. Rendered on
+    the first request and cached per (checkpoint, reward model); a plain def, in the thread pool."""
+    uid = _uid(user)
+    asg = session.get(Assignment, uid)
+    ck = session.get(Checkpoint, checkpoint_id)
+    rm = latest_reward_models(session, [uid]).get(uid)
+    if asg is None or ck is None or asg.checkpoint_id != checkpoint_id or rm is None:
+        raise HTTPException(404, f"checkpoint {checkpoint_id} is not your robot")
+    state = request.app.state
+    pool = state.pool.get()
+    if pool is None or pool.segments.qpos is None:
+        raise HTTPException(503, "the behaviour pool is not loaded yet")
+    ck_path, bank_path, bank_index, rm_id = ck.path, rm.bank_path, rm.bank_index, rm.id
+    session.close()  # its connection back to the pool before the rollout and the render
+    key = f"robot-{checkpoint_id}-rm{rm_id}"
+    path = state.scenes.path_of(key)
+    if not path.exists():  # (the renderer checks again under its lock: two first requests record once)
+        from curripo_core.reward_bank import assemble_bank
+
+        bank, _ = assemble_bank([(bank_path, bank_index)])
+        best = int(np.argmax(bank.segment_scores(pool.segments.obs, pool.segments.act)[0]))
+        mine, _ = robot_stretch(pool.task, ck_path, pool.segments.length)
+        path = state.scenes.pair(pool.task, key, mine, pool.segments.qpos[best])
     return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
 
 

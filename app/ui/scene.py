@@ -368,8 +368,12 @@ class SceneRenderer:
             self._models[task.name] = load_model(task.env)
         return self._models[task.name]
 
+    def path_of(self, key: str) -> Path:
+        """Where the recording of ``key`` is (or will be) cached."""
+        return self.cache_dir / f"v{LAYOUT}" / f"{key}.viser"
+
     def pair(self, task, key: str, qpos_a: np.ndarray, qpos_b: np.ndarray) -> Path:
-        path = self.cache_dir / f"v{LAYOUT}" / f"{key}.viser"
+        path = self.path_of(key)
         if path.exists():
             return path
         with self.lock:
