@@ -190,6 +190,8 @@ def simulate_cmd(
         joining = None if join is None else parse_targets(join, len(join.split(",")), get_task(task))
         if joining is not None and len(joining) > SIM_MAX_JOIN:
             raise ValueError(f"--join takes at most {SIM_MAX_JOIN} users, got {len(joining)}")
+        if joining is not None and users + len(joining) > SIM_MAX_USERS:
+            raise ValueError(f"--users and --join together create at most {SIM_MAX_USERS} users")
         params = core_cli._parse_overrides(set_)
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)

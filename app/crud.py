@@ -29,6 +29,7 @@ from .models import (
     UserPublic,
     as_utc,
     pk,
+    utcnow,
 )
 
 STORE_ATTEMPTS = 5
@@ -151,7 +152,8 @@ def store_answers(session: Session, user_id: int, items: list[PreferenceItem]) -
 
 
 def undo_last(session: Session, user_id: int) -> tuple[PairQuery, Preference, bool]:
-    """Remove the user's latest answer (its query stays, unanswered, so it is the next pair asked again):
+    """Remove the user's latest answer (its query stays, unanswered: the label page, oldest unanswered first,
+    shows it next, and an API client may answer it anew):
     (its query, the removed answer, whether the user's newest reward model was trained with it). A model
     keeps what it learned from an undone answer until the user's next training, which leaves it out.
     Nothing to undo: 409. Two undos at once remove two answers, each its own latest at that moment."""
@@ -169,7 +171,12 @@ def undo_last(session: Session, user_id: int) -> tuple[PairQuery, Preference, bo
         rm = session.exec(
             select(RewardModel).where(col(RewardModel.user_id) == user_id).order_by(col(RewardModel.version).desc())
         ).first()
-        trained_on = rm is not None and as_utc(rm.created_at) >= as_utc(pref.created_at)
+        if rm is None:
+            trained_on = False
+        elif rm.labels_through is not None:  # the highest answer id its training read
+            trained_on = pk(pref) <= rm.labels_through
+        else:  # a model trained before that was recorded: by the times
+            trained_on = as_utc(rm.created_at) >= as_utc(pref.created_at)
         session.expunge(pref)
         removed = session.execute(delete(Preference).where(col(Preference.id) == pref.id))
         session.commit()
@@ -208,6 +215,35 @@ def export_jsonl(session: Session, user_id: int) -> str:
         for p, q, a, b in rows
     ]
     return "".join(line + "\n" for line in lines)
+
+
+def upsert_assignment(
+    session: Session, user_id: int, checkpoint_id: int, traversal_id: int, competence: float, how: AssignedBy
+) -> bool:
+    """Write the user's served checkpoint in ONE statement (INSERT ... ON CONFLICT DO UPDATE, SQLite and
+    PostgreSQL), so a traversal finishing and a training onboarding the same user at once never both insert
+    (one would fail) nor read-then-overwrite each other. An onboarding never replaces a traversal's
+    assignment (the conflict's update is conditional on the stored row being an onboarding's); a traversal's
+    always replaces. True if the row was written. Callers write their users in increasing id order."""
+    from sqlalchemy.dialects import postgresql, sqlite
+
+    insert = postgresql.insert if session.get_bind().dialect.name == "postgresql" else sqlite.insert
+    stmt = insert(Assignment).values(
+        user_id=user_id,
+        checkpoint_id=checkpoint_id,
+        traversal_id=traversal_id,
+        competence=competence,
+        how=str(how),
+        updated_at=utcnow(),
+    )
+    cols = ("checkpoint_id", "traversal_id", "competence", "how", "updated_at")
+    stmt = stmt.on_conflict_do_update(
+        index_elements=["user_id"],
+        set_={c: stmt.excluded[c] for c in cols},
+        where=(col(Assignment.how) == AssignedBy.onboarding) if how == AssignedBy.onboarding else None,
+    )
+    # RETURNING, not rowcount: an ORM session's INSERT reports no rowcount on PostgreSQL (-1)
+    return session.execute(stmt.returning(col(Assignment.user_id))).first() is not None
 
 
 def assigned(session: Session, user_id: int) -> tuple[Assignment, Checkpoint]:

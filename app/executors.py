@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Mapping
 from dataclasses import asdict
 from pathlib import Path
@@ -31,11 +32,11 @@ from curripo_core.reward_bank import assemble_bank, compute_stats, fit_bank, sav
 from curripo_core.traversal import Traversal as CoreTraversal
 from curripo_core.traversal import TraversalConfig, build_traversal, serve
 
+from .crud import upsert_assignment
 from .ground_truth import checkpoint_g, scripted_population
 from .jobs import Reporter
 from .models import (
     AssignedBy,
-    Assignment,
     Checkpoint,
     Competence,
     Job,
@@ -52,6 +53,8 @@ from .models import (
 )
 from .pool_state import PoolState
 from .settings import Settings
+
+log = logging.getLogger("curripo.executors")
 
 
 def _traversal_row(s: Session, tid: int) -> TraversalRun:
@@ -84,14 +87,17 @@ class Executors:
         return {"segments": n, "path": str(p.path), "velocity": p.velocity_summary()}
 
     # ------------------------------------------------------------------ bank
-    def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int], int]:
-        """The users' labels on the current pool's segments, and how many were on another pool's (a pool
-        shipped with a new key leaves earlier labels behind: they say nothing about the new segments)."""
+    def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int], int, int | None]:
+        """The users' labels on the current pool's segments, how many were on another pool's (a pool
+        shipped with a new key leaves earlier labels behind: they say nothing about the new segments), and
+        the highest preference id read (None: no label)."""
         index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
+        # the labels up to the newest one now: those read below are exactly the ones up to ``through``
+        through = s.exec(select(func.max(Preference.id)).where(col(Preference.user_id).in_(users))).one()
         rows = s.exec(
             select(Preference.user_id, Preference.choice, PairQuery.seg_a, PairQuery.seg_b)
             .join(PairQuery, col(PairQuery.id) == Preference.query_id)
-            .where(col(Preference.user_id).in_(users))
+            .where(col(Preference.user_id).in_(users), col(Preference.id) <= (through or 0))
             .order_by(col(Preference.id))
         ).all()
         per: dict[int, list] = {u: [] for u in users}
@@ -109,7 +115,7 @@ class Executors:
         for i, u in enumerate(users):
             for j, (i0, i1, lab) in enumerate(per[u]):
                 idx0[i, j], idx1[i, j], y[i, j] = i0, i1, lab
-        return Preferences(idx0, idx1, y, y.copy()), counts, other_pool
+        return Preferences(idx0, idx1, y, y.copy()), counts, other_pool, through
 
     def train_reward_models(self, job: Job, rep: Reporter) -> dict:
         pool = self.pool.get()
@@ -117,7 +123,7 @@ class Executors:
             raise RuntimeError("the pool is not built yet; its build job must finish first")
         users = [int(u) for u in job.params["user_ids"]]
         with Session(self.engine) as s:
-            prefs, counts, other_pool = self._labels(s, users)
+            prefs, counts, other_pool, through = self._labels(s, users)
         cfg = BankConfig()
         rep(0.0, f"fitting {len(users)} reward models", force=True)
         fit = fit_bank(
@@ -150,6 +156,7 @@ class Executors:
                         bank_path=str(path),
                         bank_index=i,
                         job_id=job.id,
+                        labels_through=through,
                     )
                 )
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
@@ -165,10 +172,19 @@ class Executors:
 
     # ------------------------------------------------------------------ onboarding
     def _onboarding(self, users: list[int], bank, stats) -> tuple[int, dict[int, tuple[int, float]]] | None:
-        """Eq. serve over the wake of the newest finished traversal whose probe segments are stored, read by
-        the new models (one batched pass per checkpoint, no rollout): (traversal id, {user id: (checkpoint
-        id, competence)}) for every trained user; None when no such traversal exists. Whom it is written
-        for is decided at the write (``_write_onboarding``)."""
+        """Eq. serve over the wake of the newest finished traversal whose probe segments are stored (and whose
+        checkpoints take this bank's observations), read by the new models (one batched pass per checkpoint,
+        no rollout): (traversal id, {user id: (checkpoint id, competence)}) for every trained user; None when
+        no such traversal exists, or when reading it fails (logged: onboarding is best-effort, the new
+        models are kept and the users wait for a traversal as before). Whom it is written for is decided at
+        the write (``_write_onboarding``)."""
+        try:
+            return self._onboarding_picks(users, bank, stats)
+        except Exception:
+            log.exception("onboarding users %s failed; their models are kept, and a traversal will serve them", users)
+            return None
+
+    def _onboarding_picks(self, users: list[int], bank, stats) -> tuple[int, dict[int, tuple[int, float]]] | None:
         with Session(self.engine) as s:
             done = s.exec(
                 select(TraversalRun.id)
@@ -181,7 +197,9 @@ class Executors:
                 ck: dict[int, int] = {
                     w: c
                     for w, c in s.exec(
-                        select(Checkpoint.wake_index, Checkpoint.id).where(Checkpoint.traversal_id == tid)
+                        select(Checkpoint.wake_index, Checkpoint.id).where(
+                            Checkpoint.traversal_id == tid, Checkpoint.obs_dim == bank.obs_dim
+                        )
                     ).all()
                     if c is not None
                 }
@@ -199,21 +217,15 @@ class Executors:
         s: Session, users: list[int], onboard: tuple[int, dict[int, tuple[int, float]]] | None
     ) -> dict[str, dict]:
         """Assignments for the users no traversal has covered (none yet, or an earlier onboarding's), in the
-        caller's transaction; a traversal's own assignment is never replaced (read under a row lock)."""
+        caller's transaction; a traversal's own assignment is never replaced (crud.upsert_assignment)."""
         if onboard is None:
             return {}
         tid, picks = onboard
         out: dict[str, dict] = {}
-        for u in users:
-            row = s.get(Assignment, u, with_for_update=True)
-            if row is not None and row.how != AssignedBy.onboarding:
-                continue
+        for u in sorted(users):  # the order every writer of assignments takes (no lock-order deadlock)
             ck_id, c = picks[u]
-            row = row or Assignment(user_id=u, checkpoint_id=ck_id, traversal_id=tid, competence=c)
-            row.checkpoint_id, row.traversal_id, row.competence, row.how = ck_id, tid, c, AssignedBy.onboarding
-            row.updated_at = utcnow()
-            s.add(row)
-            out[str(u)] = {"checkpoint_id": ck_id, "traversal_id": tid, "competence": c}
+            if upsert_assignment(s, u, ck_id, tid, c, AssignedBy.onboarding):
+                out[str(u)] = {"checkpoint_id": ck_id, "traversal_id": tid, "competence": c}
         return out
 
     def _traversal_dir(self, tid: int) -> Path:
@@ -277,19 +289,9 @@ class Executors:
         with Session(self.engine) as s:
             ck = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
             comp = res.state.comp_array
-            for i, u in enumerate(users):
+            for i, u in sorted(enumerate(users), key=lambda iu: iu[1]):  # the writers' one order
                 w = int(assignment[i])
-                row = s.get(Assignment, u) or Assignment(
-                    user_id=u, checkpoint_id=pk(ck[w]), traversal_id=tid, competence=0.0
-                )
-                row.checkpoint_id, row.traversal_id, row.competence, row.how, row.updated_at = (
-                    pk(ck[w]),
-                    tid,
-                    float(comp[w, i]),
-                    AssignedBy.traversal,
-                    utcnow(),
-                )
-                s.add(row)
+                upsert_assignment(s, u, pk(ck[w]), tid, float(comp[w, i]), AssignedBy.traversal)
             trav = _traversal_row(s, tid)
             trav.status, trav.stop_reason = JobStatus.succeeded, res.state.stop_reason
             trav.stop_detail = (res.state.stop_detail or "")[:500] or None

@@ -69,24 +69,37 @@ training, so a person's own model never waits behind a traversal or a pool build
 beside its general workers)."""
 
 
+CLAIM_LOCK = 0x63757272
+"""PostgreSQL advisory lock key that serialises claims (SQLite's UPDATE holds the database's write lock)."""
+
+
 def claim(engine: Engine, worker_id: str, kinds: tuple[str, ...] | None = None) -> int | None:
-    """Atomically mark the oldest queued job (of ``kinds``, default any) running for ``worker_id``; its id, or None."""
+    """Atomically mark the oldest queued job (of ``kinds``, default any) running for ``worker_id``; its id, or None.
+    A training job waits while another training runs (any worker's): training is one job at a time."""
     params: dict = {"w": worker_id, "now": utcnow()}
     lock = " FOR UPDATE SKIP LOCKED" if engine.dialect.name == "postgresql" else ""
     only = ""
     if kinds is not None:
         only = " AND kind IN :kinds"
         params["kinds"] = [str(k) for k in kinds]
+    # reward-model training runs one job at a time (two lanes could otherwise train one user twice at once:
+    # the later commit would fail on its version, or the older labels would become the newest model)
+    one_training = (
+        " AND (kind <> :train OR NOT EXISTS (SELECT 1 FROM job AS r WHERE r.status = 'running' AND r.kind = :train))"
+    )
+    params["train"] = str(JobKind.train_reward_models)
     sql = text(
         "UPDATE job SET status = 'running', worker_id = :w, started_at = COALESCE(started_at, :now), "
         "heartbeat_at = :now, attempts = attempts + 1 "
-        f"WHERE id = (SELECT id FROM job WHERE status = 'queued'{only} ORDER BY id LIMIT 1{lock}) "
+        f"WHERE id = (SELECT id FROM job WHERE status = 'queued'{only}{one_training} ORDER BY id LIMIT 1{lock}) "
         "AND status = 'queued' RETURNING id"
     )
     sql = sql.bindparams(bindparam("now", type_=DateTime(timezone=True)))
     if kinds is not None:
         sql = sql.bindparams(bindparam("kinds", expanding=True))
     with engine.begin() as conn:
+        if engine.dialect.name == "postgresql":  # claims one at a time, so "no training runs" holds at commit
+            conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": CLAIM_LOCK})
         row = conn.execute(sql, params).first()
     return None if row is None else int(row[0])
 

@@ -142,6 +142,8 @@ class RewardModel(SQLModel, table=True):
     bank_path: str = Field(max_length=500)
     bank_index: int
     job_id: int | None = Field(default=None, foreign_key="job.id")
+    labels_through: int | None = None
+    """the highest preference id its training read (None: trained before migration 0007 recorded it)."""
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 
 
@@ -401,7 +403,7 @@ class PreferencePublic(BaseModel):
 
 
 class UndonePublic(BaseModel):
-    """The answer an undo removed; its pair is the next one asked again."""
+    """The answer an undo removed; its query is unanswered again (the label page shows it next)."""
 
     query_id: int
     segments: list[int] = PField(description="the pair's segment ids [a, b]")

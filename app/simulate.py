@@ -206,8 +206,15 @@ def simulate(
         new_ids, new_tokens, rows = [], [], []
         for j in range(len(join_targets)):
             uid, tok, t_last = join(users + j, f"joined-{seed}-{j}")
-            c.call("POST", "/reward-models/train", json={"user_ids": [uid]})
+            train = c.call("POST", "/reward-models/train", json={"user_ids": [uid]}).json()["job_id"]
             while (r := c.http.get(f"/users/{uid}/policy", headers=c.auth(tok))).status_code == 404:
+                j = c.call("GET", f"/jobs/{train}").json()
+                if j["status"] in ("failed", "cancelled"):
+                    raise RuntimeError(f"user {uid}'s training job {train} {j['status']}: {j['error']}")
+                if j["status"] == "succeeded" and not j["result"].get("onboarded"):
+                    raise RuntimeError(
+                        f"user {uid} was trained but not onboarded (no finished traversal with stored probes?)"
+                    )
                 if time.monotonic() - t_last > ONBOARD_TIMEOUT_S:
                     raise RuntimeError(f"user {uid} was not served within {ONBOARD_TIMEOUT_S:.0f} s of its last label")
                 time.sleep(0.2)

@@ -260,8 +260,9 @@ ROBOT_WARMUP_SEGMENTS = 3
 
 
 def robot_stretch(task, ck_path: str, segment_len: int) -> tuple[np.ndarray, float]:
-    """The qpos of one segment of the checkpoint's deterministic gait after ``ROBOT_WARMUP_SEGMENTS`` (L, nq),
-    and its mean velocity. Seeded: the same checkpoint always replays the same stretch."""
+    """The qpos (L, nq) and mean velocity of the last whole segment of ``ROBOT_WARMUP_SEGMENTS + 1`` segments'
+    worth of the checkpoint's deterministic gait from a reset (after a fall the episode starts again, so it
+    is the last segment before or after one). Seeded: the same checkpoint always replays the same stretch."""
     from curripo_core.policy import load_checkpoint
     from curripo_core.pool import collect_segments
 
@@ -319,7 +320,7 @@ def robot_scene(checkpoint_id: DbId, request: Request, session: SessionDep, user
         raise HTTPException(503, "the behaviour pool is not loaded yet")
     ck_path, bank_path, bank_index, rm_id = ck.path, rm.bank_path, rm.bank_index, rm.id
     session.close()  # its connection back to the pool before the rollout and the render
-    key = f"robot-{checkpoint_id}-rm{rm_id}"
+    key = f"{state.pool.key}/robot-{checkpoint_id}-rm{rm_id}"  # the pool's run on the right: per pool, as pairs
     path = state.scenes.path_of(key)
     if not path.exists():  # (the renderer checks again under its lock: two first requests record once)
         from curripo_core.reward_bank import assemble_bank

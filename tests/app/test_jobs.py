@@ -261,6 +261,30 @@ def test_a_short_lane_worker_claims_training_before_an_older_traversal_and_nothi
     eng.dispose()
 
 
+def test_training_runs_one_job_at_a_time_whichever_lane_asks(db_url):
+    """Two lanes could train one user twice at once; a training job waits while another runs, and other
+    kinds still go on meanwhile."""
+    from app.jobs import LANES
+    from app.models import JobKind
+
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        first = enqueue(s, JobKind.train_reward_models).id
+        second = enqueue(s, JobKind.train_reward_models).id
+        trav = enqueue(s, JobKind.traversal).id
+    assert claim(eng, "short-1", LANES["short"]) == first
+    assert claim(eng, "any-1") == trav  # the second training waits; the traversal does not
+    assert claim(eng, "short-1", LANES["short"]) is None and claim(eng, "any-1") is None
+    with Session(eng) as s:
+        job = s.get(Job, first)
+        job.status = "succeeded"
+        s.add(job)
+        s.commit()
+    assert claim(eng, "any-1") == second
+    eng.dispose()
+
+
 def test_a_worker_of_an_unknown_lane_is_refused_before_it_starts(tmp_path):
     r = subprocess.run(
         [sys.executable, "-m", "app.cli", "worker", "--lane", "fast"],

@@ -66,6 +66,7 @@ def test_given_targets_get_the_tasks_tolerance_and_bandwidth_like_sampled_users(
         (["--join", "9.5"], "outside hc-1d's user range"),
         (["--join", "1,fast"], "comma-separated"),
         (["--join", ",".join(["1"] * 101)], "--join takes at most 100"),
+        (["--users", "1000", "--join", "1"], "together create at most 1000"),
     ],
 )
 def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_path, args, words):

@@ -130,8 +130,8 @@ def test_stored_probes_read_again_give_the_traversals_own_comp_table(setting, tm
     again = wake_competence(fit.bank, stats, tmp_path, stored_indices(tmp_path))
     assert again.shape == res.state.comp_array.shape
     assert np.array_equal(again, res.state.comp_array)
-    if start_rule == "race":
-        assert any("race" in n.info for n in res.wake[1:])  # a race ran (from the second stage on)
+    if start_rule == "race":  # a race ran (from the second stage on); which racer is kept is the world's
+        assert any("race" in n.info for n in res.wake[1:])  # (test_traversal pins the warm-kept case)
 
 
 def test_store_probes_needs_a_directory(setting):

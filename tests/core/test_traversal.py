@@ -381,6 +381,17 @@ def test_race_gives_a_far_user_the_fresh_stage_and_a_near_one_the_warm_stage(tmp
     # the comp row on record is the kept racer's own probe, and reuse still asks to beat the warm start
     assert res.state.comp[2] == pytest.approx(trap_probe(res.policies[2], 2).tolist())
     assert res.state.last_start[2] == 1
+    # the last probe of every wake index is of the checkpoint kept (what a storing probe keeps on disk), the
+    # warm racer kept at stage 3 included (the fresh racer was probed after it)
+    last: dict[int, float] = {}
+
+    def recording_probe(policy: ActorCritic, index: int) -> np.ndarray:
+        last[index] = speed(policy)
+        return trap_probe(policy, index)
+
+    kept = Traversal(cfg, 3, pi0(), trap_stage, recording_probe).run()
+    assert kept.wake[3].info["race"]["kept"] == "warm"
+    assert [last[n.index] for n in kept.wake] == pytest.approx([speed(p) for p in kept.policies])
     # the paper's rule in the same world: the far user gets the warm crawl
     paper = Traversal(replace(cfg, start_rule="best"), 3, pi0(), trap_stage, trap_probe).run()
     assert paper.wake[2].user == 2 and paper.wake[2].parent == 1

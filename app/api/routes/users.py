@@ -116,9 +116,10 @@ def post_preferences(
 
 @router.delete("/users/{user_id}/preferences/last", response_model=UndonePublic, responses=refusals(401, 403, 404, 409))
 def undo_preference(user_id: DbId, session: SessionDep, caller: CallerDep) -> UndonePublic:
-    """Undo the user's latest answer (the user itself): it no longer trains, and its pair is the next one
-    asked again. A model already trained with it keeps what it learned until the user's next training
-    (``trained_on`` says whether it was). Nothing to undo: 409."""
+    """Undo the user's latest answer (the user itself): it no longer trains, and its query is unanswered
+    again (answer it anew with its ``query_id``; the label page shows it next). A model already trained with
+    it keeps what it learned until the user's next training (``trained_on`` says whether it was). Nothing to
+    undo: 409."""
     self_only(caller, user_id)
     q, pref, trained_on = undo_last(session, user_id)
     return UndonePublic(
