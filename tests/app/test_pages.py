@@ -203,51 +203,55 @@ def test_each_robot_is_drawn_in_its_lane_colour(live, browser):
         ctx.close()
 
 
-def test_my_robot_view_replays_the_served_robot_beside_the_run_its_model_rates_best(live, browser):
+def test_my_robot_view_replays_the_served_robot_beside_the_run_its_model_rates_best(data_dir, tmp_path, browser):
     """Once a person's answers trained a model and a robot is served, R (or the button) shows that robot
     (left, in the left lane's colour) beside the pool run their model rates best (right); R again goes back
     to the pair. Before that the page says there is no robot yet."""
-    c, st, eng = live.client, live.settings, live.app.state.engine
-    uid, tok, link = new_user(live, "rob")
-    ctx, page = open_page(browser, link)
-    try:
-        page.keyboard.press("r")  # no model yet: a notice, the pair stays
-        page.wait_for_function("() => document.getElementById('notice').textContent.includes('no robot')")
-        assert "robot" not in (page.get_attribute("body", "class") or "")
-        for i in range(8):
-            q = c.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()
-            c.post(
-                f"/users/{uid}/preferences", json={"query_id": q["query_id"], "choice": "ab"[i % 2]}, headers=auth(tok)
-            )
-        assert c.post("/reward-models/train", json={"user_ids": [uid]}, headers=auth(ADMIN)).status_code == 202
-        work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
-        params = {"stage_steps": 2048, "budget_steps": 2048, "probe_episodes": 2, "probe_steps": 100, "c_lo": 0.0}
-        r = c.post("/traversals", json={"params": params, "user_ids": [uid]}, headers=auth(ADMIN))
-        assert r.status_code == 202, r.text
-        work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
-        served = c.get(f"/users/{uid}/policy", headers=auth(tok)).json()["checkpoint_id"]
-        page.click("#robot")
-        page.wait_for_function(f"() => document.body.dataset.robot === '{served}'")
-        assert_robots_in_lane_colours(page, live, legend="{LANE}: ")
-        assert "your robot" in page.inner_text("#legend-l") and "favourite" in page.inner_text("#legend-r")
-        assert page.inner_text("#policy").startswith("your robot: served") and page.inner_text("#notice") == ""
-        assert page.inner_text("#answered") == "answered: 8"
-        SHOTS.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(SHOTS / "label-page-my-robot.png"))
-        qid = page.get_attribute("body", "data-query-id")
-        page.click("header h1")  # the keys are the page's once it has the focus (not the scene's, as the hint says)
-        page.keyboard.press("r")  # back to the pairs: the same pair as before
-        page.wait_for_function("() => !document.body.classList.contains('robot')")
-        page.wait_for_function(f"() => document.getElementById('scene').dataset.queryId === '{qid}'")
-    finally:
-        ctx.close()
-    other, otok, olink = new_user(live, "ros")  # another person's robot is not theirs to see
-    so = httpx.Client(base_url=live.url)
-    assert so.post("/label/session", json={"code": olink.split("#code=")[1]}).status_code == 200
-    assert so.get("/label/api/robot").status_code == 404
-    assert so.get(f"/label/robots/{served}.viser").status_code == 404
-    assert httpx.get(live.url + f"/label/robots/{served}.viser").status_code == 401
-    so.close()
+    # its own service: the robot's traversal must not become the other tests' latest one
+    with serve_live(data_dir, tmp_path, "hc-1d") as live:
+        c, st, eng = live.client, live.settings, live.app.state.engine
+        uid, tok, link = new_user(live, "rob")
+        ctx, page = open_page(browser, link)
+        try:
+            page.keyboard.press("r")  # no model yet: a notice, the pair stays
+            page.wait_for_function("() => document.getElementById('notice').textContent.includes('no robot')")
+            assert "robot" not in (page.get_attribute("body", "class") or "")
+            for i in range(8):
+                q = c.get(f"/users/{uid}/queries/next", headers=auth(tok)).json()
+                c.post(
+                    f"/users/{uid}/preferences",
+                    json={"query_id": q["query_id"], "choice": "ab"[i % 2]},
+                    headers=auth(tok),
+                )
+            assert c.post("/reward-models/train", json={"user_ids": [uid]}, headers=auth(ADMIN)).status_code == 202
+            work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
+            params = {"stage_steps": 2048, "budget_steps": 2048, "probe_episodes": 2, "probe_steps": 100, "c_lo": 0.0}
+            r = c.post("/traversals", json={"params": params, "user_ids": [uid]}, headers=auth(ADMIN))
+            assert r.status_code == 202, r.text
+            work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
+            served = c.get(f"/users/{uid}/policy", headers=auth(tok)).json()["checkpoint_id"]
+            page.click("#robot")
+            page.wait_for_function(f"() => document.body.dataset.robot === '{served}'")
+            assert_robots_in_lane_colours(page, live, legend="{LANE}: ")
+            assert "your robot" in page.inner_text("#legend-l") and "favourite" in page.inner_text("#legend-r")
+            assert page.inner_text("#policy").startswith("your robot: served") and page.inner_text("#notice") == ""
+            assert page.inner_text("#answered") == "answered: 8"
+            SHOTS.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(SHOTS / "label-page-my-robot.png"))
+            qid = page.get_attribute("body", "data-query-id")
+            page.click("header h1")  # the keys are the page's once it has the focus (not the scene's, as the hint says)
+            page.keyboard.press("r")  # back to the pairs: the same pair as before
+            page.wait_for_function("() => !document.body.classList.contains('robot')")
+            page.wait_for_function(f"() => document.getElementById('scene').dataset.queryId === '{qid}'")
+        finally:
+            ctx.close()
+        other, otok, olink = new_user(live, "ros")  # another person's robot is not theirs to see
+        so = httpx.Client(base_url=live.url)
+        assert so.post("/label/session", json={"code": olink.split("#code=")[1]}).status_code == 200
+        assert so.get("/label/api/robot").status_code == 404
+        assert so.get(f"/label/robots/{served}.viser").status_code == 404
+        assert httpx.get(live.url + f"/label/robots/{served}.viser").status_code == 401
+        so.close()
 
 
 def test_each_hopper_is_drawn_in_its_lane_colour_too(data_dir, tmp_path, browser):
