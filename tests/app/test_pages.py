@@ -203,6 +203,7 @@ def test_each_robot_is_drawn_in_its_lane_colour(live, browser):
         ctx.close()
 
 
+@pytest.mark.slow  # its own service, a training and a traversal, then a browser (~75 s)
 def test_my_robot_view_replays_the_served_robot_beside_the_run_its_model_rates_best(data_dir, tmp_path, browser):
     """Once a person's answers trained a model and a robot is served, R (or the button) shows that robot
     (left, in the left lane's colour) beside the pool run their model rates best (right); R again goes back

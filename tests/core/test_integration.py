@@ -111,6 +111,7 @@ def test_probe_counts_segments_after_a_fall_as_zero():
         assert ep[:k].all() and not ep[k:].any()
 
 
+@pytest.mark.slow  # two real traversals (~30 s each on 2 cores); test_traversal pins the race's invariant fast
 @pytest.mark.parametrize("start_rule", ["best", "race"])
 def test_stored_probes_read_again_give_the_traversals_own_comp_table(setting, tmp_path, start_rule):
     """Onboarding's premise: the wake re-read from its stored probe segments, with no rollout, is exactly the
