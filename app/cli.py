@@ -163,6 +163,12 @@ def simulate_cmd(
         help="after the traversal, users who join at these target speeds (a comma list), one at a time while a "
         "second traversal runs: the seconds until each is served (onboarding), and its G against a fresh traversal",
     ),
+    grow: bool = typer.Option(
+        False,
+        "--grow",
+        help="with --join: also continue the first traversal's wake over everyone (POST /traversals "
+        '{"continue": id}) and compare what it serves, and its env steps, with the fresh traversal\'s',
+    ),
     admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
     out: Path = typer.Option(None, "--out", help="also write the result JSON to this file"),
     as_json: bool = typer.Option(False, "--json"),
@@ -192,6 +198,8 @@ def simulate_cmd(
             raise ValueError(f"--join takes at most {SIM_MAX_JOIN} users, got {len(joining)}")
         if joining is not None and users + len(joining) > SIM_MAX_USERS:
             raise ValueError(f"--users and --join together create at most {SIM_MAX_USERS} users")
+        if grow and joining is None:
+            raise ValueError("--grow continues the wake for the users who join: give --join")
         params = core_cli._parse_overrides(set_)
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -203,7 +211,18 @@ def simulate_cmd(
     token = admin_token or get_settings().ensure_admin_token()[0]
     try:
         res = simulate(
-            url, token, task, users, feedback, labels, seed, budget or None, params, targets=tgt, join_targets=joining
+            url,
+            token,
+            task,
+            users,
+            feedback,
+            labels,
+            seed,
+            budget or None,
+            params,
+            targets=tgt,
+            join_targets=joining,
+            grow=grow,
         )
     except (RuntimeError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
@@ -241,6 +260,15 @@ def simulate_cmd(
             f"label ({o['how']}{', a traversal running' if j['traversal_running'] else ''}): G {o['G']:.3f} "
             f"(velocity {o['velocity']:.2f}); a fresh traversal over everyone: G {f['G']:.3f} ({f['velocity']:.2f})"
         )
+    for name in ("grown", "fresh"):
+        w = res.get("joined", {}).get(name)
+        if w:
+            typer.echo(
+                f"{name}: traversal {w['traversal_id']}"
+                + (f" (from {w['continued_from']}, {w['inherited']} checkpoints kept)" if w["continued_from"] else "")
+                + f", {w['stages']} stages, {w['env_steps']:,} env steps: joined users W_util "
+                f"{w['joined_W']['W_util']:.3f}, first users W_util {w['first_W']['W_util']:.3f}"
+            )
     ag = res.get("agreement")
     if ag:
         typer.echo(

@@ -29,8 +29,8 @@ from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool, file_sha256
 from curripo_core.probes import stored_indices, wake_competence
 from curripo_core.reward_bank import assemble_bank, compute_stats, fit_bank, save_bank
+from curripo_core.traversal import Grow, TraversalConfig, TraversalState, WakeNode, build_traversal, serve
 from curripo_core.traversal import Traversal as CoreTraversal
-from curripo_core.traversal import TraversalConfig, build_traversal, serve
 
 from .crud import upsert_assignment
 from .ground_truth import checkpoint_g, scripted_population
@@ -62,6 +62,20 @@ def _traversal_row(s: Session, tid: int) -> TraversalRun:
     if trav is None:
         raise LookupError(f"traversal {tid} does not exist")
     return trav
+
+
+def own_stages(st: TraversalState) -> int:
+    """The stages a traversal ran itself (a continued one's inherited checkpoints, pi_0 among them, are not)."""
+    return len(st.wake) - max(1, st.inherited)
+
+
+def stage_user(node: WakeNode, users: list[int]) -> int | None:
+    """The id of the user whose model a wake node's stage optimised: its column's, or for an inherited stage of
+    a user the continuation does not cover, the id the parent had (grow_state's ``user_gone``)."""
+    if node.user is not None:
+        return users[node.user]
+    gone = node.info.get("user_gone")
+    return None if gone is None else int(gone)
 
 
 LABEL = {"a": 1.0, "b": 0.0, "equal": 0.5}  # y = 1: the first segment (a) preferred (idx1 = a)
@@ -193,7 +207,7 @@ class Executors:
                 .limit(20)
             ).all()
             for tid in (t for t in done if t is not None):  # primary keys: never NULL
-                work = self._traversal_dir(tid)
+                work = self.settings.traversal_dir(tid)
                 ck: dict[int, int] = {
                     w: c
                     for w, c in s.exec(
@@ -208,7 +222,7 @@ class Executors:
             else:
                 return None
         indices = sorted(ck)
-        comp = wake_competence(bank, stats, work, indices)  # (W, N)
+        comp = wake_competence(bank, stats, work, indices)[0]  # (W, N)
         pick = serve(comp)
         return tid, {u: (ck[indices[int(pick[i])]], float(comp[pick[i], i])) for i, u in enumerate(users)}
 
@@ -228,9 +242,6 @@ class Executors:
                 out[str(u)] = {"checkpoint_id": ck_id, "traversal_id": tid, "competence": c}
         return out
 
-    def _traversal_dir(self, tid: int) -> Path:
-        return self.settings.artifacts / "traversals" / f"t{tid}"
-
     # ------------------------------------------------------------------ traversal
     def traversal(self, job: Job, rep: Reporter) -> dict:
         pool = self.pool.get()
@@ -246,15 +257,25 @@ class Executors:
                 raise RuntimeError(f"traversal {tid} has no reward models to train against")
             members, users = [(str(p), int(i)) for p, i in trav.bank_members], list(trav.user_ids)
             params = dict(trav.params)
+            grow, dims = None, set()
+            if trav.continued_from is not None:
+                parent = _traversal_row(s, trav.continued_from)
+                grow = Grow(self.settings.traversal_dir(trav.continued_from), tuple(parent.user_ids), tuple(users))
+                dims = set(s.exec(select(Checkpoint.obs_dim).where(Checkpoint.traversal_id == parent.id)).all())
             rows = s.exec(select(User.id, User.scripted).where(col(User.id).in_(users))).all()
             profiles = {uid: p for uid, p in rows if uid is not None}  # primary keys: never NULL, all kept
         bank, stats = assemble_bank(members)  # each user's latest model, from whichever job's file
+        if grow is not None and dims != {bank.obs_dim}:
+            raise RuntimeError(
+                f"traversal {trav.continued_from}'s checkpoints take {sorted(dims)} observations, the users' current "
+                f"reward models {bank.obs_dim} (another task's pool): its wake cannot be continued"
+            )
         cfg = TraversalConfig(**params)
         ppo_cfg = PPOConfig()
         measure = self._ground_truth(pool.task, tid, users, profiles, cfg.probe_steps)
 
         seed = tid
-        work = self._traversal_dir(tid)
+        work = self.settings.traversal_dir(tid)
 
         def callback(ev: dict) -> None:
             frac = min(ev["steps_used"] / cfg.budget_steps, 1.0)
@@ -282,7 +303,15 @@ class Executors:
             callback=callback,
             stage_progress=stage_progress,
             store_probes=True,  # every checkpoint's probe segments: users who join later are served from them
+            grow=grow,
         )
+        if core.state.inherited:
+            with Session(self.engine) as s:
+                trav = _traversal_row(s, tid)
+                trav.inherited = core.state.inherited
+                s.add(trav)
+                rep.fence(s)
+                s.commit()
         res = core.run()
         self._record_wake(tid, core, users, rep, measure)
         assignment = serve(res.state.comp_array)
@@ -295,7 +324,7 @@ class Executors:
             trav = _traversal_row(s, tid)
             trav.status, trav.stop_reason = JobStatus.succeeded, res.state.stop_reason
             trav.stop_detail = (res.state.stop_detail or "")[:500] or None
-            trav.stage_count, trav.env_steps, trav.finished_at = len(res.wake) - 1, res.state.steps_used, utcnow()
+            trav.stage_count, trav.env_steps, trav.finished_at = own_stages(res.state), res.state.steps_used, utcnow()
             s.add(trav)
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()
@@ -357,7 +386,7 @@ class Executors:
                     traversal_id=tid,
                     wake_index=node.index,
                     parent_id=None if node.parent is None else have[node.parent].id,
-                    user_id=None if node.user is None else users[node.user],
+                    user_id=stage_user(node, users),
                     stage=node.stage,
                     path=str(path),
                     sha256=file_sha256(path),
@@ -375,7 +404,7 @@ class Executors:
                     ]
                 )
             trav = _traversal_row(s, tid)
-            trav.stage_count, trav.env_steps = len(st.wake) - 1, st.steps_used
+            trav.stage_count, trav.env_steps = own_stages(st), st.steps_used
             s.add(trav)
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()

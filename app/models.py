@@ -208,6 +208,11 @@ class TraversalRun(SQLModel, table=True):
     """why the traversal stopped, in words (the core's ``stop_explained``); says "no stage ran" if so."""
     stage_count: int = 0
     env_steps: int = 0
+    """env steps of this traversal's own stages (a continued one's inherited stages are its parent's)."""
+    continued_from: int | None = Field(default=None, foreign_key="traversal.id")
+    """the finished traversal whose wake this one grows (``POST /traversals {"continue": id}``); None: from pi_0."""
+    inherited: int = 0
+    """checkpoints taken from that wake (wake indices 0 .. inherited - 1); the stages after them are grown."""
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
     finished_at: datetime | None = Field(default=None, sa_column=Column(DateTime(timezone=True), nullable=True))
 
@@ -515,8 +520,14 @@ else:
 
 class TraversalBody(Strict):
     params: TraversalParams | None = None
+    """the traversal's settings (default: the service's; with ``continue``: the parent's, each field given
+    here replacing the parent's)."""
     user_ids: list[DbId] | None = PField(default=None, min_length=1, max_length=10_000)
     """the users to cover (default: every user with a trained reward model), each by its latest model."""
+    continue_from: DbId | None = PField(default=None, alias="continue")
+    """a finished traversal whose wake this one grows: its checkpoints are re-read from their stored probe
+    segments by every user's current model, and stages run only for the users it does not cover, with a
+    budget of their own (docs/decisions.md, "a wake that grows")."""
 
 
 class TraversalStarted(BaseModel):
@@ -538,6 +549,10 @@ class TraversalSummary(BaseModel):
     user_ids: list[int]
     """whom it covers."""
     created_at: UtcDateTime
+    continued_from: int | None = None
+    """the traversal whose wake this one grew (None: it grew from pi_0)."""
+    inherited: int = 0
+    """checkpoints taken from that wake; ``stage_count`` and ``env_steps`` count only this traversal's own."""
 
 
 class CompetenceCell(BaseModel):
@@ -553,6 +568,8 @@ class WakeNodePublic(BaseModel):
     user_id: int | None
     """the user whose reward model the stage optimised (None for pi_0)."""
     stage: int
+    inherited: bool = False
+    """taken from the wake this traversal continued (its stage ran there); False: a stage of this traversal."""
 
 
 class AgreementPublic(BaseModel):

@@ -94,6 +94,10 @@ class Settings(BaseSettings):
     def artifacts(self) -> Path:
         return self.artifact_dir or self.data_dir / "artifacts"
 
+    def traversal_dir(self, tid: int) -> Path:
+        """Traversal ``tid``'s directory: its state, checkpoints and stored probe segments."""
+        return self.artifacts / "traversals" / f"t{tid}"
+
     def keep_private(self) -> None:
         """For a process of the service (``serve``, ``worker``): what it creates is its owner's alone
         (umask 077: files 0600, folders 0700; the database holds every token hash and label, the

@@ -112,12 +112,17 @@ def simulate(
     episodes: int = 10,
     targets: list[float] | None = None,
     join_targets: list[float] | None = None,
+    grow: bool = False,
     log=lambda m: print(m, file=sys.stderr, flush=True),
 ) -> dict:
     """With ``join_targets``: after the traversal, one user per target joins (while a second traversal over the
     first users runs), labels as many pairs and trains alone; each one's seconds from its last label to an
     ``/act`` answer from its onboarded checkpoint, that checkpoint's G, and the G a fresh traversal over
-    everyone then serves it (``joined`` in the result)."""
+    everyone then serves it (``joined`` in the result). With ``grow`` besides: before that fresh traversal, the
+    first traversal's wake is continued over everyone (``POST /traversals {"continue": id}``), and every user's G
+    from the grown wake and from the fresh one, with each one's env steps, are in ``joined.grown`` / ``.fresh``."""
+    if grow and not join_targets:
+        raise ValueError("grow continues the wake for users who join: give join_targets")
     t0 = time.perf_counter()
     t = get_task(task)
     if t.n_features > 1:
@@ -232,8 +237,16 @@ def simulate(
             raise RuntimeError(f"POST /jobs/{load['job_id']}/cancel -> {r.status_code}: {r.text[:300]}")
         cols = [users + j for j in range(len(join_targets))]
         onboarded = served(cols, new_ids, new_tokens, {}, tmp)
+        everyone = (list(range(users)) + cols, ids + new_ids, tokens + new_tokens)
+        compared = {}
+        if grow:  # the first wake continued over everyone, with its own settings
+            g = c.call("POST", "/traversals", json={"continue": first, "user_ids": ids + new_ids}).json()
+            c.wait_job(g["job_id"], f"traversal {first}'s wake grown for everyone", log)
+            compared["grown"] = wake_served(g["traversal_id"], *everyone, tmp)
         fresh = c.call("POST", "/traversals", json={"params": p, "user_ids": ids + new_ids}).json()
         c.wait_job(fresh["job_id"], "a fresh traversal over everyone", log)
+        if grow:
+            compared["fresh"] = wake_served(fresh["traversal_id"], *everyone, tmp)
         again = served(cols, new_ids, new_tokens, {}, tmp)
         for row, o, f in zip(rows, onboarded, again):
             row.update(
@@ -242,7 +255,30 @@ def simulate(
                 onboarded={k: o[k] for k in ("checkpoint_id", "how", "competence", "G", "velocity")},
                 fresh={k: f[k] for k in ("checkpoint_id", "how", "competence", "G", "velocity")},
             )
-        return {"load_traversal_id": load["traversal_id"], "fresh_traversal_id": fresh["traversal_id"], "users": rows}
+        return {
+            "load_traversal_id": load["traversal_id"],
+            "fresh_traversal_id": fresh["traversal_id"],
+            "users": rows,
+            **compared,
+        }
+
+    def wake_served(tid: int, cols: list[int], uids: list[int], toks: list[str], tmp: str) -> dict:
+        """A traversal's cost and what it serves: its stages and env steps (a grown one's own), and the G of
+        every user it serves, the joined users' and the first users' welfare apart."""
+        tr = c.call("GET", f"/traversals/{tid}").json()
+        rows = served(cols, uids, toks, tr.get("agreement") or {}, tmp)
+        joined_ids = set(uids[users:])
+        return {
+            "traversal_id": tid,
+            "continued_from": tr.get("continued_from"),
+            "inherited": tr.get("inherited", 0),
+            "stages": tr["stage_count"],
+            "env_steps": tr["env_steps"],
+            "stop_reason": tr["stop_reason"],
+            "joined_W": welfare(np.array([x["G"] for x in rows if x["user_id"] in joined_ids])),
+            "first_W": welfare(np.array([x["G"] for x in rows if x["user_id"] not in joined_ids])),
+            "per_user": rows,
+        }
 
     ids, tokens = [], []
     for u in range(users):
@@ -253,6 +289,7 @@ def simulate(
     c.wait_job(job, "reward models", log)
     r = c.call("POST", "/traversals", json={"params": p, "user_ids": ids}).json()  # its own users alone
     c.wait_job(r["job_id"], "traversal", log)
+    first = r["traversal_id"]
     trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()
     agree = trav.get("agreement") or {}  # the service's policy-level agreement (its own G per checkpoint)
     with tempfile.TemporaryDirectory() as tmp:

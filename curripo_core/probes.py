@@ -38,13 +38,25 @@ def stored_indices(out_dir: str | os.PathLike) -> list[int]:
 
 def wake_competence(
     bank, stats, out_dir: str | os.PathLike, indices: list[int], members: int = 1, kappa: float = 0.0
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Eq. comp of every checkpoint ``indices`` for every user of ``bank``, read from the stored probes
-    (one batched reward-model pass per checkpoint, no rollout): (W, N)."""
+    (one batched reward-model pass per checkpoint, no rollout), and its standard errors: (W, N) each."""
     from .traversal import segment_competence
 
-    rows = []
+    rows, ses = [], []
     for w in indices:
         seg, alive = load_probe(out_dir, w)
-        rows.append(segment_competence(bank, stats, seg.obs, seg.act, alive, members, kappa)[0])
-    return np.stack(rows) if rows else np.zeros((0, 0))
+        comp, se = segment_competence(bank, stats, seg.obs, seg.act, alive, members, kappa)
+        rows.append(comp)
+        ses.append(se)
+    if not rows:
+        return np.zeros((0, 0)), np.zeros((0, 0))
+    return np.stack(rows), np.stack(ses)
+
+
+def copy_probes(src: str | os.PathLike, dst: str | os.PathLike, indices: list[int]) -> None:
+    """The stored probes ``indices`` of one traversal's directory into another's (a continued wake keeps
+    its inherited checkpoints' segments beside its own), each written atomically."""
+    for w in indices:
+        seg, alive = load_probe(src, w)
+        save_probe(dst, w, seg, alive)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
@@ -195,6 +195,12 @@ class TraversalState:
     bank_version: int | None = None
     """with a following ruler: the stage after which the reward models that wrote ``comp`` were refitted
     (None: the models the traversal began with)."""
+    inherited: int = 0
+    """a continued traversal (:func:`grow_state`): the wake nodes it took from the finished traversal it grew
+    from (indices 0 .. inherited - 1; their stages ran there); 0: it grew from nothing but pi_0."""
+    inherited_steps: int = 0
+    """the env steps those inherited stages spent (not counted in ``steps_used``: a continuation's budget is
+    its own)."""
 
     def __post_init__(self) -> None:
         if not self.uses:
@@ -220,6 +226,8 @@ class TraversalState:
             "stop_reason": self.stop_reason,
             "stop_detail": self.stop_detail,
             "bank_version": self.bank_version,
+            "inherited": self.inherited,
+            "inherited_steps": self.inherited_steps,
         }
 
     @classmethod
@@ -239,6 +247,8 @@ class TraversalState:
             last_stage=d["last_stage"],
             steps_used=d["steps_used"],
             bank_version=d.get("bank_version"),
+            inherited=d.get("inherited", 0),
+            inherited_steps=d.get("inherited_steps", 0),
             stop_reason=d["stop_reason"],
             stop_detail=d.get("stop_detail"),
         )
@@ -326,15 +336,17 @@ def _selectable(state: TraversalState, cfg: TraversalConfig, u: int) -> bool:
 def stop_explained(state: TraversalState, cfg: TraversalConfig, reason: str) -> str:
     """The stop in words: what held, with the numbers behind it."""
     cov = coverage(state.comp_array)
-    stages = len(state.wake) - 1
+    stages = len(state.wake) - max(1, state.inherited)  # its own: a continued wake's inherited ones ran before
+    grown = " grown" if state.inherited else ""
+    n_stages = f"{stages}{grown} stage{'' if stages == 1 else 's'}"
     if reason == "coverage":
-        return f"every user is covered: min coverage {cov.min():.3f} >= c_stop {cfg.c_stop:g} after {stages} stages"
+        return f"every user is covered: min coverage {cov.min():.3f} >= c_stop {cfg.c_stop:g} after {n_stages}"
     if reason == "budget":
-        return f"budget used: {state.steps_used:,} of {cfg.budget_steps:,} env steps in {stages} stages"
+        return f"budget used: {state.steps_used:,} of {cfg.budget_steps:,} env steps in {n_stages}"
     open_ = [u for u in range(state.n_users) if _selectable(state, cfg, u)]
     below = [u for u in open_ if cov[u] < cfg.c_lo]  # could be optimised, but are not admissible
     spent = [u for u in range(state.n_users) if u not in open_]
-    head = "no stage ran: " if stages == 0 else f"after {stages} stages, "
+    head = f"no{grown} stage ran: " if stages == 0 else f"after {n_stages}, "
     parts = []
     if below:
         best = max(below, key=lambda u: cov[u])
@@ -365,6 +377,39 @@ def wake_is_tree(wake: list[WakeNode]) -> bool:
         if (n.parent is None) != (i == 0) or (n.parent is not None and not 0 <= n.parent < i):
             return False
     return True
+
+
+def grow_state(
+    parent: TraversalState, parent_users: Sequence[Hashable], users: Sequence[Hashable], comp, se
+) -> TraversalState:
+    """The state a traversal continued from a finished one starts in (docs/decisions.md, "a wake that grows"):
+    the parent's wake, each node's user mapped from ``parent_users`` (the parent's column keys, e.g. user ids)
+    to its column in ``users`` (None where that user is gone); the table ``comp`` / ``se`` (W, len(users)):
+    every checkpoint re-read by the current models; reuse book-keeping kept for the users the parent had (their
+    q is spent as it was) and fresh for new ones; a budget of its own (``steps_used`` 0, the parent's in
+    ``inherited_steps``); no stop reason, so the rules decide again whether any stage runs."""
+    if parent.stop_reason is None:
+        raise ValueError("only a finished traversal can be continued (this one has no stop reason yet)")
+    if len(set(users)) != len(users) or len(set(parent_users)) != len(parent_users):
+        raise ValueError("user keys must be distinct")
+    if len(parent_users) != parent.n_users:
+        raise ValueError(f"{len(parent_users)} user keys for a traversal of {parent.n_users} users")
+    comp, se = np.asarray(comp, dtype=np.float64), np.asarray(se, dtype=np.float64)
+    want = (len(parent.wake), len(users))
+    if comp.shape != want or se.shape != want or not (np.all(np.isfinite(comp)) and np.all(np.isfinite(se))):
+        raise ValueError(f"the re-read table must be finite and of shape {want}, got {comp.shape} and {se.shape}")
+    col = {key: j for j, key in enumerate(users)}
+    old = {i: col.get(key) for i, key in enumerate(parent_users)}  # parent column -> new column (None: gone)
+    wake = [replace(n, user=None if n.user is None else old[n.user], info=dict(n.info)) for n in parent.wake]
+    for n, p in zip(wake, parent.wake):
+        if p.user is not None and n.user is None:
+            n.info["user_gone"] = str(parent_users[p.user])  # the stage's user is not among the current ones
+    st = TraversalState(n_users=len(users), wake=wake, comp=comp.tolist(), comp_se=se.tolist())
+    for i, j in old.items():
+        if j is not None:
+            st.uses[j], st.last_start[j], st.last_stage[j] = parent.uses[i], parent.last_start[i], parent.last_stage[i]
+    st.inherited, st.inherited_steps = len(wake), parent.inherited_steps + parent.steps_used
+    return st
 
 
 # ====================================================================== the loop
@@ -420,7 +465,11 @@ class Traversal:
         out_dir: str | os.PathLike | None = None,
         callback: Callback | None = None,
         ruler: Ruler | None = None,
+        start: tuple[TraversalState, list[ActorCritic]] | None = None,
     ):
+        """``start``: a continued traversal's first state and the policies of its inherited wake
+        (:func:`continuation`); taken up and saved (checkpoints first, then the state) unless ``out_dir``
+        already holds a state, which is resumed as always."""
         self.cfg, self.n_users, self.pi0, self.ruler = cfg, n_users, pi0, ruler
         self.stage_fn, self.probe_fn, self.callback = stage_fn, probe_fn, callback
         self.out_dir = Path(out_dir) if out_dir is not None else None
@@ -430,6 +479,21 @@ class Traversal:
         """env steps of the running stage's finished PPO runs (a race runs two), for progress reports."""
         if self.out_dir is not None and (self.out_dir / "state.json").exists():
             self._load()
+        elif start is not None:
+            self._take_up(*start)
+
+    def _take_up(self, state: TraversalState, policies: list[ActorCritic]) -> None:
+        if self.ruler is not None:
+            raise ValueError("a following ruler cannot continue a wake (its models' history is the parent's)")
+        if state.n_users != self.n_users or len(policies) != len(state.wake) or not wake_is_tree(state.wake):
+            raise ValueError(
+                f"a start of {state.n_users} users and {len(policies)} policies for a wake of {len(state.wake)} "
+                f"nodes, in a traversal of {self.n_users} users (want equal counts and a tree)"
+            )
+        self.state, self.policies = state, list(policies)
+        for node, policy in zip(state.wake, policies):
+            node.checkpoint = self._save_policy(node.index, policy)
+        self._save()  # the state last, atomically: a run killed before this seeds again from the parent
 
     # -- persistence ---------------------------------------------------------------------------
     def _ckpt_name(self, index: int) -> str:
@@ -719,6 +783,40 @@ def segment_competence(
     return comp, se
 
 
+@dataclass(frozen=True)
+class Grow:
+    """Where a continued traversal grows from: a finished traversal's directory (its state, checkpoints and
+    stored probes) and the keys (e.g. user ids) of its columns and of the continuation's."""
+
+    parent_dir: Path
+    parent_users: tuple
+    users: tuple
+
+
+def continuation(
+    grow: Grow, bank, stats, members: int = 1, kappa: float = 0.0
+) -> tuple[TraversalState, list[ActorCritic]]:
+    """The start of a traversal continued from ``grow.parent_dir`` (:func:`grow_state`) under ``bank``: every
+    inherited checkpoint re-read from its stored probe segments (probes.wake_competence, no rollout), and
+    the inherited policies. ValueError when the parent is unfinished or a probe is missing."""
+    from .probes import stored_indices, wake_competence
+    from .reward_bank import n_users_of
+
+    if not (grow.parent_dir / "state.json").is_file():
+        raise ValueError(f"{grow.parent_dir} holds no traversal to continue (no state.json)")
+    doc = json.loads((grow.parent_dir / "state.json").read_text())
+    parent = TraversalState.from_dict(doc["state"])
+    indices = [n.index for n in parent.wake]
+    missing = sorted(set(indices) - set(stored_indices(grow.parent_dir)))
+    if missing:
+        raise ValueError(f"{grow.parent_dir} has no stored probe segments of wake indices {missing}")
+    if n_users_of(bank, members) != len(grow.users):
+        raise ValueError(f"a bank of {n_users_of(bank, members)} users for {len(grow.users)} user keys")
+    comp, se = wake_competence(bank, stats, grow.parent_dir, indices, members, kappa)
+    policies = [load_checkpoint(grow.parent_dir / n.checkpoint)[0] for n in parent.wake]
+    return grow_state(parent, list(grow.parent_users), list(grow.users), comp, se), policies
+
+
 def build_traversal(
     task,
     bank,
@@ -733,16 +831,29 @@ def build_traversal(
     members: int = 1,
     ruler=None,
     store_probes: bool = False,
+    grow: Grow | None = None,
 ) -> Traversal:
     """The real traversal of ``bank``'s users: the seed's pi_0 (policy.make_pi0), PPO stages
     (:func:`ppo_stage`) and the batched probe (:func:`probe_competence`), wired the same way for the
     experiment runner and the service; ``members`` reward models per user in ``bank``. With a ``ruler``
     (following.FollowingRuler) the probe is the ruler's and each stage reads the ruler's current models (it
-    stores its probes); ``store_probes`` keeps the plain probe's segments in ``out_dir`` (probes.py)."""
+    stores its probes); ``store_probes`` keeps the plain probe's segments in ``out_dir`` (probes.py). With
+    ``grow`` it continues that finished traversal's wake (:func:`continuation`; its probes are copied beside
+    the new ones) unless ``out_dir`` already holds this continuation's state, which is resumed."""
     if store_probes and out_dir is None:
         raise ValueError("store_probes needs an out_dir to store the probes in")
     from .policy import make_pi0
+    from .probes import copy_probes
     from .reward_bank import n_users_of
+
+    start = None
+    if grow is not None:
+        if ruler is not None or out_dir is None:
+            raise ValueError("a continued traversal needs an out_dir and no following ruler")
+        if not (Path(out_dir) / "state.json").exists():
+            start = continuation(grow, bank, stats, members, cfg.lcb_kappa)
+            if store_probes:
+                copy_probes(grow.parent_dir, out_dir, [n.index for n in start[0].wake])
 
     return Traversal(
         cfg,
@@ -767,4 +878,5 @@ def build_traversal(
         out_dir=out_dir,
         callback=callback,
         ruler=ruler,
+        start=start,
     )

@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from conftest import ADMIN, TINY, auth, label, make_user, run_worker
@@ -238,6 +239,47 @@ def test_migration_0007_says_every_stored_assignment_was_a_traversals_and_round_
     with eng.connect() as c:
         assert c.execute(sa.text("SELECT competence FROM assignment")).scalars().all() == [0.5]
         assert "how" not in {col["name"] for col in inspect(c).get_columns("assignment")}
+    upgrade(db_url)
+    eng.dispose()
+
+
+def test_migration_0008_says_every_stored_traversal_grew_from_pi0_and_round_trips(db_url):
+    import sqlalchemy as sa
+    from alembic import command
+
+    from app.db import alembic_config
+
+    upgrade(db_url, "0007")
+    eng = make_engine(db_url)
+    with eng.begin() as c:
+        jid = _raw_traversal_job(c)
+        c.execute(
+            sa.text(
+                "INSERT INTO traversal (job_id, status, params, user_ids, stage_count, env_steps, created_at) "
+                "VALUES (:j, 'succeeded', '{}', '[]', 3, 1200, CURRENT_TIMESTAMP)"
+            ),
+            {"j": jid},
+        )
+    upgrade(db_url, "0008")
+    with eng.begin() as c:
+        assert c.execute(sa.text("SELECT continued_from, inherited, stage_count FROM traversal")).all() == [
+            (None, 0, 3)
+        ]
+        parent = c.execute(sa.text("SELECT max(id) FROM traversal")).scalar()
+        c.execute(
+            sa.text(
+                "INSERT INTO traversal (job_id, status, params, user_ids, stage_count, env_steps, created_at, "
+                "continued_from, inherited) VALUES (:j, 'queued', '{}', '[]', 0, 0, CURRENT_TIMESTAMP, :p, 4)"
+            ),
+            {"j": jid, "p": parent},
+        )
+    if db_url.startswith("postgresql"):  # the parent is a real traversal's (SQLite checks no foreign key here)
+        with pytest.raises(sa.exc.IntegrityError), eng.begin() as c:
+            c.execute(sa.text("UPDATE traversal SET continued_from = 999999 WHERE continued_from IS NOT NULL"))
+    command.downgrade(alembic_config(db_url), "0007")
+    with eng.connect() as c:
+        assert c.execute(sa.text("SELECT stage_count FROM traversal ORDER BY id")).scalars().all() == [3, 0]
+        assert "inherited" not in {col["name"] for col in inspect(c).get_columns("traversal")}
     upgrade(db_url)
     eng.dispose()
 

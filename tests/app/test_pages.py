@@ -573,6 +573,36 @@ def test_dashboard_trains_starts_and_cancels_from_its_buttons_lists_earlier_trav
         assert over == [] and page.evaluate("() => document.documentElement.scrollWidth") <= 1280, over
         SHOTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(SHOTS / "dashboard-1280x800.png"))
+        # a newcomer trains; Grow continues the finished wake for everyone (no user ticked): the kept checkpoints
+        # are drawn faded, the grown stages in bold, and the traversal's row says where it grew from
+        pia, pia_tok, _ = new_user(live, "pia")
+        for _ in range(6):
+            q = c.get(f"/users/{pia}/queries/next", headers=auth(pia_tok)).json()
+            c.post(f"/users/{pia}/preferences", json={"query_id": q["query_id"], "choice": "a"}, headers=auth(pia_tok))
+        c.post("/reward-models/train", json={"user_ids": [pia]}, headers=auth(ADMIN))
+        run_jobs()
+        page.uncheck(f'#users input[data-pick="{uid}"]')
+        page.click(f'#travs button[data-grow="{new}"]')
+        page.wait_for_function("() => document.getElementById('notice').textContent.includes('grows traversal')")
+        assert f"covering users {', '.join(map(str, sorted([uid, pia])))}" in page.inner_text("#notice")
+        run_jobs()
+        grown = c.get("/traversals?limit=1", headers=auth(ADMIN)).json()[0]
+        assert grown["continued_from"] == new and grown["status"] == "succeeded"
+        page.wait_for_selector(f'#travs tr.shown[data-trav="{grown["id"]}"]', timeout=15_000)
+        page.wait_for_selector("#tree g.inherited")
+        detail_ = c.get(f"/traversals/{grown['id']}", headers=auth(ADMIN)).json()
+        assert (
+            page.locator("#tree g.inherited").count()
+            == grown["inherited"]
+            == len(detail_["wake"]) - grown["stage_count"]
+        )
+        assert page.locator("#tree g.grown").count() == grown["stage_count"]
+        assert f"traversal {new} ({grown['inherited']} checkpoints kept)" in page.inner_text(
+            f'#travs tr[data-trav="{grown["id"]}"]'
+        )
+        assert f"Grown from traversal {new}" in page.inner_text("#grownnote")
+        page.wait_for_timeout(300)
+        page.screenshot(path=str(SHOTS / "dashboard-grown.png"))
     finally:
         ctx.close()
 

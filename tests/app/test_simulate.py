@@ -67,6 +67,7 @@ def test_given_targets_get_the_tasks_tolerance_and_bandwidth_like_sampled_users(
         (["--join", "1,fast"], "comma-separated"),
         (["--join", ",".join(["1"] * 101)], "--join takes at most 100"),
         (["--users", "1000", "--join", "1"], "together create at most 1000"),
+        (["--grow"], "give --join"),
     ],
 )
 def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_path, args, words):
@@ -85,7 +86,8 @@ def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_p
 def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
     """The command itself (a subprocess, as a person runs it) against a live service: users at the given
     targets, a traversal that ran stages, each served checkpoint measured; the JSON written to --out. A user
-    who joins afterwards (--join) is served by onboarding, then by a fresh traversal over everyone."""
+    who joins afterwards (--join) is served by onboarding, then by the first wake grown for everyone (--grow)
+    and by a fresh traversal over everyone."""
     app = create_app(make_settings(f"sqlite:///{tmp_path / 'sim.db'}", data_dir, tmp_path / "artifacts"))
     st = app.state.settings
     stop = threading.Event()
@@ -108,7 +110,7 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
                 [sys.executable, "-m", "app.cli", "simulate", "--url", f"http://127.0.0.1:{port}"]
                 + ["--users", "2", "--labels", "10", "--targets", "0.3,1.2", "--admin-token", ADMIN]
                 + ["--budget", str(TINY["budget_steps"]), "--stage-steps", str(TINY["stage_steps"]), *sets]
-                + ["--join", "0.8", "--out", str(out)],
+                + ["--join", "0.8", "--grow", "--out", str(out)],
                 capture_output=True,
                 text=True,
                 timeout=300,
@@ -131,6 +133,14 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
     assert j["seconds_to_act"] > 0 and 0 <= j["onboarded"]["G"] <= 1 and 0 <= j["fresh"]["G"] <= 1
     assert j["user_id"] not in [u["user_id"] for u in res["per_user"]]
     assert "joined" in r.stdout and "fresh traversal over everyone" in r.stdout
+    grown, fresh = res["joined"]["grown"], res["joined"]["fresh"]
+    assert grown["continued_from"] == res["traversal_id"] and grown["inherited"] == res["stages"] + 1
+    assert fresh["continued_from"] is None and fresh["traversal_id"] == res["joined"]["fresh_traversal_id"]
+    for w in (grown, fresh):
+        assert [u["user_id"] for u in w["per_user"]] == [u["user_id"] for u in res["per_user"]] + [j["user_id"]]
+        assert w["joined_W"]["W_util"] == pytest.approx(w["per_user"][-1]["G"])
+    assert fresh["per_user"][-1]["G"] == pytest.approx(j["fresh"]["G"])  # the same checkpoint, the same rollouts
+    assert f"grown: traversal {grown['traversal_id']} (from {res['traversal_id']}" in r.stdout
 
 
 @pytest.mark.parametrize("params", [{"c_low": 0.5}, {"c_lo": 1.5}, {"on_empty": "wait"}])

@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import ADMIN, TINY, auth, count, label, make_user, run_worker, train_and_traverse
+from conftest import ADMIN, TINY, auth, count, detail, label, make_user, run_worker, train_and_traverse
 from sqlmodel import Session, col, select
 
 from app.models import (
@@ -318,7 +318,7 @@ def test_a_user_who_joins_after_a_traversal_is_served_from_its_wake_by_its_own_m
     work = client.app.state.settings.artifacts / "traversals" / f"t{tid}"
     assert stored_indices(work) == [c.wake_index for c in cks]
     bank, stats = assemble_bank([(rm.bank_path, rm.bank_index)])
-    comp = wake_competence(bank, stats, work, [c.wake_index for c in cks])[:, 0]
+    comp = wake_competence(bank, stats, work, [c.wake_index for c in cks])[0][:, 0]
     assert pol["checkpoint_id"] == cks[int(np.argmax(comp))].id and pol["competence"] == pytest.approx(comp.max())
     r = client.post(f"/users/{dan[0]}/act", json={"observation": [0.0] * pol["obs_dim"]}, headers=auth(dan[1]))
     assert r.status_code == 200 and len(r.json()["action"]) == pol["act_dim"]
@@ -328,3 +328,100 @@ def test_a_user_who_joins_after_a_traversal_is_served_from_its_wake_by_its_own_m
     run_worker(client)
     again = client.get(f"/users/{dan[0]}/policy", headers=auth(dan[1])).json()
     assert again["how"] == "onboarding" and again["traversal_id"] == tid
+
+
+def test_a_continued_traversal_rereads_the_wake_and_grows_stages_only_for_the_user_it_does_not_cover(client):
+    """A wake that grows: ann and bob's finished traversal, continued after dan (who wants to run far faster)
+    joined: the inherited checkpoints keep their tree and users, are read again by the current models (ann and
+    bob's unchanged, so their competences are exactly the parent's), the one stage it grows is for dan, its
+    steps are its own, and dan is served from the grown wake."""
+    from app.models import Competence
+
+    ann, bob, dan = (make_user(client, n) for n in ("ann", "bob", "dan"))
+    for (uid, tok), target in ((ann, 0.0), (bob, 0.5)):
+        label(client, uid, tok, 8, target)
+    tid = train_and_traverse(client, {**TINY, "c_stop": 1.0, "q": 0})  # one stage each, no reuse: both spent
+    parent = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    label(client, dan[0], dan[1], 8, 3.0)
+    r = client.post("/reward-models/train", json={"user_ids": [dan[0]]}, headers=auth(ADMIN))
+    run_worker(client)
+    assert client.get(f"/users/{dan[0]}/policy", headers=auth(dan[1])).json()["how"] == "onboarding"
+
+    body = {"continue": tid, "params": {"budget_steps": 2048}}  # the parent's settings, this one replaced
+    r = client.post("/traversals", json=body, headers=auth(ADMIN))
+    assert r.status_code == 202, r.text
+    assert r.json()["user_ids"] == sorted([ann[0], bob[0], dan[0]])
+    run_worker(client)
+    grown = client.get(f"/traversals/{r.json()['traversal_id']}", headers=auth(ADMIN)).json()
+    assert grown["status"] == "succeeded" and grown["continued_from"] == tid
+    assert grown["params"] == {**parent["params"], "budget_steps": 2048}
+    W0 = len(parent["wake"])
+    assert grown["inherited"] == W0 and [n["inherited"] for n in grown["wake"]] == [True] * W0 + [False]
+    assert [(n["user_id"], n["stage"]) for n in grown["wake"][:W0]] == [
+        (n["user_id"], n["stage"]) for n in parent["wake"]
+    ]
+    new = grown["wake"][W0]
+    assert new["user_id"] == dan[0] and new["parent_id"] in [n["checkpoint_id"] for n in grown["wake"][:W0]]
+    assert grown["stage_count"] == 1 and 2048 <= grown["env_steps"] < 2048 + TINY["stage_steps"]
+    # the inherited checkpoints read again by ann's and bob's unchanged models: the parent's competences
+    for old, again in zip(parent["wake"], grown["wake"]):
+        for u in (ann[0], bob[0]):
+            assert grown["competence"][str(again["checkpoint_id"])][str(u)]["c"] == pytest.approx(
+                parent["competence"][str(old["checkpoint_id"])][str(u)]["c"], abs=1e-12
+            )
+    pol = client.get(f"/users/{dan[0]}/policy", headers=auth(dan[1])).json()
+    assert pol["how"] == "traversal" and pol["traversal_id"] == grown["id"]
+    with Session(client.app.state.engine) as s:  # one competence per checkpoint and user of the grown wake
+        ids = [n["checkpoint_id"] for n in grown["wake"]]
+        assert len(s.exec(select(Competence).where(col(Competence.checkpoint_id).in_(ids))).all()) == 3 * len(ids)
+    # and a continuation of the continuation reads the probes it copied
+    r = client.post("/traversals", json={"continue": grown["id"]}, headers=auth(ADMIN))  # everyone spent: no stage
+    assert r.status_code == 202, r.text
+    run_worker(client)
+    again = client.get(f"/traversals/{r.json()['traversal_id']}", headers=auth(ADMIN)).json()
+    assert again["status"] == "succeeded" and again["inherited"] == W0 + 1 and again["stage_count"] == 0
+    assert again["stop_reason"] == "no_candidate" and again["env_steps"] == 0
+
+
+def test_continuing_a_traversal_that_is_unknown_unfinished_or_without_stored_probes_is_refused_and_writes_nothing(
+    client,
+):
+    from app.models import TraversalRun
+
+    uid, tok = make_user(client, "ann")
+    label(client, uid, tok, 6, 0.0)
+    tid = train_and_traverse(client, {**TINY, "c_stop": 0.0})
+    before = (count(client, TraversalRun), count(client, Job))
+    r = client.post("/traversals", json={"continue": 999_999}, headers=auth(ADMIN))
+    assert r.status_code == 404 and "999999" in detail(r)
+    for bad in (0, -1, "1", 2**63):
+        r = client.post("/traversals", json={"continue": bad}, headers=auth(ADMIN))
+        assert r.status_code == 422, (bad, r.text)
+    r = client.post("/traversals", json={"continue": tid, "params": {"beta": -1.0}}, headers=auth(ADMIN))
+    assert r.status_code == 422 and "beta" in r.text
+    with Session(client.app.state.engine) as s:  # a parent stored with a setting today's rules refuse
+        row = s.get(TraversalRun, tid)
+        row.params = {**row.params, "probe_steps": 0}
+        s.add(row)
+        s.commit()
+    r = client.post("/traversals", json={"continue": tid, "params": {"beta": 0.5}}, headers=auth(ADMIN))
+    assert r.status_code == 422 and "break the traversal's rules" in detail(r) and "probe_steps" in detail(r), r.text
+    r = client.post("/traversals", json={"continue": tid, "params": {"probe_steps": 100}}, headers=auth(ADMIN))
+    assert r.status_code == 202  # the field given replaces the parent's
+    client.post(f"/jobs/{r.json()['job_id']}/cancel", headers=auth(ADMIN))
+    before = (before[0] + 1, before[1] + 1)
+    r = client.post("/traversals", json={"continue": tid, "parms": {}}, headers=auth(ADMIN))
+    assert r.status_code == 422
+    r = client.post("/traversals", json={"continue": tid}, headers=auth(tok))
+    assert r.status_code == 403
+    queued = client.post("/traversals", json={"params": TINY}, headers=auth(ADMIN)).json()["traversal_id"]
+    r = client.post("/traversals", json={"continue": queued}, headers=auth(ADMIN))
+    assert r.status_code == 409 and "queued" in detail(r)
+    client.post(
+        f"/jobs/{client.get(f'/traversals/{queued}', headers=auth(ADMIN)).json()['job_id']}/cancel", headers=auth(ADMIN)
+    )
+    probes = client.app.state.settings.traversal_dir(tid) / "probes"
+    (probes / "probe_0000.npz").unlink()
+    r = client.post("/traversals", json={"continue": tid}, headers=auth(ADMIN))
+    assert r.status_code == 409 and "no stored probe segments of checkpoints [0]" in detail(r)
+    assert (count(client, TraversalRun), count(client, Job)) == (before[0] + 1, before[1] + 1)  # the queued one only

@@ -128,7 +128,7 @@ def test_stored_probes_read_again_give_the_traversals_own_comp_table(setting, tm
     )
     res = core.run()
     assert stored_indices(tmp_path) == [n.index for n in res.wake]
-    again = wake_competence(fit.bank, stats, tmp_path, stored_indices(tmp_path))
+    again, _ = wake_competence(fit.bank, stats, tmp_path, stored_indices(tmp_path))
     assert again.shape == res.state.comp_array.shape
     assert np.array_equal(again, res.state.comp_array)
     if start_rule == "race":  # a race ran (from the second stage on); which racer is kept is the world's
@@ -141,3 +141,45 @@ def test_store_probes_needs_a_directory(setting):
     pool, _, fit, stats = setting
     with pytest.raises(ValueError, match="needs an out_dir"):
         build_traversal(pool.task, fit.bank, stats, TraversalConfig(), PPOConfig(), 0, 25, store_probes=True)
+
+
+def test_a_continued_wake_rereads_its_stored_probes_with_the_current_models_and_grows_on_real_mujoco(setting, tmp_path):
+    """A traversal over users 0 and 1, continued over users 2, 0 and 1 (a newcomer first): the inherited
+    checkpoints' rows are read again from the stored probes, so the old users' columns are exactly the
+    parent's table and the newcomer's is its own model's reading; the continuation's stages add probes."""
+    from curripo_core.probes import stored_indices, wake_competence
+    from curripo_core.reward_bank import assemble_bank, save_bank
+    from curripo_core.traversal import Grow, TraversalConfig, build_traversal
+
+    pool, pop, fit, stats = setting
+    save_bank(tmp_path / "bank.safetensors", fit.bank, stats)
+    members = lambda users: assemble_bank([(tmp_path / "bank.safetensors", u) for u in users])  # noqa: E731
+    cfg = TraversalConfig(c_lo=0.0, c_stop=1.0, stage_steps=512, budget_steps=512, probe_episodes=2, probe_steps=100)
+    ppo = PPOConfig(n_steps=64)
+    L = pool.segments.length
+    old_bank, old_stats = members([0, 1])
+    parent = build_traversal(
+        pool.task, old_bank, old_stats, cfg, ppo, 0, L, tmp_path / "parent", store_probes=True
+    ).run()
+    assert parent.state.stop_reason == "budget" and len(parent.wake) == 2
+    bank, st = members([2, 0, 1])
+    grow = Grow(tmp_path / "parent", parent_users=(0, 1), users=(2, 0, 1))
+    core = build_traversal(pool.task, bank, st, cfg, ppo, 1, L, tmp_path / "grown", store_probes=True, grow=grow)
+    comp = core.state.comp_array
+    assert comp.shape == (2, 3) and core.state.inherited == 2 and core.state.steps_used == 0
+    assert np.array_equal(comp[:, 1:], parent.state.comp_array)  # the same models, the same stored segments
+    alone = wake_competence(*members([2]), tmp_path / "parent", [0, 1])[0]
+    assert np.array_equal(comp[:, :1], alone)
+    assert core.state.wake[1].user == 1 + parent.wake[1].user  # user 0 is column 1 now, user 1 column 2
+    res = core.run()
+    assert len(res.wake) == 3 and res.wake[2].parent in (0, 1) and res.state.steps_used == res.wake[2].steps
+    assert stored_indices(tmp_path / "grown") == [0, 1, 2]
+    assert res.state.comp_array[:2].tolist() == comp.tolist()  # the inherited rows are not probed again
+    with pytest.raises(ValueError, match="holds no traversal to continue"):
+        build_traversal(pool.task, bank, st, cfg, ppo, 1, L, tmp_path / "other", grow=Grow(tmp_path, (0, 1), (2, 0, 1)))
+    for w in (0, 1):
+        (tmp_path / "grown" / "probes" / f"probe_{w:04d}.npz").unlink()
+    with pytest.raises(ValueError, match=r"no stored probe segments of wake indices \[0, 1\]"):
+        build_traversal(
+            pool.task, bank, st, cfg, ppo, 1, L, tmp_path / "g2", grow=Grow(tmp_path / "grown", (2, 0, 1), (2, 0, 1))
+        )

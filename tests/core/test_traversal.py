@@ -17,6 +17,7 @@ from curripo_core.traversal import (
     WakeNode,
     best_checkpoint,
     coverage,
+    grow_state,
     reuse_triggered,
     select_next,
     serve,
@@ -430,3 +431,134 @@ def test_a_stages_ppo_takes_the_traversals_kl_weight_form_and_early_stop_and_def
         TraversalConfig(stage_kl_mode="l2")
     with pytest.raises(ValueError, match="stage_target_kl must be in"):
         TraversalConfig(stage_target_kl=2.0)
+
+
+# ---------------------------------------------------------------------- a wake that grows (grow_state)
+def world(targets):
+    """The 1-D world's stage and probe for users at ``targets`` (a population of its own)."""
+    t = np.asarray(targets, dtype=float)
+
+    def stage(start: ActorCritic, user: int, k: int, steps: int = 10):
+        s = speed(start)
+        new = start.copy()
+        new.p["log_std"][0] = s + float(np.clip(t[user] - s, -1.0, 1.0))
+        return new, steps, {"kl_ref": abs(speed(new) - s)}
+
+    return stage, (lambda policy, index: np.exp(-((speed(policy) - t) ** 2)))
+
+
+GROW_CFG = TraversalConfig(c_lo=0.6, c_stop=0.9, q=2, stage_steps=10, budget_steps=400)
+OLD = {"a": 0.0, "b": 0.7, "c": 1.4, "d": 2.1}
+NEW = {"f": 3.5, "b": 0.7, "a": 0.0, "e": 2.8, "c": 1.4, "d": 2.1}  # two faster users, columns in another order
+
+
+def grown(parent, old_keys, new_keys, targets):
+    """The continuation's start in the toy world: every inherited policy re-read by the current users' probe."""
+    _, probe = world(targets)
+    comp = np.stack([probe(p, n.index) for p, n in zip(parent.policies, parent.wake)])
+    return grow_state(parent.state, old_keys, new_keys, comp, np.zeros_like(comp)), parent.policies
+
+
+def test_a_continued_wake_keeps_its_stages_and_grows_only_for_the_users_it_does_not_cover(tmp_path):
+    old_keys, new_keys = list(OLD), list(NEW)
+    stage, probe = world(list(OLD.values()))
+    parent = Traversal(GROW_CFG, len(OLD), pi0(), stage, probe, out_dir=tmp_path / "parent").run()
+    assert parent.state.stop_reason == "coverage"
+    targets = list(NEW.values())
+    start = grown(parent, old_keys, new_keys, targets)
+    stage, probe = world(targets)
+    events: list[dict] = []
+    res = Traversal(
+        GROW_CFG, len(NEW), pi0(), stage, probe, out_dir=tmp_path / "grown", start=start, callback=events.append
+    ).run()
+    W0 = len(parent.wake)
+    assert res.state.inherited == W0 and res.state.inherited_steps == parent.state.steps_used
+    # the inherited nodes are the parent's, their users now the same people's new columns
+    for n, p in zip(res.wake[:W0], parent.wake):
+        assert (n.index, n.parent, n.stage, n.steps) == (p.index, p.parent, p.stage, p.steps)
+        assert n.user == (None if p.user is None else new_keys.index(old_keys[p.user]))
+    assert [speed(q) for q in res.policies[:W0]] == [speed(q) for q in parent.policies]
+    # it grew only for the two new users, from the fastest stepping stone on (2.1 -> 2.8 -> 3.5)
+    grown_users = [new_keys[n.user] for n in res.wake[W0:]]
+    assert sorted(set(grown_users)) == ["e", "f"]
+    assert res.wake[W0].parent == next(n.index for n in parent.wake if n.user == old_keys.index("d"))
+    assert res.state.stop_reason == "coverage" and wake_is_tree(res.wake)
+    assert res.state.stop_detail.endswith(f"after {len(res.wake) - W0} grown stages")
+    assert [speed(res.policies[w]) for w in res.assignment] == pytest.approx(targets, abs=1e-6)
+    # its budget is its own: only the new stages count, and the whole grown wake cost fewer steps than a fresh one
+    assert res.state.steps_used == 10 * (len(res.wake) - W0)
+    fresh = Traversal(GROW_CFG, len(NEW), pi0(), stage, probe).run()
+    assert res.state.steps_used < fresh.state.steps_used
+    assert events[0]["event"] == "stage_start" and events[0]["stage"] == W0  # no pi_0 probe again
+
+
+def test_a_killed_continuation_resumes_its_own_state_not_the_parents(tmp_path):
+    stage, probe = world(list(OLD.values()))
+    parent = Traversal(GROW_CFG, len(OLD), pi0(), stage, probe, out_dir=tmp_path / "parent").run()
+    targets = list(NEW.values())
+    stage, probe = world(targets)
+    full = Traversal(GROW_CFG, len(NEW), pi0(), stage, probe, start=grown(parent, list(OLD), list(NEW), targets)).run()
+
+    def kill_after_one_grown_stage(ev):
+        if ev["event"] == "stage_start" and ev["stage"] == len(parent.wake) + 1:
+            raise Killed
+
+    d = tmp_path / "grown"
+    start = grown(parent, list(OLD), list(NEW), targets)
+    with pytest.raises(Killed):
+        Traversal(
+            GROW_CFG, len(NEW), pi0(), stage, probe, out_dir=d, start=start, callback=kill_after_one_grown_stage
+        ).run()
+    # the directory holds the continuation's state: a start given again is ignored, the run resumes
+    again = Traversal(GROW_CFG, len(NEW), pi0(), stage, probe, out_dir=d, start=start)
+    assert len(again.state.wake) == len(parent.wake) + 1 and again.state.inherited == len(parent.wake)
+    res = again.run()
+    key = lambda r: [(n.parent, n.user, n.stage, n.steps) for n in r.wake]  # noqa: E731
+    assert key(res) == key(full) and res.state.steps_used == full.state.steps_used
+
+
+def test_continuing_a_wake_that_covers_everyone_runs_no_stage_and_a_departed_users_stages_stay():
+    stage, probe = world(list(OLD.values()))
+    parent = Traversal(GROW_CFG, len(OLD), pi0(), stage, probe).run()
+    keep = ["a", "c"]  # b and d left; their stages stay in the wake, marked
+    start = grown(parent, list(OLD), keep, [OLD[k] for k in keep])
+    st = start[0]
+    for n, p in zip(st.wake, parent.wake):
+        if p.user is not None and list(OLD)[p.user] not in keep:
+            assert n.user is None and n.info["user_gone"] == list(OLD)[p.user]
+    assert st.uses == [parent.state.uses[0], parent.state.uses[2]]
+    stage, probe = world([OLD[k] for k in keep])
+    res = Traversal(GROW_CFG, len(keep), pi0(), stage, probe, start=start).run()
+    assert res.state.stop_reason == "coverage" and len(res.wake) == len(parent.wake) and res.state.steps_used == 0
+    assert res.state.stop_detail.endswith("after 0 grown stages")  # its own stages: the parent's ran before
+
+
+def test_only_a_finished_wake_with_a_whole_table_can_be_continued(tmp_path):
+    stage, probe = world(list(OLD.values()))
+
+    def stop_at_stage_2(ev):
+        if ev["event"] == "stage_start" and ev["stage"] == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        Traversal(GROW_CFG, len(OLD), pi0(), stage, probe, out_dir=tmp_path, callback=stop_at_stage_2).run()
+    unfinished = Traversal(GROW_CFG, len(OLD), pi0(), stage, probe, out_dir=tmp_path)
+    W = len(unfinished.state.wake)
+    with pytest.raises(ValueError, match="finished"):
+        grow_state(unfinished.state, list(OLD), list(OLD), np.zeros((W, 4)), np.zeros((W, 4)))
+    done = unfinished.run()
+    W = len(done.wake)
+    with pytest.raises(ValueError, match="shape"):
+        grow_state(done.state, list(OLD), list(NEW), np.zeros((W, 4)), np.zeros((W, 4)))
+    with pytest.raises(ValueError, match="finite"):
+        grow_state(done.state, list(OLD), list(OLD), np.full((W, 4), np.nan), np.zeros((W, 4)))
+    with pytest.raises(ValueError, match="distinct"):
+        grow_state(done.state, list(OLD), ["a", "a", "b", "c"], np.zeros((W, 4)), np.zeros((W, 4)))
+    with pytest.raises(ValueError, match="user keys for a traversal of 4"):
+        grow_state(done.state, ["a"], list(OLD), np.zeros((W, 4)), np.zeros((W, 4)))
+    st = grow_state(done.state, list(OLD), list(OLD), np.zeros((W, 4)), np.zeros((W, 4)))
+    with pytest.raises(ValueError, match="a start of 4 users"):
+        Traversal(GROW_CFG, 5, pi0(), stage, probe, start=(st, done.policies))
+    # the saved state keeps what it inherited
+    again = TraversalState.from_dict(st.to_dict())
+    assert (again.inherited, again.inherited_steps) == (W, done.state.steps_used)

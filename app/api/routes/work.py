@@ -7,7 +7,11 @@ from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, status
+from pydantic import ValidationError
 from sqlmodel import Session, col, select
+
+from curripo_core.probes import stored_indices
+from curripo_core.traversal import TraversalConfig
 
 from ...crud import latest_reward_models
 from ...ground_truth import agreement
@@ -91,10 +95,12 @@ def train(body: TrainBody, request: Request, session: SessionDep, _: AdminDep) -
 @router.post(
     "/traversals", status_code=202, response_model=TraversalStarted, responses=refusals(*BODY, 401, 403, 404, 409)
 )
-def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> TraversalStarted:
+def start_traversal(body: TraversalBody, request: Request, session: SessionDep, _: AdminDep) -> TraversalStarted:
     """CurriPO with these TraversalConfig fields over every user with a trained reward model (or the
-    ``user_ids`` given), each by its latest model, whichever training job fitted it; says whom it covers."""
-    cfg = (body.params or TraversalParams()).config()  # no params: the service's defaults, as for each field
+    ``user_ids`` given), each by its latest model, whichever training job fitted it; says whom it covers.
+    With ``continue``: grows that finished traversal's wake instead of starting from pi_0."""
+    parent = None if body.continue_from is None else continuable(request, session, body.continue_from)
+    cfg = traversal_config(body, parent)
     latest = latest_reward_models(session, None if body.user_ids is None else sorted(set(body.user_ids)))
     if body.user_ids is not None:
         refuse_unknown_users(session, sorted(set(body.user_ids)))
@@ -113,13 +119,60 @@ def start_traversal(body: TraversalBody, session: SessionDep, _: AdminDep) -> Tr
     session.add(job)
     session.flush()
     members = [[latest[u].bank_path, latest[u].bank_index] for u in users]
-    trav = TraversalRun(job_id=pk(job), params=asdict(cfg), user_ids=users, bank_members=members)
+    trav = TraversalRun(
+        job_id=pk(job),
+        params=asdict(cfg),
+        user_ids=users,
+        bank_members=members,
+        continued_from=None if parent is None else pk(parent),
+    )
     session.add(trav)
     session.flush()
     job.params = {"traversal_id": pk(trav)}
     session.add(job)
     session.commit()
     return TraversalStarted(traversal_id=pk(trav), job_id=pk(job), user_ids=users)
+
+
+def continuable(request: Request, session: Session, tid: int) -> TraversalRun:
+    """The traversal a continuation grows from: it exists (404), it finished (409), and every checkpoint of
+    its wake has its probe segments stored (409: a traversal run before the service stored them has none)."""
+    parent = session.get(TraversalRun, tid)
+    if parent is None:
+        raise not_found("traversal", tid)
+    job = session.get(Job, parent.job_id)
+    status_ = JobStatus(job.status if job else parent.status)
+    if status_ != JobStatus.succeeded:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"traversal {tid} is {status_.value}: only a finished (succeeded) one can be continued",
+        )
+    wake = session.exec(select(Checkpoint.wake_index).where(col(Checkpoint.traversal_id) == tid)).all()
+    missing = sorted(set(wake) - set(stored_indices(request.app.state.settings.traversal_dir(tid))))
+    if missing:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"traversal {tid} has no stored probe segments of checkpoints {missing[:10]} (it ran before the service "
+            "stored them, or its files are gone), so its wake cannot be read again: start a new traversal",
+        )
+    return parent
+
+
+def traversal_config(body: TraversalBody, parent: TraversalRun | None) -> TraversalConfig:
+    """The settings: the service's defaults, or a continued traversal's own, each field given replacing them."""
+    if parent is None:
+        return (body.params or TraversalParams()).config()  # no params: the service's defaults, field by field
+    given = {} if body.params is None else body.params.model_dump(exclude_unset=True)
+    base = {k: v for k, v in parent.params.items() if k in TraversalParams.model_fields}
+    try:
+        return TraversalParams.model_validate({**base, **given}).config()
+    except ValidationError as e:
+        raise unprocessable(
+            f"traversal {pk(parent)}'s settings with these changes break the traversal's rules: "
+            + "; ".join(f"{'.'.join(map(str, err['loc'])) or 'params'}: {err['msg']}" for err in e.errors()),
+            "body",
+            "params",
+        ) from e
 
 
 def traversal_summary(session: Session, trav: TraversalRun) -> TraversalSummary:
@@ -134,6 +187,8 @@ def traversal_summary(session: Session, trav: TraversalRun) -> TraversalSummary:
         stop_detail=trav.stop_detail,
         user_ids=trav.user_ids,
         created_at=trav.created_at,
+        continued_from=trav.continued_from,
+        inherited=trav.inherited,
     )
 
 
@@ -174,7 +229,14 @@ def get_traversal(traversal_id: DbId, session: SessionDep, _: AdminDep) -> Trave
             "competence": comp,
             "agreement": traversal_agreement(session, trav.user_ids, [pk(c) for c in cks], comp),
             "wake": [
-                {"checkpoint_id": pk(c), "parent_id": c.parent_id, "user_id": c.user_id, "stage": c.stage} for c in cks
+                {
+                    "checkpoint_id": pk(c),
+                    "parent_id": c.parent_id,
+                    "user_id": c.user_id,
+                    "stage": c.stage,
+                    "inherited": c.wake_index < trav.inherited,
+                }
+                for c in cks
             ],
         }
     )
