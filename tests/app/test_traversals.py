@@ -383,7 +383,7 @@ def test_a_continued_traversal_rereads_the_wake_and_grows_stages_only_for_the_us
     assert again["stop_reason"] == "no_candidate" and again["env_steps"] == 0
 
 
-def test_continuing_a_traversal_that_is_unknown_unfinished_or_without_stored_probes_is_refused_and_writes_nothing(
+def test_continuing_a_traversal_unknown_unfinished_of_another_task_or_without_probes_is_refused_and_writes_nothing(
     client,
 ):
     from app.models import TraversalRun
@@ -420,6 +420,27 @@ def test_continuing_a_traversal_that_is_unknown_unfinished_or_without_stored_pro
     client.post(
         f"/jobs/{client.get(f'/traversals/{queued}', headers=auth(ADMIN)).json()['job_id']}/cancel", headers=auth(ADMIN)
     )
+    r = client.post("/traversals", json={"continue": queued}, headers=auth(ADMIN))
+    assert r.status_code == 409 and "cancelled" in detail(r)
+    with Session(client.app.state.engine) as s:  # a traversal whose job failed
+        job = s.get(Job, s.get(TraversalRun, queued).job_id)
+        job.status = "failed"
+        s.add(job)
+        s.commit()
+    r = client.post("/traversals", json={"continue": queued}, headers=auth(ADMIN))
+    assert r.status_code == 409 and "failed" in detail(r)
+    with Session(client.app.state.engine) as s:  # a wake of another task: Hopper's 11 observations
+        for ck in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all():
+            ck.obs_dim = 11
+            s.add(ck)
+        s.commit()
+    r = client.post("/traversals", json={"continue": tid}, headers=auth(ADMIN))
+    assert r.status_code == 409 and "another task" in detail(r) and "[11]" in detail(r), r.text
+    with Session(client.app.state.engine) as s:
+        for ck in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all():
+            ck.obs_dim = 17
+            s.add(ck)
+        s.commit()
     probes = client.app.state.settings.traversal_dir(tid) / "probes"
     (probes / "probe_0000.npz").unlink()
     r = client.post("/traversals", json={"continue": tid}, headers=auth(ADMIN))

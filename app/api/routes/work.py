@@ -135,8 +135,9 @@ def start_traversal(body: TraversalBody, request: Request, session: SessionDep, 
 
 
 def continuable(request: Request, session: Session, tid: int) -> TraversalRun:
-    """The traversal a continuation grows from: it exists (404), it finished (409), and every checkpoint of
-    its wake has its probe segments stored (409: a traversal run before the service stored them has none)."""
+    """The traversal a continuation grows from: it exists (404), it finished (409), its checkpoints take this
+    service's observations (409: another task's), and every checkpoint of its wake has its probe segments
+    stored (409: a traversal run before the service stored them has none)."""
     parent = session.get(TraversalRun, tid)
     if parent is None:
         raise not_found("traversal", tid)
@@ -146,6 +147,21 @@ def continuable(request: Request, session: Session, tid: int) -> TraversalRun:
         raise HTTPException(
             status.HTTP_409_CONFLICT,
             f"traversal {tid} is {status_.value}: only a finished (succeeded) one can be continued",
+        )
+    pool = request.app.state.pool.get()
+    if pool is None:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            "the behaviour pool is still being built; continue once GET /health says pool.ready",
+            headers={"Retry-After": "30"},
+        )
+    dims = set(session.exec(select(Checkpoint.obs_dim).where(col(Checkpoint.traversal_id) == tid)).all())
+    obs_dim = int(pool.segments.obs.shape[-1])
+    if dims - {obs_dim}:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"traversal {tid} is of another task: its checkpoints take {sorted(dims)} observations, this service's "
+            f"{pool.task.name} pool {obs_dim}",
         )
     wake = session.exec(select(Checkpoint.wake_index).where(col(Checkpoint.traversal_id) == tid)).all()
     missing = sorted(set(wake) - set(stored_indices(request.app.state.settings.traversal_dir(tid))))
