@@ -39,9 +39,10 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-## the test suite (CI): lint first, then the tests; under 10 minutes on 2 cores
+## the test suite (CI): lint first, then the tests, in two worker processes (pytest-xdist: one per core);
+## under 10 minutes on 2 cores
 test: $(STAMP) browser lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist load
 
 ## long checks kept out of `make test` (minutes each); CI (.ci/run) runs them after it
 test-slow: $(STAMP)

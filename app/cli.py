@@ -169,6 +169,12 @@ def simulate_cmd(
         help="with --join: also continue the first traversal's wake over everyone (POST /traversals "
         '{"continue": id}) and compare what it serves, and its env steps, with the fresh traversal\'s',
     ),
+    query_strategy: str = typer.Option(
+        None, help="how the users' pairs are chosen: active | uniform (default: the service's setting)"
+    ),
+    round_labels: int = typer.Option(
+        0, help="label in rounds of this many pairs each, a training after each (0: all labels, then one training)"
+    ),
     admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
     out: Path = typer.Option(None, "--out", help="also write the result JSON to this file"),
     as_json: bool = typer.Option(False, "--json"),
@@ -176,6 +182,7 @@ def simulate_cmd(
     """Scripted users over HTTP: label, train, traverse, then measure each served policy's satisfaction."""
     import json
 
+    from curripo_core.queries import QUERY_STRATEGIES
     from curripo_core.tasks import get_task
 
     from .settings import get_settings
@@ -200,6 +207,10 @@ def simulate_cmd(
             raise ValueError(f"--users and --join together create at most {SIM_MAX_USERS} users")
         if grow and joining is None:
             raise ValueError("--grow continues the wake for the users who join: give --join")
+        if query_strategy is not None and query_strategy not in QUERY_STRATEGIES:
+            raise ValueError(f"--query-strategy must be one of {', '.join(QUERY_STRATEGIES)}")
+        if not 0 <= round_labels <= SIM_MAX_LABELS:
+            raise ValueError(f"--round-labels must be in [0, {SIM_MAX_LABELS}]")
         params = core_cli._parse_overrides(set_)
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -223,6 +234,8 @@ def simulate_cmd(
             targets=tgt,
             join_targets=joining,
             grow=grow,
+            query_strategy=query_strategy,
+            round_labels=round_labels,
         )
     except (RuntimeError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
@@ -243,7 +256,9 @@ def simulate_cmd(
             f"user {u['user_id']:4d} target {u['target']:.2f}: checkpoint {u['checkpoint_id']} "
             f"velocity {u['velocity']:5.2f}  competence {u['competence']:.3f}  G {u['G']:.3f}  "
             f"rho {num(u.get('rho'))}  "
-            f"serve regret {num(u.get('serve_regret'))}"
+            f"serve regret {num(u.get('serve_regret'))}  "
+            f"held-out accuracy {num(u['accuracy_trace'][-1][1])}"
+            + ("" if u["labels_to_90"] is None else f" (0.9 at {u['labels_to_90']} labels)")
         )
     typer.echo(
         f"W_util {res['W_util']:.3f}  W_nash {res['W_nash']:.3f}  W_egal {res['W_egal']:.3f}  "

@@ -13,6 +13,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import aliased
 from sqlmodel import Session, col, select
 
+from curripo_core.queries import HELDOUT_EVERY, HELDOUT_SIZE, held_out_pairs
+
 from .models import (
     AssignedBy,
     Assignment,
@@ -21,6 +23,7 @@ from .models import (
     PolicyRef,
     Preference,
     PreferenceItem,
+    QueryPurpose,
     RewardModel,
     RewardModelPublic,
     ScriptedProfile,
@@ -87,9 +90,13 @@ def user_public(session: Session, user: User, admin: bool = False) -> UserPublic
     )
 
 
-def draw_query(request: Request, session: Session, user_id: int) -> PairQuery:
-    """A new uniform random pair of pool segments this user has not been asked yet (503 while the
-    pool is being built)."""
+def draw_query(request: Request, session: Session, user_id: int, strategy: str | None = None) -> PairQuery:
+    """The user's next pair of pool segments, one it has not been asked yet (either way round), by
+    ``strategy`` (default: the service's ``query_strategy``; docs/decisions.md, "queries that teach"):
+    every HELDOUT_EVERY-th query the next pair of the user's fixed held-out set (uniform pairs seeded by the
+    user's id: never trained on, the accuracy reported); otherwise, "active": the pool's fixed first set while
+    the user has no reward model, then its latest model's prepared list (the pairs its ensemble disagrees on
+    most); "uniform", or once those run out: a uniform random pair. 503 while the pool is being built."""
     pool_state = request.app.state.pool
     pool = pool_state.get()
     if pool is None:
@@ -101,19 +108,54 @@ def draw_query(request: Request, session: Session, user_id: int) -> PairQuery:
             headers={"Retry-After": "30"},
         )
     ids = pool_state.segment_ids(session)
+    strategy = strategy or request.app.state.settings.query_strategy
+    mine = select(PairQuery.seg_a, PairQuery.seg_b).where(PairQuery.user_id == user_id)
+    asked = {frozenset(ab) for ab in session.exec(mine)}
+
+    def lists():  # (purpose, pairs of segment ids), in the order they are tried
+        if (len(asked) + 1) % HELDOUT_EVERY == 0:
+            yield QueryPurpose.heldout, ((ids[a], ids[b]) for a, b in held_out_pairs(len(ids), HELDOUT_SIZE, user_id))
+        if strategy == "active":
+            plan = session.exec(
+                select(RewardModel.query_plan)
+                .where(RewardModel.user_id == user_id)
+                .order_by(col(RewardModel.version).desc())
+                .limit(1)
+            ).first()
+            if plan is None and not session.exec(select(RewardModel.id).where(RewardModel.user_id == user_id)).first():
+                yield QueryPurpose.first, ((ids[a], ids[b]) for a, b in pool_state.first_set())
+            elif plan:
+                yield QueryPurpose.active, ((int(a), int(b)) for a, b in plan)
+
+    for purpose, pairs in lists():
+        for a, b in pairs:
+            if frozenset((a, b)) in asked:
+                continue
+            q = _insert_query(session, PairQuery(user_id=user_id, seg_a=a, seg_b=b, purpose=purpose))
+            if q is not None:
+                return q
+            asked.add(frozenset((a, b)))  # a concurrent request asked it first
     rng = np.random.default_rng()
     for _ in range(20):
         a, b = rng.choice(len(ids), size=2, replace=False)
-        q = PairQuery(user_id=user_id, seg_a=ids[int(a)], seg_b=ids[int(b)])
-        session.add(q)
-        try:
-            session.commit()
-        except IntegrityError:  # asked before: draw again
-            session.rollback()
+        if frozenset((ids[int(a)], ids[int(b)])) in asked:
             continue
-        session.refresh(q)
-        return q
+        q = _insert_query(session, PairQuery(user_id=user_id, seg_a=ids[int(a)], seg_b=ids[int(b)]))
+        if q is not None:
+            return q
     raise HTTPException(status.HTTP_409_CONFLICT, "could not find a pair this user has not been asked")
+
+
+def _insert_query(session: Session, q: PairQuery) -> PairQuery | None:
+    """``q`` stored and read back, or None when the user was asked that pair already (a unique violation)."""
+    session.add(q)
+    try:
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+        return None
+    session.refresh(q)
+    return q
 
 
 def store_answers(session: Session, user_id: int, items: list[PreferenceItem]) -> tuple[int, int]:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Mapping
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,8 @@ from curripo_core.data import Preferences
 from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool, file_sha256
 from curripo_core.probes import stored_indices, wake_competence
-from curripo_core.reward_bank import assemble_bank, compute_stats, fit_bank, save_bank
+from curripo_core.queries import PLAN_CANDIDATES, PLAN_SIZE, most_disagreed, plan_seed
+from curripo_core.reward_bank import assemble_bank, compute_stats, ensemble_preferences, fit_bank, save_bank
 from curripo_core.traversal import Grow, TraversalConfig, TraversalState, WakeNode, build_traversal, serve
 from curripo_core.traversal import Traversal as CoreTraversal
 
@@ -44,6 +45,7 @@ from .models import (
     JobStatus,
     PairQuery,
     Preference,
+    QueryPurpose,
     RewardModel,
     Segment,
     TraversalRun,
@@ -64,6 +66,16 @@ def _traversal_row(s: Session, tid: int) -> TraversalRun:
     return trav
 
 
+def bank_rows(bank_members: list) -> tuple[list[tuple[str, int]], int]:
+    """A traversal's members (per user [bank file, index] or [bank file, index, K]: its K models at rows
+    index * K ... + K - 1) -> the bank rows to assemble, user-major, and the models per user. Users whose latest
+    models hold different K (trained under different settings) are read by one model each, their first."""
+    ks = {int(m[2]) if len(m) > 2 else 1 for m in bank_members}
+    k = ks.pop() if len(ks) == 1 else 1
+    rows = [(str(m[0]), int(m[1]) * (int(m[2]) if len(m) > 2 else 1) + j) for m in bank_members for j in range(k)]
+    return rows, k
+
+
 def own_stages(st: TraversalState) -> int:
     """The stages a traversal ran itself (a continued one's inherited checkpoints, pi_0 among them, are not)."""
     return len(st.wake) - max(1, st.inherited)
@@ -76,6 +88,21 @@ def stage_user(node: WakeNode, users: list[int]) -> int | None:
         return users[node.user]
     gone = node.info.get("user_gone")
     return None if gone is None else int(gone)
+
+
+@dataclass
+class Labels:
+    """What a training reads (``Executors._labels``)."""
+
+    prefs: Preferences
+    """(N, H + T) per user: its held-out pairs, then its training pairs (NaN-padded)."""
+    held_out: np.ndarray
+    """(N, H + T) bool: the held-out columns (fit_bank's caller split)."""
+    counts: list[int]
+    other_pool: int
+    through: int | None
+    asked: dict[int, set[tuple[int, int]]]
+    """per user, every pair (pool indices, as asked) it was put, answered or not."""
 
 
 LABEL = {"a": 1.0, "b": 0.0, "equal": 0.5}  # y = 1: the first segment (a) preferred (idx1 = a)
@@ -101,35 +128,48 @@ class Executors:
         return {"segments": n, "path": str(p.path), "velocity": p.velocity_summary()}
 
     # ------------------------------------------------------------------ bank
-    def _labels(self, s: Session, users: list[int]) -> tuple[Preferences, list[int], int, int | None]:
-        """The users' labels on the current pool's segments, how many were on another pool's (a pool
-        shipped with a new key leaves earlier labels behind: they say nothing about the new segments), and
-        the highest preference id read (None: no label)."""
+    def _labels(self, s: Session, users: list[int]) -> Labels:
+        """The users' labels on the current pool's segments (held-out queries apart: never trained on, the
+        accuracy is theirs), how many were on another pool's (a pool shipped with a new key leaves earlier
+        labels behind: they say nothing about the new segments), every pair each user was asked, and the
+        highest preference id read (None: no label)."""
         index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
         # the labels up to the newest one now: those read below are exactly the ones up to ``through``
         through = s.exec(select(func.max(Preference.id)).where(col(Preference.user_id).in_(users))).one()
         rows = s.exec(
-            select(Preference.user_id, Preference.choice, PairQuery.seg_a, PairQuery.seg_b)
+            select(Preference.user_id, Preference.choice, PairQuery)
             .join(PairQuery, col(PairQuery.id) == Preference.query_id)
             .where(col(Preference.user_id).in_(users), col(Preference.id) <= (through or 0))
             .order_by(col(Preference.id))
         ).all()
-        per: dict[int, list] = {u: [] for u in users}
+        hold: dict[int, list] = {u: [] for u in users}
+        train: dict[int, list] = {u: [] for u in users}
         other_pool = 0
-        for uid, choice, a, b in rows:
+        for uid, choice, q in rows:
+            a, b = q.seg_a, q.seg_b
             if a not in index or b not in index:
                 other_pool += 1
                 continue
-            per[uid].append((index[b], index[a], LABEL.get(choice, np.nan)))
-        counts = [sum(1 for x in per[u] if np.isfinite(x[2])) for u in users]
-        P = max(2, max(len(v) for v in per.values()))
-        idx0 = np.zeros((len(users), P), np.int64)  # padding of shorter rows: NaN labels train on nothing
-        idx1 = np.zeros((len(users), P), np.int64)
-        y = np.full((len(users), P), np.nan, np.float32)
+            fold = hold if q.purpose == QueryPurpose.heldout else train
+            fold[uid].append((index[b], index[a], LABEL.get(choice, np.nan)))
+        asked: dict[int, set[tuple[int, int]]] = {u: set() for u in users}
+        for uid, a, b in s.exec(
+            select(PairQuery.user_id, PairQuery.seg_a, PairQuery.seg_b).where(col(PairQuery.user_id).in_(users))
+        ).all():
+            if a in index and b in index:
+                asked[uid].add((index[a], index[b]))
+        counts = [sum(1 for x in hold[u] + train[u] if np.isfinite(x[2])) for u in users]
+        H = max(1, max(len(v) for v in hold.values()))  # fit_bank holds out as many pairs in every row
+        T = max(1, max(len(v) for v in train.values()))
+        idx0 = np.zeros((len(users), H + T), np.int64)  # padding: NaN labels train on and count for nothing
+        idx1 = np.zeros((len(users), H + T), np.int64)
+        y = np.full((len(users), H + T), np.nan, np.float32)
         for i, u in enumerate(users):
-            for j, (i0, i1, lab) in enumerate(per[u]):
+            for j, (i0, i1, lab) in [*enumerate(hold[u]), *((H + k, x) for k, x in enumerate(train[u]))]:
                 idx0[i, j], idx1[i, j], y[i, j] = i0, i1, lab
-        return Preferences(idx0, idx1, y, y.copy()), counts, other_pool, through
+        mask = np.zeros((len(users), H + T), dtype=bool)
+        mask[:, :H] = True
+        return Labels(Preferences(idx0, idx1, y, y.copy()), mask, counts, other_pool, through, asked)
 
     def train_reward_models(self, job: Job, rep: Reporter) -> dict:
         pool = self.pool.get()
@@ -137,40 +177,71 @@ class Executors:
             raise RuntimeError("the pool is not built yet; its build job must finish first")
         users = [int(u) for u in job.params["user_ids"]]
         with Session(self.engine) as s:
-            prefs, counts, other_pool, through = self._labels(s, users)
-        cfg = BankConfig()
-        rep(0.0, f"fitting {len(users)} reward models", force=True)
+            lab = self._labels(s, users)
+            seg_ids = self.pool.segment_ids(s)
+            versions = [
+                (s.exec(select(func.max(RewardModel.version)).where(RewardModel.user_id == u)).one() or 0) + 1
+                for u in users
+            ]
+        K = self.settings.reward_ensemble
+        cfg = BankConfig(ensemble=K)
+        rep(0.0, f"fitting {len(users)} x {K} reward models", force=True)
         fit = fit_bank(
             pool.segments,
-            prefs,
+            ensemble_preferences(lab.prefs, K),
             cfg,
             seed=pk(job),
             threads=1,
-            progress=lambda step, mx, acc: rep(0.9 * step / mx, f"step {step}, held-out accuracy {acc:.3f}"),
+            progress=lambda step, mx, acc: rep(0.85 * step / mx, f"step {step}, held-out accuracy {acc:.3f}"),
+            held_out=np.repeat(lab.held_out, K, axis=0),  # row u*K + k is user u's k-th member
         )
         stats = compute_stats(fit.bank, pool.segments)
         out = self.settings.artifacts / "banks"
         out.mkdir(parents=True, exist_ok=True)
         path = out / f"bank-job{job.id}.safetensors"
         save_bank(
-            path, fit.bank, stats, {"user_ids": users, "pool": str(pool.path), "job_id": job.id, "config": asdict(cfg)}
+            path,
+            fit.bank,
+            stats,
+            {"user_ids": users, "members": K, "pool": str(pool.path), "job_id": job.id, "config": asdict(cfg)},
         )
-        onboard = self._onboarding(users, fit.bank, stats)
+        rep(0.9, "preparing each user's next pairs", force=True)
+        plans = [
+            None
+            if K < 2
+            else [
+                [seg_ids[int(a)], seg_ids[int(b)]]
+                for a, b in most_disagreed(
+                    fit.bank,
+                    K,
+                    pool.segments.obs,
+                    pool.segments.act,
+                    i,
+                    PLAN_SIZE,
+                    plan_seed(u, versions[i]),
+                    PLAN_CANDIDATES,
+                    exclude=lab.asked[u],
+                )
+            ]
+            for i, u in enumerate(users)
+        ]
+        accuracy = [float(np.nanmean(a)) if np.isfinite(a).any() else None for a in fit.accuracy.reshape(-1, K)]
+        onboard = self._onboarding(users, fit.bank, stats, K)
         with Session(self.engine) as s:
             onboarded = self._write_onboarding(s, users, onboard)
             for i, u in enumerate(users):
-                prev = s.exec(select(func.max(RewardModel.version)).where(RewardModel.user_id == u)).one() or 0
-                acc = float(fit.accuracy[i])
                 s.add(
                     RewardModel(
                         user_id=u,
-                        version=prev + 1,
-                        accuracy=None if not np.isfinite(acc) else acc,
-                        label_count=counts[i],
+                        version=versions[i],
+                        accuracy=accuracy[i],
+                        label_count=lab.counts[i],
                         bank_path=str(path),
                         bank_index=i,
+                        members=K,
+                        query_plan=plans[i],
                         job_id=job.id,
-                        labels_through=through,
+                        labels_through=lab.through,
                     )
                 )
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
@@ -178,14 +249,17 @@ class Executors:
         return {
             "bank_path": str(path),
             "users": users,
-            "accuracy": [float(a) for a in fit.accuracy],
+            "members": K,
+            "accuracy": accuracy,
             "steps": fit.steps,
-            "labels_on_other_pools": other_pool,
+            "labels_on_other_pools": lab.other_pool,
             "onboarded": onboarded,
         }
 
     # ------------------------------------------------------------------ onboarding
-    def _onboarding(self, users: list[int], bank, stats) -> tuple[int, dict[int, tuple[int, float]]] | None:
+    def _onboarding(
+        self, users: list[int], bank, stats, members: int = 1
+    ) -> tuple[int, dict[int, tuple[int, float]]] | None:
         """Eq. serve over the wake of the newest finished traversal whose probe segments are stored (and whose
         checkpoints take this bank's observations), read by the new models (one batched pass per checkpoint,
         no rollout): (traversal id, {user id: (checkpoint id, competence)}) for every trained user; None when
@@ -193,12 +267,14 @@ class Executors:
         models are kept and the users wait for a traversal as before). Whom it is written for is decided at
         the write (``_write_onboarding``)."""
         try:
-            return self._onboarding_picks(users, bank, stats)
+            return self._onboarding_picks(users, bank, stats, members)
         except Exception:
             log.exception("onboarding users %s failed; their models are kept, and a traversal will serve them", users)
             return None
 
-    def _onboarding_picks(self, users: list[int], bank, stats) -> tuple[int, dict[int, tuple[int, float]]] | None:
+    def _onboarding_picks(
+        self, users: list[int], bank, stats, members: int
+    ) -> tuple[int, dict[int, tuple[int, float]]] | None:
         with Session(self.engine) as s:
             done = s.exec(
                 select(TraversalRun.id)
@@ -222,7 +298,7 @@ class Executors:
             else:
                 return None
         indices = sorted(ck)
-        comp = wake_competence(bank, stats, work, indices)[0]  # (W, N)
+        comp = wake_competence(bank, stats, work, indices, members)[0]  # (W, N): the members' mean
         pick = serve(comp)
         return tid, {u: (ck[indices[int(pick[i])]], float(comp[pick[i], i])) for i, u in enumerate(users)}
 
@@ -255,7 +331,8 @@ class Executors:
             s.commit()
             if not trav.bank_members:
                 raise RuntimeError(f"traversal {tid} has no reward models to train against")
-            members, users = [(str(p), int(i)) for p, i in trav.bank_members], list(trav.user_ids)
+            rows_, K = bank_rows(trav.bank_members)
+            users = list(trav.user_ids)
             params = dict(trav.params)
             grow, dims = None, set()
             if trav.continued_from is not None:
@@ -264,7 +341,7 @@ class Executors:
                 dims = set(s.exec(select(Checkpoint.obs_dim).where(Checkpoint.traversal_id == parent.id)).all())
             rows = s.exec(select(User.id, User.scripted).where(col(User.id).in_(users))).all()
             profiles = {uid: p for uid, p in rows if uid is not None}  # primary keys: never NULL, all kept
-        bank, stats = assemble_bank(members)  # each user's latest model, from whichever job's file
+        bank, stats = assemble_bank(rows_)  # each user's latest model(s), from whichever job's file
         if grow is not None and dims != {bank.obs_dim}:
             raise RuntimeError(
                 f"traversal {trav.continued_from}'s checkpoints take {sorted(dims)} observations, the users' current "
@@ -304,6 +381,7 @@ class Executors:
             stage_progress=stage_progress,
             store_probes=True,  # every checkpoint's probe segments: users who join later are served from them
             grow=grow,
+            members=K,
         )
         if core.state.inherited:
             with Session(self.engine) as s:

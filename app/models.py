@@ -110,6 +110,19 @@ class Segment(SQLModel, table=True):
     pool_index: int
 
 
+class QueryPurpose(StrEnum):
+    """Why a pair was put to a user (crud.draw_query); stored as these strings."""
+
+    uniform = "uniform"
+    """drawn at random (strategy uniform, or nothing better left)."""
+    first = "first"
+    """the fixed diversity-spread first set of a user with no reward model yet (queries.first_set)."""
+    active = "active"
+    """from the user's latest model's prepared list: the pairs its ensemble disagrees on most."""
+    heldout = "heldout"
+    """the user's fixed held-out set of uniform pairs: never trained on; the accuracy the service reports."""
+
+
 class PairQuery(SQLModel, table=True):
     """A pair of pool segments put to a user: ``seg_a`` is the pair's first segment, the answer 'a'
     (shown on the left of the labelling page), ``seg_b`` the second, 'b'."""
@@ -120,6 +133,8 @@ class PairQuery(SQLModel, table=True):
     user_id: int = Field(foreign_key="user.id", index=True)
     seg_a: int = Field(foreign_key="segment.id")
     seg_b: int = Field(foreign_key="segment.id")
+    purpose: str = Field(default=QueryPurpose.uniform, max_length=16)
+    """a QueryPurpose: how the pair was chosen."""
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 
 
@@ -144,6 +159,11 @@ class RewardModel(SQLModel, table=True):
     job_id: int | None = Field(default=None, foreign_key="job.id")
     labels_through: int | None = None
     """the highest preference id its training read (None: trained before migration 0007 recorded it)."""
+    members: int = 1
+    """the user's models in the bank file (an ensemble): rows bank_index * members ... + members - 1."""
+    query_plan: list | None = Field(default=None, sa_column=Column(JSON, nullable=True))
+    """the pairs [seg_a, seg_b] (segment ids) this model's ensemble disagrees on most, most first, prepared by
+    the worker when it trained; the user's next active queries come from it (None: no ensemble, or none)."""
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 
 
@@ -201,8 +221,9 @@ class TraversalRun(SQLModel, table=True):
     bank_path: str | None = Field(default=None, max_length=500)
     """before migration 0006, the one bank file of every user (today: ``bank_members``)."""
     bank_members: list | None = Field(default=None, sa_column=Column(JSON, nullable=True))
-    """per user of ``user_ids``, [bank file, index in it]: that user's latest reward model when the
-    traversal was asked for (users trained in different jobs sit in different files)."""
+    """per user of ``user_ids``, [bank file, index in it, K]: that user's latest reward models when the
+    traversal was asked for, K of them at rows index * K ... (users trained in different jobs sit in different
+    files; an entry without K, stored before ensembles, is one model)."""
     stop_reason: str | None = Field(default=None, max_length=32)
     stop_detail: str | None = Field(default=None, max_length=500)
     """why the traversal stopped, in words (the core's ``stop_explained``); says "no stage ran" if so."""
@@ -354,6 +375,8 @@ Choice = Annotated[
 class QueryPublic(BaseModel):
     query_id: int
     segments: list[int] = PField(description="the pair's segment ids [a, b]: the answer 'a' means segments[0]")
+    purpose: QueryPurpose = QueryPurpose.uniform
+    """how the pair was chosen."""
 
 
 class PreferenceItem(Strict):

@@ -11,6 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, col, select
 
 from curripo_core.pool import Pool, load_pool, locate_pool, pool_path, resolve_profile
+from curripo_core.queries import FIRST_SET, first_set
 from curripo_core.tasks import get_task
 
 from .jobs import enqueue
@@ -35,6 +36,7 @@ class PoolState:
         self._pool: Pool | None = None
         self._lock = threading.Lock()
         self._segment_ids: list[int] | None = None
+        self._first_set: list[tuple[int, int]] | None = None
 
     @property
     def key(self) -> str:
@@ -105,6 +107,16 @@ class PoolState:
                 raise RuntimeError(f"pool {self.key} has {n} segments but {len(ids)} rows")
             self._segment_ids = [i for i in ids if i is not None]  # primary keys: never NULL, all kept
         return self._segment_ids
+
+    def first_set(self) -> list[tuple[int, int]]:
+        """The pool's first pairs for a person with no model yet (queries.first_set over the pool's segments),
+        as pool indices; cached per process like the ids (the pool never changes under a key)."""
+        if self._first_set is None:
+            pool = self.get()
+            if pool is None:
+                return []
+            self._first_set = [(int(a), int(b)) for a, b in first_set(pool.segments.features, FIRST_SET)]
+        return self._first_set
 
     def register_segments(self, session: Session) -> int:
         """Make sure every pool segment has its row (id <-> pool index); returns the segment count."""

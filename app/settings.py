@@ -11,8 +11,12 @@ from pathlib import Path
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from curripo_core.config import POOL_PROFILES
+from curripo_core.config import MAX_ENSEMBLE, POOL_PROFILES
+from curripo_core.queries import QueryStrategy
 from curripo_core.tasks import TASKS
+
+REWARD_ENSEMBLE = 5
+"""the service's models per user: K = 5 as the issue-17 runs (docs/decisions.md, "queries that teach")."""
 
 
 class Settings(BaseSettings):
@@ -59,6 +63,17 @@ class Settings(BaseSettings):
     worker_restart_max_s: float = Field(default=30.0, ge=0.05, le=600, description="the longest restart backoff")
     health_refresh_s: float = Field(
         default=0.5, ge=0.02, le=1.0, description="how often /health's state is refreshed in the background"
+    )
+    query_strategy: QueryStrategy = Field(
+        default="active",
+        description="how a person's next pair is chosen: active (a fixed first set, then the pairs the person's "
+        "ensemble disagrees on most) or uniform (at random); GET /users/{id}/queries/next?strategy= overrides it",
+    )
+    reward_ensemble: int = Field(
+        default=REWARD_ENSEMBLE,
+        ge=1,
+        le=MAX_ENSEMBLE,
+        description="reward models trained per user (an ensemble: active queries read their disagreement)",
     )
 
     @field_validator("task")

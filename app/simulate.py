@@ -22,6 +22,7 @@ from app.models import TraversalParams
 from curripo_core.config import TeacherConfig
 from curripo_core.metrics import evaluate_policy, welfare
 from curripo_core.policy import load_checkpoint
+from curripo_core.queries import QUERY_STRATEGIES
 from curripo_core.tasks import Task, get_task
 from curripo_core.users import Population, label_pair, myopic_weights, sample_population, segment_returns
 
@@ -113,6 +114,8 @@ def simulate(
     targets: list[float] | None = None,
     join_targets: list[float] | None = None,
     grow: bool = False,
+    query_strategy: str | None = None,
+    round_labels: int = 0,
     log=lambda m: print(m, file=sys.stderr, flush=True),
 ) -> dict:
     """With ``join_targets``: after the traversal, one user per target joins (while a second traversal over the
@@ -123,6 +126,11 @@ def simulate(
     from the grown wake and from the fresh one, with each one's env steps, are in ``joined.grown`` / ``.fresh``."""
     if grow and not join_targets:
         raise ValueError("grow continues the wake for users who join: give join_targets")
+    if query_strategy is not None and query_strategy not in QUERY_STRATEGIES:
+        raise ValueError(f"query_strategy must be one of {', '.join(QUERY_STRATEGIES)}, got {query_strategy!r}")
+    if round_labels < 0:
+        raise ValueError("round_labels must be >= 0")
+    ask = {} if query_strategy is None else {"params": {"strategy": query_strategy}}
     t0 = time.perf_counter()
     t = get_task(task)
     if t.n_features > 1:
@@ -158,27 +166,34 @@ def simulate(
             seg_cache[sid] = np.asarray(c.call("GET", f"/segments/{sid}", token).json()["features"], dtype=np.float64)
         return seg_cache[sid]
 
+    def create(u: int, name: str) -> tuple[int, str]:
+        profile = {"target": pop.targets[u].tolist(), "eta": pop.eta[u].tolist(), "bandwidth": float(pop.b[u])}
+        r = c.call("POST", "/users", json={"name": f"{name} (target {pop.targets[u, 0]:.2f})", "scripted": profile})
+        return r.json()["id"], r.json()["token"]
+
     def join(u: int, name: str) -> tuple[int, str, float]:
         """Scripted user ``u`` of ``pop`` created and labelling ``labels`` pairs: (id, token, monotonic time of
         its last label's answer)."""
-        profile = {"target": pop.targets[u].tolist(), "eta": pop.eta[u].tolist(), "bandwidth": float(pop.b[u])}
-        r = c.call("POST", "/users", json={"name": f"{name} (target {pop.targets[u, 0]:.2f})", "scripted": profile})
-        r = r.json()
-        queries = [c.call("GET", f"/users/{r['id']}/queries/next", r["token"]).json() for _ in range(labels)]
+        uid, tok = create(u, name)
+        answer(u, uid, tok, labels)
+        return uid, tok, time.monotonic()
+
+    def answer(u: int, uid: int, tok: str, n: int) -> None:
+        """User ``u`` (service id ``uid``) asks for n pairs (by ``query_strategy``) and answers them by its rule."""
+        queries = [c.call("GET", f"/users/{uid}/queries/next", tok, **ask).json() for _ in range(n)]
         rbar = None
         if feedback == "noisy":  # the teacher's mean myopic return over the segments it was shown
-            segs = np.stack([feats(s, r["token"]) for q in queries for s in q["segments"]])
+            segs = np.stack([feats(s, tok) for q in queries for s in q["segments"]])
             w = myopic_weights(segs.shape[1], cfg.myopic_gamma)
             rbar = float(segment_returns(pop.select(u), segs, w).mean())
         items = []
         for q in queries:
             a, b = q["segments"]
-            y = label_pair(pop, u, feats(b, r["token"]), feats(a, r["token"]), feedback, rbar, rng, cfg)
+            y = label_pair(pop, u, feats(b, tok), feats(a, tok), feedback, rbar, rng, cfg)
             items.append({"query_id": q["query_id"], "choice": CHOICE.get(y, "skip")})
         for i in range(0, len(items), 200):
-            c.call("POST", f"/users/{r['id']}/preferences", r["token"], json={"items": items[i : i + 200]})
-        log(f"user {r['id']}: target {pop.targets[u, 0]:.2f}, {labels} labels")  # the service's id, as the table
-        return r["id"], r["token"], time.monotonic()
+            c.call("POST", f"/users/{uid}/preferences", tok, json={"items": items[i : i + 200]})
+        log(f"user {uid}: target {pop.targets[u, 0]:.2f}, {n} labels")  # the service's id, as the table
 
     def served(cols: list[int], ids: list[int], tokens: list[str], agree: dict, tmp: str) -> list[dict]:
         """Each user's served checkpoint, downloaded and driven: its G by the user's own ground truth."""
@@ -282,11 +297,22 @@ def simulate(
 
     ids, tokens = [], []
     for u in range(users):
-        uid, tok, _ = join(u, f"scripted-{seed}-{u}")
+        uid, tok = create(u, f"scripted-{seed}-{u}")
         ids.append(uid)
         tokens.append(tok)
-    job = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
-    c.wait_job(job, "reward models", log)
+    # labels in rounds, a training after each (an active strategy asks from the newest model's prepared list)
+    trace: list[list[tuple[int, float | None]]] = [[] for _ in ids]
+    given = 0
+    while given < labels:
+        n = labels - given if not round_labels else min(round_labels, labels - given)
+        for u, (uid, tok) in enumerate(zip(ids, tokens)):
+            answer(u, uid, tok, n)
+        given += n
+        job = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
+        c.wait_job(job, f"reward models after {given} labels each", log)
+        for u, uid in enumerate(ids):
+            rm = c.call("GET", f"/users/{uid}").json()["reward_model"]
+            trace[u].append((given, rm["accuracy"]))
     r = c.call("POST", "/traversals", json={"params": p, "user_ids": ids}).json()  # its own users alone
     c.wait_job(r["job_id"], "traversal", log)
     first = r["traversal_id"]
@@ -294,6 +320,9 @@ def simulate(
     agree = trav.get("agreement") or {}  # the service's policy-level agreement (its own G per checkpoint)
     with tempfile.TemporaryDirectory() as tmp:
         per_user = served(list(range(users)), ids, tokens, agree, tmp)
+        for row, tr in zip(per_user, trace):
+            row["accuracy_trace"] = tr
+            row["labels_to_90"] = next((n for n, a in tr if a is not None and a >= 0.9), None)
         joined = None if not join_targets else onboarding(ids, tmp)
     G = np.array([x["G"] for x in per_user])
     return {
@@ -301,6 +330,8 @@ def simulate(
         "users": users,
         "feedback": feedback,
         "labels": labels,
+        "query_strategy": query_strategy,
+        "round_labels": round_labels,
         **welfare(G),
         "traversal_id": r["traversal_id"],
         "stop_reason": trav["stop_reason"],

@@ -33,6 +33,7 @@ from .atomic import atomic_save_npz, atomic_write_text
 from .config import BankConfig, TeacherConfig, _check
 from .data import Preferences, Segments
 from .probes import load_probe, save_probe
+from .queries import disagreement
 from .reward_bank import (
     RewardBank,
     compute_stats,
@@ -176,7 +177,7 @@ class FollowingRuler:
         if self.cfg.select == "uniform" or not len(users):
             return users, a, b
         p = self._members_prefer_pool(users, a, b, comb)
-        spread = member_bound(p, self.members, 0.0) - member_bound(p, self.members, 1.0)  # (n, c): members' std
+        spread = disagreement(p, self.members)  # (n, c): members' std
         keep = np.argsort(-spread, axis=1, kind="stable")[:, :m]
         return users, np.take_along_axis(a, keep, 1), np.take_along_axis(b, keep, 1)
 

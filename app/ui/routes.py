@@ -318,15 +318,15 @@ def robot_scene(checkpoint_id: DbId, request: Request, session: SessionDep, user
     pool = state.pool.get()
     if pool is None or pool.segments.qpos is None:
         raise HTTPException(503, "the behaviour pool is not loaded yet")
-    ck_path, bank_path, bank_index, rm_id = ck.path, rm.bank_path, rm.bank_index, rm.id
+    ck_path, bank_path, bank_index, members, rm_id = ck.path, rm.bank_path, rm.bank_index, rm.members, rm.id
     session.close()  # its connection back to the pool before the rollout and the render
     key = f"{state.pool.key}/robot-{checkpoint_id}-rm{rm_id}"  # the pool's run on the right: per pool, as pairs
     path = state.scenes.path_of(key)
     if not path.exists():  # (the renderer checks again under its lock: two first requests record once)
         from curripo_core.reward_bank import assemble_bank
 
-        bank, _ = assemble_bank([(bank_path, bank_index)])
-        best = int(np.argmax(bank.segment_scores(pool.segments.obs, pool.segments.act)[0]))
+        bank, _ = assemble_bank([(bank_path, bank_index * members + k) for k in range(members)])
+        best = int(np.argmax(bank.segment_scores(pool.segments.obs, pool.segments.act).mean(axis=0)))  # members' mean
         mine, _ = robot_stretch(pool.task, ck_path, pool.segments.length)
         path = state.scenes.pair(pool.task, key, mine, pool.segments.qpos[best])
     return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})

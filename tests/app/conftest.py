@@ -100,6 +100,7 @@ def make_settings(db_url: str, data_dir: Path, artifacts: Path) -> Settings:
         pool_profile="tiny",
         admin_token=ADMIN,
         max_batch=64,
+        reward_ensemble=2,  # a real ensemble at the least cost (the service's 5 runs in the process tests)
     )
 
 
@@ -221,3 +222,14 @@ def live_server(app):
     finally:
         server.should_exit = True
         t.join(15)
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest's own -m selection reads the marks
+def pytest_collection_modifyitems(config, items):
+    """A test marked ``pg_slow`` runs on SQLite in the fast tier and on PostgreSQL in the slow tier (CI runs
+    both): the long process flows (several trainings and traversals) whose database logic lighter tests pin
+    on both databases."""
+    for item in items:
+        spec = getattr(item, "callspec", None)
+        if item.get_closest_marker("pg_slow") and spec is not None and spec.params.get("db_url") == "postgresql":
+            item.add_marker(pytest.mark.slow)

@@ -284,6 +284,44 @@ def test_migration_0008_says_every_stored_traversal_grew_from_pi0_and_round_trip
     eng.dispose()
 
 
+def test_migration_0009_says_every_stored_query_was_uniform_and_every_model_one_and_round_trips(db_url):
+    import sqlalchemy as sa
+    from alembic import command
+
+    from app.db import alembic_config
+
+    upgrade(db_url, "0008")
+    eng = make_engine(db_url)
+    with eng.begin() as c:
+        jid = _raw_traversal_job(c)
+        c.execute(sa.text("INSERT INTO \"user\" (name, token_hash, created_at) VALUES ('u', 'h', CURRENT_TIMESTAMP)"))
+        uid = c.execute(sa.text('SELECT max(id) FROM "user"')).scalar()
+        for i in (0, 1):
+            c.execute(sa.text("INSERT INTO segment (task, pool_key, pool_index) VALUES ('hc-1d', 'k', :i)"), {"i": i})
+        a, b = c.execute(sa.text("SELECT id FROM segment ORDER BY id")).scalars().all()
+        c.execute(
+            sa.text("INSERT INTO query (user_id, seg_a, seg_b, created_at) VALUES (:u, :a, :b, CURRENT_TIMESTAMP)"),
+            {"u": uid, "a": a, "b": b},
+        )
+        c.execute(
+            sa.text(
+                "INSERT INTO rewardmodel (user_id, version, label_count, bank_path, bank_index, job_id, created_at) "
+                "VALUES (:u, 1, 3, 'p', 0, :j, CURRENT_TIMESTAMP)"
+            ),
+            {"u": uid, "j": jid},
+        )
+    upgrade(db_url, "0009")
+    with eng.connect() as c:
+        assert c.execute(sa.text("SELECT purpose FROM query")).scalars().all() == ["uniform"]
+        assert c.execute(sa.text("SELECT members, query_plan, label_count FROM rewardmodel")).all() == [(1, None, 3)]
+    command.downgrade(alembic_config(db_url), "0008")
+    with eng.connect() as c:
+        assert "purpose" not in {col["name"] for col in inspect(c).get_columns("query")}
+        assert c.execute(sa.text("SELECT label_count FROM rewardmodel")).scalars().all() == [3]
+    upgrade(db_url)
+    eng.dispose()
+
+
 def test_a_short_lane_worker_claims_training_before_an_older_traversal_and_nothing_else(db_url):
     """A person's own training never waits behind a traversal: a short-lane worker takes the training job
     queued after a traversal job, and leaves the traversal (and a pool build) to a worker of any kind."""
@@ -430,6 +468,7 @@ def test_a_run_presumed_dead_stops_and_writes_nothing_once_its_job_was_taken(db_
     eng.dispose()
 
 
+@pytest.mark.pg_slow
 def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, settings):
     scripted = {"target": [0.0], "eta": [0.5], "bandwidth": 1.0}  # "a" has a ground truth: G of every checkpoint
     ids = {}
@@ -490,6 +529,7 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
         assert s.get(Job, r["job_id"]).attempts == 2
 
 
+@pytest.mark.slow  # real serve and worker processes, a SIGKILL and a restart (~40 s)
 def test_serve_restarts_its_sigkilled_worker_and_the_job_finishes_without_a_hand_started_one(data_dir, tmp_path):
     """`curripo serve` (a real process, SQLite, the tiny pool): SIGKILL its worker while it trains. serve
     reaps it (no zombie), gives its job back to the queue, says degraded while no worker lives, restarts

@@ -255,6 +255,7 @@ def test_my_robot_view_replays_the_served_robot_beside_the_run_its_model_rates_b
         so.close()
 
 
+@pytest.mark.slow  # the lane test's second task (~60 s); HalfCheetah's stays in the fast tier
 def test_each_hopper_is_drawn_in_its_lane_colour_too(data_dir, tmp_path, browser):
     """The same for Hopper, whose robot is thinner than HalfCheetah's: each still covers >= 1 % of the scene."""
     build_pool("h-1d", "tiny", data_dir)
@@ -307,6 +308,7 @@ def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
         ctx.close()
 
 
+@pytest.mark.slow  # two browsers labelling at once (~75 s)
 def test_two_people_label_at_once_under_their_own_users(live, browser):
     (ua, _, la), (ub, _, lb) = new_user(live, "carla"), new_user(live, "dev")
     (ca, pa), (cb, pb) = open_page(browser, la), open_page(browser, lb)
@@ -584,10 +586,11 @@ def test_dashboard_trains_starts_and_cancels_from_its_buttons_lists_earlier_trav
         page.uncheck(f'#users input[data-pick="{uid}"]')
         page.click(f'#travs button[data-grow="{new}"]')
         page.wait_for_function("() => document.getElementById('notice').textContent.includes('grows traversal')")
-        assert f"covering users {', '.join(map(str, sorted([uid, pia])))}" in page.inner_text("#notice")
         run_jobs()
         grown = c.get("/traversals?limit=1", headers=auth(ADMIN)).json()[0]
         assert grown["continued_from"] == new and grown["status"] == "succeeded"
+        assert {uid, pia} <= set(grown["user_ids"])  # every trained user (this module's other tests' too)
+        assert f"covering users {', '.join(map(str, grown['user_ids']))}" in page.inner_text("#notice")
         page.wait_for_selector(f'#travs tr.shown[data-trav="{grown["id"]}"]', timeout=15_000)
         page.wait_for_selector("#tree g.inherited")
         detail_ = c.get(f"/traversals/{grown['id']}", headers=auth(ADMIN)).json()
@@ -607,6 +610,7 @@ def test_dashboard_trains_starts_and_cancels_from_its_buttons_lists_earlier_trav
         ctx.close()
 
 
+@pytest.mark.slow  # a timed walk through several pairs (~85 s)
 def test_the_next_pairs_scene_loads_before_the_answer_and_an_answer_shows_it_at_once(live, browser):
     """While the person watches a pair, the page loads the next pair's scene behind it (its recording is
     fetched before the answer is sent); the answer brings it to the front, drawn. The time from the key

@@ -211,9 +211,10 @@ def test_answer_a_means_the_pairs_first_segment_for_the_api_the_stored_row_and_t
         index_a = s.get(Segment, q["segments"][0]).pool_index
         index_b = s.get(Segment, q["segments"][1]).pool_index
         assert row.choice == "a" and [pair.seg_a, pair.seg_b] == q["segments"]
-        prefs, counts, _, _ = Executors(st.settings, st.engine, st.pool)._labels(s, [uid])
-    assert counts == [1]
-    assert (int(prefs.idx1[0, 0]), int(prefs.idx0[0, 0]), float(prefs.y[0, 0])) == (index_a, index_b, 1.0)
+        lab = Executors(st.settings, st.engine, st.pool)._labels(s, [uid])
+    prefs, j = lab.prefs, int(lab.held_out[0].sum())  # the first training column (a first-set pair trains)
+    assert lab.counts == [1] and q["purpose"] == "first"
+    assert (int(prefs.idx1[0, j]), int(prefs.idx0[0, j]), float(prefs.y[0, j])) == (index_a, index_b, 1.0)
     doc = client.get("/openapi.json").json()["components"]["schemas"]
     assert "first segment" in doc["PreferenceItem"]["properties"]["choice"]["description"]
     assert "segments[0]" in doc["QueryPublic"]["properties"]["segments"]["description"]

@@ -13,10 +13,12 @@ import httpx
 import numpy as np
 import pytest
 from conftest import ADMIN, TINY, live_server, make_settings
+from sqlmodel import Session, select
 
 from app.executors import Executors
 from app.jobs import work_loop
 from app.main import create_app
+from app.models import PairQuery
 from app.pool_state import PoolState
 from app.simulate import parse_targets, population, simulate
 from curripo_core.tasks import get_task
@@ -68,6 +70,8 @@ def test_given_targets_get_the_tasks_tolerance_and_bandwidth_like_sampled_users(
         (["--join", ",".join(["1"] * 101)], "--join takes at most 100"),
         (["--users", "1000", "--join", "1"], "together create at most 1000"),
         (["--grow"], "give --join"),
+        (["--query-strategy", "clever"], "--query-strategy must be one of active, uniform"),
+        (["--round-labels", "-1"], "--round-labels must be in [0, 10000]"),
     ],
 )
 def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_path, args, words):
@@ -109,6 +113,7 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
             r = subprocess.run(
                 [sys.executable, "-m", "app.cli", "simulate", "--url", f"http://127.0.0.1:{port}"]
                 + ["--users", "2", "--labels", "10", "--targets", "0.3,1.2", "--admin-token", ADMIN]
+                + ["--query-strategy", "active", "--round-labels", "6"]
                 + ["--budget", str(TINY["budget_steps"]), "--stage-steps", str(TINY["stage_steps"]), *sets]
                 + ["--join", "0.8", "--grow", "--out", str(out)],
                 capture_output=True,
@@ -123,6 +128,14 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
     assert [u["target"] for u in res["per_user"]] == [0.3, 1.2]
+    # two rounds (6 labels, then 4), a training after each; the second round asked from the prepared lists
+    assert res["query_strategy"] == "active" and res["round_labels"] == 6
+    assert all([n for n, _ in u["accuracy_trace"]] == [6, 10] for u in res["per_user"])
+    with Session(app.state.engine) as s:
+        purposes = [
+            q.purpose for q in s.exec(select(PairQuery).where(PairQuery.user_id == res["per_user"][0]["user_id"])).all()
+        ]
+    assert purposes == ["first"] * 4 + ["heldout"] + ["first"] + ["active"] * 3 + ["heldout"]
     assert res["stages"] >= 1 and res["env_steps"] >= TINY["stage_steps"]
     G = np.array([u["G"] for u in res["per_user"]])
     assert np.all((G >= 0) & (G <= 1)) and res["W_util"] == pytest.approx(G.mean())

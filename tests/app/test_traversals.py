@@ -132,6 +132,7 @@ def stored_tables(client, tid: int) -> tuple[list[int], list[int], np.ndarray, n
     return cks, users, comp, g
 
 
+@pytest.mark.pg_slow
 def test_traversal_over_scripted_users_stores_g_of_every_checkpoint_and_reports_their_agreement(client):
     from app.ground_truth import checkpoint_g
     from curripo_core.metrics import policy_agreement
@@ -206,6 +207,7 @@ def test_a_traversal_asked_for_without_params_runs_with_the_service_defaults(cli
         assert stored == dataclasses.asdict(TraversalConfig(**SERVICE_TRAVERSAL_DEFAULTS))
 
 
+@pytest.mark.pg_slow
 def test_a_traversal_covers_every_trained_user_by_its_latest_model_whichever_job_trained_it(client):
     """ann is trained in one job, bob in a later one of his own: the next traversal covers both (it used to
     take only the latest job's users), says so, and serves both; asked for bob alone it covers bob."""
@@ -235,7 +237,7 @@ def test_a_traversal_covers_every_trained_user_by_its_latest_model_whichever_job
     with Session(client.app.state.engine) as s:
         trav = s.get(TraversalRun, tid)
         assert trav is not None and trav.bank_members is not None
-        assert len({p for p, _ in trav.bank_members}) == 2  # two training jobs, two bank files
+        assert len({m[0] for m in trav.bank_members}) == 2  # two training jobs, two bank files
         assert {a.user_id for a in s.exec(select(Assignment).where(Assignment.traversal_id == tid))} == {ann[0], bob[0]}
     r = client.post("/traversals", json={"params": TINY, "user_ids": [bob[0]]}, headers=auth(ADMIN))
     assert r.status_code == 202 and r.json()["user_ids"] == [bob[0]]
@@ -247,6 +249,7 @@ def test_a_traversal_covers_every_trained_user_by_its_latest_model_whichever_job
     assert count(client, Job) == jobs_before  # nothing queued by a refusal
 
 
+@pytest.mark.pg_slow
 def test_a_traversals_progress_moves_within_its_first_stage(client):
     """Progress used to count finished stages only, so a one-stage traversal said 0.0 until it ended;
     each PPO rollout now moves it. Every progress write the worker makes to the job row is read off the
@@ -280,6 +283,7 @@ def test_a_traversals_progress_moves_within_its_first_stage(client):
     assert any(0 < p < 1 for p in within), (writes, final)
 
 
+@pytest.mark.pg_slow
 def test_a_user_who_joins_after_a_traversal_is_served_from_its_wake_by_its_own_model(client):
     """Onboarding: dan labels after the traversal over ann and bob finished; his first training serves him
     at once (``how`` = onboarding) the checkpoint his own model rates best over the wake's stored probes,
@@ -317,8 +321,9 @@ def test_a_user_who_joins_after_a_traversal_is_served_from_its_wake_by_its_own_m
         assert ann_row is not None and ann_row.how == "traversal" and ann_row.traversal_id == tid
     work = client.app.state.settings.artifacts / "traversals" / f"t{tid}"
     assert stored_indices(work) == [c.wake_index for c in cks]
-    bank, stats = assemble_bank([(rm.bank_path, rm.bank_index)])
-    comp = wake_competence(bank, stats, work, [c.wake_index for c in cks])[0][:, 0]
+    K = rm.members  # the service's ensemble: dan's K models, read as their mean
+    bank, stats = assemble_bank([(rm.bank_path, rm.bank_index * K + k) for k in range(K)])
+    comp = wake_competence(bank, stats, work, [c.wake_index for c in cks], K)[0][:, 0]
     assert pol["checkpoint_id"] == cks[int(np.argmax(comp))].id and pol["competence"] == pytest.approx(comp.max())
     r = client.post(f"/users/{dan[0]}/act", json={"observation": [0.0] * pol["obs_dim"]}, headers=auth(dan[1]))
     assert r.status_code == 200 and len(r.json()["action"]) == pol["act_dim"]
@@ -330,6 +335,7 @@ def test_a_user_who_joins_after_a_traversal_is_served_from_its_wake_by_its_own_m
     assert again["how"] == "onboarding" and again["traversal_id"] == tid
 
 
+@pytest.mark.pg_slow
 def test_a_continued_traversal_rereads_the_wake_and_grows_stages_only_for_the_user_it_does_not_cover(client):
     """A wake that grows: ann and bob's finished traversal, continued after dan (who wants to run far faster)
     joined: the inherited checkpoints keep their tree and users, are read again by the current models (ann and

@@ -55,6 +55,7 @@ def installed(tmp_path_factory) -> Path:
     return tmp / "site"
 
 
+@pytest.mark.slow  # builds and installs the wheel in a fresh venv (~40 s)
 def test_the_installed_wheel_serves_from_outside_the_repository(installed, tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("CURRIPO_")}
     env.update(PYTHONPATH=str(installed), CURRIPO_DATA_DIR=str(tmp_path / "data"), OMP_NUM_THREADS="1")

@@ -67,6 +67,7 @@ def test_bank_fit_json(data_dir):
     assert out["seconds"] > 0 and os.path.exists(out["path"])
 
 
+@pytest.mark.slow  # SB3 beside our PPO (~25 s)
 def test_bench_ppo_json_with_sb3_peer(data_dir):
     p = run(["bench", "ppo", "--task", "hc-1d", "--steps", "4096", "--seeds", "1", "--json"], data_dir)
     out = json.loads(p.stdout)

@@ -147,6 +147,7 @@ def test_stratify_caps_every_bin_and_keeps_small_bins_whole():
 
 
 # ---------------------------------------------------------------- reproducibility and the cache key
+@pytest.mark.slow  # two pool builds (~25 s)
 def test_the_tiny_pool_builds_identically_twice(tmp_path):
     a = build_pool("hc-1d", "tiny", tmp_path / "a", workers=1)
     b = build_pool("hc-1d", "tiny", tmp_path / "b", workers=2)

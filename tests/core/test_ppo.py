@@ -176,6 +176,7 @@ def test_large_beta_keeps_a_stage_near_its_reference_and_zero_beta_does_not():
     assert kl[2.0] < 0.5 * kl[0.0], kl
 
 
+@pytest.mark.slow  # a learning run (~30-75 s)
 def test_short_ppo_run_raises_mean_velocity():
     cfg = PPOConfig()
     res = train_ppo(HC, target_speed_reward(3.0), 40 * cfg.batch_size, cfg, seed=0)

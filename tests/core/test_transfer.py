@@ -129,6 +129,7 @@ def test_a_batched_cell_is_the_separate_stage_its_seed_start_and_anchor_say(grid
     np.testing.assert_array_equal(cell.theta, r.policy.theta)
 
 
+@pytest.mark.slow  # a grid run twice (~40 s)
 def test_a_grid_killed_while_writing_a_batchs_cells_resumes_to_the_same_result(grid, data_dir, tmp_path):
     """A kill between two cells of one batch leaves the batch's state; the rerun finishes that batch
     (only the cells not yet written) and the grid comes out as an unbroken run's."""

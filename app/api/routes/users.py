@@ -8,6 +8,7 @@ from typing import Literal
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from sqlmodel import col, select
 
+from curripo_core.queries import QueryStrategy
 from curripo_core.tasks import get_task
 
 from ...crud import draw_query, export_jsonl, label_count, store_answers, undo_last, user_public
@@ -20,6 +21,7 @@ from ...models import (
     PreferencePublic,
     PreferencesStored,
     QueryPublic,
+    QueryPurpose,
     UndonePublic,
     User,
     UserCreate,
@@ -80,11 +82,21 @@ def get_user(user_id: DbId, session: SessionDep, caller: CallerDep) -> UserPubli
 
 
 @router.get("/users/{user_id}/queries/next", response_model=QueryPublic, responses=refusals(401, 403, 404, 409, 503))
-def next_query(user_id: DbId, request: Request, session: SessionDep, caller: CallerDep) -> QueryPublic:
-    """A uniform random pair of pool segments this user has not been asked yet: ``segments`` is [a, b]."""
+def next_query(
+    user_id: DbId,
+    request: Request,
+    session: SessionDep,
+    caller: CallerDep,
+    strategy: QueryStrategy | None = Query(
+        None, description="how the pair is chosen (default: the service's query_strategy setting)"
+    ),
+) -> QueryPublic:
+    """A pair of pool segments this user has not been asked yet (``segments`` is [a, b]), chosen to teach
+    the user's reward model (``purpose``: the fixed first set, the pairs its ensemble disagrees on most, or
+    one of the held-out pairs the reported accuracy is measured on), or at random (``strategy=uniform``)."""
     self_only(caller, user_id)
-    q = draw_query(request, session, user_id)
-    return QueryPublic(query_id=pk(q), segments=[q.seg_a, q.seg_b])
+    q = draw_query(request, session, user_id, strategy)
+    return QueryPublic(query_id=pk(q), segments=[q.seg_a, q.seg_b], purpose=QueryPurpose(q.purpose))
 
 
 @router.post(

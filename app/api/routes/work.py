@@ -118,7 +118,7 @@ def start_traversal(body: TraversalBody, request: Request, session: SessionDep, 
     job = Job(kind=JobKind.traversal, params={})
     session.add(job)
     session.flush()
-    members = [[latest[u].bank_path, latest[u].bank_index] for u in users]
+    members = [[latest[u].bank_path, latest[u].bank_index, latest[u].members] for u in users]
     trav = TraversalRun(
         job_id=pk(job),
         params=asdict(cfg),
