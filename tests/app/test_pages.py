@@ -668,3 +668,93 @@ def test_the_next_pairs_scene_loads_before_the_answer_and_an_answer_shows_it_at_
         )
     finally:
         ctx.close()
+
+
+@pytest.mark.slow  # its own service, 20 answers in a browser and a training between (~60 s)
+def test_a_new_person_answers_20_pairs_and_undoes_one_and_is_shown_exactly_the_prepared_pairs(
+    data_dir, tmp_path, browser
+):
+    """The label page shows a new person the pool's first set with every fifth pair from their own held-out set,
+    and once their K models have trained, the pairs those disagree on most: every pair shown is recomputed
+    here outside the service (queries.py, from the stored bank, the same seed and what was asked). An undo
+    shows its pair again and the list goes on where it was."""
+    from app.models import RewardModel
+    from curripo_core.queries import (
+        FIRST_SET,
+        HELDOUT_EVERY,
+        HELDOUT_SIZE,
+        PLAN_CANDIDATES,
+        PLAN_SIZE,
+        first_set,
+        held_out_pairs,
+        most_disagreed,
+        plan_seed,
+    )
+    from curripo_core.reward_bank import assemble_bank
+
+    with serve_live(data_dir, tmp_path, "hc-1d") as live:
+        c, st, eng = live.client, live.settings, live.app.state.engine
+        uid, tok, link = new_user(live, "noor")
+        ctx, page = open_page(browser, link)
+        shown: list[int] = []
+
+        def answer(key: str) -> None:
+            page.wait_for_function("() => !document.getElementById('left').disabled", timeout=60_000)  # not busy
+            qid = page.get_attribute("body", "data-query-id")
+            shown.append(int(qid))
+            page.keyboard.press(key)
+            page.wait_for_function(f"() => document.body.dataset.queryId !== '{qid}'", timeout=60_000)
+
+        try:
+            page.click("header h1")  # the page's keys, not the scene's
+            for i in range(10):
+                answer("ArrowLeft" if i % 3 else "ArrowRight")
+            with Session(eng) as s:
+                drawn_before = max(q.id for q in s.exec(select(PairQuery).where(PairQuery.user_id == uid)).all())
+            assert c.post("/reward-models/train", json={"user_ids": [uid]}, headers=auth(ADMIN)).status_code == 202
+            work_loop(eng, Executors(st, eng, PoolState(st)).table(), once=True)
+            for i in range(10):
+                answer("ArrowLeft" if i % 2 else "ArrowRight")
+                if i == 2:  # undo the 13th answer: its pair comes back, and is answered again
+                    page.wait_for_function("() => !document.getElementById('left').disabled", timeout=60_000)
+                    page.keyboard.press("u")
+                    page.wait_for_function(f"() => document.body.dataset.undone === '{shown[-1]}'")
+                    page.wait_for_function(f"() => document.body.dataset.queryId === '{shown[-1]}'")
+                    answer("ArrowLeft")
+            assert len(prefs(live, uid)) == 20
+        finally:
+            ctx.close()
+        with Session(eng) as s:
+            asked = s.exec(select(PairQuery).where(PairQuery.user_id == uid).order_by(PairQuery.id)).all()
+            rm = s.exec(select(RewardModel).where(RewardModel.user_id == uid)).one()
+            ids = live.app.state.pool.segment_ids(s)
+        # shown in the order drawn, the undone pair twice in a row, nothing skipped
+        order = [q.id for q in asked]
+        assert shown[:13] == order[:13] and shown[13] == shown[12] and shown[14:] == order[13:20]
+        pool = live.app.state.pool.get()
+        index = {sid: i for i, sid in enumerate(ids)}
+        first = [(ids[a], ids[b]) for a, b in first_set(pool.segments.features, FIRST_SET)]
+        held = [(ids[a], ids[b]) for a, b in held_out_pairs(len(ids), HELDOUT_SIZE, uid)]
+        K = rm.members
+        bank, _ = assemble_bank([(rm.bank_path, rm.bank_index * K + k) for k in range(K)])
+        before = {(index[q.seg_a], index[q.seg_b]) for q in asked if q.id <= drawn_before}
+        plan = most_disagreed(
+            bank, K, pool.segments.obs, pool.segments.act, 0, PLAN_SIZE, plan_seed(uid, 1), PLAN_CANDIDATES, before
+        )
+        assert rm.query_plan == [[ids[a], ids[b]] for a, b in plan]
+        f = h = p = 0
+        for j, q in enumerate(asked[:20], start=1):
+            if j % HELDOUT_EVERY == 0:
+                want, purpose, h = held[h], "heldout", h + 1
+            elif q.id <= drawn_before:  # drawn before the model existed: the first set, then at random
+                if f < len(first):
+                    want, purpose, f = first[f], "first", f + 1
+                else:
+                    want, purpose = None, "uniform"
+            else:
+                want, purpose, p = tuple(rm.query_plan[p]), "active", p + 1
+            assert q.purpose == purpose, (j, q.purpose, purpose)
+            assert want is None or (q.seg_a, q.seg_b) == want, j
+        # of the second ten: two were drawn before the training (the page keeps the pair shown and the next one
+        # waiting), two are held-out pairs, and the other six came from the prepared list, in its order
+        assert p == 6
