@@ -39,8 +39,8 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-## the test suite (CI): lint first, then the tests, in two worker processes (pytest-xdist: one per core);
-## under 10 minutes on 2 cores
+## the test suite (CI): lint first, then the tests in two worker processes (pytest-xdist, one per core; three
+## were slower); under 10 minutes on 2 cores (docs/development.md)
 test: $(STAMP) browser lint
 	$(BIN)/python -m pytest -q -n 2 --dist load
 

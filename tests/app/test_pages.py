@@ -178,6 +178,7 @@ def assert_robots_in_lane_colours(page, live, legend: str = "{LANE} lane ({colou
     return canvas
 
 
+@pytest.mark.slow  # software WebGL for a minute (a core of Chromium); CI runs it in the slow tier
 def test_each_robot_is_drawn_in_its_lane_colour(live, browser):
     """What a person sees: the page names each lane's colour (from scene.LANES), and while the pair plays
     each robot covers at least 1 % of the scene in that colour, the LEFT one on the left. The page's
@@ -255,7 +256,7 @@ def test_my_robot_view_replays_the_served_robot_beside_the_run_its_model_rates_b
         so.close()
 
 
-@pytest.mark.slow  # the lane test's second task (~60 s); HalfCheetah's stays in the fast tier
+@pytest.mark.slow  # the lane test's second task (~60 s of software WebGL)
 def test_each_hopper_is_drawn_in_its_lane_colour_too(data_dir, tmp_path, browser):
     """The same for Hopper, whose robot is thinner than HalfCheetah's: each still covers >= 1 % of the scene."""
     build_pool("h-1d", "tiny", data_dir)
@@ -270,6 +271,7 @@ def test_each_hopper_is_drawn_in_its_lane_colour_too(data_dir, tmp_path, browser
             ctx.close()
 
 
+@pytest.mark.slow  # software WebGL for a minute (a core of Chromium)
 def test_label_page_renders_the_robot_and_stores_left_better(live, browser):
     uid, _, link = new_user(live, "ann")
     ctx, page = open_page(browser, link)

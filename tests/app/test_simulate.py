@@ -87,6 +87,7 @@ def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_p
     assert list(tmp_path.iterdir()) == []  # not even an admin token was written
 
 
+@pytest.mark.slow  # the CLI against a live service: four trainings and three traversals (~60 s)
 def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
     """The command itself (a subprocess, as a person runs it) against a live service: users at the given
     targets, a traversal that ran stages, each served checkpoint measured; the JSON written to --out. A user

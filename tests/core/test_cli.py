@@ -37,6 +37,7 @@ def test_pool_build_json(data_dir):
     assert cov["below"] + sum(cov["counts"]) + cov["above"] == cov["total"] == out["policy_segments"]
 
 
+@pytest.mark.slow  # a bank fit through the CLI (~25 s)
 def test_bank_fit_json(data_dir):
     p = run(
         [
@@ -111,6 +112,7 @@ RESULT_KEYS = {
 }
 
 
+@pytest.mark.slow  # two experiment runs and a report (~30 s)
 def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
     out = tmp_path / "runs"
     p = run(
@@ -284,6 +286,7 @@ def test_curriculum_of_follows_parents():
     assert curriculum_of(wake, 0) == []
 
 
+@pytest.mark.slow  # a killed RM run and its resume (~30 s)
 def test_rm_killed_while_saving_its_batch_resumes_to_the_unbroken_result(data_dir, tmp_path):
     """A kill after the first user of a batch is saved leaves the batch's state: the rerun finishes
     that batch (saving only the others) and gives what an unbroken run gives."""

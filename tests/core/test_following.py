@@ -62,6 +62,7 @@ def _comp(ruler: FollowingRuler, seg: Segments) -> float:
     return float(segment_competence(ruler.bank, ruler.stats, seg.obs, seg.act, np.ones(len(seg), bool))[0][0])
 
 
+@pytest.mark.slow  # PPO to a fooling policy and refits (~35 s)
 def test_a_model_refitted_on_on_policy_pairs_ranks_a_fooling_policy_below_an_honest_one(world, tmp_path):
     _, _, prefs, _, _, fool, honest = world
     ruler = _ruler(world, tmp_path)
@@ -81,6 +82,7 @@ def test_a_model_refitted_on_on_policy_pairs_ranks_a_fooling_policy_below_an_hon
     assert h["prior_agreement"] < 0.5  # the model before the refit was wrong about most of the new pairs
 
 
+@pytest.mark.slow  # a following traversal, killed and restored (~25 s)
 def test_a_ruler_restored_from_its_files_has_the_bank_and_labels_of_the_state_version(world, tmp_path):
     _, _, prefs, bank0, _, fool, honest = world
     ruler = _ruler(world, tmp_path)

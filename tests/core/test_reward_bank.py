@@ -345,6 +345,7 @@ def _held_out_accuracy(bank: RewardBank, pool: Segments, prefs: Preferences, cfg
     return (((d > 0) & (y > 0.5)) | ((d < 0) & (y < 0.5))).mean(axis=1)
 
 
+@pytest.mark.slow  # a long fit (~30 s)
 def test_plateau_stop_trains_past_the_bar_and_keeps_each_users_best_weights():
     pool = _pool()
     w = _true_w(3)

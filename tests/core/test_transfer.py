@@ -39,6 +39,7 @@ def grid(tmp_path_factory, data_dir):
     return out, run_transfer(TINY, out, data_dir, log=lambda m: None)
 
 
+@pytest.mark.slow  # the transfer grid's module fixture trains it (~35 s)
 def test_the_grid_has_every_start_target_and_variant(grid):
     _, res = grid
     for v in ("paper", "beta0", "plastic"):
@@ -51,6 +52,7 @@ def test_the_grid_has_every_start_target_and_variant(grid):
     assert {c["steps"] for c in res["cells"]} == {2048}
 
 
+@pytest.mark.slow  # the transfer grid's module fixture trains it (~35 s)
 def test_the_slow_start_is_pi0s_stage_for_the_slow_user_and_a_running_start_the_nearest_speed(grid):
     out, res = grid
     slow, _ = load_checkpoint(out / "cells" / "pi0-u0-paper.safetensors")
@@ -67,6 +69,7 @@ def test_the_slow_start_is_pi0s_stage_for_the_slow_user_and_a_running_start_the_
     assert not np.array_equal(slow.theta, run1.theta)
 
 
+@pytest.mark.slow  # the transfer grid's module fixture trains it (~35 s)
 def test_a_finished_grid_resumes_without_training_and_refuses_another_setting(grid, data_dir):
     out, res = grid
     before = {p.name: p.stat().st_mtime_ns for p in (out / "cells").iterdir()}
@@ -78,6 +81,7 @@ def test_a_finished_grid_resumes_without_training_and_refuses_another_setting(gr
     assert json.loads((out / "setting.json").read_text())["seed"] == 0
 
 
+@pytest.mark.slow  # the transfer grid's module fixture trains it (~35 s)
 def test_the_figure_draws_one_heatmap_per_variant(grid, tmp_path):
     _, res = grid
     path = transfer_figure(res, tmp_path / "t.png")
@@ -105,6 +109,7 @@ def test_the_config_refuses_unknown_variants_and_running_starts_outside_the_targ
         TransferConfig(running=(1.0, 1.0))
 
 
+@pytest.mark.slow  # the transfer grid's module fixture trains it (~35 s)
 def test_a_batched_cell_is_the_separate_stage_its_seed_start_and_anchor_say(grid):
     """Cell (slow, user 1, paper): PPO from the slow start, KL-anchored to it, seed seed*100000 + index."""
     from dataclasses import replace
