@@ -116,16 +116,16 @@ def draw_query(request: Request, session: Session, user_id: int, strategy: str |
         if (len(asked) + 1) % HELDOUT_EVERY == 0:
             yield QueryPurpose.heldout, ((ids[a], ids[b]) for a, b in held_out_pairs(len(ids), HELDOUT_SIZE, user_id))
         if strategy == "active":
-            plan = session.exec(
-                select(RewardModel.query_plan)
+            newest = session.exec(
+                select(RewardModel)
                 .where(RewardModel.user_id == user_id)
                 .order_by(col(RewardModel.version).desc())
                 .limit(1)
             ).first()
-            if plan is None and not session.exec(select(RewardModel.id).where(RewardModel.user_id == user_id)).first():
+            if newest is None:
                 yield QueryPurpose.first, ((ids[a], ids[b]) for a, b in pool_state.first_set())
-            elif plan:
-                yield QueryPurpose.active, ((int(a), int(b)) for a, b in plan)
+            elif newest.query_plan:
+                yield QueryPurpose.active, ((int(a), int(b)) for a, b in newest.query_plan)
 
     for purpose, pairs in lists():
         for a, b in pairs:

@@ -29,7 +29,14 @@ from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool, file_sha256
 from curripo_core.probes import stored_indices, wake_competence
 from curripo_core.queries import PLAN_CANDIDATES, PLAN_SIZE, most_disagreed, plan_seed
-from curripo_core.reward_bank import assemble_bank, compute_stats, ensemble_preferences, fit_bank, save_bank
+from curripo_core.reward_bank import (
+    assemble_bank,
+    compute_stats,
+    ensemble_preferences,
+    fit_bank,
+    member_rows,
+    save_bank,
+)
 from curripo_core.traversal import Grow, TraversalConfig, TraversalState, WakeNode, build_traversal, serve
 from curripo_core.traversal import Traversal as CoreTraversal
 
@@ -72,7 +79,7 @@ def bank_rows(bank_members: list) -> tuple[list[tuple[str, int]], int]:
     models hold different K (trained under different settings) are read by one model each, their first."""
     ks = {int(m[2]) if len(m) > 2 else 1 for m in bank_members}
     k = ks.pop() if len(ks) == 1 else 1
-    rows = [(str(m[0]), int(m[1]) * (int(m[2]) if len(m) > 2 else 1) + j) for m in bank_members for j in range(k)]
+    rows = [(str(m[0]), r) for m in bank_members for r in member_rows(int(m[1]), int(m[2]) if len(m) > 2 else 1)[:k]]
     return rows, k
 
 

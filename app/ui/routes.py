@@ -323,9 +323,9 @@ def robot_scene(checkpoint_id: DbId, request: Request, session: SessionDep, user
     key = f"{state.pool.key}/robot-{checkpoint_id}-rm{rm_id}"  # the pool's run on the right: per pool, as pairs
     path = state.scenes.path_of(key)
     if not path.exists():  # (the renderer checks again under its lock: two first requests record once)
-        from curripo_core.reward_bank import assemble_bank
+        from curripo_core.reward_bank import assemble_bank, member_rows
 
-        bank, _ = assemble_bank([(bank_path, bank_index * members + k) for k in range(members)])
+        bank, _ = assemble_bank([(bank_path, r) for r in member_rows(bank_index, members)])
         best = int(np.argmax(bank.segment_scores(pool.segments.obs, pool.segments.act).mean(axis=0)))  # members' mean
         mine, _ = robot_stretch(pool.task, ck_path, pool.segments.length)
         path = state.scenes.pair(pool.task, key, mine, pool.segments.qpos[best])
