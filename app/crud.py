@@ -230,7 +230,8 @@ def undo_last(session: Session, user_id: int) -> tuple[PairQuery, Preference, bo
 
 def export_jsonl(session: Session, user_id: int) -> str:
     """Every answer of the user, oldest first, one JSON object a line: query id, choice ('a' = the first
-    segment), time, the segment ids and, for each, its pool key and index in that pool."""
+    segment), time, the segment ids and, for each, its pool key and index in that pool, or (a probe segment:
+    a gait a traversal produced, ``pool_index`` null) its checkpoint id and index in that checkpoint's probes."""
     import json
 
     sa, sb = aliased(Segment), aliased(Segment)
@@ -252,6 +253,7 @@ def export_jsonl(session: Session, user_id: int) -> str:
                 "task": a.task,
                 "pool_key": [a.pool_key, b.pool_key],
                 "pool_index": [a.pool_index, b.pool_index],
+                "probe": [None if x.checkpoint_id is None else [x.checkpoint_id, x.probe_index] for x in (a, b)],
             }
         )
         for p, q, a, b in rows

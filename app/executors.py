@@ -35,12 +35,13 @@ from curripo_core.reward_bank import (
     ensemble_preferences,
     fit_bank,
     member_rows,
+    pool_input_stats,
     save_bank,
 )
 from curripo_core.traversal import Grow, TraversalConfig, TraversalState, WakeNode, build_traversal, serve
 from curripo_core.traversal import Traversal as CoreTraversal
 
-from .crud import upsert_assignment
+from .crud import latest_reward_models, upsert_assignment
 from .ground_truth import checkpoint_g, scripted_population
 from .jobs import Reporter
 from .models import (
@@ -61,6 +62,7 @@ from .models import (
     utcnow,
 )
 from .pool_state import PoolState
+from .segment_source import SegmentSet, SegmentSource
 from .settings import Settings
 
 log = logging.getLogger("curripo.executors")
@@ -109,7 +111,9 @@ class Labels:
     other_pool: int
     through: int | None
     asked: dict[int, set[tuple[int, int]]]
-    """per user, every pair (pool indices, as asked) it was put, answered or not."""
+    """per user, every pair (indices into ``segments``, as asked) it was put, answered or not."""
+    segments: SegmentSet
+    """what the indices index: the pool's segments, then probe segments."""
 
 
 LABEL = {"a": 1.0, "b": 0.0, "equal": 0.5}  # y = 1: the first segment (a) preferred (idx1 = a)
@@ -118,6 +122,7 @@ LABEL = {"a": 1.0, "b": 0.0, "equal": 0.5}  # y = 1: the first segment (a) prefe
 class Executors:
     def __init__(self, settings: Settings, engine, pool: PoolState):
         self.settings, self.engine, self.pool = settings, engine, pool
+        self.segments = SegmentSource(settings, pool)
 
     def table(self) -> dict:
         return {
@@ -136,11 +141,12 @@ class Executors:
 
     # ------------------------------------------------------------------ bank
     def _labels(self, s: Session, users: list[int]) -> Labels:
-        """The users' labels on the current pool's segments (held-out queries apart: never trained on, the
-        accuracy is theirs), how many were on another pool's (a pool shipped with a new key leaves earlier
-        labels behind: they say nothing about the new segments), every pair each user was asked, and the
-        highest preference id read (None: no label)."""
-        index = dict(s.exec(select(Segment.id, Segment.pool_index).where(Segment.pool_key == self.pool.key)).all())
+        """The users' labels on the current pool's segments and the probe segments registered on it (held-out
+        queries apart: never trained on, the accuracy is theirs), over one segment set (SegmentSource.
+        segment_set: the pool, the newest traversal's probe segments, any other probe segment they labelled);
+        how many were on another pool's (a pool shipped with a new key leaves earlier labels behind: they say
+        nothing about the new segments) or on probe segments whose files are gone; every pair each user was
+        asked; and the highest preference id read (None: no label)."""
         # the labels up to the newest one now: those read below are exactly the ones up to ``through``
         through = s.exec(select(func.max(Preference.id)).where(col(Preference.user_id).in_(users))).one()
         rows = s.exec(
@@ -149,6 +155,16 @@ class Executors:
             .where(col(Preference.user_id).in_(users), col(Preference.id) <= (through or 0))
             .order_by(col(Preference.id))
         ).all()
+        pairs = s.exec(
+            select(PairQuery.user_id, PairQuery.seg_a, PairQuery.seg_b).where(col(PairQuery.user_id).in_(users))
+        ).all()
+        mine = col(PairQuery.user_id).in_(users)
+        named = select(PairQuery.seg_a).where(mine).union(select(PairQuery.seg_b).where(mine))
+        probe_ids = s.exec(
+            select(Segment.id).where(col(Segment.id).in_(named), col(Segment.checkpoint_id).is_not(None))
+        ).all()
+        sset = self.segments.segment_set(s, [i for i in probe_ids if i is not None])
+        index = sset.index
         hold: dict[int, list] = {u: [] for u in users}
         train: dict[int, list] = {u: [] for u in users}
         other_pool = 0
@@ -160,9 +176,7 @@ class Executors:
             fold = hold if q.purpose == QueryPurpose.heldout else train
             fold[uid].append((index[b], index[a], LABEL.get(choice, np.nan)))
         asked: dict[int, set[tuple[int, int]]] = {u: set() for u in users}
-        for uid, a, b in s.exec(
-            select(PairQuery.user_id, PairQuery.seg_a, PairQuery.seg_b).where(col(PairQuery.user_id).in_(users))
-        ).all():
+        for uid, a, b in pairs:
             if a in index and b in index:
                 asked[uid].add((index[a], index[b]))
         counts = [sum(1 for x in hold[u] + train[u] if np.isfinite(x[2])) for u in users]
@@ -176,7 +190,52 @@ class Executors:
                 idx0[i, j], idx1[i, j], y[i, j] = i0, i1, lab
         mask = np.zeros((len(users), H + T), dtype=bool)
         mask[:, :H] = True
-        return Labels(Preferences(idx0, idx1, y, y.copy()), mask, counts, other_pool, through, asked)
+        return Labels(Preferences(idx0, idx1, y, y.copy()), mask, counts, other_pool, through, asked, sset)
+
+    @staticmethod
+    def _plan(bank, members: int, sset: SegmentSet, row: int, seed: int, exclude: set[tuple[int, int]]) -> list | None:
+        """A user's prepared list (queries.most_disagreed over every segment of ``sset``, the pool's and the
+        probe segments'), as pairs of segment ids; None without an ensemble."""
+        if members < 2:
+            return None
+        seg = sset.segments
+        return [
+            [sset.ids[int(a)], sset.ids[int(b)]]
+            for a, b in most_disagreed(
+                bank, members, seg.obs, seg.act, row, PLAN_SIZE, seed, PLAN_CANDIDATES, exclude=exclude
+            )
+        ]
+
+    def _replan_quietly(self, users: list[int]) -> None:
+        """_replan, best-effort: a failure is logged and the traversal goes on (the lists prepared at the last
+        training stay; they are still the model's most disagreed pool pairs)."""
+        try:
+            self._replan(users)
+        except Exception:
+            log.exception("preparing the next pairs of users %s again after a stage failed; their lists stay", users)
+
+    def _replan(self, users: list[int]) -> int:
+        """Prepare again the lists of ``users``' latest models (an ensemble's) over the segment set as it now
+        is: after a stage, its checkpoint's probe segments are candidates. Same seed as the training's list:
+        the list is a function of the model, the asked pairs and the segment set. Returns the lists written."""
+        with Session(self.engine) as s:
+            latest = [m for m in latest_reward_models(s, users).values() if m.members >= 2]
+            if not latest:
+                return 0
+            lab = self._labels(s, [m.user_id for m in latest])
+        plans = {}
+        for m in latest:
+            bank, _ = assemble_bank([(m.bank_path, r) for r in member_rows(m.bank_index, m.members)])
+            seed = plan_seed(m.user_id, m.version)
+            plans[pk(m)] = self._plan(bank, m.members, lab.segments, 0, seed, lab.asked[m.user_id])
+        with Session(self.engine) as s:
+            for mid, plan in plans.items():
+                row = s.get(RewardModel, mid)
+                if row is not None:
+                    row.query_plan = plan
+                    s.add(row)
+            s.commit()
+        return len(plans)
 
     def train_reward_models(self, job: Job, rep: Reporter) -> dict:
         pool = self.pool.get()
@@ -185,7 +244,6 @@ class Executors:
         users = [int(u) for u in job.params["user_ids"]]
         with Session(self.engine) as s:
             lab = self._labels(s, users)
-            seg_ids = self.pool.segment_ids(s)
             versions = [
                 (s.exec(select(func.max(RewardModel.version)).where(RewardModel.user_id == u)).one() or 0) + 1
                 for u in users
@@ -194,15 +252,16 @@ class Executors:
         cfg = BankConfig(ensemble=K)
         rep(0.0, f"fitting {len(users)} x {K} reward models", force=True)
         fit = fit_bank(
-            pool.segments,
+            lab.segments.segments,
             ensemble_preferences(lab.prefs, K),
             cfg,
             seed=pk(job),
             threads=1,
             progress=lambda step, mx, acc: rep(0.85 * step / mx, f"step {step}, held-out accuracy {acc:.3f}"),
             held_out=np.repeat(lab.held_out, K, axis=0),  # row u*K + k is user u's k-th member
+            input_stats=pool_input_stats(pool.segments),  # the pool's normaliser, whatever probe segments join
         )
-        stats = compute_stats(fit.bank, pool.segments)
+        stats = compute_stats(fit.bank, pool.segments)  # percentiles stay over the pool (docs/decisions.md)
         out = self.settings.artifacts / "banks"
         out.mkdir(parents=True, exist_ok=True)
         path = out / f"bank-job{job.id}.safetensors"
@@ -214,22 +273,7 @@ class Executors:
         )
         rep(0.9, "preparing each user's next pairs", force=True)
         plans = [
-            None
-            if K < 2
-            else [
-                [seg_ids[int(a)], seg_ids[int(b)]]
-                for a, b in most_disagreed(
-                    fit.bank,
-                    K,
-                    pool.segments.obs,
-                    pool.segments.act,
-                    i,
-                    PLAN_SIZE,
-                    plan_seed(u, versions[i]),
-                    PLAN_CANDIDATES,
-                    exclude=lab.asked[u],
-                )
-            ]
+            self._plan(fit.bank, K, lab.segments, i, plan_seed(u, versions[i]), lab.asked[u])
             for i, u in enumerate(users)
         ]
         accuracy = [float(np.nanmean(a)) if np.isfinite(a).any() else None for a in fit.accuracy.reshape(-1, K)]
@@ -367,6 +411,7 @@ class Executors:
                 rep(frac, f"stage {ev['stage']}: user {users[ev['user']]}, {ev['steps_used']:,} steps", force=True)
             elif ev["event"] == "stage_done":
                 self._record_wake(tid, core, users, rep, measure)
+                self._replan_quietly(users)
                 rep(frac, f"stage {ev['stage']} done; min coverage {ev['min_coverage']:.2f}", force=True)
             else:
                 rep.check_cancel()
@@ -399,6 +444,7 @@ class Executors:
                 s.commit()
         res = core.run()
         self._record_wake(tid, core, users, rep, measure)
+        self._replan_quietly(users)
         assignment = serve(res.state.comp_array)
         with Session(self.engine) as s:
             ck = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
@@ -480,6 +526,7 @@ class Executors:
                 )
                 s.add(c)
                 s.flush()
+                self.segments.register_probes(s, c, core.out_dir)  # its gaits: a person can be asked about them
                 have[node.index] = c
                 g = G.get(node.index, {})
                 s.add_all(

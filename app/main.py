@@ -29,6 +29,7 @@ from .api.act import ActFastPath
 from .api.routes import health, policies, segments, users, work
 from .db import make_engine, upgrade
 from .pool_state import PoolState
+from .segment_source import SegmentSource
 from .serving import PolicyCache
 from .settings import Settings, get_settings
 from .ui import routes as ui_routes
@@ -306,6 +307,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.rng = np.random.default_rng()
     app.state.metrics = Metrics()
     app.state.scenes = SceneRenderer(settings.artifacts / "scenes")  # the comparison page's pair recordings
+    app.state.segments = SegmentSource(settings, pool)  # a segment's arrays: the pool's, or a stored probe's
     app.state.workers = None  # a WorkerSupervisor under `curripo serve`; None: workers run elsewhere
     app.state.pool_info = pool.info  # the name the routes know
     app.state.health = health.HealthMonitor(app)

@@ -1,8 +1,8 @@
 """SQLModel tables (the schema itself lives in migrations/) and the public shapes of the API.
 
 Families as in full-stack-fastapi-template: ``XCreate`` (request body), ``X`` (table), ``XPublic``.
-Large data never goes in the database: segments are indices into the pool file, checkpoints and
-banks are paths under the artifact directory.
+Large data never goes in the database: segments are indices into the pool file (or into a checkpoint's
+stored probe segments), checkpoints and banks are paths under the artifact directory.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol, get_type_hi
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, create_model, model_validator
 from pydantic import Field as PField
-from sqlalchemy import JSON, Column, DateTime, UniqueConstraint
+from sqlalchemy import JSON, Column, DateTime, ForeignKey, Integer, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
 from curripo_core.traversal import CHOICES, SERVICE_TRAVERSAL_DEFAULTS, TRAVERSAL_BOUNDS, TraversalConfig
@@ -103,11 +103,26 @@ class LabelSession(SQLModel, table=True):
 
 
 class Segment(SQLModel, table=True):
-    __table_args__ = (UniqueConstraint("pool_key", "pool_index"),)
+    """A segment a person can be asked about: a pool segment (``pool_index``), or one of a checkpoint's stored
+    probe segments (``checkpoint_id``, ``probe_index``; ``pool_index`` None): a gait the traversal produced.
+    ``pool_key`` is the pool either is read against (a probe segment's: the pool its traversal ran on)."""
+
+    __table_args__ = (
+        UniqueConstraint("pool_key", "pool_index"),
+        UniqueConstraint("checkpoint_id", "probe_index", name="uq_segment_checkpoint_probe"),
+    )
     id: int | None = Field(default=None, primary_key=True)
     task: str = Field(max_length=16)
     pool_key: str = Field(max_length=64, index=True)
-    pool_index: int
+    pool_index: int | None = None
+    checkpoint_id: int | None = Field(
+        default=None,
+        sa_column=Column(
+            Integer, ForeignKey("checkpoint.id", name="fk_segment_checkpoint_id_checkpoint"), index=True, nullable=True
+        ),
+    )
+    probe_index: int | None = None
+    """the segment's index in its checkpoint's stored probe file (probes.load_probe), alive or not"""
 
 
 class QueryPurpose(StrEnum):
@@ -451,6 +466,9 @@ class SegmentPublic(BaseModel):
     feature_names: list[str]
     features: list[list[float]]
     qpos: list[list[float]]
+    checkpoint_id: int | None = PField(
+        default=None, description="None: a pool segment; else the checkpoint whose probe rollouts produced it"
+    )
 
 
 # -- reward models, traversals, jobs

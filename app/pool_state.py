@@ -90,9 +90,10 @@ class PoolState:
             if pool is None:
                 return []
             n = len(pool.segments)
-            have = session.exec(select(func.count()).select_from(Segment).where(Segment.pool_key == self.key)).one()
+            mine = (Segment.pool_key == self.key, col(Segment.checkpoint_id).is_(None))  # the pool's rows, no probe's
+            have = session.exec(select(func.count()).select_from(Segment).where(*mine)).one()
             if have < n:
-                known = set(session.exec(select(Segment.pool_index).where(Segment.pool_key == self.key)).all())
+                known = set(session.exec(select(Segment.pool_index).where(*mine)).all())
                 session.add_all(
                     [Segment(task=self.task.name, pool_key=self.key, pool_index=i) for i in range(n) if i not in known]
                 )
@@ -100,9 +101,7 @@ class PoolState:
                     session.commit()
                 except IntegrityError:  # another process registered them first
                     session.rollback()
-            ids = session.exec(
-                select(col(Segment.id)).where(Segment.pool_key == self.key).order_by(col(Segment.pool_index))
-            ).all()
+            ids = session.exec(select(col(Segment.id)).where(*mine).order_by(col(Segment.pool_index))).all()
             if len(ids) != n:
                 raise RuntimeError(f"pool {self.key} has {n} segments but {len(ids)} rows")
             self._segment_ids = [i for i in ids if i is not None]  # primary keys: never NULL, all kept

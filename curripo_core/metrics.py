@@ -82,7 +82,8 @@ def rollout_episodes(
 
     Returns the task's features (E, T, F) and ``alive`` (E, T): False from the step after a
     termination on (the env is not restarted for evaluation purposes; those steps count 0).
-    With ``record`` also the observations (E, T, D) and applied actions (E, T, A), float32.
+    With ``record`` also the observations (E, T, D), applied actions (E, T, A) and the MuJoCo qpos of each
+    step's state s_t (E, T, nq, to replay a step on screen), float32.
     """
     from curripo_core.vecenv import VecEnv
 
@@ -94,11 +95,12 @@ def rollout_episodes(
     if record:
         obs_buf = np.zeros((episodes, horizon, env.obs_dim), np.float32)
         act_buf = np.zeros((episodes, horizon, env.act_dim), np.float32)
+        qpos_buf = np.zeros((episodes, horizon, env.nq), np.float32)
     living = np.ones(episodes, dtype=bool)
     for t in range(horizon):
         act = np.clip(act_fn(obs), -1.0, 1.0)
         if record:
-            obs_buf[:, t], act_buf[:, t] = obs, act
+            obs_buf[:, t], act_buf[:, t], qpos_buf[:, t] = obs, act, env.qpos()
         res = env.step(act)
         alive[:, t] = living
         feats[:, t] = res.features[:, idx]
@@ -106,7 +108,7 @@ def rollout_episodes(
         obs = res.obs
     env.close()
     if record:
-        return feats, alive, obs_buf, act_buf
+        return feats, alive, obs_buf, act_buf, qpos_buf
     return feats, alive
 
 

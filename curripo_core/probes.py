@@ -1,7 +1,8 @@
-"""A traversal's stored probe segments: every checkpoint's probe rollouts (obs, act, features, alive) as
+"""A traversal's stored probe segments: every checkpoint's probe rollouts (obs, act, features, qpos, alive) as
 ``probes/probe_WWWW.npz`` in the traversal's directory, so that any reward model can read the wake again
 without a rollout (a following ruler's refit; a user who joins after the traversal, served by Eq. serve
-over the stored segments: the service's onboarding)."""
+over the stored segments: the service's onboarding; a person asked about the gaits the traversal produced,
+replayed on screen from their qpos). Probes stored before qpos was kept load with ``qpos`` None."""
 
 from __future__ import annotations
 
@@ -21,13 +22,17 @@ def probe_path(out_dir: str | os.PathLike, index: int) -> Path:
 
 
 def save_probe(out_dir: str | os.PathLike, index: int, seg: Segments, alive: np.ndarray) -> Path:
-    return atomic_save_npz(probe_path(out_dir, index), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)
+    extra = {} if seg.qpos is None else {"qpos": seg.qpos}
+    return atomic_save_npz(
+        probe_path(out_dir, index), obs=seg.obs, act=seg.act, features=seg.features, alive=alive, **extra
+    )
 
 
 def load_probe(out_dir: str | os.PathLike, index: int) -> tuple[Segments, np.ndarray]:
     """Checkpoint ``index``'s probe segments and their alive flags (FileNotFoundError if never stored)."""
     with np.load(probe_path(out_dir, index)) as z:
-        return Segments(z["obs"], z["act"], z["features"]), z["alive"]
+        qpos = z["qpos"] if "qpos" in z.files else None
+        return Segments(z["obs"], z["act"], z["features"], qpos), z["alive"]
 
 
 def stored_indices(out_dir: str | os.PathLike) -> list[int]:

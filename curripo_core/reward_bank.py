@@ -339,6 +339,7 @@ def fit_bank(
     init: RewardBank | None = None,
     threads: int | None = None,
     held_out: np.ndarray | None = None,
+    input_stats: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> FitResult:
     """Fit every user's f_u by Bradley-Terry cross-entropy (Eq. bcce) with soft labels, all users at once.
 
@@ -362,7 +363,9 @@ def fit_bank(
       is frozen, else after ``cfg.max_steps``.
     * ``init`` warm-starts from a copy of that bank (its architecture and input stats are kept;
       ``init`` itself is not modified); otherwise a fresh ``RewardBank(..., cfg.hidden,
-      cfg.n_layers, seed)`` gets its input stats from the pool.
+      cfg.n_layers, seed)`` gets its input stats from the pool, or ``input_stats`` (mean, std) where the
+      segments given are more than the pool (the service's: the pool's, then the probe segments its people
+      labelled), so that labels on extra segments do not move the normaliser.
     * ``progress(step, max_steps, mean_acc)`` is called at every evaluation; ``threads``, if given,
       sets torch's intra-op threads for the fit and restores the old value afterwards.
 
@@ -390,7 +393,7 @@ def fit_bank(
         bank = copy.deepcopy(init)
     else:
         bank = RewardBank(n, pool.obs.shape[-1], pool.act.shape[-1], cfg.hidden, cfg.n_layers, seed)
-        bank.set_input_stats(*pool_input_stats(pool))
+        bank.set_input_stats(*(pool_input_stats(pool) if input_stats is None else input_stats))
     bank.requires_grad_(True)
 
     # ---- split (numpy, seeded), valid training pairs first in each row

@@ -712,14 +712,16 @@ def ppo_stage(
 
 
 def probe_rollout(task, policy: ActorCritic, episodes: int, steps: int, seed: int, segment_len: int):
-    """Probe rollouts cut into ``segment_len``-step segments: (Segments with obs (K, L, D), act (K, L, A)
-    and the task's features (K, L, F)), alive (K,). A segment is alive only if every one of its steps is
-    before the episode's termination."""
+    """Probe rollouts cut into ``segment_len``-step segments: (Segments with obs (K, L, D), act (K, L, A),
+    the task's features (K, L, F) and qpos (K, L, nq), to replay one on screen), alive (K,). A segment is
+    alive only if every one of its steps is before the episode's termination."""
     from .data import Segments
     from .metrics import rollout_episodes
 
     rng = np.random.default_rng(seed + 54321)
-    feats, alive, obs, act = rollout_episodes(task, lambda o: policy.act(o, rng), episodes, steps, seed, record=True)
+    feats, alive, obs, act, qpos = rollout_episodes(
+        task, lambda o: policy.act(o, rng), episodes, steps, seed, record=True
+    )
     n_seg = steps // segment_len
     if n_seg == 0:
         raise ValueError(f"probe_steps {steps} is shorter than one segment ({segment_len} steps)")
@@ -729,7 +731,7 @@ def probe_rollout(task, policy: ActorCritic, episodes: int, steps: int, seed: in
     def cut(a: np.ndarray) -> np.ndarray:
         return a[:, :T].reshape(episodes * n_seg, L, *a.shape[2:])
 
-    seg = Segments(cut(obs), cut(act), cut(feats).astype(np.float32))
+    seg = Segments(cut(obs), cut(act), cut(feats).astype(np.float32), cut(qpos))
     return seg, cut(alive).all(axis=1)
 
 

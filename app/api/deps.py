@@ -187,7 +187,7 @@ REFUSALS: dict[int, str] = {
     403: "The token is valid but may not do this (admin only, or the user itself only)",
     404: "No such resource (another user's resources read exactly like unknown ids)",
     409: "The request conflicts with the stored state",
-    410: "Gone: the resource belongs to another behaviour pool than the one loaded",
+    410: "Gone: the resource belongs to another behaviour pool than the one loaded, or its stored file is gone",
     413: "The body is too large, or holds too many items",
     503: "Not ready yet (the behaviour pool is being built); try again later",
 }

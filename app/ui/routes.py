@@ -46,6 +46,7 @@ from ..models import (
     as_utc,
     utcnow,
 )
+from ..segment_source import segment_ref
 from .scene import ASPECT, LANES, client_index, framing, playback
 
 STATIC = Path(__file__).resolve().parent.parent / "static"
@@ -249,9 +250,12 @@ def page_scene(query_id: DbId, request: Request, session: SessionDep, user: Labe
         raise HTTPException(503, "the behaviour pool is not loaded yet")
     if any(s.pool_key != state.pool.key for s in segs):
         raise HTTPException(410, f"query {query_id} is from another behaviour pool than the one loaded")
-    qa, qb = (pool.segments.qpos[s.pool_index] for s in segs)
+    try:
+        qpos = state.segments.take(session, segs).qpos
+    except FileNotFoundError:
+        raise HTTPException(410, f"query {query_id}'s probe segment file is gone") from None
     session.close()  # its connection back to the pool before the render waits on the renderer's lock
-    path = state.scenes.pair(pool.task, f"{segs[0].pool_key}/{segs[0].pool_index}-{segs[1].pool_index}", qa, qb)
+    path = state.scenes.pair(pool.task, f"{segs[0].pool_key}/{segment_ref(segs[0])}-{segment_ref(segs[1])}", *qpos)
     return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
 
 

@@ -322,6 +322,77 @@ def test_migration_0009_says_every_stored_query_was_uniform_and_every_model_one_
     eng.dispose()
 
 
+def test_migration_0010_keeps_pool_segments_and_down_removes_probe_segments_with_their_queries(db_url):
+    """0010 lets a segment be a checkpoint's probe segment: stored pool segments keep their rows and queries
+    (checkpoint_id NULL); the same probe segment twice is refused; the downgrade, whose schema cannot hold a
+    probe segment, removes them with every query and answer that named one, and leaves the rest."""
+    import sqlalchemy as sa
+    from alembic import command
+    from sqlalchemy.exc import IntegrityError
+
+    from app.db import alembic_config
+
+    upgrade(db_url, "0009")
+    eng = make_engine(db_url)
+    with eng.begin() as c:
+        jid = _raw_traversal_job(c)
+        c.execute(sa.text("INSERT INTO \"user\" (name, token_hash, created_at) VALUES ('u', 'h', CURRENT_TIMESTAMP)"))
+        uid = c.execute(sa.text('SELECT max(id) FROM "user"')).scalar()
+        for i in (0, 1):
+            c.execute(sa.text("INSERT INTO segment (task, pool_key, pool_index) VALUES ('hc-1d', 'k', :i)"), {"i": i})
+        a, b = c.execute(sa.text("SELECT id FROM segment ORDER BY id")).scalars().all()
+        c.execute(
+            sa.text("INSERT INTO query (user_id, seg_a, seg_b, created_at) VALUES (:u, :a, :b, CURRENT_TIMESTAMP)"),
+            {"u": uid, "a": a, "b": b},
+        )
+        c.execute(
+            sa.text(
+                "INSERT INTO traversal (job_id, status, params, user_ids, stage_count, env_steps, created_at) "
+                "VALUES (:j, 'succeeded', '{}', '[1]', 0, 0, CURRENT_TIMESTAMP)"
+            ),
+            {"j": jid},
+        )
+        tid = c.execute(sa.text("SELECT max(id) FROM traversal")).scalar()
+        c.execute(
+            sa.text(
+                "INSERT INTO checkpoint (traversal_id, wake_index, stage, path, sha256, obs_dim, act_dim, created_at)"
+                " VALUES (:t, 0, 0, 'p', 's', 17, 6, CURRENT_TIMESTAMP)"
+            ),
+            {"t": tid},
+        )
+        ck = c.execute(sa.text("SELECT max(id) FROM checkpoint")).scalar()
+    upgrade(db_url, "0010")
+    probe = sa.text("INSERT INTO segment (task, pool_key, checkpoint_id, probe_index) VALUES ('hc-1d', 'k', :c, 3)")
+    with eng.begin() as c:
+        assert c.execute(sa.text("SELECT pool_index, checkpoint_id FROM segment ORDER BY id")).all() == [
+            (0, None),
+            (1, None),
+        ]
+        c.execute(probe, {"c": ck})
+        p = c.execute(sa.text("SELECT max(id) FROM segment")).scalar()
+        c.execute(
+            sa.text("INSERT INTO query (user_id, seg_a, seg_b, created_at) VALUES (:u, :a, :p, CURRENT_TIMESTAMP)"),
+            {"u": uid, "a": a, "p": p},
+        )
+        pq = c.execute(sa.text("SELECT max(id) FROM query")).scalar()
+        c.execute(
+            sa.text(
+                "INSERT INTO preference (query_id, user_id, choice, created_at) VALUES (:q, :u, 'a', CURRENT_TIMESTAMP)"
+            ),
+            {"q": pq, "u": uid},
+        )
+    with pytest.raises(IntegrityError), eng.begin() as c:
+        c.execute(probe, {"c": ck})  # the same probe segment twice
+    command.downgrade(alembic_config(db_url), "0009")
+    with eng.connect() as c:
+        assert c.execute(sa.text("SELECT pool_index FROM segment ORDER BY id")).scalars().all() == [0, 1]
+        assert c.execute(sa.text("SELECT seg_a, seg_b FROM query")).all() == [(a, b)]
+        assert c.execute(sa.text("SELECT count(*) FROM preference")).scalar() == 0
+        assert "checkpoint_id" not in {col["name"] for col in inspect(c).get_columns("segment")}
+    upgrade(db_url)
+    eng.dispose()
+
+
 def test_a_short_lane_worker_claims_training_before_an_older_traversal_and_nothing_else(db_url):
     """A person's own training never waits behind a traversal: a short-lane worker takes the training job
     queued after a traversal job, and leaves the traversal (and a pool build) to a worker of any kind."""

@@ -192,3 +192,26 @@ def test_a_continued_wake_rereads_its_stored_probes_with_the_current_models_and_
         build_traversal(
             pool.task, bank, st, cfg, ppo, 1, L, tmp_path / "g2", grow=Grow(tmp_path / "grown", (2, 0, 1), (2, 0, 1))
         )
+
+
+def test_probe_segments_keep_the_qpos_of_each_steps_state_through_their_stored_file(setting, tmp_path):
+    """A gait a traversal produced can be replayed on screen (issue 19): every probe step's qpos is that of the
+    state its observation shows (HalfCheetah observes qpos without the root's x), not of the next state, and the
+    stored file gives back exactly what was rolled out; a file stored before qpos was kept loads without it."""
+    from curripo_core.policy import make_pi0
+    from curripo_core.probes import load_probe, probe_path, save_probe
+    from curripo_core.traversal import probe_rollout
+
+    pool, _, fit, _ = setting
+    pi0 = make_pi0(fit.bank.obs_dim, fit.bank.act_dim, PPOConfig(), seed=0)
+    seg, alive = probe_rollout(pool.task, pi0, 2, 100, seed=5, segment_len=25)
+    nq = seg.qpos.shape[-1]
+    assert seg.qpos.shape == (8, 25, nq) and alive.all()
+    assert np.allclose(seg.obs[..., : nq - 1], seg.qpos[..., 1:], atol=1e-6)  # s_t's qpos, root x aside
+    assert np.all(np.diff(seg.qpos[:, :, 0], axis=1) != 0)  # the root moves: a replay has something to show
+    save_probe(tmp_path, 3, seg, alive)
+    back, back_alive = load_probe(tmp_path, 3)
+    assert np.array_equal(back.qpos, seg.qpos) and np.array_equal(back.obs, seg.obs)
+    assert np.array_equal(back_alive, alive)
+    np.savez(probe_path(tmp_path, 4), obs=seg.obs, act=seg.act, features=seg.features, alive=alive)  # an old file
+    assert load_probe(tmp_path, 4)[0].qpos is None

@@ -406,3 +406,23 @@ def test_assembling_banks_fitted_on_another_pool_or_a_missing_user_is_refused(tm
         assemble_bank([(tmp_path / "a.safetensors", 2)])
     with pytest.raises(ValueError, match="at least one"):
         assemble_bank([])
+
+
+def test_segments_beyond_the_pool_with_the_pools_input_stats_fit_the_bank_the_pool_alone_fits():
+    """The service fits on the pool, then probe segments (issue 19): with the pool's normaliser given, segments
+    no label names change nothing, so a person's labels on the pool alone give the same bank as before."""
+    pool, extra = _pool(), _pool(seed=9, m=50)
+    w = _true_w(2)
+    prefs = _prefs(pool, w, p=120)
+    cfg = dataclasses.replace(CFG, max_steps=200)
+    alone = fit_bank(pool, prefs, cfg, seed=3)
+    both = Segments(
+        np.concatenate([pool.obs, extra.obs * 5.0]),  # far from the pool: their own stats would differ
+        np.concatenate([pool.act, extra.act]),
+        np.concatenate([pool.features, extra.features]),
+    )
+    same = fit_bank(both, prefs, cfg, seed=3, input_stats=pool_input_stats(pool))
+    moved = fit_bank(both, prefs, cfg, seed=3)
+    assert torch.equal(same.bank.input_mean, alone.bank.input_mean)
+    assert np.array_equal(same.bank.segment_scores(pool.obs, pool.act), alone.bank.segment_scores(pool.obs, pool.act))
+    assert not torch.equal(moved.bank.input_mean, alone.bank.input_mean)  # the extra segments' own stats do move it

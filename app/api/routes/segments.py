@@ -1,4 +1,5 @@
-"""Pool segments, enough to replay one on screen or for a scripted client to judge it."""
+"""Segments (the pool's, or a traversal's stored probe segments), enough to replay one on screen or for a
+scripted client to judge it."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from ..deps import CallerDep, SessionDep, SessionRoute, not_found, refusals
 router = APIRouter(tags=["segments"], route_class=SessionRoute)
 
 
-@router.get("/segments/{segment_id}", response_model=SegmentPublic, responses=refusals(401, 404, 503))
+@router.get("/segments/{segment_id}", response_model=SegmentPublic, responses=refusals(401, 404, 410, 503))
 def get_segment(segment_id: DbId, request: Request, session: SessionDep, _: CallerDep) -> SegmentPublic:
     seg = session.get(Segment, segment_id)
     pool_state = request.app.state.pool
@@ -19,14 +20,16 @@ def get_segment(segment_id: DbId, request: Request, session: SessionDep, _: Call
     pool = pool_state.get()
     if pool is None:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the behaviour pool is not loaded yet")
-    s = pool.segments
-    i = seg.pool_index
-    qpos = s.qpos[i].tolist() if s.qpos is not None else []
+    try:
+        s = request.app.state.segments.take(session, [seg])
+    except FileNotFoundError:
+        raise HTTPException(status.HTTP_410_GONE, f"segment {segment_id}'s stored probe file is gone") from None
     return SegmentPublic(
         id=pk(seg),
         task=pool.task.name,
         length=s.length,
         feature_names=list(pool.task.features),
-        features=s.features[i].astype(float).tolist(),
-        qpos=qpos,
+        features=s.features[0].astype(float).tolist(),
+        qpos=s.qpos[0].tolist() if s.qpos is not None else [],
+        checkpoint_id=seg.checkpoint_id,
     )
