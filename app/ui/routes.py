@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Cookie, Depends, HTTPException, Request, Response
+from fastapi import APIRouter, Cookie, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from sqlmodel import Session, col, select
 
@@ -47,7 +47,7 @@ from ..models import (
     utcnow,
 )
 from ..segment_source import segment_ref
-from .scene import ASPECT, LANES, client_index, framing, playback
+from .scene import ASPECT, LANES, SPEEDS, SceneSpeed, client_index, framing, playback
 
 STATIC = Path(__file__).resolve().parent.parent / "static"
 """the pages, inside the package (package data), so an installed wheel serves them too."""
@@ -139,6 +139,12 @@ def _status(session: Session, user: User) -> dict:
         if pol is None
         else {"checkpoint_id": pol.checkpoint_id, "competence": pol.competence, "how": pol.how},
     }
+
+
+SpeedQuery = Annotated[
+    SceneSpeed,
+    Query(description="playback speed, times the task's own (real time or Hopper's slow motion): " + ", ".join(SPEEDS)),
+]
 
 
 def scene_url(q: PairQuery) -> str:
@@ -234,9 +240,12 @@ def page_undo(session: SessionDep, user: LabelUser) -> dict:
         **refusals(401, 404, 410, 503),
     },
 )
-def page_scene(query_id: DbId, request: Request, session: SessionDep, user: LabelUser) -> FileResponse:
-    """The pair's saved viser scene (rendered on first request, then cached on disk). A plain def:
-    FastAPI runs it in its thread pool, so neither the DB nor a render blocks the event loop."""
+def page_scene(
+    query_id: DbId, request: Request, session: SessionDep, user: LabelUser, speed: SpeedQuery = "1"
+) -> FileResponse:
+    """The pair's saved viser scene at the person's playback ``speed`` (rendered on first request, then cached
+    on disk). A plain def: FastAPI runs it in its thread pool, so neither the DB nor a render blocks the event
+    loop."""
     q = session.get(PairQuery, query_id)
     if q is None or q.user_id != user.id:
         raise HTTPException(404, f"query {query_id} not found")
@@ -255,7 +264,8 @@ def page_scene(query_id: DbId, request: Request, session: SessionDep, user: Labe
     except FileNotFoundError:
         raise HTTPException(410, f"query {query_id}'s probe segment file is gone") from None
     session.close()  # its connection back to the pool before the render waits on the renderer's lock
-    path = state.scenes.pair(pool.task, f"{segs[0].pool_key}/{segment_ref(segs[0])}-{segment_ref(segs[1])}", *qpos)
+    key = f"{segs[0].pool_key}/{segment_ref(segs[0])}-{segment_ref(segs[1])}"
+    path = state.scenes.pair(pool.task, key, *qpos, speed=speed)
     return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
 
 
@@ -308,7 +318,9 @@ def page_robot(session: SessionDep, user: LabelUser) -> dict:
         **refusals(401, 404, 409, 503),
     },
 )
-def robot_scene(checkpoint_id: DbId, request: Request, session: SessionDep, user: LabelUser) -> FileResponse:
+def robot_scene(
+    checkpoint_id: DbId, request: Request, session: SessionDep, user: LabelUser, speed: SpeedQuery = "1"
+) -> FileResponse:
     """The "my robot" recording: the person's served checkpoint (only their own; another id reads as unknown)
     replayed for one segment of its gait, beside the pool segment their newest model rates best. Rendered on
     the first request and cached per (checkpoint, reward model); a plain def, in the thread pool."""
@@ -325,14 +337,14 @@ def robot_scene(checkpoint_id: DbId, request: Request, session: SessionDep, user
     ck_path, bank_path, bank_index, members, rm_id = ck.path, rm.bank_path, rm.bank_index, rm.members, rm.id
     session.close()  # its connection back to the pool before the rollout and the render
     key = f"{state.pool.key}/robot-{checkpoint_id}-rm{rm_id}"  # the pool's run on the right: per pool, as pairs
-    path = state.scenes.path_of(key)
+    path = state.scenes.path_of(key, speed)
     if not path.exists():  # (the renderer checks again under its lock: two first requests record once)
         from curripo_core.reward_bank import assemble_bank, member_rows
 
         bank, _ = assemble_bank([(bank_path, r) for r in member_rows(bank_index, members)])
         best = int(np.argmax(bank.segment_scores(pool.segments.obs, pool.segments.act).mean(axis=0)))  # members' mean
         mine, _ = robot_stretch(pool.task, ck_path, pool.segments.length)
-        path = state.scenes.pair(pool.task, key, mine, pool.segments.qpos[best])
+        path = state.scenes.pair(pool.task, key, mine, pool.segments.qpos[best], speed=speed)
     return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
 
 
@@ -350,8 +362,9 @@ PAGE_HEADERS = {"Content-Security-Policy": CSP, "Referrer-Policy": "no-referrer"
 
 def page_values() -> dict[str, str]:
     """What label.html's ``{{name}}`` placeholders stand for: each lane's colour and its name from
-    ``scene.LANES`` (the colour the robot is drawn in), and the scene's least width / height."""
-    out = {"aspect": f"{ASPECT:g}"}
+    ``scene.LANES`` (the colour the robot is drawn in), the scene's least width / height, and the playback
+    speeds a person can choose (scene.SPEEDS)."""
+    out = {"aspect": f"{ASPECT:g}", "speed_options": "".join(f'<option value="{v}">{v}x</option>' for v in SPEEDS)}
     for lane, spec in LANES.items():
         out[f"{lane}_rgb"], out[f"{lane}_colour"] = spec.css, spec.colour
     return out

@@ -38,7 +38,7 @@ import math
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import mujoco
 import numpy as np
@@ -93,8 +93,17 @@ class Playback:
     slowdown: float  # real time / playback time (1 = real time)
 
 
-def playback(dt: float, length: int) -> Playback:
-    step_s = max(dt, MIN_SECONDS / max(length, 1))
+SceneSpeed = Literal["0.25", "0.5", "1", "2", "4"]
+SPEEDS: tuple[str, ...] = get_args(SceneSpeed)
+"""The label page's playback speeds, times the task's own (real time, or Hopper's slow motion): a person's choice
+is part of the recording (viser's own speed menu is the player's and starts at 1x on every pair)."""
+
+
+def playback(dt: float, length: int, speed: float = 1.0) -> Playback:
+    """At ``speed`` 1: real time, or slower so that a segment lasts MIN_SECONDS; ``speed`` times that."""
+    if not speed > 0:
+        raise ValueError(f"playback speed must be > 0, got {speed}")
+    step_s = max(dt, MIN_SECONDS / max(length, 1)) / speed
     return Playback(step_s=step_s, slowdown=dt / step_s)
 
 
@@ -221,11 +230,12 @@ def _stage(server) -> None:
     scene.add_light_directional("/light/key", intensity=1.2, cast_shadow=False, position=(-1.0, -4.0, 2.0))
 
 
-def record_pair(server, model, dt: float, qpos_a: np.ndarray, qpos_b: np.ndarray) -> bytes:
-    """The two segments (T, nq) as one .viser recording (left = a, right = b). Call under the lock."""
+def record_pair(server, model, dt: float, qpos_a: np.ndarray, qpos_b: np.ndarray, speed: float = 1.0) -> bytes:
+    """The two segments (T, nq) as one .viser recording (left = a, right = b), at ``speed`` times the
+    page's default playback (:func:`playback`). Call under the lock."""
     if qpos_a.shape != qpos_b.shape or qpos_a.ndim != 2 or qpos_a.shape[1] != model.nq:
         raise ValueError(f"segments must both be (T, {model.nq}) qpos, got {qpos_a.shape} and {qpos_b.shape}")
-    pb = playback(dt, len(qpos_a))
+    pb = playback(dt, len(qpos_a), speed)
     fr = framing(model)
     scene = server.scene
     scene.reset()
@@ -368,26 +378,29 @@ class SceneRenderer:
             self._models[task.name] = load_model(task.env)
         return self._models[task.name]
 
-    def path_of(self, key: str) -> Path:
-        """Where the recording of ``key`` is (or will be) cached."""
-        return self.cache_dir / f"v{LAYOUT}" / f"{key}.viser"
+    def path_of(self, key: str, speed: str = "1") -> Path:
+        """Where the recording of ``key`` at ``speed`` (one of SPEEDS) is (or will be) cached."""
+        if speed not in SPEEDS:
+            raise ValueError(f"playback speed must be one of {SPEEDS}, got {speed!r}")
+        return self.cache_dir / f"v{LAYOUT}" / (f"{key}.viser" if speed == "1" else f"{key}@{speed}x.viser")
 
-    def pair(self, task, key: str, qpos_a: np.ndarray, qpos_b: np.ndarray) -> Path:
-        path = self.path_of(key)
+    def pair(self, task, key: str, qpos_a: np.ndarray, qpos_b: np.ndarray, speed: str = "1") -> Path:
+        path = self.path_of(key, speed)
         if path.exists():
             return path
         with self.lock:
             if path.exists():
                 return path
             model = self.model(task)
-            blob = self._record(model, float(model.opt.timestep) * task.env.frame_skip, qpos_a, qpos_b)
+            dt = float(model.opt.timestep) * task.env.frame_skip
+            blob = self._record(model, dt, qpos_a, qpos_b, float(speed))
             atomic_write_bytes(path, blob)
         return path
 
-    def _record(self, model, dt: float, qpos_a: np.ndarray, qpos_b: np.ndarray) -> bytes:
+    def _record(self, model, dt: float, qpos_a: np.ndarray, qpos_b: np.ndarray, speed: float = 1.0) -> bytes:
         """One recording, under the lock (reentrant: ``pair`` holds it across its cache check)."""
         with self.lock:
-            return record_pair(self._viser(), model, dt, qpos_a, qpos_b)
+            return record_pair(self._viser(), model, dt, qpos_a, qpos_b, speed)
 
     def close(self) -> None:
         if self._server is not None:

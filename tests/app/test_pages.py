@@ -361,6 +361,61 @@ def test_pages_only_talk_to_their_own_origin(live, browser):
     assert any("connect-src" in t and "localhost:9" in t for t in blocked), blocked
 
 
+def test_the_playback_speed_a_person_picks_stays_set_for_the_next_pairs_and_after_a_reload(live, browser):
+    """Issue 19 part 4: the speed menu above the scene starts at the task's own speed, and what the person picks
+    plays this pair again at once, the pair after it (loading behind) and every later pair, after a reload too
+    (kept on the browser); the legend says what it means against real time (HalfCheetah: 2x real time)."""
+    uid, _, link = new_user(live, "ida")
+    ctx, page = open_page(browser, link)
+    assert page.input_value("#speed-choice") == "1" and "speed%3D1" in page.get_attribute("#scene", "src")
+    assert page.inner_text("#speed") == "shown at real time"
+    page.select_option("#speed-choice", "2")
+    page.wait_for_function("() => document.getElementById('scene').src.includes('speed%3D2')")
+    assert "2.00x real time" in page.inner_text("#speed")
+    first = page.get_attribute("body", "data-query-id")
+    page.click("#left")
+    page.wait_for_function(
+        f"() => document.body.dataset.queryId !== '{first}' && !document.getElementById('left').disabled"
+    )
+    for frame in ("#scene", "#scene-next"):
+        assert "speed%3D2" in page.get_attribute(frame, "src"), frame
+    page.reload()
+    page.wait_for_selector("body[data-query-id]", timeout=60_000)
+    assert page.input_value("#speed-choice") == "2" and "speed%3D2" in page.get_attribute("#scene", "src")
+    page.focus("#speed-choice")
+    page.keyboard.press("ArrowDown")  # the menu's own keys pick a speed and answer nothing
+    page.wait_for_function("() => document.getElementById('scene').src.includes('speed%3D4')")
+    page.focus("#speed-choice")
+    page.keyboard.press("ArrowRight")  # elsewhere on the page: "right better"
+    page.wait_for_timeout(500)  # an answer the key might have sent would be stored by now
+    assert len(prefs(live, uid)) == 1
+    ctx.close()
+
+
+def test_a_pairs_scene_plays_at_the_speed_asked_and_a_speed_not_offered_is_refused(live):
+    """The recording at speed 2 lasts half as long as at 1 (the last pose's hold apart), each cached once, and a
+    speed the page does not offer is a 422 that records nothing."""
+    from app.ui.scene import HOLD_S, decode
+
+    _, _, link = new_user(live, "jo")
+    c = httpx.Client(base_url=live.url, timeout=60)
+    assert c.post("/label/session", json={"code": link.split("#code=")[1]}).status_code == 200
+    qid = c.get("/label/api/next").json()["query_id"]
+    dur = {}
+    for sp in ("1", "2"):
+        r = c.get(f"/label/scenes/{qid}.viser", params={"speed": sp})
+        assert r.status_code == 200, r.text
+        dur[sp] = decode(r.content)["durationSeconds"] - HOLD_S
+    assert dur["1"] == pytest.approx(2 * dur["2"])
+    cache = live.app.state.scenes.cache_dir
+    before = sorted(cache.rglob("*.viser"))
+    for bad in ("3", "0", "-1", "1x", "nan", ""):
+        r = c.get(f"/label/scenes/{qid}.viser", params={"speed": bad})
+        assert r.status_code == 422, (bad, r.text)
+    assert sorted(cache.rglob("*.viser")) == before
+    c.close()
+
+
 def test_label_api_unhappy_paths(live):
     """Over plain HTTP: each refusal is a 4xx with a reason, and writes nothing."""
     c = live.client
