@@ -15,6 +15,7 @@ from pathlib import Path
 import typer
 
 from .config import POOL_PROFILES
+from .methods import METHODS
 from .tasks import TASKS
 
 app = typer.Typer(
@@ -290,9 +291,7 @@ def run_cmd(
     task: str = TaskOpt,
     users: int = typer.Option(12, help="population size N"),
     feedback: str = typer.Option("oracle", help="oracle | noisy"),
-    method: str = typer.Option(
-        "curripo", help="curripo | curripo-service | chain | no-reuse | no-kl | rm | rm-rnd | random-order"
-    ),
+    method: str = typer.Option("curripo", help=" | ".join(METHODS)),
     seed: int = typer.Option(0),
     profile: str = typer.Option("quick", "--profile", help="quick | paper | tiny"),
     out: Path = typer.Option(Path("runs"), "--out", help="results directory"),

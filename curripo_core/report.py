@@ -16,24 +16,16 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write_text
+from .methods import REGISTRY
 from .metrics import policy_agreement
 from .tasks import TASKS
 
 FEEDBACKS = ("oracle", "noisy")
-MAIN_METHODS = ("rm", "rm-rnd", "vpl", "cpl", "ipl", "curripo")
-ABLATIONS = ("chain", "no-reuse", "no-kl", "curripo")
-LABEL = {
-    "rm": "RM",
-    "rm-rnd": "RM+RND",
-    "vpl": "VPL",
-    "cpl": "CPL",
-    "ipl": "IPL",
-    "curripo": "CurriPO",
-    "curripo-service": "CurriPO (service)",
-    "chain": "Chain",
-    "no-reuse": "No reuse",
-    "no-kl": "No KL",
-}
+MAIN_METHODS = tuple(n for n, m in REGISTRY.items() if m.table == "main")
+"""the paper's Table 1/2 columns, as far as the methods exist (methods.REGISTRY)."""
+ABLATIONS = tuple(n for n, m in REGISTRY.items() if m.table == "ablation") + ("curripo",)
+"""the paper's Tables 7/8 columns, CurriPO last (the reference); its variants (curripo-*) beside it."""
+LABEL = {n: m.label for n, m in REGISTRY.items()}
 REQUIRED = ("method", "task", "users", "feedback", "seed", "W_util", "W_nash", "W_egal", "per_user", "wall_time_s")
 
 

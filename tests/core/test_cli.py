@@ -272,7 +272,7 @@ def test_report_of_an_empty_directory_fails(data_dir, tmp_path):
 
 
 def test_curriculum_of_follows_parents():
-    from curripo_core.experiments import curriculum_of
+    from curripo_core.methods.random_order import curriculum_of
 
     wake = [
         {"parent": None, "user": None},

@@ -1,0 +1,84 @@
+"""What every method of `curripo run` takes (:class:`Setting`) and the measurements they share."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..config import EvalConfig, PPOConfig
+from ..users import Population
+
+if TYPE_CHECKING:
+    from ..experiments import RunProfile
+    from ..policy import ActorCritic
+
+Log = Callable[[str], None]
+
+
+@dataclass
+class Setting:
+    """One run's inputs, as run_setting prepared them: the task, the users' bank (their reward models fitted
+    on the pool's labels) and its pool statistics, the ground-truth population, the profile's budgets, the
+    run's work directory (checkpoints and resumable state) and how to evaluate."""
+
+    method: str
+    params: Mapping[str, Any]
+    """the method's own fixed settings (methods.Method.params)."""
+    task: Any
+    bank: Any
+    stats: Any
+    pop: Population
+    seed: int
+    prof: RunProfile
+    work: Path
+    ev: EvalConfig
+    log: Log
+    ppo_cfg: PPOConfig
+    segment_len: int
+    members: int = 1
+    """reward models per user in ``bank`` (an ensemble: rows u*K .. u*K+K-1)."""
+    overrides: dict | None = None
+    """TraversalConfig fields (traversal methods only)."""
+    follows: tuple | None = None
+    """(FollowConfig, pool segments, the bank's pool labels, feedback, BankConfig): the reward models follow
+    the policies (following.py); None: the paper's frozen bank."""
+    source: dict | None = None
+    """the results another method's run wrote, for a method that reads one (Method.needs)."""
+
+
+def evaluate_nodes(
+    task, policies: list[ActorCritic], pop: Population, ev: EvalConfig, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """G_u of every user under every policy, each policy's rollouts shared by all users: (P, N) G and se."""
+    from ..metrics import evaluate_policy
+
+    G = np.zeros((len(policies), pop.n_users))
+    se = np.zeros_like(G)
+    for w, pol in enumerate(policies):
+        G[w], se[w], _ = evaluate_policy(
+            task, pol, pop, ev.episodes, ev.horizon, seed=seed * 977 + w, deterministic=ev.deterministic
+        )
+    return G, se
+
+
+def per_user(
+    pop: Population, G: np.ndarray, se: np.ndarray, assignment: np.ndarray, comp: np.ndarray | None = None
+) -> list[dict]:
+    out = []
+    for u in range(pop.n_users):
+        row: dict[str, Any] = {
+            "target": [float(x) for x in pop.targets[u]],
+            "G": float(G[u]),
+            "G_se": float(se[u]),
+            "checkpoint": int(assignment[u]),
+        }
+        if len(row["target"]) == 1:
+            row["target"] = row["target"][0]
+        if comp is not None:
+            row["competence"] = float(comp[assignment[u], u])
+        out.append(row)
+    return out

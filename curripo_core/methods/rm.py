@@ -1,0 +1,174 @@
+"""RM and RM+RND (the paper's appendix, Baselines): one PPO run per user from pi_0 on its own z-scored reward
+model, RM+RND with a random-network-distillation bonus; each also "served from its own pool" (Tables 3/4)."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..config import PPOConfig
+from ..following import FollowingRuler
+from ..metrics import welfare
+from ..policy import ActorCritic, load_checkpoint, make_pi0, save_checkpoint
+from ..reward_bank import user_reward
+from ..traversal import TraversalConfig, probe_competence, serve
+from .common import Log, Setting, evaluate_nodes, per_user
+
+if TYPE_CHECKING:
+    from ..experiments import RunProfile
+
+
+def run(s: Setting) -> dict:
+    """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model, trained
+    ``prof.rm_batch`` users at a time in one batched loop (BatchedPPO: run k is bit for bit the separate
+    PPO run of its seed, so batching changes the speed, never the result). A batch checkpoints every
+    few rollouts and each user's policy is saved when its batch ends, so a killed run resumes mid-batch.
+    With ``s.follows``: :func:`_train_following`."""
+    from ..batched_ppo import batch_members, train_batched
+
+    task, bank, stats, pop, seed, prof, work = s.task, s.bank, s.stats, s.pop, s.seed, s.prof, s.work
+    ev, log, ppo_cfg, segment_len, members, follows = s.ev, s.log, s.ppo_cfg, s.segment_len, s.members, s.follows
+    cfg = replace(ppo_cfg, rnd_coef=float(s.params["rnd_coef"]), kl_beta=0.0)
+    pi0 = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed)
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ruler = None
+    if follows is not None:
+        ruler = _train_following(task, bank, stats, pop, seed, prof, work, log, cfg, pi0, segment_len, members, follows)
+        bank, stats = ruler.bank, ruler.stats  # served and probed by the models as they ended
+    paths = [work / f"user_{u:03d}.safetensors" for u in range(pop.n_users)]
+    for lo in range(0, pop.n_users, prof.rm_batch):
+        batch = [u for u in range(lo, min(pop.n_users, lo + prof.rm_batch)) if not paths[u].exists()]
+        if not batch:
+            continue
+        t1 = time.perf_counter()
+        state_dir = work / f"batch_{lo:03d}"
+        batch = batch_members(state_dir / "users.json", batch)
+        results = train_batched(
+            task,
+            [user_reward(bank, stats, u, members) for u in batch],
+            prof.rm_steps,
+            cfg,
+            seeds=[seed * 1000 + 500 + u for u in batch],
+            inits=[pi0] * len(batch),
+            checkpoint_dir=state_dir,
+        )
+        for u, res in zip(batch, results, strict=True):
+            if paths[u].exists():  # saved before a kill
+                continue
+            meta = {
+                "user": u,
+                "steps": res.steps,
+                "mean_velocity": float(np.mean([x["mean_velocity"] for x in res.logs[-5:]])),
+            }
+            save_checkpoint(paths[u], res.policy, meta)
+            log(f"user {u} (target {pop.targets[u, 0]:.2f}): rollout velocity {meta['mean_velocity']:.2f}")
+        shutil.rmtree(state_dir, ignore_errors=True)
+        log(f"users {batch[0]}-{batch[-1]}: {len(batch)} x {prof.rm_steps:,} steps in {time.perf_counter() - t1:.0f}s")
+    policies: list[ActorCritic] = []
+    velocities = []
+    real_steps = 0
+    for path in paths:
+        pol, meta = load_checkpoint(path)
+        policies.append(pol)
+        velocities.append(meta.get("mean_velocity"))
+        real_steps += int(meta.get("steps", prof.rm_steps))
+    train_s = time.perf_counter() - t0
+    own = np.arange(pop.n_users)
+    # the "served from own pool" variant (Tables 3/4): Eq. serve over the method's own policies
+    tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
+    probe = probe_competence(task, bank, stats, tcfg, seed, segment_len, members)
+    comp = np.stack([probe(p, i)[0] for i, p in enumerate(policies)])
+    pooled = serve(comp)
+    G_table, se_table = evaluate_nodes(task, policies, pop, ev, seed)
+    G, G_pool = G_table[own, own], G_table[pooled, own]
+    return {
+        "config": {"ppo": asdict(cfg), "rm_steps": prof.rm_steps},
+        "per_user": per_user(pop, G, se_table[own, own], own, comp),
+        "env_steps": real_steps if ruler is not None else int(prof.rm_steps * pop.n_users),  # rounds: as they ran
+        "train_time_s": round(train_s, 1),
+        "served_from_pool": {
+            **welfare(G_pool),
+            "per_user": per_user(pop, G_pool, se_table[pooled, own], pooled, comp),
+        },
+        "comp": comp.tolist(),
+        "G_nodes": G_table.tolist(),
+        "rollout_velocity": velocities,
+        **({"follow": ruler.summary()} if ruler is not None else {}),
+    }
+
+
+def _train_following(
+    task, bank, stats, pop, seed: int, prof: RunProfile, work: Path, log: Log, cfg: PPOConfig, pi0,
+    segment_len: int, members: int, follows: tuple,
+):  # fmt: skip
+    """RM with the following bank, the fair peer of a following traversal: every user's PPO from pi_0 in
+    ``FollowConfig.rm_rounds`` rounds of rm_steps / rounds env steps (all users batched), each round from the
+    last one's policies on the current models; after each round every user labels pairs of its *own*
+    policy's probe segments against the pool, as many labels in all as a traversal of the profile's
+    budget_steps // stage_steps stages asks for, and the bank is refitted (following.FollowingRuler.ask).
+    Each round's policies, probes, bank and labels are saved, so a killed run resumes at its last round.
+    Writes user_UUU.safetensors (the last round's policies) and returns the ruler."""
+    from ..batched_ppo import train_batched
+    from ..traversal import probe_rollout
+
+    fcfg, pool_seg, prefs, feedback, bank_cfg = follows
+    rounds = fcfg.rm_rounds
+    stages = max(1, prof.budget_steps // prof.stage_steps)
+    per_round = max(1, fcfg.pairs_per_stage * stages // rounds)
+    rcfg = replace(fcfg, pairs_per_stage=per_round)
+    tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
+    ruler = FollowingRuler(
+        task, pool_seg, bank, stats, prefs, pop, feedback, rcfg, bank_cfg, seed, work,
+        tcfg.probe_episodes, tcfg.probe_steps, members, 0.0,
+    )  # fmt: skip
+    n = pop.n_users
+    steps = max(1, prof.rm_steps // rounds)
+
+    def round_paths(r: int) -> list[Path]:
+        return [work / f"round_{r:02d}" / f"user_{u:03d}.safetensors" for u in range(n)]
+
+    done = [r for r in range(rounds) if all(p.exists() for p in round_paths(r)) and ruler.bank_path(r).exists()]
+    last = max(done) if done else None  # rounds finish in order, so the last complete one is where to go on
+    if last is not None:
+        ruler.take_up(list(range((last + 1) * n)), last)
+    policies = [load_checkpoint(p)[0] for p in round_paths(last)] if last is not None else [pi0] * n
+    for r in range(0 if last is None else last + 1, rounds):
+        t1 = time.perf_counter()
+        results = train_batched(
+            task,
+            [user_reward(ruler.bank, ruler.stats, u, members) for u in range(n)],
+            steps,
+            cfg,
+            seeds=[seed * 1000 + 500 + u + 7919 * r for u in range(n)],
+            inits=policies,
+            checkpoint_dir=work / f"round_{r:02d}" / "batch",
+        )
+        policies = [res.policy for res in results]
+        for u, pol in enumerate(policies):
+            seg, alive = probe_rollout(
+                task, pol, tcfg.probe_episodes, tcfg.probe_steps, seed * 7919 + 100_000 + r * n + u, segment_len
+            )
+            ruler.store(r * n + u, seg, alive)
+        ruler.ask(r, [r * n + u for u in range(n)])
+        for u, (pol, res) in enumerate(zip(policies, results, strict=True)):
+            vel = float(np.mean([x["mean_velocity"] for x in res.logs[-5:]]))
+            before = load_checkpoint(round_paths(r - 1)[u])[1]["steps"] if r else 0
+            meta = {"user": u, "round": r, "mean_velocity": vel, "steps": before + res.steps}
+            save_checkpoint(round_paths(r)[u], pol, meta)
+        shutil.rmtree(work / f"round_{r:02d}" / "batch", ignore_errors=True)
+        h = ruler.history[-1]
+        log(
+            f"round {r + 1}/{rounds}: {n} x {steps:,} steps, {h['new_labels']} labels a user "
+            f"(prior agreement {h['prior_agreement']}), refit held-out {h['held_out_accuracy']}, "
+            f"{time.perf_counter() - t1:.0f}s"
+        )
+    for u, path in enumerate(round_paths(rounds - 1)):
+        pol, meta = load_checkpoint(path)
+        save_checkpoint(work / f"user_{u:03d}.safetensors", pol, meta)  # meta["steps"]: its env steps, all rounds
+    return ruler
