@@ -56,6 +56,8 @@ class RunProfile:
     bank_max_steps: int | None = None
     rm_batch: int = 25
     """RM / RM+RND users trained together in one batched PPO loop (speed only; results are identical)."""
+    vpl_steps: int = 15_000
+    """VPL's Adam steps (the paper's 15K)."""
 
 
 PROFILES: dict[str, RunProfile] = {
@@ -76,6 +78,7 @@ PROFILES: dict[str, RunProfile] = {
         eval_horizon=100,
         bank_pairs=300,
         bank_max_steps=100,
+        vpl_steps=20,
     ),
 }
 
@@ -137,6 +140,8 @@ def run_setting(
         source = json.loads(src.read_text())
         source["_file"] = src.name
     bank_cfg = from_dict(BankConfig, bank or {})  # unknown fields: a ValueError naming the valid ones
+    if bank_cfg.ensemble > 1 and not spec.ensemble:
+        raise ValueError(f"{method} fits one model for every user from their labels; --bank ensemble applies to others")
     if prof.bank_max_steps:
         bank_cfg = replace(bank_cfg, max_steps=prof.bank_max_steps)
     if prof.bank_pairs:
@@ -154,13 +159,17 @@ def run_setting(
     ev = EvalConfig(episodes=prof.eval_episodes, horizon=prof.eval_horizon)
     ppo_cfg = PPOConfig()
     L = pool.segments.length
-    setting = {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides, "profile": asdict(prof)}
+    # a method's own profile fields (Method.budget) are recorded only for that method, so adding one does not
+    # stop an earlier run of another method from resuming its work directory
+    own = {f for m in REGISTRY.values() for f in m.budget} - set(spec.budget)
+    recorded = {k: v for k, v in asdict(prof).items() if k not in own}
+    setting = {"bank": summary["path"], "pool": pool.info["key"], "overrides": overrides, "profile": recorded}
     if follow_cfg is not None:  # (absent otherwise, so every earlier run's work directory still resumes)
         setting["follow"] = asdict(follow_cfg)
     _claim_work_dir(work, setting)
+    prefs = make_preferences(pop, pool.segments, bank_cfg.pairs_per_user, feedback, seed, TeacherConfig())
     follows = None
     if follow_cfg is not None:
-        prefs = make_preferences(pop, pool.segments, bank_cfg.pairs_per_user, feedback, seed, TeacherConfig())
         follows = (follow_cfg, pool.segments, prefs, feedback, bank_cfg)
     body = spec.run(
         Setting(
@@ -181,6 +190,8 @@ def run_setting(
             overrides=overrides,
             follows=follows,
             source=source,
+            pool=pool.segments,
+            prefs=prefs,
         )
     )
     if spec.table == "analysis":  # (random-order: its own shape, no welfare of a served set)

@@ -39,6 +39,10 @@ class Method:
     """whether its reward models can follow the policies (--follow)."""
     needs: str | None = None
     """a method whose results this one reads (same setting, run first)."""
+    ensemble: bool = True
+    """whether it reads an ensemble bank (--bank ensemble=K); VPL fits its own single model."""
+    budget: tuple[str, ...] = ()
+    """RunProfile fields only this method reads (VPL's steps)."""
 
     def run(self, s: Setting) -> dict:
         return importlib.import_module(f"{__name__}.{self.module}").run(s)
@@ -53,6 +57,7 @@ REGISTRY: dict[str, Method] = {
     for m in (
         Method("rm", "RM", "main", "rm", params={"rnd_coef": 0.0}),
         Method("rm-rnd", "RM+RND", "main", "rm", params={"rnd_coef": 1.0}),
+        Method("vpl", "VPL", "main", "vpl", follows=False, ensemble=False, budget=("vpl_steps",)),
         _traversal("curripo", "CurriPO", "main"),
         # what a user of the service gets (its rule fields and bank reading), at the profile's budgets
         _traversal("curripo-service", "CurriPO (service)", "variant", **SERVICE_TRAVERSAL_DEFAULTS),

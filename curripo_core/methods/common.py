@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import EvalConfig, PPOConfig
+from ..data import Preferences, Segments
 from ..users import Population
 
 if TYPE_CHECKING:
@@ -17,6 +18,9 @@ if TYPE_CHECKING:
     from ..policy import ActorCritic
 
 Log = Callable[[str], None]
+RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""What a PPO run reads as its reward: (obs (B, D), act (B, A), features (B, F)) -> (B,). The one interface every
+reward model gives PPO (the bank's reward_bank.user_reward, VPL's vpl.latent_reward)."""
 
 
 @dataclass
@@ -48,6 +52,11 @@ class Setting:
     the policies (following.py); None: the paper's frozen bank."""
     source: dict | None = None
     """the results another method's run wrote, for a method that reads one (Method.needs)."""
+    pool: Segments | None = None
+    """the pool's segments, the ones the users' labels are about."""
+    prefs: Preferences | None = None
+    """every user's labelled pool pairs, the ones the bank was fitted on (for a method that learns from the
+    labels itself: VPL)."""
 
 
 def evaluate_nodes(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -17,30 +18,49 @@ from ..metrics import welfare
 from ..policy import ActorCritic, load_checkpoint, make_pi0, save_checkpoint
 from ..reward_bank import user_reward
 from ..traversal import TraversalConfig, probe_competence, serve
-from .common import Log, Setting, evaluate_nodes, per_user
+from .common import Log, RewardFn, Setting, evaluate_nodes, per_user
 
 if TYPE_CHECKING:
     from ..experiments import RunProfile
 
 
 def run(s: Setting) -> dict:
-    """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model, trained
-    ``prof.rm_batch`` users at a time in one batched loop (BatchedPPO: run k is bit for bit the separate
-    PPO run of its seed, so batching changes the speed, never the result). A batch checkpoints every
-    few rollouts and each user's policy is saved when its batch ends, so a killed run resumes mid-batch.
-    With ``s.follows``: :func:`_train_following`."""
+    """RM / RM+RND (Appendix, Baselines): one PPO run per user from pi_0 on its z-scored model
+    (:func:`per_user_ppo`). With ``s.follows``: :func:`_train_following` first, and the policies are served
+    and probed by the models as they ended."""
+    cfg = replace(s.ppo_cfg, rnd_coef=float(s.params["rnd_coef"]), kl_beta=0.0)
+    pi0 = make_pi0(s.bank.obs_dim, s.bank.act_dim, s.ppo_cfg, s.seed)
+    s.work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    bank, stats, ruler = s.bank, s.stats, None
+    if s.follows is not None:
+        ruler = _train_following(
+            s.task, bank, stats, s.pop, s.seed, s.prof, s.work, s.log, cfg, pi0, s.segment_len, s.members, s.follows
+        )
+        bank, stats = ruler.bank, ruler.stats
+    out = per_user_ppo(
+        replace(s, bank=bank, stats=stats), lambda u: user_reward(bank, stats, u, s.members), cfg, pi0, t0,
+        real_steps=ruler is not None,
+    )  # fmt: skip
+    if ruler is not None:
+        out["follow"] = ruler.summary()
+    return out
+
+
+def per_user_ppo(
+    s: Setting, reward_of: Callable[[int], RewardFn], cfg: PPOConfig, pi0: ActorCritic, t0: float,
+    real_steps: bool = False,
+) -> dict:  # fmt: skip
+    """One PPO run per user from ``pi0`` on ``reward_of(u)`` (RM's, or another method's reward model),
+    ``prof.rm_steps`` each, trained ``prof.rm_batch`` users at a time in one batched loop (BatchedPPO: run k
+    is bit for bit the separate PPO run of its seed, so batching changes the speed, never the result). A
+    batch checkpoints every few rollouts and each user's policy is saved when its batch ends, so a killed run
+    resumes mid-batch. Then each user's own policy is measured, and the "served from own pool" variant
+    (Tables 3/4): Eq. serve over the method's own policies under the bank ``s.bank`` (the same ruler for
+    every method). ``real_steps``: count env steps as the checkpoints record them (runs in rounds)."""
     from ..batched_ppo import batch_members, train_batched
 
     task, bank, stats, pop, seed, prof, work = s.task, s.bank, s.stats, s.pop, s.seed, s.prof, s.work
-    ev, log, ppo_cfg, segment_len, members, follows = s.ev, s.log, s.ppo_cfg, s.segment_len, s.members, s.follows
-    cfg = replace(ppo_cfg, rnd_coef=float(s.params["rnd_coef"]), kl_beta=0.0)
-    pi0 = make_pi0(bank.obs_dim, bank.act_dim, ppo_cfg, seed)
-    work.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    ruler = None
-    if follows is not None:
-        ruler = _train_following(task, bank, stats, pop, seed, prof, work, log, cfg, pi0, segment_len, members, follows)
-        bank, stats = ruler.bank, ruler.stats  # served and probed by the models as they ended
     paths = [work / f"user_{u:03d}.safetensors" for u in range(pop.n_users)]
     for lo in range(0, pop.n_users, prof.rm_batch):
         batch = [u for u in range(lo, min(pop.n_users, lo + prof.rm_batch)) if not paths[u].exists()]
@@ -51,7 +71,7 @@ def run(s: Setting) -> dict:
         batch = batch_members(state_dir / "users.json", batch)
         results = train_batched(
             task,
-            [user_reward(bank, stats, u, members) for u in batch],
+            [reward_of(u) for u in batch],
             prof.rm_steps,
             cfg,
             seeds=[seed * 1000 + 500 + u for u in batch],
@@ -67,30 +87,30 @@ def run(s: Setting) -> dict:
                 "mean_velocity": float(np.mean([x["mean_velocity"] for x in res.logs[-5:]])),
             }
             save_checkpoint(paths[u], res.policy, meta)
-            log(f"user {u} (target {pop.targets[u, 0]:.2f}): rollout velocity {meta['mean_velocity']:.2f}")
+            s.log(f"user {u} (target {pop.targets[u, 0]:.2f}): rollout velocity {meta['mean_velocity']:.2f}")
         shutil.rmtree(state_dir, ignore_errors=True)
-        log(f"users {batch[0]}-{batch[-1]}: {len(batch)} x {prof.rm_steps:,} steps in {time.perf_counter() - t1:.0f}s")
+        took = time.perf_counter() - t1
+        s.log(f"users {batch[0]}-{batch[-1]}: {len(batch)} x {prof.rm_steps:,} steps in {took:.0f}s")
     policies: list[ActorCritic] = []
     velocities = []
-    real_steps = 0
+    steps = 0
     for path in paths:
         pol, meta = load_checkpoint(path)
         policies.append(pol)
         velocities.append(meta.get("mean_velocity"))
-        real_steps += int(meta.get("steps", prof.rm_steps))
+        steps += int(meta.get("steps", prof.rm_steps))
     train_s = time.perf_counter() - t0
     own = np.arange(pop.n_users)
-    # the "served from own pool" variant (Tables 3/4): Eq. serve over the method's own policies
     tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
-    probe = probe_competence(task, bank, stats, tcfg, seed, segment_len, members)
+    probe = probe_competence(task, bank, stats, tcfg, seed, s.segment_len, s.members)
     comp = np.stack([probe(p, i)[0] for i, p in enumerate(policies)])
     pooled = serve(comp)
-    G_table, se_table = evaluate_nodes(task, policies, pop, ev, seed)
+    G_table, se_table = evaluate_nodes(task, policies, pop, s.ev, seed)
     G, G_pool = G_table[own, own], G_table[pooled, own]
     return {
         "config": {"ppo": asdict(cfg), "rm_steps": prof.rm_steps},
         "per_user": per_user(pop, G, se_table[own, own], own, comp),
-        "env_steps": real_steps if ruler is not None else int(prof.rm_steps * pop.n_users),  # rounds: as they ran
+        "env_steps": steps if real_steps else int(prof.rm_steps * pop.n_users),
         "train_time_s": round(train_s, 1),
         "served_from_pool": {
             **welfare(G_pool),
@@ -99,7 +119,6 @@ def run(s: Setting) -> dict:
         "comp": comp.tolist(),
         "G_nodes": G_table.tolist(),
         "rollout_velocity": velocities,
-        **({"follow": ruler.summary()} if ruler is not None else {}),
     }
 
 

@@ -235,6 +235,9 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
         (["--follow", "pairs_per_stage=0"], "pairs_per_stage must be in"),
         (["--follow", "spread=1"], "unknown FollowConfig field"),
         (["--method", "random-order", "--follow", "pairs_per_stage=8"], "not random-order"),
+        (["--method", "vpl", "--follow", "pairs_per_stage=8"], "not vpl"),
+        (["--method", "vpl", "--bank", "ensemble=3"], "vpl fits one model for every user"),
+        (["--method", "vpl", "--set", "q=1"], "traversal methods only"),
     ],
 )
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
@@ -306,6 +309,36 @@ def test_rm_killed_while_saving_its_batch_resumes_to_the_unbroken_result(data_di
     unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
     assert [u["G"] for u in resumed["per_user"]] == [u["G"] for u in unbroken["per_user"]]
     assert not (work / "batch_000").exists()
+
+
+@pytest.mark.slow  # two VPL runs and a report (~40 s)
+def test_vpl_run_killed_after_its_fit_resumes_from_the_saved_model_to_the_unbroken_result(data_dir, tmp_path):
+    """--method vpl: one latent model fitted and saved in the run's directory, then RM's per-user PPO on each
+    user's conditioned reward; a kill after the fit reuses the saved model (no second fit) and gives what an
+    unbroken run gives; the report shows it as VPL."""
+    from curripo_core.experiments import run_setting
+
+    def killing_log(msg: str) -> None:
+        if msg.startswith("VPL: held-out accuracy"):
+            raise KeyboardInterrupt("killed after the VPL model was saved")
+
+    kwargs = dict(task="hc-1d", users=3, feedback="oracle", method="vpl", seed=0, profile="tiny", data_dir=data_dir)
+    with pytest.raises(KeyboardInterrupt):
+        run_setting(**kwargs, out=tmp_path / "killed", log=killing_log)
+    work = tmp_path / "killed" / "hc-1d-n3-oracle-vpl-s0-tiny"
+    assert (work / "vpl.safetensors").exists() and not list(work.glob("user_*.safetensors"))
+    logs: list[str] = []
+    resumed = run_setting(**kwargs, out=tmp_path / "killed", log=logs.append)
+    assert not any(m.startswith("VPL: fitting") for m in logs)  # the saved model, not a second fit
+    unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
+    assert set(resumed) >= RESULT_KEYS | {"served_from_pool", "vpl"} and resumed["env_steps"] == 3 * 2048
+    same = ("held_out_accuracy", "latents")  # (its fit time differs, of course)
+    assert [resumed["vpl"][k] for k in same] == [unbroken["vpl"][k] for k in same]
+    assert len(resumed["vpl"]["latents"]) == 3
+    assert [u["G"] for u in resumed["per_user"]] == [u["G"] for u in unbroken["per_user"]]
+    assert resumed["config"]["vpl"]["steps"] == 20  # the tiny profile's
+    rep = json.loads(run(["report", str(tmp_path / "unbroken"), "--json"], data_dir).stdout)
+    assert rep["runs"] == 1 and "VPL" in (tmp_path / "unbroken" / "report.md").read_text()
 
 
 def test_a_run_with_an_ensemble_bank_reads_each_user_through_its_members_bound(data_dir, tmp_path):
