@@ -58,6 +58,10 @@ class RunProfile:
     """RM / RM+RND users trained together in one batched PPO loop (speed only; results are identical)."""
     vpl_steps: int = 15_000
     """VPL's Adam steps (the paper's 15K)."""
+    cpl_bc_steps: int = 15_000
+    """CPL's behaviour-cloning updates (the paper's 15K)."""
+    cpl_steps: int = 45_000
+    """CPL's fine-tuning updates per user (the paper's 45K)."""
 
 
 PROFILES: dict[str, RunProfile] = {
@@ -79,6 +83,8 @@ PROFILES: dict[str, RunProfile] = {
         bank_pairs=300,
         bank_max_steps=100,
         vpl_steps=20,
+        cpl_bc_steps=20,
+        cpl_steps=20,
     ),
 }
 
@@ -141,7 +147,9 @@ def run_setting(
         source["_file"] = src.name
     bank_cfg = from_dict(BankConfig, bank or {})  # unknown fields: a ValueError naming the valid ones
     if bank_cfg.ensemble > 1 and not spec.ensemble:
-        raise ValueError(f"{method} fits one model for every user from their labels; --bank ensemble applies to others")
+        raise ValueError(
+            f"{method} learns from the users' labels itself; --bank ensemble is for methods that read the bank"
+        )
     if prof.bank_max_steps:
         bank_cfg = replace(bank_cfg, max_steps=prof.bank_max_steps)
     if prof.bank_pairs:

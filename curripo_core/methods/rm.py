@@ -60,7 +60,7 @@ def per_user_ppo(
     every method). ``real_steps``: count env steps as the checkpoints record them (runs in rounds)."""
     from ..batched_ppo import batch_members, train_batched
 
-    task, bank, stats, pop, seed, prof, work = s.task, s.bank, s.stats, s.pop, s.seed, s.prof, s.work
+    task, pop, seed, prof, work = s.task, s.pop, s.seed, s.prof, s.work
     paths = [work / f"user_{u:03d}.safetensors" for u in range(pop.n_users)]
     for lo in range(0, pop.n_users, prof.rm_batch):
         batch = [u for u in range(lo, min(pop.n_users, lo + prof.rm_batch)) if not paths[u].exists()]
@@ -99,18 +99,27 @@ def per_user_ppo(
         policies.append(pol)
         velocities.append(meta.get("mean_velocity"))
         steps += int(meta.get("steps", prof.rm_steps))
-    train_s = time.perf_counter() - t0
+    out = measure_policies(s, policies, time.perf_counter() - t0)
+    out["config"] = {"ppo": asdict(cfg), "rm_steps": prof.rm_steps}
+    out["env_steps"] = steps if real_steps else int(prof.rm_steps * pop.n_users)
+    out["rollout_velocity"] = velocities
+    return out
+
+
+def measure_policies(s: Setting, policies: list, train_s: float) -> dict:
+    """User u's satisfaction under its own policy ``policies[u]`` (anything with the PPO policies'
+    ``act(obs, rng, deterministic)``), and the "served from own pool" variant (Tables 3/4): Eq. serve over the
+    method's own policies under the bank ``s.bank``, the same ruler for every method."""
+    pop, seed, prof = s.pop, s.seed, s.prof
     own = np.arange(pop.n_users)
     tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
-    probe = probe_competence(task, bank, stats, tcfg, seed, s.segment_len, s.members)
+    probe = probe_competence(s.task, s.bank, s.stats, tcfg, seed, s.segment_len, s.members)
     comp = np.stack([probe(p, i)[0] for i, p in enumerate(policies)])
     pooled = serve(comp)
-    G_table, se_table = evaluate_nodes(task, policies, pop, s.ev, seed)
+    G_table, se_table = evaluate_nodes(s.task, policies, pop, s.ev, seed)
     G, G_pool = G_table[own, own], G_table[pooled, own]
     return {
-        "config": {"ppo": asdict(cfg), "rm_steps": prof.rm_steps},
         "per_user": per_user(pop, G, se_table[own, own], own, comp),
-        "env_steps": steps if real_steps else int(prof.rm_steps * pop.n_users),
         "train_time_s": round(train_s, 1),
         "served_from_pool": {
             **welfare(G_pool),
@@ -118,7 +127,6 @@ def per_user_ppo(
         },
         "comp": comp.tolist(),
         "G_nodes": G_table.tolist(),
-        "rollout_velocity": velocities,
     }
 
 

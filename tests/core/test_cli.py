@@ -236,8 +236,10 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
         (["--follow", "spread=1"], "unknown FollowConfig field"),
         (["--method", "random-order", "--follow", "pairs_per_stage=8"], "not random-order"),
         (["--method", "vpl", "--follow", "pairs_per_stage=8"], "not vpl"),
-        (["--method", "vpl", "--bank", "ensemble=3"], "vpl fits one model for every user"),
+        (["--method", "vpl", "--bank", "ensemble=3"], "vpl learns from the users' labels itself"),
         (["--method", "vpl", "--set", "q=1"], "traversal methods only"),
+        (["--method", "cpl", "--bank", "ensemble=2"], "cpl learns from the users' labels itself"),
+        (["--method", "cpl", "--follow", "pairs_per_stage=8"], "not cpl"),
     ],
 )
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
@@ -311,34 +313,38 @@ def test_rm_killed_while_saving_its_batch_resumes_to_the_unbroken_result(data_di
     assert not (work / "batch_000").exists()
 
 
-@pytest.mark.slow  # two VPL runs and a report (~40 s)
-def test_vpl_run_killed_after_its_fit_resumes_from_the_saved_model_to_the_unbroken_result(data_dir, tmp_path):
-    """--method vpl: one latent model fitted and saved in the run's directory, then RM's per-user PPO on each
-    user's conditioned reward; a kill after the fit reuses the saved model (no second fit) and gives what an
-    unbroken run gives; the report shows it as VPL."""
+@pytest.mark.slow  # two runs of each method and a report (~40 s each)
+@pytest.mark.parametrize("method, label, env_steps", [("vpl", "VPL", 3 * 2048), ("cpl", "CPL", 0)])
+def test_a_method_killed_after_its_fit_resumes_from_the_saved_fit_to_the_unbroken_result(
+    data_dir, tmp_path, method, label, env_steps
+):
+    """--method vpl (one latent model, then RM's per-user PPO on each user's conditioned reward) and --method cpl
+    (behaviour cloning, then each user's contrastive fine-tuning; no env steps): the fit is saved in the run's
+    directory, a kill after it reuses it (no second fit) and gives what an unbroken run gives; the report shows
+    the method under its paper name."""
     from curripo_core.experiments import run_setting
 
     def killing_log(msg: str) -> None:
-        if msg.startswith("VPL: held-out accuracy"):
-            raise KeyboardInterrupt("killed after the VPL model was saved")
+        if msg.startswith(f"{label}: held-out accuracy"):
+            raise KeyboardInterrupt(f"killed after the {label} fit was saved")
 
-    kwargs = dict(task="hc-1d", users=3, feedback="oracle", method="vpl", seed=0, profile="tiny", data_dir=data_dir)
+    kwargs = dict(task="hc-1d", users=3, feedback="oracle", method=method, seed=0, profile="tiny", data_dir=data_dir)
     with pytest.raises(KeyboardInterrupt):
         run_setting(**kwargs, out=tmp_path / "killed", log=killing_log)
-    work = tmp_path / "killed" / "hc-1d-n3-oracle-vpl-s0-tiny"
-    assert (work / "vpl.safetensors").exists() and not list(work.glob("user_*.safetensors"))
+    work = tmp_path / "killed" / f"hc-1d-n3-oracle-{method}-s0-tiny"
+    assert (work / f"{method}.safetensors").exists() and not list(work.glob("user_*.safetensors"))
     logs: list[str] = []
     resumed = run_setting(**kwargs, out=tmp_path / "killed", log=logs.append)
-    assert not any(m.startswith("VPL: fitting") for m in logs)  # the saved model, not a second fit
+    fitting = [m for m in logs if m.startswith(f"{label}: ") and "held-out" not in m]
+    assert not fitting, fitting  # the saved fit, not a second one
     unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
-    assert set(resumed) >= RESULT_KEYS | {"served_from_pool", "vpl"} and resumed["env_steps"] == 3 * 2048
-    same = ("held_out_accuracy", "latents")  # (its fit time differs, of course)
-    assert [resumed["vpl"][k] for k in same] == [unbroken["vpl"][k] for k in same]
-    assert len(resumed["vpl"]["latents"]) == 3
+    assert set(resumed) >= RESULT_KEYS | {"served_from_pool", method} and resumed["env_steps"] == env_steps
+    assert resumed[method]["held_out_accuracy"] == unbroken[method]["held_out_accuracy"]
+    assert resumed.get("vpl", {}).get("latents") == unbroken.get("vpl", {}).get("latents")
     assert [u["G"] for u in resumed["per_user"]] == [u["G"] for u in unbroken["per_user"]]
-    assert resumed["config"]["vpl"]["steps"] == 20  # the tiny profile's
+    assert resumed["served_from_pool"] == unbroken["served_from_pool"]
     rep = json.loads(run(["report", str(tmp_path / "unbroken"), "--json"], data_dir).stdout)
-    assert rep["runs"] == 1 and "VPL" in (tmp_path / "unbroken" / "report.md").read_text()
+    assert rep["runs"] == 1 and f"| {label} |" in (tmp_path / "unbroken" / "report.md").read_text()
 
 
 def test_a_run_with_an_ensemble_bank_reads_each_user_through_its_members_bound(data_dir, tmp_path):

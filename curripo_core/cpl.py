@@ -1,0 +1,326 @@
+"""CPL, contrastive preference learning (Hejna et al. 2024): a policy per user from its preference pairs, with
+no reward model and no environment interaction.
+
+Phase 1 behaviour-clones one actor on every pool segment; phase 2 copies it to every user and fine-tunes each
+copy on that user's pairs with the biased contrastive objective. The actor is the public code's: an MLP whose
+tanh output is the mean of a unit-variance Gaussian, so log pi(a | s) = -||mu(s) - a||^2 up to a constant (its
+ContinuousMLPActor with the MSE log-likelihood), finite for the pool's actions at exactly +-1. With
+S = alpha * sum_t log pi(a_t | s_t) over a segment, a pair's loss is y * -log sig(S1 - b S0) + (1 - y) *
+-log sig(S0 - b S1), y = 1 when the second segment (xi^1) is preferred, b the conservative bias.
+
+Every user's copy is one slice of a batched network (weights (N, in, out)); their parameters are disjoint and
+Adam is elementwise, so fine-tuning them together is fine-tuning each alone (with other random draws). Every
+random draw of a step
+comes from a generator seeded by (seed, phase, step), so a fit resumed from its saved state ends bit for bit
+where the uninterrupted fit ends."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .data import Preferences, Segments
+from .reward_bank import held_out_mask
+
+__all__ = ["CPLActors", "CPLConfig", "CPLPolicy", "cpl_loss", "fit_cpl", "load_cpl", "save_cpl"]
+
+
+@dataclass(frozen=True)
+class CPLConfig:
+    """The paper's appendix (two hidden layers of 256, 15K BC updates, 45K fine-tuning updates per user,
+    alpha 0.1, bias 0.5, batch 96 pairs) and the public code where it is silent (Adam lr 1e-4, dropout 0.25 on
+    the actor, tanh output, a fresh optimiser for fine-tuning with a linear warm-up of 10K updates)."""
+
+    hidden: int = 256
+    n_layers: int = 2
+    dropout: float = 0.25
+    bc_steps: int = 15_000
+    steps: int = 45_000
+    batch: int = 96
+    """pairs a fine-tuning update reads per user; behaviour cloning reads 2 x batch pool segments."""
+    alpha: float = 0.1
+    bias: float = 0.5
+    lr: float = 1e-4
+    warmup: int = 10_000
+    save_every: int = 1000
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "n_layers", "bc_steps", "steps", "batch", "warmup", "save_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 10_000_000:
+                raise ValueError(f"CPLConfig.{name} must be an integer in [1, 10000000], got {v!r}")
+        for name, lo, hi, lo_open in (("dropout", 0, 1, False), ("alpha", 0, 100, True), ("bias", 0, 1, True),
+                                      ("lr", 0, 1, True)):  # fmt: skip
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and math.isfinite(v) and (lo < v if lo_open else lo <= v) and v <= hi
+            if not ok or (name == "dropout" and v >= 1):
+                raise ValueError(f"CPLConfig.{name} must lie in {'(' if lo_open else '['}{lo}, {hi}], got {v!r}")
+
+
+class CPLActors(nn.Module):
+    """N actors mu_u(s) = tanh(MLP_u(normalise(s))) in one batched network; ReLU hidden layers with dropout."""
+
+    obs_mean: torch.Tensor
+    obs_std: torch.Tensor
+
+    def __init__(self, n: int, obs_dim: int, act_dim: int, cfg: CPLConfig, seed: int = 0) -> None:
+        super().__init__()
+        if n < 1 or obs_dim < 1 or act_dim < 1:
+            raise ValueError(f"need n, obs_dim, act_dim >= 1, got {n}, {obs_dim}, {act_dim}")
+        self.n, self.obs_dim, self.act_dim, self.cfg, self.seed = n, obs_dim, act_dim, cfg, int(seed)
+        sizes = [obs_dim] + [cfg.hidden] * cfg.n_layers + [act_dim]
+        g = torch.Generator().manual_seed(int(seed))
+        ws, bs = [], []
+        for i, o in zip(sizes[:-1], sizes[1:]):
+            bound = 1.0 / math.sqrt(i)  # nn.Linear's default, the same for every copy
+            ws.append(nn.Parameter(((torch.rand(1, i, o, generator=g) * 2 - 1) * bound).repeat(n, 1, 1)))
+            bs.append(nn.Parameter(((torch.rand(1, o, generator=g) * 2 - 1) * bound).repeat(n, 1)))
+        self.weights, self.biases = nn.ParameterList(ws), nn.ParameterList(bs)
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+
+    def config(self) -> dict:
+        return {
+            "n": self.n,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "seed": self.seed,
+            "cpl": asdict(self.cfg),
+        }
+
+    def set_obs_stats(self, mean: np.ndarray, std: np.ndarray) -> None:
+        self.obs_mean.copy_(torch.as_tensor(np.asarray(mean), dtype=torch.float32))
+        self.obs_std.copy_(torch.as_tensor(np.where(np.asarray(std) < 1e-6, 1.0, std), dtype=torch.float32))
+
+    def forward(
+        self, obs: torch.Tensor, generator: torch.Generator | None = None, rows: slice = slice(None)
+    ) -> torch.Tensor:
+        """obs (n, B, obs_dim) -> mu (n, B, act_dim) for the actors ``rows`` (n of them); dropout where
+        ``generator`` is given (training)."""
+        h = (obs - self.obs_mean) / self.obs_std
+        last = len(self.weights) - 1
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b[rows, None, :], h, w[rows])
+            if k < last:
+                h = torch.relu(h)
+                if generator is not None and self.cfg.dropout > 0:
+                    h = h * _keep(h.shape, self.cfg.dropout, generator)
+        return torch.tanh(h)
+
+    def copies(self, n: int, of: int = 0) -> CPLActors:
+        """n copies of actor ``of`` (behaviour cloning's result: each user's start; one user's actor alone)."""
+        out = CPLActors(n, self.obs_dim, self.act_dim, self.cfg, self.seed)
+        with torch.no_grad():
+            for dst, src in zip(list(out.weights) + list(out.biases), list(self.weights) + list(self.biases)):
+                dst.copy_(src[of : of + 1].expand_as(dst))
+            out.obs_mean.copy_(self.obs_mean)
+            out.obs_std.copy_(self.obs_std)
+        out.eval()
+        return out
+
+
+def _keep(shape: torch.Size, p: float, g: torch.Generator) -> torch.Tensor:
+    """Inverted-dropout multipliers: 0 with probability p (to 1/256: 0.25 is exact), else 1 / (1 - p). The
+    bytes of int64 draws, 8 per draw: four times faster here than torch.rand's floats, and dropout was half
+    of a fine-tuning update's time with those."""
+    k = round(p * 256)
+    n = math.prod(shape)
+    raw = torch.randint(-(2**63), 2**63 - 1, ((n + 7) // 8,), generator=g, dtype=torch.int64).view(torch.uint8)
+    return (raw[:n].view(shape) >= k).to(torch.float32) * (256 / (256 - k))
+
+
+def log_likelihood(mu: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """log pi(a | s) of the unit-variance Gaussian around mu, up to its constant: -||mu - a||^2 (..., A) -> (...)."""
+    return -torch.square(mu - act).sum(-1)
+
+
+def cpl_loss(lp0: torch.Tensor, lp1: torch.Tensor, y: torch.Tensor, alpha: float, bias: float) -> torch.Tensor:
+    """The biased contrastive loss of pairs from their step log-likelihoods lp0, lp1 (..., P, L) and labels y
+    (..., P) (1: the second segment preferred, 0.5: equal) -> (...) mean over the pairs."""
+    s0, s1 = alpha * lp0.sum(-1), alpha * lp1.sum(-1)
+    nf = nn.functional
+    return (y * nf.softplus(-(s1 - bias * s0)) + (1 - y) * nf.softplus(-(s0 - bias * s1))).mean(-1)
+
+
+class CPLPolicy:
+    """User u's served policy: a = mu_u(s) (the code's deterministic actor; its unit variance exists only in the
+    loss), with the ``act(obs, rng, deterministic)`` of the PPO policies, so evaluation and probes read it."""
+
+    def __init__(self, actors: CPLActors, user: int) -> None:
+        if not 0 <= user < actors.n:
+            raise ValueError(f"user {user} is not among the {actors.n} CPL actors")
+        self.actor = actors.copies(1, user)
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None, deterministic: bool = True) -> np.ndarray:
+        o = torch.from_numpy(np.asarray(obs, np.float32).reshape(1, -1, self.actor.obs_dim))
+        with torch.no_grad():
+            return self.actor(o)[0].numpy().astype(np.float64).reshape(*np.shape(obs)[:-1], -1)
+
+
+@dataclass
+class CPLFit:
+    actors: CPLActors
+    accuracy: np.ndarray
+    """(N,) held-out accuracy of each user's implicit ranking (S1 > S0 where the oracle prefers xi^1) on the
+    bank's held-out pairs (reward_bank.held_out_mask, same seed); CPL trains on the others."""
+    seconds: float
+
+
+def _save_state(path: Path, phase: str, model: nn.Module, opt: torch.optim.Optimizer, step: int, sec: float) -> None:
+    from .atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        torch.save({"phase": phase, "model": model.state_dict(), "opt": opt.state_dict(), "step": step, "s": sec}, tmp)
+
+
+def _warmup(cfg: CPLConfig, step: int) -> float:
+    return min(1.0, (step + 1) / cfg.warmup)
+
+
+def fit_cpl(
+    pool: Segments,
+    prefs: Preferences,
+    cfg: CPLConfig,
+    seed: int,
+    state_path: str | os.PathLike | None = None,
+    progress: Callable[[str, int, int, float], None] | None = None,
+    held_out: float = 0.1,
+) -> CPLFit:
+    """Behaviour cloning on the pool, then every user's contrastive fine-tuning (all users in one batched
+    network). With ``state_path`` the fit saves its state every ``save_every`` updates and resumes from it; the
+    file is removed when the fit ends. ``progress(phase, step, steps, loss)``."""
+    t0 = time.perf_counter()
+    n, p = prefs.idx0.shape
+    held = held_out_mask(n, p, held_out, seed)
+    labelled = [np.flatnonzero(~held[u] & np.isfinite(prefs.y[u])) for u in range(n)]
+    if any(len(ix) == 0 for ix in labelled):
+        empty = [len(i) for i in labelled].index(0)
+        raise ValueError(f"CPL needs at least one labelled training pair per user; user {empty} has none")
+    obs = torch.from_numpy(np.asarray(pool.obs, np.float32))
+    act = torch.from_numpy(np.clip(np.asarray(pool.act, np.float32), -1, 1))
+    flat = pool.obs.reshape(-1, pool.obs.shape[-1])
+    state = Path(state_path) if state_path is not None else None
+    saved = torch.load(state, weights_only=True) if state is not None and state.exists() else None
+    before = float(saved["s"]) if saved else 0.0
+    bc = CPLActors(1, pool.obs.shape[-1], pool.act.shape[-1], cfg, seed)
+    bc.set_obs_stats(flat.mean(0), flat.std(0))
+    if saved is None or saved["phase"] == "bc":
+        opt = torch.optim.Adam(bc.parameters(), lr=cfg.lr)
+        start = 0
+        if saved is not None:
+            bc.load_state_dict(saved["model"])
+            opt.load_state_dict(saved["opt"])
+            start = int(saved["step"])
+        for step in range(start, cfg.bc_steps):
+            g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, 0xBC, step]).generate_state(1)[0]))
+            idx = torch.randint(0, len(pool), (2 * cfg.batch,), generator=g)
+            mu = bc(obs[idx].reshape(1, -1, obs.shape[-1]), g)
+            loss = -log_likelihood(mu, act[idx].reshape(1, -1, act.shape[-1])).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if (step + 1) % cfg.save_every == 0:
+                if state is not None and step + 1 < cfg.bc_steps:
+                    _save_state(state, "bc", bc, opt, step + 1, before + time.perf_counter() - t0)
+                if progress is not None:
+                    progress("bc", step + 1, cfg.bc_steps, loss.item())
+        actors = bc.copies(n)
+        opt = torch.optim.Adam(actors.parameters(), lr=cfg.lr)  # a fresh optimiser, as the code's switch
+        start = 0
+    else:
+        actors = CPLActors(n, bc.obs_dim, bc.act_dim, cfg, seed)
+        actors.load_state_dict(saved["model"])
+        opt = torch.optim.Adam(actors.parameters(), lr=cfg.lr)
+        opt.load_state_dict(saved["opt"])
+        start = int(saved["step"])
+    idx0, idx1 = np.asarray(prefs.idx0, np.int64), np.asarray(prefs.idx1, np.int64)
+    y = np.asarray(prefs.y, np.float32)
+    rows = np.arange(n)[:, None]
+    for step in range(start, cfg.steps):
+        for grp in opt.param_groups:
+            grp["lr"] = cfg.lr * _warmup(cfg, step)
+        rng = np.random.default_rng([seed, 0xF7, step])
+        pick = np.stack([rng.choice(ix, cfg.batch) for ix in labelled])  # (N, batch) pair columns
+        a, b = idx0[rows, pick], idx1[rows, pick]
+        g = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        yy = torch.from_numpy(y[rows, pick])
+        opt.zero_grad(set_to_none=True)
+        total = 0.0
+        for u in range(n):  # one user's forward and backward at a time: its activations stay in cache
+            lp0, lp1 = _pair_lp(actors, obs, act, a[u : u + 1], b[u : u + 1], g, slice(u, u + 1))
+            loss = cpl_loss(lp0, lp1, yy[u : u + 1], cfg.alpha, cfg.bias).sum()
+            loss.backward()
+            total += loss.item()
+        opt.step()
+        if (step + 1) % cfg.save_every == 0:
+            if state is not None and step + 1 < cfg.steps:
+                _save_state(state, "ft", actors, opt, step + 1, before + time.perf_counter() - t0)
+            if progress is not None:
+                progress("fine-tune", step + 1, cfg.steps, total / n)
+    actors.eval()
+    acc = np.zeros(n)
+    with torch.no_grad():
+        for u in range(n):
+            h = np.flatnonzero(held[u])
+            yo = np.asarray(prefs.y_oracle[u, h], np.float64)
+            dec = h[np.isfinite(yo) & (yo != 0.5)]
+            if len(dec) == 0:
+                continue
+            lp0, lp1 = _pair_lp(actors.copies(1, u), obs, act, idx0[u, dec][None], idx1[u, dec][None])
+            s = (lp1[0].sum(-1) - lp0[0].sum(-1)).numpy()
+            acc[u] = float(np.mean((s > 0) == (prefs.y_oracle[u, dec] > 0.5)))
+    if state is not None:
+        state.unlink(missing_ok=True)
+    return CPLFit(actors, acc, before + time.perf_counter() - t0)
+
+
+def _pair_lp(
+    actors: CPLActors, obs, act, a: np.ndarray, b: np.ndarray, g: torch.Generator | None = None,
+    rows: slice = slice(None),
+):  # fmt: skip
+    """Step log-likelihoods (n, P, L) of both segments of pairs a, b (n, P), row i under actor ``rows``' i-th."""
+    n, p = a.shape
+    length = obs.shape[1]
+    both = torch.from_numpy(np.concatenate([a, b], 1))  # (n, 2P)
+    mu = actors(obs[both].reshape(n, 2 * p * length, -1), g, rows).reshape(n, 2 * p, length, -1)
+    lp = log_likelihood(mu, act[both])
+    return lp[:, :p], lp[:, p:]
+
+
+def save_cpl(path: str | os.PathLike, fit: CPLFit, meta: dict | None = None) -> None:
+    """Every user's actor, its accuracy and the fit's time as one safetensors file, written atomically."""
+    from safetensors.torch import save_file
+
+    from .atomic import atomic_path
+
+    tensors = {k: v.detach().contiguous() for k, v in fit.actors.state_dict().items()}
+    tensors["accuracy"] = torch.from_numpy(fit.accuracy)
+    md = {"format": "curripo.cpl", "config": json.dumps(fit.actors.config()),
+          "meta": json.dumps({**(meta or {}), "seconds": fit.seconds})}  # fmt: skip
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=md)
+
+
+def load_cpl(path: str | os.PathLike) -> tuple[CPLFit, dict]:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        md = f.metadata() or {}
+        if md.get("format") != "curripo.cpl":
+            raise ValueError(f"{path} is not a CPL actors file (format {md.get('format')!r})")
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iterator)
+    c, meta = json.loads(md["config"]), json.loads(md["meta"])
+    actors = CPLActors(c["n"], c["obs_dim"], c["act_dim"], CPLConfig(**c["cpl"]), c["seed"])
+    acc = tensors.pop("accuracy").numpy()
+    actors.load_state_dict(tensors)
+    actors.eval()
+    return CPLFit(actors, acc, meta["seconds"]), meta
