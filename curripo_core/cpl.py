@@ -28,10 +28,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from .batched_mlp import BatchedMLP
 from .data import Preferences, Segments
 from .reward_bank import held_out_mask
 
-__all__ = ["CPLActors", "CPLConfig", "CPLPolicy", "cpl_loss", "fit_cpl", "load_cpl", "save_cpl"]
+__all__ = ["CPLConfig", "CPLFit", "cpl_loss", "fit_cpl", "load_cpl", "save_cpl"]
 
 
 @dataclass(frozen=True)
@@ -66,76 +67,9 @@ class CPLConfig:
                 raise ValueError(f"CPLConfig.{name} must lie in {'(' if lo_open else '['}{lo}, {hi}], got {v!r}")
 
 
-class CPLActors(nn.Module):
-    """N actors mu_u(s) = tanh(MLP_u(normalise(s))) in one batched network; ReLU hidden layers with dropout."""
-
-    obs_mean: torch.Tensor
-    obs_std: torch.Tensor
-
-    def __init__(self, n: int, obs_dim: int, act_dim: int, cfg: CPLConfig, seed: int = 0) -> None:
-        super().__init__()
-        if n < 1 or obs_dim < 1 or act_dim < 1:
-            raise ValueError(f"need n, obs_dim, act_dim >= 1, got {n}, {obs_dim}, {act_dim}")
-        self.n, self.obs_dim, self.act_dim, self.cfg, self.seed = n, obs_dim, act_dim, cfg, int(seed)
-        sizes = [obs_dim] + [cfg.hidden] * cfg.n_layers + [act_dim]
-        g = torch.Generator().manual_seed(int(seed))
-        ws, bs = [], []
-        for i, o in zip(sizes[:-1], sizes[1:]):
-            bound = 1.0 / math.sqrt(i)  # nn.Linear's default, the same for every copy
-            ws.append(nn.Parameter(((torch.rand(1, i, o, generator=g) * 2 - 1) * bound).repeat(n, 1, 1)))
-            bs.append(nn.Parameter(((torch.rand(1, o, generator=g) * 2 - 1) * bound).repeat(n, 1)))
-        self.weights, self.biases = nn.ParameterList(ws), nn.ParameterList(bs)
-        self.register_buffer("obs_mean", torch.zeros(obs_dim))
-        self.register_buffer("obs_std", torch.ones(obs_dim))
-
-    def config(self) -> dict:
-        return {
-            "n": self.n,
-            "obs_dim": self.obs_dim,
-            "act_dim": self.act_dim,
-            "seed": self.seed,
-            "cpl": asdict(self.cfg),
-        }
-
-    def set_obs_stats(self, mean: np.ndarray, std: np.ndarray) -> None:
-        self.obs_mean.copy_(torch.as_tensor(np.asarray(mean), dtype=torch.float32))
-        self.obs_std.copy_(torch.as_tensor(np.where(np.asarray(std) < 1e-6, 1.0, std), dtype=torch.float32))
-
-    def forward(
-        self, obs: torch.Tensor, generator: torch.Generator | None = None, rows: slice = slice(None)
-    ) -> torch.Tensor:
-        """obs (n, B, obs_dim) -> mu (n, B, act_dim) for the actors ``rows`` (n of them); dropout where
-        ``generator`` is given (training)."""
-        h = (obs - self.obs_mean) / self.obs_std
-        last = len(self.weights) - 1
-        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b[rows, None, :], h, w[rows])
-            if k < last:
-                h = torch.relu(h)
-                if generator is not None and self.cfg.dropout > 0:
-                    h = h * _keep(h.shape, self.cfg.dropout, generator)
-        return torch.tanh(h)
-
-    def copies(self, n: int, of: int = 0) -> CPLActors:
-        """n copies of actor ``of`` (behaviour cloning's result: each user's start; one user's actor alone)."""
-        out = CPLActors(n, self.obs_dim, self.act_dim, self.cfg, self.seed)
-        with torch.no_grad():
-            for dst, src in zip(list(out.weights) + list(out.biases), list(self.weights) + list(self.biases)):
-                dst.copy_(src[of : of + 1].expand_as(dst))
-            out.obs_mean.copy_(self.obs_mean)
-            out.obs_std.copy_(self.obs_std)
-        out.eval()
-        return out
-
-
-def _keep(shape: torch.Size, p: float, g: torch.Generator) -> torch.Tensor:
-    """Inverted-dropout multipliers: 0 with probability p (to 1/256: 0.25 is exact), else 1 / (1 - p). The
-    bytes of int64 draws, 8 per draw: four times faster here than torch.rand's floats, and dropout was half
-    of a fine-tuning update's time with those."""
-    k = round(p * 256)
-    n = math.prod(shape)
-    raw = torch.randint(-(2**63), 2**63 - 1, ((n + 7) // 8,), generator=g, dtype=torch.int64).view(torch.uint8)
-    return (raw[:n].view(shape) >= k).to(torch.float32) * (256 / (256 - k))
+def _actors(n: int, obs_dim: int, act_dim: int, cfg: CPLConfig, seed: int) -> BatchedMLP:
+    """n actors mu_u(s) = tanh(MLP_u(normalise(s))), ReLU hidden layers with the config's dropout."""
+    return BatchedMLP(n, obs_dim, act_dim, cfg.hidden, cfg.n_layers, cfg.dropout, "tanh", seed)
 
 
 def log_likelihood(mu: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -151,24 +85,9 @@ def cpl_loss(lp0: torch.Tensor, lp1: torch.Tensor, y: torch.Tensor, alpha: float
     return (y * nf.softplus(-(s1 - bias * s0)) + (1 - y) * nf.softplus(-(s0 - bias * s1))).mean(-1)
 
 
-class CPLPolicy:
-    """User u's served policy: a = mu_u(s) (the code's deterministic actor; its unit variance exists only in the
-    loss), with the ``act(obs, rng, deterministic)`` of the PPO policies, so evaluation and probes read it."""
-
-    def __init__(self, actors: CPLActors, user: int) -> None:
-        if not 0 <= user < actors.n:
-            raise ValueError(f"user {user} is not among the {actors.n} CPL actors")
-        self.actor = actors.copies(1, user)
-
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None, deterministic: bool = True) -> np.ndarray:
-        o = torch.from_numpy(np.asarray(obs, np.float32).reshape(1, -1, self.actor.obs_dim))
-        with torch.no_grad():
-            return self.actor(o)[0].numpy().astype(np.float64).reshape(*np.shape(obs)[:-1], -1)
-
-
 @dataclass
 class CPLFit:
-    actors: CPLActors
+    actors: BatchedMLP
     accuracy: np.ndarray
     """(N,) held-out accuracy of each user's implicit ranking (S1 > S0 where the oracle prefers xi^1) on the
     bank's held-out pairs (reward_bank.held_out_mask, same seed); CPL trains on the others."""
@@ -211,8 +130,8 @@ def fit_cpl(
     state = Path(state_path) if state_path is not None else None
     saved = torch.load(state, weights_only=True) if state is not None and state.exists() else None
     before = float(saved["s"]) if saved else 0.0
-    bc = CPLActors(1, pool.obs.shape[-1], pool.act.shape[-1], cfg, seed)
-    bc.set_obs_stats(flat.mean(0), flat.std(0))
+    bc = _actors(1, pool.obs.shape[-1], pool.act.shape[-1], cfg, seed)
+    bc.set_input_stats(flat.mean(0), flat.std(0))
     if saved is None or saved["phase"] == "bc":
         opt = torch.optim.Adam(bc.parameters(), lr=cfg.lr)
         start = 0
@@ -237,7 +156,7 @@ def fit_cpl(
         opt = torch.optim.Adam(actors.parameters(), lr=cfg.lr)  # a fresh optimiser, as the code's switch
         start = 0
     else:
-        actors = CPLActors(n, bc.obs_dim, bc.act_dim, cfg, seed)
+        actors = bc.copies(n)
         actors.load_state_dict(saved["model"])
         opt = torch.optim.Adam(actors.parameters(), lr=cfg.lr)
         opt.load_state_dict(saved["opt"])
@@ -284,7 +203,7 @@ def fit_cpl(
 
 
 def _pair_lp(
-    actors: CPLActors, obs, act, a: np.ndarray, b: np.ndarray, g: torch.Generator | None = None,
+    actors: BatchedMLP, obs, act, a: np.ndarray, b: np.ndarray, g: torch.Generator | None = None,
     rows: slice = slice(None),
 ):  # fmt: skip
     """Step log-likelihoods (n, P, L) of both segments of pairs a, b (n, P), row i under actor ``rows``' i-th."""
@@ -296,21 +215,22 @@ def _pair_lp(
     return lp[:, :p], lp[:, p:]
 
 
-def save_cpl(path: str | os.PathLike, fit: CPLFit, meta: dict | None = None) -> None:
-    """Every user's actor, its accuracy and the fit's time as one safetensors file, written atomically."""
+def save_cpl(path: str | os.PathLike, fit: CPLFit, cfg: CPLConfig, meta: dict | None = None) -> None:
+    """Every user's actor, its accuracy, the config and the fit's time as one safetensors file, atomically."""
     from safetensors.torch import save_file
 
     from .atomic import atomic_path
 
     tensors = {k: v.detach().contiguous() for k, v in fit.actors.state_dict().items()}
     tensors["accuracy"] = torch.from_numpy(fit.accuracy)
-    md = {"format": "curripo.cpl", "config": json.dumps(fit.actors.config()),
+    md = {"format": "curripo.cpl", "actors": json.dumps(fit.actors.config()), "config": json.dumps(asdict(cfg)),
           "meta": json.dumps({**(meta or {}), "seconds": fit.seconds})}  # fmt: skip
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=md)
 
 
-def load_cpl(path: str | os.PathLike) -> tuple[CPLFit, dict]:
+def load_cpl(path: str | os.PathLike) -> tuple[CPLFit, CPLConfig, dict]:
+    """Read a file :func:`save_cpl` wrote -> (the fit, its config, its meta)."""
     from safetensors import safe_open
 
     with safe_open(str(path), framework="pt") as f:
@@ -318,9 +238,8 @@ def load_cpl(path: str | os.PathLike) -> tuple[CPLFit, dict]:
         if md.get("format") != "curripo.cpl":
             raise ValueError(f"{path} is not a CPL actors file (format {md.get('format')!r})")
         tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iterator)
-    c, meta = json.loads(md["config"]), json.loads(md["meta"])
-    actors = CPLActors(c["n"], c["obs_dim"], c["act_dim"], CPLConfig(**c["cpl"]), c["seed"])
+    actors = BatchedMLP.from_config(json.loads(md["actors"]))
     acc = tensors.pop("accuracy").numpy()
     actors.load_state_dict(tensors)
-    actors.eval()
-    return CPLFit(actors, acc, meta["seconds"]), meta
+    meta = json.loads(md["meta"])
+    return CPLFit(actors, acc, meta["seconds"]), CPLConfig(**json.loads(md["config"])), meta

@@ -62,6 +62,8 @@ class RunProfile:
     """CPL's behaviour-cloning updates (the paper's 15K)."""
     cpl_steps: int = 45_000
     """CPL's fine-tuning updates per user (the paper's 45K)."""
+    ipl_steps: int = 60_000
+    """IPL's gradient steps per user (the paper's 60K)."""
 
 
 PROFILES: dict[str, RunProfile] = {
@@ -85,6 +87,7 @@ PROFILES: dict[str, RunProfile] = {
         vpl_steps=20,
         cpl_bc_steps=20,
         cpl_steps=20,
+        ipl_steps=20,
     ),
 }
 

@@ -426,6 +426,39 @@ def expand_compact(task: Task, compact: Path | str, out: Path | str, chunk: int 
     return out
 
 
+def replay_transitions(task: Task, seg: Segments, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """(s_{t+1}, terminated_t) for every step of every segment, which the pool does not store (the offline
+    methods need them: IPL's Bellman targets, a Hopper fall): each segment's envs are put in its exact start
+    state and stepped with its actions, as :func:`expand_compact` does. Returns next_obs (M, L, obs_dim)
+    float32 (on a fall, the observation that ended the episode) and terminated (M, L) bool. Refuses
+    (ValueError) where a replayed observation differs from the stored one, or a segment goes on after a fall."""
+    if seg.start is None:
+        raise ValueError("these segments have no start states, so they cannot be replayed; rebuild the pool")
+    m, length = seg.obs.shape[:2]
+    next_obs = np.empty(seg.obs.shape, np.float32)
+    terminated = np.zeros((m, length), bool)
+    for lo in range(0, m, chunk):
+        hi = min(m, lo + chunk)
+        env = VecEnv(task, hi - lo, seed=0, threads=min(2, hi - lo))
+        obs = env.set_states(seg.start[lo:hi])
+        for t in range(length):
+            worst = float(np.abs(obs.astype(np.float32) - seg.obs[lo:hi, t]).max())
+            if worst > 1e-4:
+                env.close()
+                raise ValueError(
+                    f"the segments do not replay on this MuJoCo build (step {t} of {lo}..{hi} off by {worst:.3g})"
+                )
+            if t and terminated[lo:hi, t - 1].any():
+                env.close()
+                raise ValueError(f"a segment of {lo}..{hi} goes on after its robot fell (step {t - 1})")
+            res = env.step(np.clip(seg.act[lo:hi, t], -1.0, 1.0))
+            next_obs[lo:hi, t] = res.final_obs
+            terminated[lo:hi, t] = res.terminated
+            obs = res.obs
+        env.close()
+    return next_obs, terminated
+
+
 def locate_pool(
     task: Task | str, profile: str | PoolConfig | tuple[str, PoolConfig] = "paper", data_dir: Path | str | None = None
 ) -> Path | None:

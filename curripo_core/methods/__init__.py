@@ -40,7 +40,7 @@ class Method:
     needs: str | None = None
     """a method whose results this one reads (same setting, run first)."""
     ensemble: bool = True
-    """whether it reads an ensemble bank (--bank ensemble=K); VPL and CPL learn from the labels themselves."""
+    """whether it reads an ensemble bank (--bank ensemble=K); VPL, CPL and IPL learn from the labels themselves."""
     budget: tuple[str, ...] = ()
     """RunProfile fields only this method reads (VPL's steps)."""
 
@@ -59,6 +59,7 @@ REGISTRY: dict[str, Method] = {
         Method("rm-rnd", "RM+RND", "main", "rm", params={"rnd_coef": 1.0}),
         Method("vpl", "VPL", "main", "vpl", follows=False, ensemble=False, budget=("vpl_steps",)),
         Method("cpl", "CPL", "main", "cpl", follows=False, ensemble=False, budget=("cpl_bc_steps", "cpl_steps")),
+        Method("ipl", "IPL", "main", "ipl", follows=False, ensemble=False, budget=("ipl_steps",)),
         _traversal("curripo", "CurriPO", "main"),
         # what a user of the service gets (its rule fields and bank reading), at the profile's budgets
         _traversal("curripo-service", "CurriPO (service)", "variant", **SERVICE_TRAVERSAL_DEFAULTS),

@@ -9,7 +9,8 @@ from dataclasses import asdict
 
 import numpy as np
 
-from ..cpl import CPLConfig, CPLPolicy, fit_cpl, load_cpl, save_cpl
+from ..batched_mlp import MeanPolicy
+from ..cpl import CPLConfig, fit_cpl, load_cpl, save_cpl
 from .common import Setting
 from .rm import measure_policies
 
@@ -24,9 +25,9 @@ def run(s: Setting) -> dict:
     t0 = time.perf_counter()
     path = s.work / "cpl.safetensors"
     if path.exists():
-        fit, _ = load_cpl(path)
-        if asdict(fit.actors.cfg) != asdict(cfg):
-            raise ValueError(f"{path} was fitted with {asdict(fit.actors.cfg)}, this run asks for {asdict(cfg)}")
+        fit, have, _ = load_cpl(path)
+        if have != cfg:
+            raise ValueError(f"{path} was fitted with {asdict(have)}, this run asks for {asdict(cfg)}")
     else:
         s.log(
             f"CPL: {cfg.bc_steps:,} behaviour-cloning and {cfg.steps:,} fine-tuning updates, "
@@ -36,12 +37,12 @@ def run(s: Setting) -> dict:
             s.pool, s.prefs, cfg, s.seed, state_path=s.work / "cpl_fit.pt",
             progress=lambda phase, k, n, loss: s.log(f"CPL {phase} {k:,}/{n:,}: loss {loss:.4f}"),
         )  # fmt: skip
-        save_cpl(path, fit, {"users": s.prefs.n_users})
+        save_cpl(path, fit, cfg, {"users": s.prefs.n_users})
     s.log(
         f"CPL: held-out accuracy mean {np.mean(fit.accuracy):.3f} (min {np.min(fit.accuracy):.3f}), "
         f"fit {fit.seconds:.0f}s"
     )
-    policies = [CPLPolicy(fit.actors, u) for u in range(s.pop.n_users)]
+    policies = [MeanPolicy(fit.actors, u) for u in range(s.pop.n_users)]
     out = measure_policies(s, policies, time.perf_counter() - t0)
     out["config"] = {"cpl": asdict(cfg)}
     out["env_steps"] = 0  # offline: it never steps the environment

@@ -240,6 +240,7 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
         (["--method", "vpl", "--set", "q=1"], "traversal methods only"),
         (["--method", "cpl", "--bank", "ensemble=2"], "cpl learns from the users' labels itself"),
         (["--method", "cpl", "--follow", "pairs_per_stage=8"], "not cpl"),
+        (["--method", "ipl", "--bank", "ensemble=2"], "ipl learns from the users' labels itself"),
     ],
 )
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
@@ -314,7 +315,7 @@ def test_rm_killed_while_saving_its_batch_resumes_to_the_unbroken_result(data_di
 
 
 @pytest.mark.slow  # two runs of each method and a report (~40 s each)
-@pytest.mark.parametrize("method, label, env_steps", [("vpl", "VPL", 3 * 2048), ("cpl", "CPL", 0)])
+@pytest.mark.parametrize("method, label, env_steps", [("vpl", "VPL", 3 * 2048), ("cpl", "CPL", 0), ("ipl", "IPL", 0)])
 def test_a_method_killed_after_its_fit_resumes_from_the_saved_fit_to_the_unbroken_result(
     data_dir, tmp_path, method, label, env_steps
 ):

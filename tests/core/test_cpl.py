@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from curripo_core.batched_mlp import MeanPolicy
 from curripo_core.cpl import (
-    CPLActors,
     CPLConfig,
-    CPLPolicy,
+    _actors,
     _pair_lp,
     cpl_loss,
     fit_cpl,
@@ -59,7 +59,7 @@ def test_cpl_loss_is_the_biased_contrastive_formula_by_hand():
 
 def test_a_step_on_one_pair_raises_the_preferred_segments_likelihood_over_the_other(pool):
     cfg = CPLConfig(hidden=16, dropout=0.0)
-    actors = CPLActors(1, 3, 2, cfg, seed=1)
+    actors = _actors(1, 3, 2, cfg, seed=1)
     a, b = np.array([[3]]), np.array([[7]])
     obs, act = torch.from_numpy(pool.obs), torch.from_numpy(pool.act)
     before0, before1 = (x.sum().item() for x in _pair_lp(actors, obs, act, a, b))
@@ -80,7 +80,7 @@ def test_users_with_opposite_tastes_get_opposite_actors_and_no_loss_is_nan_at_th
         progress=lambda phase, k, n, loss: losses.append(loss),
     )  # fmt: skip
     assert losses and all(math.isfinite(x) for x in losses)
-    mean_a0 = [CPLPolicy(fit.actors, u).act(pool.obs.reshape(-1, 3))[:, 0].mean() for u in (0, 1)]
+    mean_a0 = [MeanPolicy(fit.actors, u).act(pool.obs.reshape(-1, 3))[:, 0].mean() for u in (0, 1)]
     assert mean_a0[0] > 0.2 and mean_a0[1] < -0.2, mean_a0
     assert fit.accuracy.mean() > 0.6, fit.accuracy
     mu = fit.actors(torch.from_numpy(pool.obs[:40].reshape(1, -1, 3)).expand(2, -1, -1))
@@ -116,13 +116,14 @@ def test_cpl_fit_killed_in_either_phase_resumes_to_the_uninterrupted_result(pool
 def test_cpl_file_round_trips_every_users_actions(pool, tmp_path):
     prefs = labelled(pool, [1, -1], 40, seed=5)
     fit = fit_cpl(pool, prefs, CPLConfig(hidden=16, bc_steps=5, steps=5, warmup=2), seed=0)
-    save_cpl(tmp_path / "cpl.safetensors", fit, {"users": 2})
-    back, meta = load_cpl(tmp_path / "cpl.safetensors")
-    assert meta["users"] == 2 and back.actors.cfg == fit.actors.cfg
+    cfg = CPLConfig(hidden=16, bc_steps=5, steps=5, warmup=2)
+    save_cpl(tmp_path / "cpl.safetensors", fit, cfg, {"users": 2})
+    back, cfg_back, meta = load_cpl(tmp_path / "cpl.safetensors")
+    assert meta["users"] == 2 and cfg_back == cfg and back.actors.config() == fit.actors.config()
     np.testing.assert_array_equal(back.accuracy, fit.accuracy)
     o = pool.obs[:4].reshape(-1, 3)
     for u in (0, 1):
-        np.testing.assert_array_equal(CPLPolicy(back.actors, u).act(o), CPLPolicy(fit.actors, u).act(o))
+        np.testing.assert_array_equal(MeanPolicy(back.actors, u).act(o), MeanPolicy(fit.actors, u).act(o))
 
 
 @pytest.mark.parametrize(
@@ -141,7 +142,7 @@ def test_cpl_refuses_a_user_without_labelled_pairs_and_a_file_of_another_kind(po
     with pytest.raises(ValueError, match="user 1 has none"):
         fit_cpl(pool, prefs, CPLConfig(hidden=8, bc_steps=1, steps=1), seed=0)
     with pytest.raises(ValueError, match="user 9 is not among"):
-        CPLPolicy(CPLActors(2, 3, 2, CPLConfig(hidden=8)), 9)
+        MeanPolicy(_actors(2, 3, 2, CPLConfig(hidden=8), 0), 9)
     from safetensors.numpy import save_file
 
     save_file({"x": np.zeros(2, np.float32)}, str(tmp_path / "o.safetensors"), metadata={"format": "curripo.vpl"})
