@@ -239,6 +239,39 @@ def bench_ppo_cmd(
     _emit(out, as_json, human + "\n" + json.dumps(out))
 
 
+@bench_app.command("methods")
+def bench_methods_cmd(
+    task: str = TaskOpt,
+    users: int = typer.Option(12, help="users whose updates are batched"),
+    updates: int = typer.Option(20, help="updates per timed interval (two intervals per method and mode)"),
+    profile: str = ProfileOpt,
+    data_dir: Path | None = DataOpt,
+    seed: int = typer.Option(0),
+    as_json: bool = JsonOpt,
+):
+    """VPL, CPL and IPL update rates: all users batched against one user alone, against this machine's matmul
+    rate measured in the same run."""
+    from .bench_methods import bench_methods
+    from .tasks import get_task
+
+    if not 1 <= users <= 256 or not 1 <= updates <= 100_000:
+        _fail("--users must be in [1, 256] and --updates in [1, 100000]")
+    try:
+        out = bench_methods(get_task(task), users, updates, profile, data_dir, seed)
+    except ValueError as e:
+        _fail(str(e))
+    lines = [f"matmul {out['matmul_gflops']['before']} / {out['matmul_gflops']['after']} GFLOP/s (before / after)"]
+    for m in ("cpl", "ipl"):
+        r = out[m]
+        lines.append(
+            f"  {m}: {r['user_updates_per_s_batched']} user-updates/s batched, {r['user_updates_per_s_one_user']} "
+            f"alone ({r['batched_over_one_user']}x); {r['gflops_batched']} GFLOP/s = {r['share_of_matmul']:.0%}"
+        )
+    v = out["vpl"]
+    lines.append(f"  vpl: {v['steps_per_s']} steps/s; {v['gflops']} GFLOP/s = {v['share_of_matmul']:.0%}")
+    _emit(out, as_json, "\n".join(lines))
+
+
 @bench_app.command("kl")
 def bench_kl_cmd(
     task: str = TaskOpt,

@@ -262,6 +262,8 @@ def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
         (["transfer", "--eval-episodes", "0"], "eval_episodes"),
         (["transfer", "--stage-steps", "10"], "stage_steps"),
         (["bench", "ppo", "--users", "999"], "--users must be in [1, 256]"),
+        (["bench", "methods", "--users", "0"], "--users must be in [1, 256]"),
+        (["bench", "methods", "--updates", "0"], "--updates in [1, 100000]"),
     ],
 )
 def test_transfer_and_batched_bench_refuse_bad_arguments_and_write_nothing(data_dir, tmp_path, args, msg):
@@ -441,3 +443,23 @@ def test_rm_with_the_following_bank_asks_a_traversals_labels_in_rounds_and_resum
     assert all(h["new_labels"] == 30 for h in unbroken["follow"]["history"])
     assert resumed["comp"] == unbroken["comp"] and resumed["G_nodes"] == unbroken["G_nodes"]
     assert unbroken["env_steps"] == 3 * 2 * 2048  # as run: each round's 1,024 steps are one whole 2,048 rollout
+
+
+def test_bench_methods_times_every_offline_method_batched_and_alone_against_the_matmul_rate(data_dir):
+    out = json.loads(
+        run(["bench", "methods", "--users", "2", "--updates", "2", "--profile", "tiny", "--json"], data_dir).stdout
+    )
+    assert out["users"] == 2 and out["updates_timed"] == 4
+    assert out["matmul_gflops"]["before"] > 0 and out["matmul_gflops"]["after"] > 0
+    for m in ("cpl", "ipl"):
+        r = out[m]
+        assert r["user_updates_per_s_batched"] > 0 and r["user_updates_per_s_one_user"] > 0
+        assert r["gflops_batched"] == pytest.approx(
+            r["gflop_per_user_update"] * r["user_updates_per_s_batched"], rel=0.05
+        )
+        assert 0 < r["share_of_matmul"]
+    assert out["vpl"]["steps_per_s"] > 0 and set(out["hours_at_paper_counts"]) == {
+        "cpl_fine_tune_45k",
+        "ipl_60k",
+        "vpl_15k",
+    }
