@@ -326,7 +326,7 @@ def run_cmd(
     feedback: str = typer.Option("oracle", help="oracle | noisy"),
     method: str = typer.Option("curripo", help=" | ".join(METHODS)),
     seed: int = typer.Option(0),
-    profile: str = typer.Option("quick", "--profile", help="quick | paper | tiny"),
+    profile: str = typer.Option("quick", "--profile", help="quick | quick-third | paper | tiny (experiments.PROFILES)"),
     out: Path = typer.Option(Path("runs"), "--out", help="results directory"),
     data_dir: Path | None = DataOpt,
     set_: list[str] = typer.Option([], "--set", help="traversal field=value (c_lo, beta, q, ...), repeatable"),

@@ -72,6 +72,18 @@ PROFILES: dict[str, RunProfile] = {
     # HC-1D N=12 in about 20 minutes per method on 2 cores (~5K PPO steps/s): half of B at the paper's
     # stage budget, and RM / RM+RND at the same total (12 x 400K = 4.8M; the paper's 1.2M per user is `paper`)
     "quick": RunProfile(pool="paper", stage_steps=400_000, budget_steps=4_800_000, rm_steps=400_000),
+    # quick, with the offline methods at a third of the paper's update counts (VPL 5K steps, CPL 5K + 15K
+    # updates, IPL 20K steps): the tasks other than HC-1D in issue 20's table, declared before they ran
+    "quick-third": RunProfile(
+        pool="paper",
+        stage_steps=400_000,
+        budget_steps=4_800_000,
+        rm_steps=400_000,
+        vpl_steps=5_000,
+        cpl_bc_steps=5_000,
+        cpl_steps=15_000,
+        ipl_steps=20_000,
+    ),  # fmt: skip
     # seconds: wiring checks only (tests), nothing to read into the numbers
     "tiny": RunProfile(
         pool="tiny",
