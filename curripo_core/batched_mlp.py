@@ -26,8 +26,8 @@ def dropout_keep(shape: torch.Size | tuple[int, ...], p: float, g: torch.Generat
 
 
 class BatchedMLP(nn.Module):
-    """Rows f_i(x) = out(MLP_i((x - mean) / std)), i < n; every row starts from the same draw (nn.Linear's
-    default init, seeded), so a row's start does not depend on n."""
+    """Rows f_i(x) = out(MLP_i((x - mean) / std)), i < n; every row starts from the same draw (orthogonal weights,
+    zero biases, seeded), so a row's start does not depend on n."""
 
     in_mean: torch.Tensor
     in_std: torch.Tensor
@@ -44,10 +44,10 @@ class BatchedMLP(nn.Module):
         sizes = [in_dim] + [hidden] * n_layers + [out_dim]
         g = torch.Generator().manual_seed(int(seed))
         ws, bs = [], []
-        for i, o in zip(sizes[:-1], sizes[1:]):
-            bound = 1.0 / math.sqrt(i)
-            ws.append(nn.Parameter(((torch.rand(1, i, o, generator=g) * 2 - 1) * bound).repeat(n, 1, 1)))
-            bs.append(nn.Parameter(((torch.rand(1, o, generator=g) * 2 - 1) * bound).repeat(n, 1)))
+        for i, o in zip(sizes[:-1], sizes[1:]):  # the CPL and IPL codes' ortho_init: orthogonal, gain 1, zero bias
+            w = nn.init.orthogonal_(torch.empty(o, i), generator=g).T.contiguous()
+            ws.append(nn.Parameter(w[None].repeat(n, 1, 1)))
+            bs.append(nn.Parameter(torch.zeros(n, o)))
         self.weights, self.biases = nn.ParameterList(ws), nn.ParameterList(bs)
         self.register_buffer("in_mean", torch.zeros(in_dim))
         self.register_buffer("in_std", torch.ones(in_dim))

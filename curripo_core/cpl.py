@@ -3,7 +3,7 @@ no reward model and no environment interaction.
 
 Phase 1 behaviour-clones one actor on every pool segment; phase 2 copies it to every user and fine-tunes each
 copy on that user's pairs with the biased contrastive objective. The actor is the public code's: an MLP whose
-tanh output is the mean of a unit-variance Gaussian, so log pi(a | s) = -||mu(s) - a||^2 up to a constant (its
+tanh output is the mean of a unit-variance Gaussian, so 2 log pi(a | s) = -||mu(s) - a||^2 up to a constant (its
 ContinuousMLPActor with the MSE log-likelihood), finite for the pool's actions at exactly +-1. With
 S = alpha * sum_t log pi(a_t | s_t) over a segment, a pair's loss is y * -log sig(S1 - b S0) + (1 - y) *
 -log sig(S0 - b S1), y = 1 when the second segment (xi^1) is preferred, b the conservative bias.
@@ -73,7 +73,8 @@ def _actors(n: int, obs_dim: int, act_dim: int, cfg: CPLConfig, seed: int) -> Ba
 
 
 def log_likelihood(mu: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-    """log pi(a | s) of the unit-variance Gaussian around mu, up to its constant: -||mu - a||^2 (..., A) -> (...)."""
+    """The code's log-likelihood of the unit-variance Gaussian around mu: -||mu - a||^2 (twice log pi, up to its
+    constant; the code's MSE branch) (..., A) -> (...)."""
     return -torch.square(mu - act).sum(-1)
 
 
@@ -102,7 +103,8 @@ def _save_state(path: Path, phase: str, model: nn.Module, opt: torch.optim.Optim
 
 
 def _warmup(cfg: CPLConfig, step: int) -> float:
-    return min(1.0, (step + 1) / cfg.warmup)
+    """The code's linear_warmup: step / warmup, then 1 (its first update has lr 0)."""
+    return min(1.0, step / cfg.warmup)
 
 
 def fit_cpl(
@@ -112,7 +114,7 @@ def fit_cpl(
     seed: int,
     state_path: str | os.PathLike | None = None,
     progress: Callable[[str, int, int, float], None] | None = None,
-    held_out: float = 0.1,
+    held_out: float = 0.2,
 ) -> CPLFit:
     """Behaviour cloning on the pool, then every user's contrastive fine-tuning (all users in one batched
     network). With ``state_path`` the fit saves its state every ``save_every`` updates and resumes from it; the
@@ -196,7 +198,7 @@ def fit_cpl(
                 continue
             lp0, lp1 = _pair_lp(actors.copies(1, u), obs, act, idx0[u, dec][None], idx1[u, dec][None])
             s = (lp1[0].sum(-1) - lp0[0].sum(-1)).numpy()
-            acc[u] = float(np.mean((s > 0) == (prefs.y_oracle[u, dec] > 0.5)))
+            acc[u] = float(np.mean(((s > 0) == (prefs.y_oracle[u, dec] > 0.5)) & (s != 0)))  # a tie is wrong
     if state is not None:
         state.unlink(missing_ok=True)
     return CPLFit(actors, acc, before + time.perf_counter() - t0)

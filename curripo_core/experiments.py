@@ -215,6 +215,7 @@ def run_setting(
             source=source,
             pool=pool.segments,
             prefs=prefs,
+            held_out=bank_cfg.held_out,
         )
     )
     if spec.table == "analysis":  # (random-order: its own shape, no welfare of a served set)

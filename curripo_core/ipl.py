@@ -141,7 +141,7 @@ def fit_ipl(
     seed: int,
     state_path: str | os.PathLike | None = None,
     progress: Callable[[int, int, dict], None] | None = None,
-    held_out: float = 0.1,
+    held_out: float = 0.2,
 ) -> IPLFit:
     """Train every user's IPL networks on its labelled training pairs (the bank's split) and the pool's
     transitions (``next_obs``, ``terminated``: pool.replay_transitions). ``progress(step, steps, losses)``
@@ -238,7 +238,7 @@ def fit_ipl(
                 s = segment_rewards(nets, cfg, obs, act, nobs, disc, u, idx1[u, dec]) - segment_rewards(
                     nets, cfg, obs, act, nobs, disc, u, idx0[u, dec]
                 )
-                acc[u] = float(np.mean((s > 0) == (prefs.y_oracle[u, dec] > 0.5)))
+                acc[u] = float(np.mean(((s > 0) == (prefs.y_oracle[u, dec] > 0.5)) & (s != 0)))  # a tie is wrong
     if state is not None:
         state.unlink(missing_ok=True)
     return IPLFit(nets, acc, before + time.perf_counter() - t0)

@@ -442,15 +442,15 @@ def replay_transitions(task: Task, seg: Segments, chunk: int = 256) -> tuple[np.
         env = VecEnv(task, hi - lo, seed=0, threads=min(2, hi - lo))
         obs = env.set_states(seg.start[lo:hi])
         for t in range(length):
+            if t and terminated[lo:hi, t - 1].any():
+                env.close()
+                raise ValueError(f"a segment of {lo}..{hi} goes on after its robot fell (step {t - 1})")
             worst = float(np.abs(obs.astype(np.float32) - seg.obs[lo:hi, t]).max())
             if worst > 1e-4:
                 env.close()
                 raise ValueError(
                     f"the segments do not replay on this MuJoCo build (step {t} of {lo}..{hi} off by {worst:.3g})"
                 )
-            if t and terminated[lo:hi, t - 1].any():
-                env.close()
-                raise ValueError(f"a segment of {lo}..{hi} goes on after its robot fell (step {t - 1})")
             res = env.step(np.clip(seg.act[lo:hi, t], -1.0, 1.0))
             next_obs[lo:hi, t] = res.final_obs
             terminated[lo:hi, t] = res.terminated

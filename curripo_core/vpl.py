@@ -49,8 +49,9 @@ class VPLConfig:
     kl_weight: float = 1.0
     """the KL term's weight at the top of each annealing cycle."""
     kl_cycles: int = 4
-    held_out: float = 0.1
-    """the share of each user's pairs held out (the same split as the bank's, reward_bank.held_out_mask)."""
+    held_out: float = 0.2
+    """the share of each user's pairs held out: the bank's (BankConfig.held_out; the methods pass the run's),
+    the same pairs by reward_bank.held_out_mask."""
     save_every: int = 500
     """steps between saved fit states (resume after a kill)."""
 
@@ -247,7 +248,7 @@ def fit_vpl(
         g = torch.Generator().manual_seed(int(rng.integers(2**62)))
         z = mean + torch.exp(0.5 * logvar) * torch.randn(mean.shape, generator=g)
         bce = nn.functional.binary_cross_entropy_with_logits(model.pair_logits(x0, x1, z), yy, reduction="none")
-        kl = -0.5 * (1 + logvar - mean.pow(2) - logvar.exp()).sum(-1)
+        kl = -(1 + logvar - mean.pow(2) - logvar.exp()).sum(-1)  # the code's latent_loss: twice the KL
         loss = (bce.sum(-1) + cfg.kl_at(step) * kl).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -34,7 +34,7 @@ def run(s: Setting) -> dict:
             f"{s.prefs.n_users} users ..."
         )
         fit = fit_cpl(
-            s.pool, s.prefs, cfg, s.seed, state_path=s.work / "cpl_fit.pt",
+            s.pool, s.prefs, cfg, s.seed, state_path=s.work / "cpl_fit.pt", held_out=s.held_out,
             progress=lambda phase, k, n, loss: s.log(f"CPL {phase} {k:,}/{n:,}: loss {loss:.4f}"),
         )  # fmt: skip
         save_cpl(path, fit, cfg, {"users": s.prefs.n_users})
@@ -44,7 +44,7 @@ def run(s: Setting) -> dict:
     )
     policies = [MeanPolicy(fit.actors, u) for u in range(s.pop.n_users)]
     out = measure_policies(s, policies, time.perf_counter() - t0)
-    out["config"] = {"cpl": asdict(cfg)}
+    out["config"] = {"cpl": asdict(cfg), "held_out": s.held_out}
     out["env_steps"] = 0  # offline: it never steps the environment
     out["cpl"] = {"held_out_accuracy": [round(float(a), 4) for a in fit.accuracy], "fit_time_s": round(fit.seconds, 1)}
     return out

@@ -38,8 +38,9 @@ def run(s: Setting) -> dict:
             s.log(f"IPL step {k:,}/{n:,}: " + ", ".join(f"{a} {b:.4f}" for a, b in losses.items()))
 
         fit = fit_ipl(
-            s.pool, next_obs, terminated, s.prefs, cfg, s.seed, state_path=s.work / "ipl_fit.pt", progress=progress
-        )
+            s.pool, next_obs, terminated, s.prefs, cfg, s.seed, state_path=s.work / "ipl_fit.pt", progress=progress,
+            held_out=s.held_out,
+        )  # fmt: skip
         save_ipl(path, fit, cfg, {"users": s.prefs.n_users})
     s.log(
         f"IPL: held-out accuracy mean {np.mean(fit.accuracy):.3f} (min {np.min(fit.accuracy):.3f}), "
@@ -47,7 +48,7 @@ def run(s: Setting) -> dict:
     )
     policies = [MeanPolicy(fit.nets.actor, u) for u in range(s.pop.n_users)]
     out = measure_policies(s, policies, time.perf_counter() - t0)
-    out["config"] = {"ipl": asdict(cfg)}
+    out["config"] = {"ipl": asdict(cfg), "held_out": s.held_out}
     out["env_steps"] = 0  # offline: it never steps the environment (the replay re-steps the pool's own steps)
     out["ipl"] = {"held_out_accuracy": [round(float(a), 4) for a in fit.accuracy], "fit_time_s": round(fit.seconds, 1)}
     return out

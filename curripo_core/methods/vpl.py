@@ -21,7 +21,7 @@ def run(s: Setting) -> dict:
     run's work directory), then PPO per user on its conditioned reward."""
     if s.pool is None or s.prefs is None:
         raise ValueError("VPL learns from the users' labels: the setting must carry the pool and its labels")
-    cfg = VPLConfig(steps=s.prof.vpl_steps)
+    cfg = VPLConfig(steps=s.prof.vpl_steps, held_out=s.held_out)
     s.work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     path = s.work / "vpl.safetensors"

@@ -350,6 +350,22 @@ def test_a_method_killed_after_its_fit_resumes_from_the_saved_fit_to_the_unbroke
     assert rep["runs"] == 1 and f"| {label} |" in (tmp_path / "unbroken" / "report.md").read_text()
 
 
+@pytest.mark.parametrize("method, where", [("cpl", ("config", "held_out")), ("vpl", ("config", "vpl", "held_out"))])
+def test_a_method_that_learns_from_the_labels_holds_out_the_banks_pairs(data_dir, tmp_path, method, where):
+    """--bank held_out=0.3: the bank holds out 30 % of each user's pairs, and VPL / CPL hold out the same ones
+    (the same fraction, seed and reward_bank.held_out_mask), so every method trains on the same labels."""
+    from curripo_core.experiments import run_setting
+
+    res = run_setting(
+        task="hc-1d", users=3, feedback="oracle", method=method, profile="tiny", data_dir=data_dir, out=tmp_path,
+        log=lambda m: None, bank={"held_out": 0.3},
+    )  # fmt: skip
+    got = res
+    for k in where:
+        got = got[k]
+    assert got == 0.3 and res["config"]["bank"]["held_out"] == 0.3
+
+
 def test_a_run_with_an_ensemble_bank_reads_each_user_through_its_members_bound(data_dir, tmp_path):
     """--bank ensemble=2: a bank of 2 models per user; the traversal covers the 3 users (not 6) and its
     competences are the members' lower bound."""

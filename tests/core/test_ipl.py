@@ -63,6 +63,23 @@ def test_ipl_implicit_reward_recovers_a_known_rewards_order_and_the_actors_move_
         assert sign * MeanPolicy(fit.nets.actor, u).act(pool.obs.reshape(-1, 1)).mean() > 0.15
 
 
+def test_a_terminal_step_has_no_bootstrap_in_its_implicit_reward(chain):
+    """r = Q(s, a) - gamma (1 - done) V(s'): a fall removes exactly gamma V(s') (clipped) from the step."""
+    pool, nxt, term = chain
+    cfg = IPLConfig(hidden=16, steps=3)
+    fit = fit_ipl(pool, nxt, term, labelled(nxt, [1, -1], 30, 7), cfg, seed=0)
+    obs, act, no, disc = tensors(chain, cfg)
+    fallen = disc.clone()
+    fallen[0, :] = 0.0  # every step of segment 0 ends an episode
+    seg = np.array([0])
+    alive = segment_rewards(fit.nets, cfg, obs, act, no, disc, 1, seg)
+    dead = segment_rewards(fit.nets, cfg, obs, act, no, fallen, 1, seg)
+    lim = 1.0 / (cfg.chi2 * (1 - cfg.gamma))
+    with torch.no_grad():
+        v_next = fit.nets.v(no[0][None], rows=slice(1, 2)).squeeze(-1).clamp(-lim, lim)
+    assert dead - alive == pytest.approx(float(cfg.gamma * v_next.sum()), rel=1e-4, abs=1e-5)
+
+
 def test_expectile_loss_weighs_underestimates_by_the_expectile():
     v, target = torch.tensor([0.0, 0.0]), torch.tensor([2.0, -2.0])
     assert expectile_loss(v, target, 0.7).tolist() == pytest.approx([0.7 * 4, 0.3 * 4])
@@ -85,6 +102,7 @@ def test_ipl_fit_killed_after_a_saved_state_resumes_to_the_uninterrupted_result(
     state = tmp_path / "fit.pt"
     with pytest.raises(Killed):
         fit_ipl(pool, nxt, term, prefs, cfg, seed=4, state_path=state, progress=kill)
+    assert torch.load(state, weights_only=True)["step"] == 20  # it resumes from a saved state, not from scratch
     resumed = fit_ipl(pool, nxt, term, prefs, cfg, seed=4, state_path=state)
     assert not state.exists()
     for (k, a), b in zip(straight.nets.state_dict().items(), resumed.nets.state_dict().values()):
