@@ -51,6 +51,44 @@ def test_the_weights_of_the_served_checkpoint_download_for_its_user_only(served)
     assert client.get("/checkpoints/999999/weights", headers=auth(ta)).status_code == 404
 
 
+def test_the_onnx_export_acts_as_act_does_for_its_user_only(served, tmp_path):
+    """GET /checkpoints/{id}/onnx: onnxruntime on the downloaded model answers what POST /act answers
+    (deterministic) to 1e-5, normaliser included; another user's checkpoint is unknown, a removed file is 410."""
+    import shutil
+
+    import onnxruntime as ort
+
+    client, (a, ta) = served.client, served.users[0]
+    ck = client.get(f"/users/{a}/policy", headers=auth(ta)).json()["checkpoint_id"]
+    r = client.get(f"/checkpoints/{ck}/onnx", headers=auth(ta))
+    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    assert r.headers["etag"] == f'"{ck}"' and f"checkpoint-{ck}.onnx" in r.headers["content-disposition"]
+    session = ort.InferenceSession(r.content, providers=["CPUExecutionProvider"])
+    obs = (np.random.default_rng(0).standard_normal((32, 17)) * 3).round(4)
+    local = session.run(None, {"observation": obs})[0]
+    remote = client.post(f"/users/{a}/act", json={"observations": obs.tolist()}, headers=auth(ta)).json()["actions"]
+    np.testing.assert_allclose(local, np.array(remote), atol=1e-5)
+    assert np.abs(local).max() <= 1.0
+    wake = client.get(f"/traversals/{served.traversal_id}", headers=auth(ADMIN)).json()["wake"]
+    others = [n["checkpoint_id"] for n in wake if n["checkpoint_id"] != ck]
+    assert client.get(f"/checkpoints/{others[0]}/onnx", headers=auth(ta)).status_code == 404
+    assert client.get(f"/checkpoints/{ck}/onnx").status_code == 401
+    assert client.get("/checkpoints/999999/onnx", headers=auth(ADMIN)).status_code == 404
+    # the admin reads any; a checkpoint whose file was removed by hand answers 410 and nothing else breaks
+    from sqlmodel import Session
+
+    from app.models import Checkpoint
+
+    with Session(client.app.state.engine) as db:
+        file = db.get(Checkpoint, others[0]).path
+    shutil.move(file, tmp_path / "moved")
+    try:
+        assert client.get(f"/checkpoints/{others[0]}/onnx", headers=auth(ADMIN)).status_code == 410
+    finally:
+        shutil.move(tmp_path / "moved", file)
+    assert client.get(f"/checkpoints/{others[0]}/onnx", headers=auth(ADMIN)).status_code == 200
+
+
 def test_act_answers_one_observation_or_a_batch_deterministic_by_default(served):
     client, (uid, tok) = served.client, served.users[0]
     obs = np.zeros(17).tolist()

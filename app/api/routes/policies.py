@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi import APIRouter, HTTPException, Request, status
+from fastapi.responses import FileResponse, JSONResponse, Response
 from sqlmodel import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -44,14 +44,53 @@ def get_policy(user_id: DbId, session: SessionDep, caller: CallerDep) -> PolicyP
 )
 def get_weights(checkpoint_id: DbId, session: SessionDep, caller: CallerDep) -> FileResponse:
     """A checkpoint's weights: the admin any, a user only the one it is served."""
+    ck = _readable_checkpoint(session, caller, checkpoint_id)
+    return FileResponse(ck.path, media_type="application/octet-stream", filename=f"checkpoint-{ck.id}.safetensors")
+
+
+@router.get(
+    "/checkpoints/{checkpoint_id}/onnx",
+    response_class=Response,
+    responses={
+        200: {
+            "description": "The checkpoint's deterministic policy as an ONNX model (curripo_core.onnx_export): input "
+            "`observation` (batch, obs_dim) float64, output `action` (batch, act_dim) float32, the observation "
+            "normaliser folded in; onnxruntime's actions equal /act's with deterministic=true",
+            "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        },
+        **refusals(401, 404, 410),
+    },
+)
+def get_onnx(checkpoint_id: DbId, session: SessionDep, caller: CallerDep) -> Response:
+    """A checkpoint's policy as ONNX, for a robot that runs it without a round trip per action: the admin any, a
+    user only the one it is served. Built from the stored weights on each call (a few milliseconds, in a worker
+    thread: this route is sync)."""
+    from curripo_core.onnx_export import policy_onnx
+    from curripo_core.policy import load_checkpoint
+
+    ck = _readable_checkpoint(session, caller, checkpoint_id)
+    try:
+        pol, _ = load_checkpoint(ck.path)
+    except FileNotFoundError:
+        raise HTTPException(status.HTTP_410_GONE, f"checkpoint {checkpoint_id}'s stored file is gone") from None
+    return Response(
+        policy_onnx(pol, name=f"curripo-checkpoint-{ck.id}"),
+        media_type="application/octet-stream",
+        headers={"Content-Disposition": f'attachment; filename="checkpoint-{ck.id}.onnx"', "ETag": f'"{ck.id}"'},
+    )
+
+
+def _readable_checkpoint(session: Session, caller, checkpoint_id: int) -> Checkpoint:
+    """The checkpoint, if the caller may read it (the admin any, a user only the one it is served); 404 otherwise,
+    the same answer as for an unknown id."""
     ck = session.get(Checkpoint, checkpoint_id)
     if ck is not None and not caller.admin:
         asg = session.get(Assignment, caller.user_id)
         if asg is None or asg.checkpoint_id != checkpoint_id:
-            ck = None  # not assigned to this user: the same answer as an unknown id
+            ck = None
     if ck is None:
         raise not_found("checkpoint", checkpoint_id)
-    return FileResponse(ck.path, media_type="application/octet-stream", filename=f"checkpoint-{ck.id}.safetensors")
+    return ck
 
 
 def _read_assignment(state, user_id: int) -> tuple[int, str, int]:
