@@ -60,7 +60,12 @@ def test_the_installed_wheel_serves_from_outside_the_repository(installed, tmp_p
     env = {k: v for k, v in os.environ.items() if not k.startswith("CURRIPO_")}
     env.update(PYTHONPATH=str(installed), CURRIPO_DATA_DIR=str(tmp_path / "data"), OMP_NUM_THREADS="1")
     where = subprocess.run(
-        [sys.executable, "-c", "import app, curripo_core; print(app.__file__); print(curripo_core.__file__)"],
+        [
+            sys.executable,
+            "-c",
+            "import app, curripo_core, curripo_client; print(app.__file__); print(curripo_core.__file__); "
+            "print(curripo_client.__file__); import onnxruntime",
+        ],
         cwd=tmp_path,
         env=env,
         capture_output=True,
