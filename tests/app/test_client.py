@@ -27,6 +27,7 @@ def live(settings):
         yield SimpleNamespace(c=c, url=f"http://127.0.0.1:{port}", users=users)
 
 
+@pytest.mark.pg_slow  # a live service with a training and two traversals: PostgreSQL in the slow tier
 @pytest.mark.parametrize("backend", ["onnx", "numpy"])
 def test_the_local_policy_acts_as_act_does_and_follows_a_new_assignment(live, backend):
     (uid, tok) = live.users[0]
@@ -47,6 +48,7 @@ def test_the_local_policy_acts_as_act_does_and_follows_a_new_assignment(live, ba
     np.testing.assert_allclose(pol.act(obs), np.array(remote["actions"]), atol=1e-5)
 
 
+@pytest.mark.pg_slow
 def test_the_client_says_what_the_service_refused_and_checks_its_inputs(live):
     (uid, tok), (other, _) = live.users
     with pytest.raises(ServiceError) as e:
@@ -63,6 +65,7 @@ def test_the_client_says_what_the_service_refused_and_checks_its_inputs(live):
         Client(live.url, tok, uid).policy(backend="tflite")  # type: ignore[arg-type]
 
 
+@pytest.mark.pg_slow
 def test_the_readmes_gymnasium_rollout_runs_against_a_live_service(live):
     """The README's Python example, as written, against this service (its URL, token and user id from the
     environment variables it reads)."""

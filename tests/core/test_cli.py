@@ -461,6 +461,7 @@ def test_rm_with_the_following_bank_asks_a_traversals_labels_in_rounds_and_resum
     assert unbroken["env_steps"] == 3 * 2 * 2048  # as run: each round's 1,024 steps are one whole 2,048 rollout
 
 
+@pytest.mark.slow  # three small fits of each offline method, timed (~25 s)
 def test_bench_methods_times_every_offline_method_batched_and_alone_against_the_matmul_rate(data_dir):
     out = json.loads(
         run(["bench", "methods", "--users", "2", "--updates", "2", "--profile", "tiny", "--json"], data_dir).stdout
