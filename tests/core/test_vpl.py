@@ -151,3 +151,15 @@ def test_loading_a_file_that_is_not_a_vpl_model_is_refused(tmp_path):
     )
     with pytest.raises(ValueError, match="not a VPL model"):
         load_vpl(tmp_path / "other.safetensors")
+
+
+def test_vpl_samples_its_latent_so_the_posteriors_spread_learns_from_the_labels(pool):
+    """At step 0 the KL's weight is 0, so only a reparameterised sample z = mean + std * eps makes the BCE
+    depend on the log-variance: one step must move its head (with z = mean it would not move)."""
+    from curripo_core.vpl import VPLModel
+
+    cfg = VPLConfig(hidden=16, latent=4, steps=1)
+    fit = fit_vpl(pool, labelled(pool, [0, 1], 40, seed=8), cfg, seed=3)
+    fresh = VPLModel(3, 1, L, cfg, seed=3)
+    assert cfg.kl_at(0) == 0.0
+    assert not torch.equal(fit.model.logvar_head.weight, fresh.logvar_head.weight)
