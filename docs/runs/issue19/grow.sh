@@ -10,7 +10,8 @@
 # Runs after the issue-17 queue (one heavy job at a time). A seed whose JSON exists is skipped (simulate is not
 # resumable: a seed cut off starts over in a fresh data directory).
 cd /work/main
-while pgrep -f "queue_check2.sh|curripo run" > /dev/null; do sleep 20; done
+# (2026-12-18: waits for the issue-17 check queue of this session, queue_check3.sh; nothing else changed)
+while pgrep -f "queue_check3.sh" > /dev/null; do sleep 20; done
 export PYTHONPATH=/work/snap-5791b18 OMP_NUM_THREADS=1
 for s in 0 1 2; do
   OUT=docs/runs/issue19/grow-sim-s$s.json
