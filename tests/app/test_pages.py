@@ -698,7 +698,8 @@ def test_the_next_pairs_scene_loads_before_the_answer_and_an_answer_shows_it_at_
                 arg=node_names(model),
                 timeout=90_000,
             )
-            fetched = [i for i, r in enumerate(seen) if r.endswith(f"/label/scenes/{nxt}.viser")]
+            # (the page asks for its playback speed: /label/scenes/<id>.viser?speed=<s>)
+            fetched = [i for i, r in enumerate(seen) if r.split("?")[0].endswith(f"/label/scenes/{nxt}.viser")]
             assert fetched and not any("/label/api/answer" in r for r in seen[fetched[0] :]), seen[-6:]
             t0 = time.perf_counter()
             page.keyboard.press("ArrowLeft")
