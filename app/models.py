@@ -517,9 +517,10 @@ class TraversalParamsBase(Strict):
         return TraversalConfig(**self.model_dump())
 
 
-SERVICE_HIDDEN_FIELDS = frozenset({"lcb_kappa", "reward_kappa"})
-"""TraversalConfig fields the service does not offer: they read an ensemble of reward models per user, and the
-service's banks hold one model per user (a request naming one is refused, 422, not silently ignored)."""
+SERVICE_HIDDEN_FIELDS = frozenset({"reward_kappa"})
+"""TraversalConfig fields the service does not offer: the stage reward's pessimism (mean - kappa std of the
+members' rewards), never measured to help (issue 17 chose lcb_kappa, the rules' bound, and left the stage reward
+at the members' mean). A request naming one is refused, 422, not silently ignored."""
 
 
 def _traversal_params() -> type[TraversalParamsBase]:

@@ -32,6 +32,10 @@ from curripo_core.pool import build_pool
 PG_ADMIN = os.environ.get("CURRIPO_TEST_PG", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
 ADMIN = "admin-test-token"
 TINY = {"stage_steps": 2048, "budget_steps": 4096, "probe_episodes": 2, "probe_steps": 100, "c_lo": 0.0}
+# (tests that count stages against budgets and read competence from a few labels keep the paper's start and a
+# plain mean: a race costs two PPO rollouts at this size, and five models trained on 8 labels disagree widely;
+# the service's own defaults, race and the lower bound, are tested where a traversal asks for none)
+TINY.update(start_rule="best", lcb_kappa=0.0)
 """A traversal of two tiny stages (seconds)."""
 PROFILE = {"target": [1.0], "eta": [0.5], "bandwidth": 1.0}  # hc-1d: one feature (velocity)
 
