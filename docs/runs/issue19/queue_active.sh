@@ -12,7 +12,7 @@
 # cut off starts over in a fresh data directory; a run whose JSON is in docs/runs/issue19 is skipped.
 SNAP=$(cat /work/main/docs/runs/issue19/SNAP_ACTIVE)
 cd /work/main
-while pgrep -f "queue_check3.sh|issue19/grow.sh" > /dev/null; do sleep 20; done
+while pgrep -f "queue_check3.sh|issue17/queue_rest.sh|issue19/grow.sh" > /dev/null; do sleep 20; done
 export PYTHONPATH=/work/snap-$SNAP OMP_NUM_THREADS=1
 run() {  # run <strategy> <labels> <round> <seed>
   local out=docs/runs/issue19/active-$1-$2-s$4.json d=runs/active/$1-$2-s$4
