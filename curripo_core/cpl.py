@@ -16,7 +16,6 @@ where the uninterrupted fit ends."""
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -29,7 +28,9 @@ import torch
 from torch import nn
 
 from .batched_mlp import BatchedMLP
+from .config import BankConfig
 from .data import Preferences, Segments
+from .fit_files import decided_held_out, pair_accuracy, read_fit, save_state, write_fit
 from .reward_bank import held_out_mask
 
 __all__ = ["CPLConfig", "CPLFit", "cpl_loss", "fit_cpl", "load_cpl", "save_cpl"]
@@ -95,13 +96,6 @@ class CPLFit:
     seconds: float
 
 
-def _save_state(path: Path, phase: str, model: nn.Module, opt: torch.optim.Optimizer, step: int, sec: float) -> None:
-    from .atomic import atomic_path
-
-    with atomic_path(path) as tmp:
-        torch.save({"phase": phase, "model": model.state_dict(), "opt": opt.state_dict(), "step": step, "s": sec}, tmp)
-
-
 def _warmup(cfg: CPLConfig, step: int) -> float:
     """The code's linear_warmup: step / warmup, then 1 (its first update has lr 0)."""
     return min(1.0, step / cfg.warmup)
@@ -114,7 +108,7 @@ def fit_cpl(
     seed: int,
     state_path: str | os.PathLike | None = None,
     progress: Callable[[str, int, int, float], None] | None = None,
-    held_out: float = 0.2,
+    held_out: float = BankConfig.held_out,
 ) -> CPLFit:
     """Behaviour cloning on the pool, then every user's contrastive fine-tuning (all users in one batched
     network). With ``state_path`` the fit saves its state every ``save_every`` updates and resumes from it; the
@@ -131,7 +125,7 @@ def fit_cpl(
     flat = pool.obs.reshape(-1, pool.obs.shape[-1])
     state = Path(state_path) if state_path is not None else None
     saved = torch.load(state, weights_only=True) if state is not None and state.exists() else None
-    before = float(saved["s"]) if saved else 0.0
+    before = float(saved["seconds"]) if saved else 0.0
     bc = _actors(1, pool.obs.shape[-1], pool.act.shape[-1], cfg, seed)
     bc.set_input_stats(flat.mean(0), flat.std(0))
     if saved is None or saved["phase"] == "bc":
@@ -151,7 +145,16 @@ def fit_cpl(
             opt.step()
             if (step + 1) % cfg.save_every == 0:
                 if state is not None and step + 1 < cfg.bc_steps:
-                    _save_state(state, "bc", bc, opt, step + 1, before + time.perf_counter() - t0)
+                    save_state(
+                        state,
+                        {
+                            "phase": "bc",
+                            "model": bc.state_dict(),
+                            "opt": opt.state_dict(),
+                            "step": step + 1,
+                            "seconds": before + time.perf_counter() - t0,
+                        },
+                    )
                 if progress is not None:
                     progress("bc", step + 1, cfg.bc_steps, loss.item())
         actors = bc.copies(n)
@@ -184,21 +187,26 @@ def fit_cpl(
         opt.step()
         if (step + 1) % cfg.save_every == 0:
             if state is not None and step + 1 < cfg.steps:
-                _save_state(state, "ft", actors, opt, step + 1, before + time.perf_counter() - t0)
+                save_state(
+                    state,
+                    {
+                        "phase": "ft",
+                        "model": actors.state_dict(),
+                        "opt": opt.state_dict(),
+                        "step": step + 1,
+                        "seconds": before + time.perf_counter() - t0,
+                    },
+                )
             if progress is not None:
                 progress("fine-tune", step + 1, cfg.steps, total / n)
     actors.eval()
     acc = np.zeros(n)
     with torch.no_grad():
         for u in range(n):
-            h = np.flatnonzero(held[u])
-            yo = np.asarray(prefs.y_oracle[u, h], np.float64)
-            dec = h[np.isfinite(yo) & (yo != 0.5)]
-            if len(dec) == 0:
-                continue
-            lp0, lp1 = _pair_lp(actors.copies(1, u), obs, act, idx0[u, dec][None], idx1[u, dec][None])
-            s = (lp1[0].sum(-1) - lp0[0].sum(-1)).numpy()
-            acc[u] = float(np.mean(((s > 0) == (prefs.y_oracle[u, dec] > 0.5)) & (s != 0)))  # a tie is wrong
+            dec = decided_held_out(prefs, held, u)
+            if len(dec):
+                lp0, lp1 = _pair_lp(actors.copies(1, u), obs, act, idx0[u, dec][None], idx1[u, dec][None])
+                acc[u] = pair_accuracy((lp1[0].sum(-1) - lp0[0].sum(-1)).numpy(), prefs.y_oracle[u, dec])
     if state is not None:
         state.unlink(missing_ok=True)
     return CPLFit(actors, acc, before + time.perf_counter() - t0)
@@ -219,29 +227,16 @@ def _pair_lp(
 
 def save_cpl(path: str | os.PathLike, fit: CPLFit, cfg: CPLConfig, meta: dict | None = None) -> None:
     """Every user's actor, its accuracy, the config and the fit's time as one safetensors file, atomically."""
-    from safetensors.torch import save_file
-
-    from .atomic import atomic_path
-
-    tensors = {k: v.detach().contiguous() for k, v in fit.actors.state_dict().items()}
-    tensors["accuracy"] = torch.from_numpy(fit.accuracy)
-    md = {"format": "curripo.cpl", "actors": json.dumps(fit.actors.config()), "config": json.dumps(asdict(cfg)),
-          "meta": json.dumps({**(meta or {}), "seconds": fit.seconds})}  # fmt: skip
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=md)
+    write_fit(
+        path, "curripo.cpl", {**fit.actors.state_dict(), "accuracy": torch.from_numpy(fit.accuracy)},
+        actors=fit.actors.config(), config=asdict(cfg), meta={**(meta or {}), "seconds": fit.seconds},
+    )  # fmt: skip
 
 
 def load_cpl(path: str | os.PathLike) -> tuple[CPLFit, CPLConfig, dict]:
     """Read a file :func:`save_cpl` wrote -> (the fit, its config, its meta)."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        md = f.metadata() or {}
-        if md.get("format") != "curripo.cpl":
-            raise ValueError(f"{path} is not a CPL actors file (format {md.get('format')!r})")
-        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iterator)
-    actors = BatchedMLP.from_config(json.loads(md["actors"]))
+    tensors, fields = read_fit(path, "curripo.cpl", "a CPL actors file")
+    actors = BatchedMLP.from_config(fields["actors"])
     acc = tensors.pop("accuracy").numpy()
     actors.load_state_dict(tensors)
-    meta = json.loads(md["meta"])
-    return CPLFit(actors, acc, meta["seconds"]), CPLConfig(**json.loads(md["config"])), meta
+    return CPLFit(actors, acc, fields["meta"]["seconds"]), CPLConfig(**fields["config"]), fields["meta"]

@@ -13,7 +13,6 @@ by (seed, t), so a fit resumed from its saved state ends bit for bit where the u
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -26,7 +25,9 @@ import torch
 from torch import nn
 
 from .batched_mlp import BatchedMLP
+from .config import BankConfig
 from .data import Preferences, Segments
+from .fit_files import decided_held_out, pair_accuracy, read_fit, save_state, write_fit
 from .reward_bank import held_out_mask
 
 __all__ = ["IPLConfig", "IPLFit", "IPLNets", "expectile_loss", "fit_ipl", "load_ipl", "save_ipl"]
@@ -141,7 +142,7 @@ def fit_ipl(
     seed: int,
     state_path: str | os.PathLike | None = None,
     progress: Callable[[int, int, dict], None] | None = None,
-    held_out: float = 0.2,
+    held_out: float = BankConfig.held_out,
 ) -> IPLFit:
     """Train every user's IPL networks on its labelled training pairs (the bank's split) and the pool's
     transitions (``next_obs``, ``terminated``: pool.replay_transitions). ``progress(step, steps, losses)``
@@ -224,21 +225,18 @@ def fit_ipl(
                 pt.lerp_(pq, cfg.tau)
         if (step + 1) % cfg.save_every == 0:
             if state is not None and step + 1 < cfg.steps:
-                _save_state(state, nets, opts, step + 1, before + time.perf_counter() - t0)
+                save_state(state, {"nets": nets.state_dict(), **{k: o.state_dict() for k, o in opts.items()},
+                                   "step": step + 1, "seconds": before + time.perf_counter() - t0})  # fmt: skip
             if progress is not None:
                 losses = {"v": v_loss.item() / n, "q": q_loss.item() / n, "pi": pi_loss.item() / n}
                 progress(step + 1, cfg.steps, losses)
     acc = np.zeros(n)
     with torch.no_grad():
         for u in range(n):
-            h = np.flatnonzero(held[u])
-            yo = np.asarray(prefs.y_oracle[u, h], np.float64)
-            dec = h[np.isfinite(yo) & (yo != 0.5)]
+            dec = decided_held_out(prefs, held, u)
             if len(dec):
-                s = segment_rewards(nets, cfg, obs, act, nobs, disc, u, idx1[u, dec]) - segment_rewards(
-                    nets, cfg, obs, act, nobs, disc, u, idx0[u, dec]
-                )
-                acc[u] = float(np.mean(((s > 0) == (prefs.y_oracle[u, dec] > 0.5)) & (s != 0)))  # a tie is wrong
+                r0, r1 = (segment_rewards(nets, cfg, obs, act, nobs, disc, u, ix[u, dec]) for ix in (idx0, idx1))
+                acc[u] = pair_accuracy(r1 - r0, prefs.y_oracle[u, dec])
     if state is not None:
         state.unlink(missing_ok=True)
     return IPLFit(nets, acc, before + time.perf_counter() - t0)
@@ -263,40 +261,20 @@ def segment_rewards(nets: IPLNets, cfg: IPLConfig, obs, act, nobs, disc, user: i
     return r.reshape(k, length).sum(-1).numpy()
 
 
-def _save_state(path: Path, nets: IPLNets, opts: dict, step: int, seconds: float) -> None:
-    from .atomic import atomic_path
-
-    with atomic_path(path) as tmp:
-        torch.save({"nets": nets.state_dict(), **{k: o.state_dict() for k, o in opts.items()}, "step": step,
-                    "seconds": seconds}, tmp)  # fmt: skip
-
-
 def save_ipl(path: str | os.PathLike, fit: IPLFit, cfg: IPLConfig, meta: dict | None = None) -> None:
     """Every user's networks (the served actor among them), its accuracy and the config, atomically."""
-    from safetensors.torch import save_file
-
-    from .atomic import atomic_path
-
-    tensors = {k: v.detach().contiguous() for k, v in fit.nets.state_dict().items()}
-    tensors["accuracy"] = torch.from_numpy(fit.accuracy)
-    shape = {"n": fit.nets.n, "obs_dim": fit.nets.obs_dim, "act_dim": fit.nets.act_dim}
-    md = {"format": "curripo.ipl", "shape": json.dumps(shape), "config": json.dumps(asdict(cfg)),
-          "meta": json.dumps({**(meta or {}), "seconds": fit.seconds})}  # fmt: skip
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=md)
+    write_fit(
+        path, "curripo.ipl", {**fit.nets.state_dict(), "accuracy": torch.from_numpy(fit.accuracy)},
+        shape={"n": fit.nets.n, "obs_dim": fit.nets.obs_dim, "act_dim": fit.nets.act_dim}, config=asdict(cfg),
+        meta={**(meta or {}), "seconds": fit.seconds},
+    )  # fmt: skip
 
 
 def load_ipl(path: str | os.PathLike) -> tuple[IPLFit, IPLConfig, dict]:
     """Read a file :func:`save_ipl` wrote -> (the fit, its config, its meta)."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        md = f.metadata() or {}
-        if md.get("format") != "curripo.ipl":
-            raise ValueError(f"{path} is not an IPL networks file (format {md.get('format')!r})")
-        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iterator)
-    shape, cfg, meta = json.loads(md["shape"]), IPLConfig(**json.loads(md["config"])), json.loads(md["meta"])
+    tensors, fields = read_fit(path, "curripo.ipl", "an IPL networks file")
+    shape, cfg = fields["shape"], IPLConfig(**fields["config"])
     nets = IPLNets(shape["n"], shape["obs_dim"], shape["act_dim"], cfg)
     acc = tensors.pop("accuracy").numpy()
     nets.load_state_dict(tensors)
-    return IPLFit(nets, acc, meta["seconds"]), cfg, meta
+    return IPLFit(nets, acc, fields["meta"]["seconds"]), cfg, fields["meta"]

@@ -13,7 +13,6 @@ Every random draw of step t comes from a generator seeded by (seed, t), so a fit
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -25,7 +24,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from .config import BankConfig
 from .data import Preferences, Segments
+from .fit_files import decided_held_out, pair_accuracy, read_fit, save_state, write_fit
 from .reward_bank import SIGMA_FLOOR, held_out_mask, pool_input_stats
 
 __all__ = ["VPLConfig", "VPLFit", "VPLModel", "fit_vpl", "infer_latents", "latent_reward", "load_vpl", "save_vpl"]
@@ -49,7 +50,7 @@ class VPLConfig:
     kl_weight: float = 1.0
     """the KL term's weight at the top of each annealing cycle."""
     kl_cycles: int = 4
-    held_out: float = 0.2
+    held_out: float = BankConfig.held_out
     """the share of each user's pairs held out: the bank's (BankConfig.held_out; the methods pass the run's),
     the same pairs by reward_bank.held_out_mask."""
     save_every: int = 500
@@ -192,13 +193,6 @@ def infer_latents(
     return mean.mean(0).numpy().astype(np.float64)
 
 
-def _save_state(path: Path, model: VPLModel, opt: torch.optim.Optimizer, step: int, seconds: float) -> None:
-    from .atomic import atomic_path
-
-    with atomic_path(path) as tmp:
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "seconds": seconds}, tmp)
-
-
 def fit_vpl(
     pool: Segments,
     prefs: Preferences,
@@ -255,7 +249,8 @@ def fit_vpl(
         opt.step()
         loss_v = loss.item()
         if state is not None and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
-            _save_state(state, model, opt, step + 1, before + time.perf_counter() - t0)
+            save_state(state, {"model": model.state_dict(), "opt": opt.state_dict(), "step": step + 1,
+                               "seconds": before + time.perf_counter() - t0})  # fmt: skip
         if progress is not None and ((step + 1) % cfg.save_every == 0 or step + 1 == cfg.steps):
             progress(step + 1, cfg.steps, loss_v)
     model.eval()
@@ -264,14 +259,11 @@ def fit_vpl(
     accuracy = np.zeros(n)
     with torch.no_grad():
         for u in range(n):
-            h = np.flatnonzero(held[u])
-            yo = np.asarray(prefs.y_oracle[u, h], np.float64)
-            dec = np.isfinite(yo) & (yo != 0.5)
-            if not dec.any():
-                continue
-            zu = torch.from_numpy(latents[u].astype(np.float32))[None]
-            lg = model.pair_logits(pool_x[idx0[u, h]][None], pool_x[idx1[u, h]][None], zu)[0].numpy()
-            accuracy[u] = float(np.mean(((lg > 0) == (yo > 0.5))[dec] & (lg != 0)[dec]))
+            dec = decided_held_out(prefs, held, u)
+            if len(dec):
+                zu = torch.from_numpy(latents[u].astype(np.float32))[None]
+                lg = model.pair_logits(pool_x[idx0[u, dec]][None], pool_x[idx1[u, dec]][None], zu)[0].numpy()
+                accuracy[u] = pair_accuracy(lg, prefs.y_oracle[u, dec])
     mu, sigma = pool_reward_stats(model, pool_x, latents)
     if state is not None:
         state.unlink(missing_ok=True)
@@ -308,34 +300,17 @@ def latent_reward(model: VPLModel, z: np.ndarray, mu: float, sigma: float):
 def save_vpl(path: str | os.PathLike, fit: VPLFit, meta: dict | None = None) -> None:
     """The fitted model, every user's z_u and pool statistics and its accuracy as one safetensors file,
     written atomically."""
-    from safetensors.torch import save_file
-
-    from .atomic import atomic_path
-
-    tensors = {k: v.detach().contiguous() for k, v in fit.model.state_dict().items()}
-    tensors["latents"] = torch.from_numpy(np.ascontiguousarray(fit.latents))
-    tensors["mu"], tensors["sigma"] = torch.from_numpy(fit.mu), torch.from_numpy(fit.sigma)
-    tensors["accuracy"] = torch.from_numpy(fit.accuracy)
-    md = {
-        "format": "curripo.vpl",
-        "config": json.dumps(fit.model.config()),
-        "meta": json.dumps({**(meta or {}), "seconds": fit.seconds, "steps": fit.steps}),
-    }
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=md)
+    extra = {k: torch.from_numpy(np.ascontiguousarray(getattr(fit, k))) for k in ("latents", "mu", "sigma", "accuracy")}
+    write_fit(
+        path, "curripo.vpl", {**fit.model.state_dict(), **extra}, config=fit.model.config(),
+        meta={**(meta or {}), "seconds": fit.seconds, "steps": fit.steps},
+    )  # fmt: skip
 
 
 def load_vpl(path: str | os.PathLike) -> tuple[VPLFit, dict]:
     """Read a file :func:`save_vpl` wrote -> (the fit, its meta)."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        md = f.metadata() or {}
-        if md.get("format") != "curripo.vpl":
-            raise ValueError(f"{path} is not a VPL model file (format {md.get('format')!r})")
-        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iterator)
-    c = json.loads(md["config"])
-    meta = json.loads(md["meta"])
+    tensors, fields = read_fit(path, "curripo.vpl", "a VPL model file")
+    c, meta = fields["config"], fields["meta"]
     model = VPLModel(c["obs_dim"], c["act_dim"], c["length"], VPLConfig(**c["vpl"]), c["seed"])
     extra = {k: tensors.pop(k).numpy() for k in ("latents", "mu", "sigma", "accuracy")}
     model.load_state_dict(tensors)

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..config import EvalConfig, PPOConfig
+from ..config import BankConfig, EvalConfig, PPOConfig
 from ..data import Preferences, Segments
 from ..users import Population
 
@@ -57,7 +57,7 @@ class Setting:
     prefs: Preferences | None = None
     """every user's labelled pool pairs, the ones the bank was fitted on (for a method that learns from the
     labels itself: VPL)."""
-    held_out: float = 0.2
+    held_out: float = BankConfig.held_out
     """the share of each user's pairs the bank held out (BankConfig.held_out): a method that learns from the
     labels itself holds out the same pairs (reward_bank.held_out_mask, the run's seed), so every method
     trains on the same labels."""
