@@ -243,15 +243,14 @@ def bench_batched_ppo(
     cfg: PPOConfig | None = None,
     physics_seconds: float = 3.0,
 ) -> dict:
-    """`curripo bench ppo --users K`: K PPO runs trained one after another against the same K runs in one
-    ``BatchedPPO``, in this process, same config, seeds and reward functions (target speeds spread over
+    """`curripo bench ppo --users K`: K PPO runs trained one after another (batches of one) against the same
+    K runs in one ``PPO`` of K runs, in this process, same config, seeds and reward functions (target speeds spread over
     0.5..1.5 x ``target``), ``steps`` env steps per run. Reports env-steps/s of both (wall clock, and per
     CPU-second, which a busy machine disturbs less), their ratio, whether the K policies came out
     bit-identical (they should), and the one-core physics limit on the same cores: a VecEnv of n_envs
     envs stepped with random actions on one thread, measured before and after the two. JSON-ready."""
     import os
 
-    from .batched_ppo import BatchedPPO
     from .ppo import PPO
     from .vecenv import VecEnv
 
@@ -277,10 +276,10 @@ def bench_batched_ppo(
         return out, time.perf_counter() - t0, time.process_time() - c0
 
     def sequential() -> list:
-        return [PPO(task, target_speed_reward(t, alive), cfg, s).learn(steps) for t, s in zip(targets, seeds)]
+        return [PPO(task, [target_speed_reward(t, alive)], cfg, [s]).learn(steps)[0] for t, s in zip(targets, seeds)]
 
     def batched() -> list:
-        return BatchedPPO(task, [target_speed_reward(t, alive) for t in targets], cfg, seeds).learn(steps)
+        return PPO(task, [target_speed_reward(t, alive) for t in targets], cfg, seeds).learn(steps)
 
     phys_before = physics_limit()
     seq, seq_wall, seq_cpu = timed(sequential)

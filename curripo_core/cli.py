@@ -208,7 +208,7 @@ def bench_ppo_cmd(
     seeds: int = typer.Option(3, help="training seeds per peer"),
     no_sb3: bool = typer.Option(False, help="skip the SB3 peer"),
     users: int = typer.Option(
-        0, help="instead: K runs batched in one loop (BatchedPPO) against K sequential PPO runs, --steps each"
+        0, help="instead: K runs batched in one PPO loop against K sequential runs (batches of one), --steps each"
     ),
     as_json: bool = JsonOpt,
 ):

@@ -244,22 +244,21 @@ def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
     """Train pool policy i alone (from ``init`` if given: the chained build); its segments and final policy."""
     task_name, cfg_dict, i, init = args
     task, cfg = get_task(task_name), _pool_config(cfg_dict)
-    ppo = PPO(task, _pool_reward(task, cfg, i), cfg.ppo, seed=cfg.seed + i, init=init)
+    ppo = PPO(task, [_pool_reward(task, cfg, i)], cfg.ppo, seeds=[cfg.seed + i], inits=[init])
+    policy = ppo.policies[0]
     segs = []
     for k in range(cfg.n_checkpoints):
         ppo.learn(max(1, cfg.steps_per_policy // cfg.n_checkpoints))
-        segs += _checkpoint_segments(task, cfg, ppo.policy, i, k)
-    return segs, ppo.policy
+        segs += _checkpoint_segments(task, cfg, policy, i, k)
+    return segs, policy.copy()
 
 
 def _train_pool_group(args: tuple) -> dict[int, list[Segments]]:
-    """Train pool policies ``indices`` together in one BatchedPPO loop (policy i is bit for bit the one
+    """Train pool policies ``indices`` together in one PPO loop (policy i is bit for bit the one
     ``_train_pool_policy`` trains alone: tests/core/test_pool.py) and return each one's segments."""
-    from .batched_ppo import BatchedPPO
-
     task_name, cfg_dict, indices = args
     task, cfg = get_task(task_name), _pool_config(cfg_dict)
-    b = BatchedPPO(task, [_pool_reward(task, cfg, i) for i in indices], cfg.ppo, seeds=[cfg.seed + i for i in indices])
+    b = PPO(task, [_pool_reward(task, cfg, i) for i in indices], cfg.ppo, seeds=[cfg.seed + i for i in indices])
     out: dict[int, list[Segments]] = {i: [] for i in indices}
     for k in range(cfg.n_checkpoints):
         b.learn(max(1, cfg.steps_per_policy // cfg.n_checkpoints))
@@ -585,7 +584,7 @@ def _train_policies(task: Task, cfg: PoolConfig, workers: int | None, progress: 
             parts.extend(segs)
             report(i + 1)
         return concat(parts)
-    # batches of policies, two per worker (finer progress), each trained in one BatchedPPO loop
+    # batches of policies, two per worker (finer progress), each trained in one PPO loop
     workers = workers or min(2, os.cpu_count() or 1)
     size = -(-len(specs) // (2 * workers))
     jobs = [(task.name, to_dict(cfg), list(range(lo, min(len(specs), lo + size)))) for lo in range(0, len(specs), size)]

@@ -15,7 +15,7 @@ reward) over
 
 Every cell's result is G of the stage's policy for its target user (ground truth, the run's
 ``EvalConfig``), next to G of the same variant's stage from pi_0 ("from scratch"). The cells of a
-round train together, one BatchedPPO loop per variant (bit for bit the separate stages),
+round train together, one PPO loop per variant (bit for bit the separate stages),
 checkpointed every few rollouts; each cell is written when its batch ends
 (``cells/<start>-u<user>-<variant>.json`` and its policy), and a batch records its cells when it
 begins, so a run killed anywhere resumes where it stopped. ``transfer_figure`` draws one heatmap
@@ -135,8 +135,9 @@ def run_transfer(
     log: Callable[[str], None] | None = None,
 ) -> dict:
     """Run (or resume) the grid into ``out`` and return (and write ``out/transfer.json``) the result."""
-    from .batched_ppo import batch_members, train_batched
     from .policy import make_pi0
+    from .ppo import batch_members, train
+    from .traversal import TraversalConfig, stage_ppo_config
 
     log = log or (lambda m: print(m, flush=True))
     out = Path(out)
@@ -179,7 +180,7 @@ def run_transfer(
         return res
 
     def run_cells(specs: list[tuple[str, int, str, int]], tag: str) -> None:
-        """Train the pending cells, one BatchedPPO loop per variant (one PPO config each; run k is bit
+        """Train the pending cells, one PPO loop per variant (one PPO config each; run k is bit
         for bit the separate PPO run of its seed), then measure and write each; done cells are loaded."""
         for start_name, user, variant, _ in specs:
             got = load_cell(f"{start_name}-u{user}-{variant}")
@@ -200,11 +201,11 @@ def run_transfer(
             ]
             refs: list[ActorCritic | None] = [None if variant == "beta0" else starts[s_] for s_, _, _, _ in todo]
             t0 = time.perf_counter()
-            results = train_batched(
+            results = train(
                 task,
                 [user_reward(bank, stats, u_) for _, u_, _, _ in todo],
                 cfg.stage_steps,
-                replace(ppo_cfg, kl_beta=beta),
+                stage_ppo_config(ppo_cfg, TraversalConfig(beta=beta)),  # the traversal's own stage
                 seeds=[cfg.seed * 100_000 + i_ for _, _, _, i_ in todo],
                 inits=inits,
                 refs=refs,

@@ -51,18 +51,19 @@ elif variant.startswith("v"):
         kw.update(init_log_std=-2.0, gamma=0.98, gae_lambda=0.92, clip_range=0.1, learning_rate=1e-4, n_epochs=20)
     if variant == "v_zoo2":
         kw.update(init_log_std=-2.0, gamma=0.98, gae_lambda=0.92)
-ppo = PPO(task, rf, PPOConfig(**kw), seed=1)
+ppo = PPO(task, [rf], PPOConfig(**kw), seeds=[1])
+policy = ppo.policies[0]
 t0 = time.time()
 for _ in range(steps // 200_000):
     ppo.learn(200_000)
-    s = collect_segments(task, ppo.policy, 8000, seed=5, n_envs=8)
+    s = collect_segments(task, policy, 8000, seed=5, n_envs=8)
     v = s.features[:, :, 0].mean(1)
     e = s.features[:, :, 1].mean(1) if s.features.shape[-1] > 1 else None
     print(
         variant,
         ppo.steps,
-        f"t={time.time() - t0:.0f}s roll_v={ppo.logs[-1]['mean_velocity']:.2f} seg_v med={np.median(v):.2f} "
-        f"max={v.max():.2f} std={np.exp(ppo.policy.log_std).mean():.2f} "
+        f"t={time.time() - t0:.0f}s roll_v={ppo.logs[0][-1]['mean_velocity']:.2f} seg_v med={np.median(v):.2f} "
+        f"max={v.max():.2f} std={np.exp(policy.log_std).mean():.2f} "
         f"energy med={np.median(e) if e is not None else float('nan'):.2f}",
         flush=True,
     )

@@ -52,13 +52,13 @@ def per_user_ppo(
     real_steps: bool = False,
 ) -> dict:  # fmt: skip
     """One PPO run per user from ``pi0`` on ``reward_of(u)`` (RM's, or another method's reward model),
-    ``prof.rm_steps`` each, trained ``prof.rm_batch`` users at a time in one batched loop (BatchedPPO: run k
+    ``prof.rm_steps`` each, trained ``prof.rm_batch`` users at a time in one batched loop (ppo.train: run k
     is bit for bit the separate PPO run of its seed, so batching changes the speed, never the result). A
     batch checkpoints every few rollouts and each user's policy is saved when its batch ends, so a killed run
     resumes mid-batch. Then each user's own policy is measured, and the "served from own pool" variant
     (Tables 3/4): Eq. serve over the method's own policies under the bank ``s.bank`` (the same ruler for
     every method). ``real_steps``: count env steps as the checkpoints record them (runs in rounds)."""
-    from ..batched_ppo import batch_members, train_batched
+    from ..ppo import batch_members, train
 
     task, pop, seed, prof, work = s.task, s.pop, s.seed, s.prof, s.work
     paths = [work / f"user_{u:03d}.safetensors" for u in range(pop.n_users)]
@@ -69,7 +69,7 @@ def per_user_ppo(
         t1 = time.perf_counter()
         state_dir = work / f"batch_{lo:03d}"
         batch = batch_members(state_dir / "users.json", batch)
-        results = train_batched(
+        results = train(
             task,
             [reward_of(u) for u in batch],
             prof.rm_steps,
@@ -141,7 +141,7 @@ def _train_following(
     budget_steps // stage_steps stages asks for, and the bank is refitted (following.FollowingRuler.ask).
     Each round's policies, probes, bank and labels are saved, so a killed run resumes at its last round.
     Writes user_UUU.safetensors (the last round's policies) and returns the ruler."""
-    from ..batched_ppo import train_batched
+    from ..ppo import train
     from ..traversal import probe_rollout
 
     fcfg, pool_seg, prefs, feedback, bank_cfg = follows
@@ -167,7 +167,7 @@ def _train_following(
     policies = [load_checkpoint(p)[0] for p in round_paths(last)] if last is not None else [pi0] * n
     for r in range(0 if last is None else last + 1, rounds):
         t1 = time.perf_counter()
-        results = train_batched(
+        results = train(
             task,
             [user_reward(ruler.bank, ruler.stats, u, members) for u in range(n)],
             steps,

@@ -233,7 +233,7 @@ def test_a_shipped_pool_is_found_checked_and_refused_when_damaged(task, tmp_path
 
 
 def test_policies_trained_together_are_bit_for_bit_the_policies_trained_alone():
-    """The builder trains its policies in BatchedPPO batches; the shipped pools were built one policy at
+    """The builder trains its policies in PPO batches; the shipped pools were built one policy at
     a time: each policy's segments must be the same either way (so pool keys stay valid)."""
     from curripo_core.config import to_dict
     from curripo_core.pool import _train_pool_group, _train_pool_policy

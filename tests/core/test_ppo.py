@@ -1,4 +1,5 @@
-"""PPO: GAE by hand, gradients against torch autograd, KL, determinism, checkpoints, learning."""
+"""PPO: GAE by hand, gradients against torch autograd, KL, determinism, checkpoints, learning (one run, a
+batch of one; batches of several: test_ppo_batches.py)."""
 
 import math
 
@@ -8,7 +9,7 @@ import torch
 
 from curripo_core.config import PPOConfig
 from curripo_core.policy import ActorCritic, ServedPolicy, gaussian_kl, load_checkpoint, save_checkpoint
-from curripo_core.ppo import PPO, compute_gae, target_speed_reward, train_ppo
+from curripo_core.ppo import PPO, _Work, compute_gae, target_speed_reward, train_ppo
 from curripo_core.tasks import get_task
 
 HC = get_task("hc-1d")
@@ -67,12 +68,14 @@ def _torch_loss(pol: ActorCritic, cfg: PPOConfig, x, a, old_logp, adv, ret, mu_r
 @pytest.mark.parametrize("kl_mode", ["logratio", "loss"])
 def test_analytic_gradient_equals_autograd(kl_mode):
     cfg = PPOConfig(kl_beta=0.3, kl_mode=kl_mode, ent_coef=0.01, minibatch_size=32)
-    ppo = PPO(HC, target_speed_reward(1.0), cfg, seed=3)
-    pol = ppo.policy
+    ppo = PPO(HC, [target_speed_reward(1.0)], cfg, seeds=[3])
+    pol, pref = ppo.policies[0], ppo.refs[0]
+    assert pref is not None
     rng = np.random.default_rng(0)
     pol.p["log_std"][:] = rng.normal(-0.3, 0.2, size=pol.act_dim)
     pol.p["actor.w3"][:] = rng.normal(0, 0.3, size=pol.p["actor.w3"].shape)
-    ppo.ref.p["log_std"][:] = -0.5
+    pref.p["log_std"][:] = -0.5
+    ppo.ref_inv_var = np.exp(-2 * pref.log_std)[None]  # as __init__ stacks it
     m = 32
     x = rng.standard_normal((m, pol.obs_dim)).astype(np.float32)
     a = rng.standard_normal((m, pol.act_dim)).astype(np.float32)
@@ -80,10 +83,11 @@ def test_analytic_gradient_equals_autograd(kl_mode):
     adv = rng.standard_normal(m).astype(np.float32)
     ret = rng.standard_normal(m).astype(np.float32)
     mu_ref = rng.standard_normal((m, pol.act_dim)).astype(np.float32)
-    ppo._grad(x, a, old_logp, adv, ret, mu_ref)
-    ref = _torch_loss(pol, cfg, x, a, old_logp, adv, ret, mu_ref, ppo.ref.log_std)
+    w = _Work(ppo, np.arange(1))
+    ppo._grad(w, x[None], a[None], old_logp[None], adv[None], ret[None], mu_ref[None])
+    ref = _torch_loss(pol, cfg, x, a, old_logp, adv, ret, mu_ref, pref.log_std)
     for k, gk in ref.items():
-        np.testing.assert_allclose(ppo.g[k], gk, rtol=2e-3, atol=2e-5, err_msg=k)
+        np.testing.assert_allclose(w.G[k][0], gk, rtol=2e-3, atol=2e-5, err_msg=k)
 
 
 def test_kl_is_zero_at_the_reference_and_positive_elsewhere():
@@ -93,15 +97,18 @@ def test_kl_is_zero_at_the_reference_and_positive_elsewhere():
     assert np.abs(gaussian_kl(mu, pol.log_std, mu, pol.log_std)).max() < 1e-6
     assert gaussian_kl(mu + 0.1, pol.log_std, mu, pol.log_std).min() > 0
     # a stage starts at its reference: identical policies before any step
-    ppo = PPO(HC, target_speed_reward(1.0), PPOConfig(kl_beta=0.5, n_steps=16), seed=1)
+    ppo = PPO(HC, [target_speed_reward(1.0)], PPOConfig(kl_beta=0.5, n_steps=16), seeds=[1])
+    pol, pref = ppo.policies[0], ppo.refs[0]
+    assert pref is not None
     obs = ppo.obs
-    mu_p = ppo.policy.actor(ppo.policy.normalize(obs)).mu
-    mu_r = ppo.ref.actor(ppo.ref.normalize(obs)).mu
-    assert np.abs(gaussian_kl(mu_p, ppo.policy.log_std, mu_r, ppo.ref.log_std)).max() < 1e-7
+    mu_p = pol.actor(pol.normalize(obs)).mu
+    mu_r = pref.actor(pref.normalize(obs)).mu
+    assert np.abs(gaussian_kl(mu_p, pol.log_std, mu_r, pref.log_std)).max() < 1e-7
     # during the first rollout only the running obs normaliser moves pi away from pi_ref (frozen)
-    ro = ppo.collect_rollouts()
-    log = ppo.compute_rewards(ro)
+    bro = ppo.collect_rollouts()
+    log = ppo.compute_rewards(bro)[0]
     assert 0 <= log["kl_ref"] < 1e-3
+    ro = bro.runs[0]
     np.testing.assert_allclose(ro.rewards, ro.extrinsic, atol=0.05)
 
 
@@ -160,7 +167,7 @@ def test_served_policy_acts_as_the_policy():
 
 def test_warm_start_rejects_wrong_env():
     with pytest.raises(ValueError, match="warm-start"):
-        PPO(get_task("h-1d"), target_speed_reward(1.0), PPOConfig(), init=ActorCritic(17, 6))
+        PPO(get_task("h-1d"), [target_speed_reward(1.0)], PPOConfig(), inits=[ActorCritic(17, 6)])
 
 
 def test_large_beta_keeps_a_stage_near_its_reference_and_zero_beta_does_not():
@@ -170,9 +177,10 @@ def test_large_beta_keeps_a_stage_near_its_reference_and_zero_beta_does_not():
     kl = {}
     for beta in (0.0, 2.0):
         stage_cfg = PPOConfig(n_steps=128, kl_beta=beta)
-        ppo = PPO(HC, target_speed_reward(4.0), stage_cfg, seed=1, init=start, ref=start)
-        ppo.learn(10 * stage_cfg.batch_size)
-        kl[beta] = np.mean([log["kl_ref"] for log in ppo.logs[-3:]])
+        res = train_ppo(
+            HC, target_speed_reward(4.0), 10 * stage_cfg.batch_size, stage_cfg, seed=1, init=start, ref=start
+        )
+        kl[beta] = np.mean([log["kl_ref"] for log in res.logs[-3:]])
     assert kl[2.0] < 0.5 * kl[0.0], kl
 
 
@@ -188,7 +196,7 @@ def test_short_ppo_run_raises_mean_velocity():
 
 
 def test_rnd_bonus_shrinks_on_states_the_predictor_has_seen():
-    from curripo_core.ppo import RND
+    from curripo_core.rnd import RND
 
     rnd = RND(obs_dim=5, hidden=64, features=16, lr=1e-3, seed=0)
     rng = np.random.default_rng(0)
@@ -205,9 +213,9 @@ def test_rnd_bonus_shrinks_on_states_the_predictor_has_seen():
 
 def test_ppo_with_rnd_adds_a_logged_bonus():
     cfg = PPOConfig(n_steps=32, rnd_coef=1.0)
-    ppo = PPO(HC, target_speed_reward(1.0), cfg, seed=0)
+    ppo = PPO(HC, [target_speed_reward(1.0)], cfg, seeds=[0])
     ppo.learn(2 * cfg.batch_size)
-    assert all(log["rnd_bonus"] > 0 for log in ppo.logs)
-    ro = ppo.collect_rollouts()
-    ppo.compute_rewards(ro)
-    assert not np.allclose(ro.rewards, ro.extrinsic)
+    assert all(log["rnd_bonus"] > 0 for log in ppo.logs[0])
+    bro = ppo.collect_rollouts()
+    ppo.compute_rewards(bro)
+    assert not np.allclose(bro.runs[0].rewards, bro.runs[0].extrinsic)

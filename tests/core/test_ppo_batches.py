@@ -1,13 +1,13 @@
-"""BatchedPPO: K runs in one loop are bit for bit the K separate PPO runs; no leaks between runs;
-a killed and resumed batch is the unbroken one; a run stopped by target_kl is masked. Real MuJoCo."""
+"""PPO's batches: K runs in one loop are bit for bit the K runs trained alone (batches of one); no leaks
+between runs; a killed and resumed batch is the unbroken one; a run stopped by target_kl is masked. Real
+MuJoCo."""
 
 import numpy as np
 import pytest
 
-from curripo_core.batched_ppo import STATE_FILE, BatchedPPO, train_batched
 from curripo_core.config import PPOConfig
 from curripo_core.policy import ActorCritic
-from curripo_core.ppo import PPO, target_speed_reward
+from curripo_core.ppo import PPO, STATE_FILE, target_speed_reward, train
 from curripo_core.tasks import get_task
 
 HC = get_task("hc-1d")
@@ -38,53 +38,40 @@ def _assert_same_rollout(ro, bro_run):
     ],
     ids=["plain", "kl-loss-early-stop", "hopper-logratio-rnd"],
 )
-def test_k1_gives_exactly_the_actions_and_parameters_of_unbatched_ppo(task, cfg):
-    reward = target_speed_reward(2.0, 1.0 if task.env.terminates else 0.0)
-    ppo = PPO(task, reward, cfg, seed=5)
-    b = BatchedPPO(task, [reward], cfg, seeds=[5])
-    np.testing.assert_array_equal(ppo.policy.theta, b.theta[0])
-    for _ in range(2):  # the second rollout acts with the updated parameters and normaliser
-        ro, bro = ppo.collect_rollouts(), b.collect_rollouts()
-        log, blog = ppo.compute_rewards(ro), b.compute_rewards(bro)[0]
-        _assert_same_rollout(ro, bro.runs[0])
-        log.update(ppo.update(ro))
-        blog.update(b.update(bro)[0])
-        assert log == blog
-        np.testing.assert_array_equal(ppo.policy.theta, b.theta[0])
-        np.testing.assert_array_equal(ppo.adam_m, b.adam_m[0])
-        np.testing.assert_array_equal(ppo.adam_v, b.adam_v[0])
-        assert ppo.adam_t == b.adam_t[0]
-    res = b.results()[0]
-    np.testing.assert_array_equal(res.policy.obs_rms.mean, ppo.policy.obs_rms.mean)
-    np.testing.assert_array_equal(res.policy.obs_rms.var, ppo.policy.obs_rms.var)
-    assert res.policy.obs_rms.count == ppo.policy.obs_rms.count
-
-
-def test_k3_each_run_equals_its_separate_ppo_run():
-    """Run k of a batch of 3 (own seed, own reward) is its separate PPO run: the first update, then every
+def test_k3_each_run_equals_its_run_alone(task, cfg):
+    """Run k of a batch of 3 (own seed, own reward) is its run alone (a batch of one): the first update, then every
     rollout's log and the final parameters of a short training, exactly. Bit-identity is stronger than
     a statistical check of mean velocity against the spread of separate runs: it says the batch is
     those separate runs."""
     seeds, targets = [3, 8, 13], [1.0, 2.5, 4.0]
-    fns = [target_speed_reward(t) for t in targets]
-    ppos = [PPO(HC, fn, SMALL, seed=s) for fn, s in zip(fns, seeds, strict=True)]
-    b = BatchedPPO(HC, fns, SMALL, seeds=seeds)
+    alive = 1.0 if task.env.terminates else 0.0
+    fns = [target_speed_reward(t, alive) for t in targets]
+    ppos = [PPO(task, [fn], cfg, seeds=[s]) for fn, s in zip(fns, seeds, strict=True)]
+    b = PPO(task, fns, cfg, seeds=seeds)
     bro = b.collect_rollouts()
-    b.compute_rewards(bro)
-    b.update(bro)
+    blogs = b.compute_rewards(bro)
+    for log, upd in zip(blogs, b.update(bro), strict=True):
+        log.update(upd)
     for k, ppo in enumerate(ppos):
         ro = ppo.collect_rollouts()
-        ppo.compute_rewards(ro)
-        ppo.update(ro)
-        _assert_same_rollout(ro, bro.runs[k])
-        np.testing.assert_allclose(b.theta[k], ppo.policy.theta, rtol=0, atol=1e-6)
-        np.testing.assert_array_equal(b.theta[k], ppo.policy.theta)  # in fact bit-identical
-    steps = 4 * SMALL.batch_size
+        log = ppo.compute_rewards(ro)[0]
+        log.update(ppo.update(ro)[0])
+        assert log == blogs[k]
+        _assert_same_rollout(ro.runs[0], bro.runs[k])
+        np.testing.assert_allclose(b.theta[k], ppo.theta[0], rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(b.theta[k], ppo.theta[0])  # in fact bit-identical
+        np.testing.assert_array_equal(b.adam_m[k], ppo.adam_m[0])
+        np.testing.assert_array_equal(b.adam_v[k], ppo.adam_v[0])
+        assert b.adam_t[k] == ppo.adam_t[0]
+    steps = 4 * cfg.batch_size
     results = b.learn(steps)
     for k, ppo in enumerate(ppos):
-        ref = ppo.learn(steps)
+        ref = ppo.learn(steps)[0]
         assert _strip(results[k].logs) == _strip(ref.logs)
         np.testing.assert_array_equal(results[k].policy.theta, ref.policy.theta)
+        np.testing.assert_array_equal(results[k].policy.obs_rms.mean, ref.policy.obs_rms.mean)
+        np.testing.assert_array_equal(results[k].policy.obs_rms.var, ref.policy.obs_rms.var)
+        assert results[k].policy.obs_rms.count == ref.policy.obs_rms.count
     v = [res.logs[-1]["mean_velocity"] for res in results]
     assert len(set(v)) == 3  # three different runs, not one run three times
 
@@ -94,8 +81,8 @@ def test_swapping_two_runs_reward_functions_swaps_their_outcomes():
     results exactly, and run 2 is untouched: nothing of one run leaks into another."""
     r_slow, r_fast, r_mid = target_speed_reward(0.0), target_speed_reward(4.0), target_speed_reward(2.0)
     seeds = [4, 4, 9]
-    a = BatchedPPO(HC, [r_slow, r_fast, r_mid], SMALL, seeds=seeds).learn(3 * SMALL.batch_size)
-    b = BatchedPPO(HC, [r_fast, r_slow, r_mid], SMALL, seeds=seeds).learn(3 * SMALL.batch_size)
+    a = PPO(HC, [r_slow, r_fast, r_mid], SMALL, seeds=seeds).learn(3 * SMALL.batch_size)
+    b = PPO(HC, [r_fast, r_slow, r_mid], SMALL, seeds=seeds).learn(3 * SMALL.batch_size)
     assert not np.array_equal(a[0].policy.theta, a[1].policy.theta)  # the reward matters
     for i, j in ((0, 1), (1, 0), (2, 2)):
         np.testing.assert_array_equal(a[i].policy.theta, b[j].policy.theta)
@@ -107,13 +94,13 @@ class _Killed(Exception):
 
 
 def test_killed_and_resumed_batch_equals_an_unbroken_one(tmp_path):
-    """train_batched killed after rollout 3 (last checkpoint: rollout 2), then called again, ends where
+    """train killed after rollout 3 (last checkpoint: rollout 2), then called again, ends where
     an unbroken run ends: parameters, normalisers and every log. Hopper (episode resets from the env
     generators), KL anchor (references in the state) and RND (torch state) on the path."""
     cfg = PPOConfig(n_envs=4, n_steps=32, kl_beta=0.05, rnd_coef=0.5, target_kl=0.01)
     fns = [target_speed_reward(t, 1.0) for t in (0.5, 1.5)]
     total = 5 * cfg.batch_size
-    unbroken = train_batched(HOP, fns, total, cfg, seeds=[1, 2])
+    unbroken = train(HOP, fns, total, cfg, seeds=[1, 2])
 
     def kill_after_three(logs):
         if logs[0]["steps"] == 3 * cfg.batch_size:
@@ -121,10 +108,10 @@ def test_killed_and_resumed_batch_equals_an_unbroken_one(tmp_path):
 
     ckpt = tmp_path / "ckpt"
     with pytest.raises(_Killed):
-        train_batched(HOP, fns, total, cfg, [1, 2], checkpoint_dir=ckpt, checkpoint_every=2, progress=kill_after_three)
+        train(HOP, fns, total, cfg, [1, 2], checkpoint_dir=ckpt, checkpoint_every=2, progress=kill_after_three)
     assert sorted(p.name for p in ckpt.iterdir()) == [STATE_FILE]  # no temporary left behind
-    assert BatchedPPO.resume(ckpt, HOP, fns).steps == 2 * cfg.batch_size
-    resumed = train_batched(HOP, fns, total, cfg, seeds=[1, 2], checkpoint_dir=ckpt, checkpoint_every=2)
+    assert PPO.resume(ckpt, HOP, fns).steps == 2 * cfg.batch_size
+    resumed = train(HOP, fns, total, cfg, seeds=[1, 2], checkpoint_dir=ckpt, checkpoint_every=2)
     for u, r in zip(unbroken, resumed, strict=True):
         assert r.steps == u.steps == total
         np.testing.assert_array_equal(r.policy.theta, u.policy.theta)
@@ -132,7 +119,7 @@ def test_killed_and_resumed_batch_equals_an_unbroken_one(tmp_path):
         assert r.policy.obs_rms.count == u.policy.obs_rms.count
         assert _strip(r.logs) == _strip(u.logs)
     # finished: calling it again trains nothing and returns the same policies
-    again = train_batched(HOP, fns, total, cfg, seeds=[1, 2], checkpoint_dir=ckpt)
+    again = train(HOP, fns, total, cfg, seeds=[1, 2], checkpoint_dir=ckpt)
     np.testing.assert_array_equal(again[0].policy.theta, unbroken[0].policy.theta)
 
 
@@ -140,11 +127,11 @@ def test_resume_restores_the_envs_mid_episode_exactly(tmp_path):
     """State saved mid-episode (episode clocks, MuJoCo state, reset generators) gives the same next
     rollouts, truncations (time limit shortened to 24 steps so they happen) and bootstraps included."""
     fns = [target_speed_reward(1.0), target_speed_reward(3.0)]
-    a = BatchedPPO(HC, fns, SMALL, seeds=[0, 1])
+    a = PPO(HC, fns, SMALL, seeds=[0, 1])
     a.env.max_episode_steps = 24
     a.learn(SMALL.batch_size)
     a.save(tmp_path)
-    b = BatchedPPO.resume(tmp_path, HC, fns)
+    b = PPO.resume(tmp_path, HC, fns)
     b.env.max_episode_steps = 24
     np.testing.assert_array_equal(b.env.elapsed, a.env.elapsed)
     for _ in range(2):
@@ -162,10 +149,10 @@ def test_resume_restores_the_envs_mid_episode_exactly(tmp_path):
 def test_a_run_stopped_by_target_kl_is_masked_while_the_others_go_on():
     """Run 0 starts with a narrow policy (log std -2), so its approx_kl passes 1.5 * target_kl early in
     the update; it takes no step from then on (its Adam clock stops with it) while run 1 does all its
-    steps. Both equal their separate PPO runs exactly."""
+    steps. Both equal their runs alone exactly."""
     narrow = ActorCritic(17, 6, seed=0, init_log_std=-2.0)
     fn = target_speed_reward(2.0)
-    b = BatchedPPO(HC, [fn, fn], SMALL, seeds=[0, 0], inits=[narrow, None])
+    b = PPO(HC, [fn, fn], SMALL, seeds=[0, 0], inits=[narrow, None])
     bro = b.collect_rollouts()
     b.compute_rewards(bro)
     logs = b.update(bro)
@@ -174,24 +161,24 @@ def test_a_run_stopped_by_target_kl_is_masked_while_the_others_go_on():
     assert not logs[1]["early_stop"] and logs[1]["grad_steps"] == full
     assert list(b.adam_t) == [logs[0]["grad_steps"], full]
     for k, init in enumerate((narrow, None)):
-        ppo = PPO(HC, fn, SMALL, seed=0, init=init)
+        ppo = PPO(HC, [fn], SMALL, seeds=[0], inits=[init])
         ro = ppo.collect_rollouts()
         ppo.compute_rewards(ro)
-        assert ppo.update(ro) == logs[k]
-        np.testing.assert_array_equal(ppo.policy.theta, b.theta[k])
+        assert ppo.update(ro)[0] == logs[k]
+        np.testing.assert_array_equal(ppo.theta[0], b.theta[k])
 
 
 def test_bad_batches_are_refused_with_a_reason(tmp_path):
     fn = target_speed_reward(1.0)
     with pytest.raises(ValueError, match="seeds"):
-        BatchedPPO(HC, [fn, fn], SMALL, seeds=[0])
+        PPO(HC, [fn, fn], SMALL, seeds=[0])
     with pytest.raises(ValueError, match="warm-start"):
-        BatchedPPO(HC, [fn], SMALL, inits=[ActorCritic(11, 3)])
+        PPO(HC, [fn], SMALL, inits=[ActorCritic(11, 3)])
     with pytest.raises(ValueError, match="differ"):
-        BatchedPPO(HC, [fn, fn], SMALL, inits=[ActorCritic(17, 6, hidden=32), None])
-    b = BatchedPPO(HC, [fn, fn], SMALL)
+        PPO(HC, [fn, fn], SMALL, inits=[ActorCritic(17, 6, hidden=32), None])
+    b = PPO(HC, [fn, fn], SMALL)
     b.save(tmp_path)
     with pytest.raises(ValueError, match="2 runs"):
-        BatchedPPO.resume(tmp_path, HC, [fn])
+        PPO.resume(tmp_path, HC, [fn])
     with pytest.raises(ValueError, match="task"):
-        BatchedPPO.resume(tmp_path, HOP, [fn, fn])
+        PPO.resume(tmp_path, HOP, [fn, fn])
