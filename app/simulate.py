@@ -3,25 +3,23 @@
 Creates N scripted users (each with its ground truth in ``scripted``, so the service measures G of
 every checkpoint and reports the policy-level agreement of each reward model with it), labels K
 queries each with the oracle or B-Pref teacher (judging from ``GET /segments/{id}`` alone), trains
-the bank, runs a traversal, polls the jobs, then downloads each user's served checkpoint and
-measures its ground-truth satisfaction G_u -> W_util / W_nash / W_egal.
+the bank, runs a traversal, polls the jobs, then downloads each user's served checkpoint as a robot
+would (curripo_client) and measures its ground-truth satisfaction G_u -> W_util / W_nash / W_egal.
 """
 
 from __future__ import annotations
 
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
 from pydantic import ValidationError
 
 from app.models import TraversalParams
+from curripo_client import Client as RobotClient
 from curripo_core.config import TeacherConfig
 from curripo_core.metrics import evaluate_policy, welfare
-from curripo_core.policy import load_checkpoint
 from curripo_core.queries import QUERY_STRATEGIES
 from curripo_core.tasks import Task, get_task
 from curripo_core.users import Population, label_pair, myopic_weights, sample_population, segment_returns
@@ -195,15 +193,15 @@ def simulate(
             c.call("POST", f"/users/{uid}/preferences", tok, json={"items": items[i : i + 200]})
         log(f"user {uid}: target {pop.targets[u, 0]:.2f}, {n} labels")  # the service's id, as the table
 
-    def served(cols: list[int], ids: list[int], tokens: list[str], agree: dict, tmp: str) -> list[dict]:
-        """Each user's served checkpoint, downloaded and driven: its G by the user's own ground truth."""
+    def served(cols: list[int], ids: list[int], tokens: list[str], agree: dict) -> list[dict]:
+        """Each user's served checkpoint, downloaded and driven as the user's robot runs it (curripo_client): its
+        G by the user's own ground truth, over the stochastic policy as the experiments evaluate it. The numpy
+        backend runs the checkpoint's weights (ServedPolicy, the experiments' actions to 1e-6); ONNX's are
+        the same to 1e-5 (tests/app/test_client.py)."""
         out = []
         for u, uid, tok in zip(cols, ids, tokens):
-            pol = c.call("GET", f"/users/{uid}/policy", tok).json()
-            path = Path(tmp) / f"{pol['checkpoint_id']}.safetensors"
-            if not path.exists():
-                path.write_bytes(c.call("GET", f"/checkpoints/{pol['checkpoint_id']}/weights", tok).content)
-            policy, _ = load_checkpoint(path)
+            policy = RobotClient(url, tok, uid).policy("numpy", refresh_s=0)
+            pol = policy.served
             g, _, info = evaluate_policy(t, policy, pop.select(u), episodes=episodes, seed=seed * 31 + u)
             out.append(
                 {
@@ -220,7 +218,7 @@ def simulate(
             )
         return out
 
-    def onboarding(ids: list[int], tmp: str) -> dict:
+    def onboarding(ids: list[int]) -> dict:
         assert join_targets is not None
         load = c.call("POST", "/traversals", json={"params": p, "user_ids": ids}).json()  # runs meanwhile
         new_ids, new_tokens, rows = [], [], []
@@ -251,18 +249,18 @@ def simulate(
         if (r := c.http.post(f"/jobs/{load['job_id']}/cancel", headers=c.auth())).status_code not in (200, 409):
             raise RuntimeError(f"POST /jobs/{load['job_id']}/cancel -> {r.status_code}: {r.text[:300]}")
         cols = [users + j for j in range(len(join_targets))]
-        onboarded = served(cols, new_ids, new_tokens, {}, tmp)
+        onboarded = served(cols, new_ids, new_tokens, {})
         everyone = (list(range(users)) + cols, ids + new_ids, tokens + new_tokens)
         compared = {}
         if grow:  # the first wake continued over everyone, with its own settings
             g = c.call("POST", "/traversals", json={"continue": first, "user_ids": ids + new_ids}).json()
             c.wait_job(g["job_id"], f"traversal {first}'s wake grown for everyone", log)
-            compared["grown"] = wake_served(g["traversal_id"], *everyone, tmp)
+            compared["grown"] = wake_served(g["traversal_id"], *everyone)
         fresh = c.call("POST", "/traversals", json={"params": p, "user_ids": ids + new_ids}).json()
         c.wait_job(fresh["job_id"], "a fresh traversal over everyone", log)
         if grow:
-            compared["fresh"] = wake_served(fresh["traversal_id"], *everyone, tmp)
-        again = served(cols, new_ids, new_tokens, {}, tmp)
+            compared["fresh"] = wake_served(fresh["traversal_id"], *everyone)
+        again = served(cols, new_ids, new_tokens, {})
         for row, o, f in zip(rows, onboarded, again):
             row.update(
                 user_id=o["user_id"],
@@ -277,11 +275,11 @@ def simulate(
             **compared,
         }
 
-    def wake_served(tid: int, cols: list[int], uids: list[int], toks: list[str], tmp: str) -> dict:
+    def wake_served(tid: int, cols: list[int], uids: list[int], toks: list[str]) -> dict:
         """A traversal's cost and what it serves: its stages and env steps (a grown one's own), and the G of
         every user it serves, the joined users' and the first users' welfare apart."""
         tr = c.call("GET", f"/traversals/{tid}").json()
-        rows = served(cols, uids, toks, tr.get("agreement") or {}, tmp)
+        rows = served(cols, uids, toks, tr.get("agreement") or {})
         joined_ids = set(uids[users:])
         return {
             "traversal_id": tid,
@@ -318,12 +316,11 @@ def simulate(
     first = r["traversal_id"]
     trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()
     agree = trav.get("agreement") or {}  # the service's policy-level agreement (its own G per checkpoint)
-    with tempfile.TemporaryDirectory() as tmp:
-        per_user = served(list(range(users)), ids, tokens, agree, tmp)
-        for row, tr in zip(per_user, trace):
-            row["accuracy_trace"] = tr
-            row["labels_to_90"] = next((n for n, a in tr if a is not None and a >= 0.9), None)
-        joined = None if not join_targets else onboarding(ids, tmp)
+    per_user = served(list(range(users)), ids, tokens, agree)
+    for row, tr in zip(per_user, trace):
+        row["accuracy_trace"] = tr
+        row["labels_to_90"] = next((n for n, a in tr if a is not None and a >= 0.9), None)
+    joined = None if not join_targets else onboarding(ids)
     G = np.array([x["G"] for x in per_user])
     return {
         "task": task,

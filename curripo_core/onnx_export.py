@@ -2,7 +2,9 @@
 action (batch, act_dim) float32, the deterministic action of ``policy.ServedPolicy`` (its mean), with the
 observation normaliser folded in: z = clip((obs - shift) * scale, -c, c) in float64, then the actor's two tanh
 layers and its linear head in float32, then the [-1, 1] action box, operation for operation as ``ServedPolicy``
-computes them, so onnxruntime's actions equal ``/act``'s (tested to 1e-5)."""
+computes them, so onnxruntime's actions equal ``/act``'s (tested to 1e-5). Two more outputs, ``mean`` (batch,
+act_dim) before the box and the constant ``std`` (act_dim,), let a robot sample the stochastic policy that the
+experiments evaluate (curripo_client's ``act(obs, rng, deterministic=False)``)."""
 
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ def policy_onnx(policy: ActorCritic | ServedPolicy, name: str = "curripo-policy"
         numpy_helper.from_array(np.array(clip, np.float64), "clip_hi"),
         numpy_helper.from_array(np.array(-1.0, np.float32), "act_lo"),
         numpy_helper.from_array(np.array(1.0, np.float32), "act_hi"),
+        numpy_helper.from_array(np.asarray(sp.std, np.float32), "std_value"),
         *(numpy_helper.from_array(np.asarray(a, np.float32), n) for a, n in
           zip((w1, b1, w2, b2, w3, b3), ("w1", "b1", "w2", "b2", "w3", "b3"))),
     ]  # fmt: skip
@@ -47,14 +50,19 @@ def policy_onnx(policy: ActorCritic | ServedPolicy, name: str = "curripo-policy"
         n("Add", ["a2", "b2"], ["p2"]),
         n("Tanh", ["p2"], ["h2"]),
         n("MatMul", ["h2", "w3"], ["a3"]),
-        n("Add", ["a3", "b3"], ["mu"]),
-        n("Clip", ["mu", "act_lo", "act_hi"], ["action"]),
+        n("Add", ["a3", "b3"], ["mean"]),
+        n("Clip", ["mean", "act_lo", "act_hi"], ["action"]),
+        n("Identity", ["std_value"], ["std"]),
     ]
     graph = helper.make_graph(
         nodes,
         name,
         [helper.make_tensor_value_info("observation", TensorProto.DOUBLE, ["batch", sp.obs_dim])],
-        [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", sp.act_dim])],
+        [
+            helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", sp.act_dim]),
+            helper.make_tensor_value_info("mean", TensorProto.FLOAT, ["batch", sp.act_dim]),
+            helper.make_tensor_value_info("std", TensorProto.FLOAT, [sp.act_dim]),
+        ],
         inits,
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="curripo")

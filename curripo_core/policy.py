@@ -165,12 +165,7 @@ class ActorCritic:
         obs = np.atleast_2d(np.asarray(obs, dtype=np.float64))
         if obs.shape[1] != self.obs_dim:
             raise ValueError(f"observation has {obs.shape[1]} entries, this policy takes {self.obs_dim}")
-        mu = self.actor(self.normalize(obs)).mu
-        if not deterministic:
-            if rng is None:
-                raise ValueError("a stochastic action needs an rng (or deterministic=True)")
-            mu = mu + np.exp(self.log_std) * rng.standard_normal(mu.shape).astype(np.float32)
-        return np.clip(mu, -1.0, 1.0)
+        return box_action(self.actor(self.normalize(obs)).mu, np.exp(self.log_std), rng, deterministic)
 
     def copy(self) -> ActorCritic:
         c = ActorCritic.__new__(ActorCritic)
@@ -212,8 +207,8 @@ class ServedPolicy:
         for a in (self.shift, self.scale, self.std, *self.w):
             a.setflags(write=False)
 
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None, deterministic: bool = True) -> np.ndarray:
-        """Actions for raw float64 observations (n, obs_dim), clipped to [-1, 1] (as ActorCritic.act)."""
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        """The Gaussian's mean (float32, before the action box) for raw float64 observations (n, obs_dim)."""
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(f"observations must be (n, {self.obs_dim}), got {obs.shape}")
         z = (obs - self.shift) * self.scale
@@ -222,12 +217,23 @@ class ServedPolicy:
         x = z.astype(np.float32)
         h = np.tanh(x @ w1 + b1)
         h = np.tanh(h @ w2 + b2)
-        mu = h @ w3 + b3
-        if not deterministic:
-            if rng is None:
-                raise ValueError("a stochastic action needs an rng (or deterministic=True)")
-            mu = mu + self.std * rng.standard_normal(mu.shape).astype(np.float32)
-        return np.minimum(np.maximum(mu, -1.0, out=mu), 1.0, out=mu)
+        return h @ w3 + b3
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None, deterministic: bool = True) -> np.ndarray:
+        """Actions for raw float64 observations (n, obs_dim), clipped to [-1, 1] (as ActorCritic.act)."""
+        return box_action(self.mean(obs), self.std, rng, deterministic)
+
+
+def box_action(
+    mu: np.ndarray, std: np.ndarray, rng: np.random.Generator | None, deterministic: bool
+) -> np.ndarray:  # fmt: skip
+    """The action of a Gaussian policy from its float32 mean: the mean itself, or (``deterministic=False``) a
+    sample mu + std * eps with eps drawn from ``rng`` in float64 and rounded to float32; then the [-1, 1] box."""
+    if not deterministic:
+        if rng is None:
+            raise ValueError("a stochastic action needs an rng (or deterministic=True)")
+        mu = mu + std * rng.standard_normal(mu.shape).astype(np.float32)
+    return np.minimum(np.maximum(mu, -1.0, out=mu), 1.0, out=mu)
 
 
 def gaussian_log_prob(mu: np.ndarray, log_std: np.ndarray, actions: np.ndarray) -> np.ndarray:

@@ -69,6 +69,9 @@ def test_the_onnx_export_acts_as_act_does_for_its_user_only(served, tmp_path):
     remote = client.post(f"/users/{a}/act", json={"observations": obs.tolist()}, headers=auth(ta)).json()["actions"]
     np.testing.assert_allclose(local, np.array(remote), atol=1e-5)
     assert np.abs(local).max() <= 1.0
+    mean, std = session.run(["mean", "std"], {"observation": obs})  # what a robot samples the policy from
+    np.testing.assert_array_equal(np.clip(mean, -1, 1), local)
+    assert std.shape == (6,) and (std > 0).all()
     wake = client.get(f"/traversals/{served.traversal_id}", headers=auth(ADMIN)).json()["wake"]
     others = [n["checkpoint_id"] for n in wake if n["checkpoint_id"] != ck]
     assert client.get(f"/checkpoints/{others[0]}/onnx", headers=auth(ta)).status_code == 404

@@ -29,7 +29,9 @@ def live(settings):
 
 @pytest.mark.pg_slow  # a live service with a training and two traversals: PostgreSQL in the slow tier
 @pytest.mark.parametrize("backend", ["onnx", "numpy"])
-def test_the_local_policy_acts_as_act_does_and_follows_a_new_assignment(live, backend):
+def test_the_local_policy_acts_as_act_does_samples_as_its_checkpoint_and_follows_a_new_assignment(
+    live, backend, tmp_path
+):
     (uid, tok) = live.users[0]
     pol = Client(live.url, tok, uid).policy(backend=backend, refresh_s=0)
     assert pol.backend == backend and (pol.obs_dim, pol.act_dim) == (17, 6)
@@ -37,6 +39,19 @@ def test_the_local_policy_acts_as_act_does_and_follows_a_new_assignment(live, ba
     remote = live.c.post(f"/users/{uid}/act", json={"observations": obs.tolist()}, headers=auth(tok)).json()
     np.testing.assert_allclose(pol.act(obs), np.array(remote["actions"]), atol=1e-5)
     assert pol.act(obs[0]).shape == (6,) and pol.refresh() is False  # same checkpoint: nothing downloaded
+    # the stochastic policy: the checkpoint's own samples (ActorCritic.act, as the experiments draw them)
+    from curripo_core.policy import load_checkpoint
+
+    weights = tmp_path / "served.safetensors"
+    weights.write_bytes(live.c.get(f"/checkpoints/{pol.checkpoint_id}/weights", headers=auth(tok)).content)
+    own, _ = load_checkpoint(weights)
+    np.testing.assert_allclose(pol.std, np.exp(own.log_std), rtol=1e-6)
+    for s in (3, 4):
+        sample = pol.act(obs, np.random.default_rng(s), deterministic=False)
+        np.testing.assert_allclose(sample, own.act(obs, np.random.default_rng(s)), atol=1e-5)
+        assert np.abs(sample).max() <= 1.0 and not np.allclose(sample, pol.act(obs))
+    with pytest.raises(ValueError, match="needs an rng"):
+        pol.act(obs, deterministic=False)
     before = pol.checkpoint_id
     r = live.c.post("/traversals", json={"params": {**TINY, "budget_steps": 2048}}, headers=auth(ADMIN))
     assert r.status_code == 202
