@@ -242,16 +242,20 @@ def bench_batched_ppo(
     seed: int = 0,
     cfg: PPOConfig | None = None,
     physics_seconds: float = 3.0,
+    workers: int = 2,
 ) -> dict:
     """`curripo bench ppo --users K`: K PPO runs trained one after another (batches of one) against the same
     K runs in one ``PPO`` of K runs, in this process, same config, seeds and reward functions (target speeds spread over
     0.5..1.5 x ``target``), ``steps`` env steps per run. Reports env-steps/s of both (wall clock, and per
     CPU-second, which a busy machine disturbs less), their ratio, whether the K policies came out
     bit-identical (they should), and the one-core physics limit on the same cores: a VecEnv of n_envs
-    envs stepped with random actions on one thread, measured before and after the two. JSON-ready."""
+    envs stepped with random actions on one thread, measured before and after the two. A third peer trains
+    the same K runs split over ``workers`` forked processes (``ppo.train(workers=...)``, bit-identical too),
+    measured against the two-thread physics limit: the batch's own K * n_envs envs stepped with random
+    actions on ``workers`` threads (mj_step releases the GIL), before and after. JSON-ready."""
     import os
 
-    from .ppo import PPO
+    from .ppo import PPO, train
     from .vecenv import VecEnv
 
     cfg = cfg or PPOConfig()
@@ -259,21 +263,28 @@ def bench_batched_ppo(
     targets = [float(t) for t in np.linspace(0.5 * target, 1.5 * target, runs)]
     seeds = [seed + k for k in range(runs)]
 
-    def physics_limit() -> float:
-        env = VecEnv(task, cfg.n_envs, seed=seed, threads=1)
+    def physics_limit(n_envs: int = 0, threads: int = 1) -> float:
+        n_envs = n_envs or cfg.n_envs
+        env = VecEnv(task, n_envs, seed=seed, threads=threads)
         env.reset()
-        acts = np.random.default_rng(seed).uniform(-1, 1, size=(64, cfg.n_envs, env.act_dim))
+        acts = np.random.default_rng(seed).uniform(-1, 1, size=(64, n_envs, env.act_dim))
         n, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < physics_seconds:
             for a in acts:
                 env.step(a)
-            n += len(acts) * cfg.n_envs
+            n += len(acts) * n_envs
         return n / (time.perf_counter() - t0)
 
+    def cpu() -> float:  # this process and its reaped children (train(workers=...)'s processes)
+        import resource
+
+        ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return time.process_time() + ch.ru_utime + ch.ru_stime
+
     def timed(fn) -> tuple[Any, float, float]:
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), cpu()
         out = fn()
-        return out, time.perf_counter() - t0, time.process_time() - c0
+        return out, time.perf_counter() - t0, cpu() - c0
 
     def sequential() -> list:
         return [PPO(task, [target_speed_reward(t, alive)], cfg, [s]).learn(steps)[0] for t, s in zip(targets, seeds)]
@@ -281,12 +292,21 @@ def bench_batched_ppo(
     def batched() -> list:
         return PPO(task, [target_speed_reward(t, alive) for t in targets], cfg, seeds).learn(steps)
 
+    def processes() -> list:
+        fns = [target_speed_reward(t, alive) for t in targets]
+        return train(task, fns, steps, cfg, seeds, workers=workers)
+
+    wide = runs * cfg.n_envs
     phys_before = physics_limit()
+    phys2_before = physics_limit(wide, workers)
     seq, seq_wall, seq_cpu = timed(sequential)
     bat, bat_wall, bat_cpu = timed(batched)
+    par, par_wall, par_cpu = timed(processes)
     phys_after = physics_limit()
+    phys2_after = physics_limit(wide, workers)
     total = sum(r.steps for r in seq)
-    assert total == sum(r.steps for r in bat)
+    assert total == sum(r.steps for r in bat) == sum(r.steps for r in par)
+    phys2 = (phys2_before + phys2_after) / 2
     return {
         "task": task.name,
         "runs": runs,
@@ -308,6 +328,19 @@ def bench_batched_ppo(
         "identical_policies": all(
             np.array_equal(a.policy.theta, b.policy.theta) for a, b in zip(seq, bat, strict=True)
         ),
+        "workers": workers,
+        "processes_sps": round(total / par_wall, 1),
+        "processes_seconds": round(par_wall, 2),
+        "processes_cpu_sps": round(total / par_cpu, 1),
+        "processes_over_batched": round(bat_wall / par_wall, 2),
+        "identical_policies_processes": all(
+            np.array_equal(a.policy.theta, b.policy.theta) for a, b in zip(seq, par, strict=True)
+        ),
+        "physics_limit_threads_sps": round(phys2, 1),
+        "physics_limit_threads_sps_before_after": [round(phys2_before, 1), round(phys2_after, 1)],
+        "batched_of_threads_limit": round(total / bat_wall / phys2, 3),
+        "processes_of_threads_limit": round(total / par_wall / phys2, 3),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
         "physics_limit_sps": round((phys_before + phys_after) / 2, 1),
         "physics_limit_sps_before_after": [round(phys_before, 1), round(phys_after, 1)],
         "mj_step_limit_sps": round(physics_rate(task), 1),

@@ -210,6 +210,7 @@ def bench_ppo_cmd(
     users: int = typer.Option(
         0, help="instead: K runs batched in one PPO loop against K sequential runs (batches of one), --steps each"
     ),
+    workers: int = typer.Option(2, help="with --users: processes of the third peer (the runs split over them)"),
     as_json: bool = JsonOpt,
 ):
     """Our PPO vs Stable-Baselines3 PPO: env-steps/s, ratio, physics limit, learning check. With
@@ -218,9 +219,9 @@ def bench_ppo_cmd(
     from .tasks import get_task
 
     if users:
-        if not 1 <= users <= 256 or steps < 2048:
-            _fail("--users must be in [1, 256] and --steps >= 2048")
-        out = bench_batched_ppo(get_task(task), runs=users, steps=steps, target=target, seed=seed)
+        if not 1 <= users <= 256 or steps < 2048 or not 1 <= workers <= 64:
+            _fail("--users must be in [1, 256], --steps >= 2048 and --workers in [1, 64]")
+        out = bench_batched_ppo(get_task(task), runs=users, steps=steps, target=target, seed=seed, workers=workers)
         _emit(out, as_json, json.dumps(out))
         return
     try:

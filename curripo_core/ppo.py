@@ -56,7 +56,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -922,15 +922,83 @@ def train(
     checkpoint_dir: str | os.PathLike | None = None,
     checkpoint_every: int = 5,
     progress: bool | Callable[[list[dict]], None] = False,
+    workers: int = 1,
 ) -> list[PPOResult]:
     """Train K runs to ``total_steps`` env steps each; with ``checkpoint_dir``, resume from the state
     saved there if there is one (so a killed job is restarted by calling this again) and checkpoint
-    every ``checkpoint_every`` rollouts. Returns one PPOResult per run."""
+    every ``checkpoint_every`` rollouts. Returns one PPOResult per run.
+
+    ``workers`` > 1: the runs are split into that many contiguous parts, each trained in its own forked
+    process as a batch of its own (both cores of a machine; the physics of a part on one thread). A run's
+    numbers do not depend on which runs share its batch, so the results are bit for bit those of
+    ``workers=1`` (tests/core/test_ppo_batches.py). Each part checkpoints in ``checkpoint_dir/part-i-of-n``
+    and resumes there; the reward functions reach the workers by fork, so they need not pickle."""
+    K = len(reward_fns)
+    n = max(1, min(int(workers), K))
+    if n == 1:
+        if checkpoint_dir is not None and PPO.has_state(checkpoint_dir):
+            b = PPO.resume(checkpoint_dir, task, reward_fns)
+        else:
+            b = PPO(task, reward_fns, cfg, seeds, inits, refs)
+        return b.learn(total_steps - b.steps, progress, checkpoint_dir, checkpoint_every)
+    if progress:
+        raise ValueError("progress is reported from one process: train with workers=1 to follow it")
     if checkpoint_dir is not None and PPO.has_state(checkpoint_dir):
-        b = PPO.resume(checkpoint_dir, task, reward_fns)
-    else:
-        b = PPO(task, reward_fns, cfg, seeds, inits, refs)
-    return b.learn(total_steps - b.steps, progress, checkpoint_dir, checkpoint_every)
+        raise ValueError(f"{checkpoint_dir} holds a batch trained in one process; resume it with workers=1")
+    seeds = list(range(K)) if seeds is None else list(seeds)
+    parts = [[int(k) for k in p] for p in np.array_split(np.arange(K), n)]
+    global _FORKED
+    _FORKED = _Parts(
+        task, list(reward_fns), total_steps, replace(cfg, env_threads=1), seeds,
+        None if inits is None else list(inits), None if refs is None else list(refs),
+        None if checkpoint_dir is None else Path(checkpoint_dir), checkpoint_every, parts,
+    )  # fmt: skip
+    try:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(n) as pool:
+            got = pool.map(_train_part, range(n))
+    finally:
+        _FORKED = None
+    return [res for part in got for res in part]
+
+
+@dataclass
+class _Parts:
+    """What ``train(workers=n)``'s forked processes train: the whole job and its n parts (run indices)."""
+
+    task: Task
+    reward_fns: list[RewardFn]
+    total_steps: int
+    cfg: PPOConfig
+    seeds: list[int]
+    inits: list[ActorCritic | None] | None
+    refs: list[ActorCritic | None] | None
+    checkpoint_dir: Path | None
+    checkpoint_every: int
+    parts: list[list[int]]
+
+
+_FORKED: _Parts | None = None
+"""set by ``train`` just before it forks its workers, which read their part from it."""
+
+
+def _train_part(i: int) -> list[PPOResult]:
+    job = _FORKED
+    assert job is not None, "a train() worker runs only in a process forked by train()"
+    if "torch" in sys.modules:  # an OpenMP pool the parent started does not survive fork: RND runs on one thread
+        sys.modules["torch"].set_num_threads(1)
+    rows = job.parts[i]
+
+    def pick(xs: list | None) -> list | None:
+        return None if xs is None else [xs[k] for k in rows]
+
+    d = None if job.checkpoint_dir is None else job.checkpoint_dir / f"part-{i}-of-{len(job.parts)}"
+    fns = [job.reward_fns[k] for k in rows]
+    seeds = [job.seeds[k] for k in rows]
+    return train(
+        job.task, fns, job.total_steps, job.cfg, seeds, pick(job.inits), pick(job.refs), d, job.checkpoint_every
+    )
 
 
 def train_ppo(

@@ -480,3 +480,17 @@ def test_bench_methods_times_every_offline_method_batched_and_alone_against_the_
         "ipl_60k",
         "vpl_15k",
     }
+
+
+@pytest.mark.slow  # three trainings of 2 x 2,048 steps and four 3-second physics measurements (~30 s)
+def test_bench_ppo_users_trains_the_same_policies_alone_batched_and_over_two_processes(data_dir):
+    out = json.loads(
+        run(["bench", "ppo", "--users", "2", "--steps", "2048", "--workers", "2", "--json"], data_dir).stdout
+    )
+    assert out["identical_policies"] and out["identical_policies_processes"] and out["workers"] == 2
+    assert out["total_steps"] == 2 * 2048
+    for k in ("sequential_sps", "batched_sps", "processes_sps", "physics_limit_sps", "physics_limit_threads_sps"):
+        assert out[k] > 0, k
+    assert out["processes_of_threads_limit"] == pytest.approx(
+        out["processes_sps"] / out["physics_limit_threads_sps"], rel=0.01
+    )

@@ -182,3 +182,29 @@ def test_bad_batches_are_refused_with_a_reason(tmp_path):
         PPO.resume(tmp_path, HC, [fn])
     with pytest.raises(ValueError, match="task"):
         PPO.resume(tmp_path, HOP, [fn, fn])
+
+
+def test_runs_split_over_two_processes_are_bit_for_bit_the_one_process_batch(tmp_path):
+    """train(workers=2): three runs (Hopper, KL anchor, RND) in two forked processes give exactly the
+    parameters, normalisers and logs of one process; a second call on the same checkpoint directory finds
+    both parts finished and trains nothing; a one-process state there is refused rather than mixed."""
+    cfg = PPOConfig(n_envs=4, n_steps=32, kl_beta=0.05, rnd_coef=0.5)
+    fns = [target_speed_reward(t, 1.0) for t in (0.5, 1.5, 2.5)]
+    start = ActorCritic(11, 3, seed=9)
+    args = (HOP, fns, 3 * cfg.batch_size, cfg, [1, 2, 3], [None, start, None], [None, None, start])
+    one = train(*args)
+    ckpt = tmp_path / "ckpt"
+    two = train(*args, checkpoint_dir=ckpt, workers=2)
+    assert sorted(p.name for p in ckpt.iterdir()) == ["part-0-of-2", "part-1-of-2"]
+    for a, b in zip(one, two, strict=True):
+        assert a.steps == b.steps == 3 * cfg.batch_size
+        np.testing.assert_array_equal(a.policy.theta, b.policy.theta)
+        np.testing.assert_array_equal(a.policy.obs_rms.var, b.policy.obs_rms.var)
+        assert _strip(a.logs) == _strip(b.logs)
+    again = train(*args, checkpoint_dir=ckpt, workers=2)  # resumed from the parts' final states
+    np.testing.assert_array_equal(again[2].policy.theta, one[2].policy.theta)
+    train(*args[:3], cfg, [1, 2, 3], checkpoint_dir=tmp_path / "single")
+    with pytest.raises(ValueError, match="one process"):
+        train(*args, checkpoint_dir=tmp_path / "single", workers=2)
+    with pytest.raises(ValueError, match="progress"):
+        train(*args, workers=2, progress=True)
