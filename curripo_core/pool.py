@@ -33,7 +33,7 @@ from .atomic import atomic_path
 from .config import POOL_PROFILES, PoolConfig, PPOConfig, to_dict
 from .data import Segments
 from .policy import ActorCritic
-from .ppo import PPO, target_speed_reward
+from .ppo import PPO, fresh_policy, target_speed_reward
 from .tasks import TASKS, Task, get_task
 from .vecenv import VecEnv
 
@@ -240,11 +240,20 @@ def _pool_config(cfg_dict: dict) -> PoolConfig:
     return PoolConfig(**{**cfg_dict, "ppo": PPOConfig(**cfg_dict["ppo"])})
 
 
+def _pool_start(task: Task, cfg: PoolConfig, i: int) -> ActorCritic:
+    """Pool policy i's initial weights: seeded by its PPO run's own seed, as the shipped pools were built
+    (PPO's fresh policies now draw from a stream of their own, ppo.fresh_policy_seed; the pools keep theirs, so
+    their build commands still rebuild them bit for bit and their keys stay valid)."""
+    env = VecEnv(task, 1, seed=0)  # its dimensions (one env, nothing stepped)
+    return fresh_policy(env.obs_dim, env.act_dim, cfg.ppo, cfg.seed + i)
+
+
 def _train_pool_policy(args: tuple) -> tuple[list[Segments], ActorCritic]:
     """Train pool policy i alone (from ``init`` if given: the chained build); its segments and final policy."""
     task_name, cfg_dict, i, init = args
     task, cfg = get_task(task_name), _pool_config(cfg_dict)
-    ppo = PPO(task, [_pool_reward(task, cfg, i)], cfg.ppo, seeds=[cfg.seed + i], inits=[init])
+    start = init or _pool_start(task, cfg, i)
+    ppo = PPO(task, [_pool_reward(task, cfg, i)], cfg.ppo, seeds=[cfg.seed + i], inits=[start])
     policy = ppo.policies[0]
     segs = []
     for k in range(cfg.n_checkpoints):
@@ -258,7 +267,10 @@ def _train_pool_group(args: tuple) -> dict[int, list[Segments]]:
     ``_train_pool_policy`` trains alone: tests/core/test_pool.py) and return each one's segments."""
     task_name, cfg_dict, indices = args
     task, cfg = get_task(task_name), _pool_config(cfg_dict)
-    b = PPO(task, [_pool_reward(task, cfg, i) for i in indices], cfg.ppo, seeds=[cfg.seed + i for i in indices])
+    b = PPO(
+        task, [_pool_reward(task, cfg, i) for i in indices], cfg.ppo, seeds=[cfg.seed + i for i in indices],
+        inits=[_pool_start(task, cfg, i) for i in indices],
+    )  # fmt: skip
     out: dict[int, list[Segments]] = {i: [] for i in indices}
     for k in range(cfg.n_checkpoints):
         b.learn(max(1, cfg.steps_per_policy // cfg.n_checkpoints))

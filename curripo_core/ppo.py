@@ -203,6 +203,21 @@ STATE_VERSION = 1
 LOG_2PI = math.log(2 * math.pi)
 
 
+def fresh_policy_seed(seed: int) -> int:
+    """The initial weights' seed of a fresh policy in a run of seed ``seed``: a stream of its own. (Until
+    2026-12-19 it was ``seed`` itself, the same stream as the run's action noise and minibatch permutations,
+    so a fresh policy's first actions' noise was the very draws its first layer was made of; docs/decisions.md.)"""
+    return int(np.random.SeedSequence([int(seed), 2]).generate_state(1)[0])
+
+
+def fresh_policy(obs_dim: int, act_dim: int, cfg: PPOConfig, seed: int) -> ActorCritic:
+    """A new policy of ``cfg``'s width, initial log std and observation normaliser."""
+    return ActorCritic(
+        obs_dim, act_dim, cfg.hidden, seed=seed, init_log_std=cfg.init_log_std, norm_obs=cfg.norm_obs,
+        obs_clip=cfg.obs_clip,
+    )  # fmt: skip
+
+
 def stacked_views(flat: np.ndarray, layout: dict[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
     """Named ``(K, *shape)`` views into a ``(K, n_params)`` stack laid out as ``layout`` (writes go through)."""
     k, views, off = flat.shape[0], {}, 0
@@ -288,7 +303,7 @@ class PPO:
     """K independent PPO runs of one task and one PPOConfig, trained together (K = 1: a single run).
 
     ``reward_fns[k]``, ``seeds[k]``, ``inits[k]``, ``refs[k]`` are run k's reward function, seed, warm
-    start (None: a fresh policy of seed ``seeds[k]``) and KL reference (None with ``cfg.kl_beta > 0``: its
+    start (None: a fresh policy, ``fresh_policy_seed(seeds[k])``) and KL reference (None with ``cfg.kl_beta > 0``: its
     own start, frozen). Seeds default to 0..K-1. ``learn`` returns one ``PPOResult`` per run.
     """
 
@@ -318,15 +333,7 @@ class PPO:
         pols: list[ActorCritic] = []
         for s, init in zip(seeds, inits, strict=True):
             if init is None:
-                pol = ActorCritic(
-                    D,
-                    A,
-                    cfg.hidden,
-                    seed=s,
-                    init_log_std=cfg.init_log_std,
-                    norm_obs=cfg.norm_obs,
-                    obs_clip=cfg.obs_clip,
-                )
+                pol = fresh_policy(D, A, cfg, fresh_policy_seed(s))
             else:
                 if (init.obs_dim, init.act_dim) != (D, A):
                     raise ValueError(

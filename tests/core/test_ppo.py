@@ -219,3 +219,22 @@ def test_ppo_with_rnd_adds_a_logged_bonus():
     bro = ppo.collect_rollouts()
     ppo.compute_rewards(bro)
     assert not np.allclose(bro.runs[0].rewards, bro.runs[0].extrinsic)
+
+
+def test_a_fresh_policys_weights_come_from_a_stream_apart_from_its_runs_action_noise():
+    """A run of seed s draws its action noise and permutations from default_rng(s); its fresh policy's weights
+    come from fresh_policy_seed(s), not from the same draws (they once did). The pool keeps its own policies'
+    old seeds, so the shipped pools still rebuild from their commands."""
+    from curripo_core.config import POOL_PROFILES
+    from curripo_core.pool import _pool_start
+    from curripo_core.ppo import fresh_policy, fresh_policy_seed
+
+    cfg = PPOConfig(n_steps=16)
+    ppo = PPO(HC, [target_speed_reward(1.0)], cfg, seeds=[5])
+    np.testing.assert_array_equal(ppo.policies[0].theta, fresh_policy(17, 6, cfg, fresh_policy_seed(5)).theta)
+    assert fresh_policy_seed(5) != 5 and fresh_policy_seed(5) != fresh_policy_seed(6)
+    coupled = ActorCritic(17, 6, seed=5)
+    assert not np.array_equal(ppo.policies[0].theta, coupled.theta)
+    pool_cfg = POOL_PROFILES["tiny"]
+    old = ActorCritic(17, 6, pool_cfg.ppo.hidden, seed=pool_cfg.seed + 1, init_log_std=pool_cfg.ppo.init_log_std)
+    np.testing.assert_array_equal(_pool_start(HC, pool_cfg, 1).theta, old.theta)
