@@ -130,7 +130,7 @@ def worker(
         signal.signal(sig, lambda *_: stop.set())
     work_loop(
         engine,
-        Executors(st, engine, PoolState(st)).table(),
+        Executors(st, engine, PoolState(st, engine)).table(),
         stop=stop,
         once=once,
         heartbeat_s=st.heartbeat_s,

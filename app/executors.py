@@ -7,8 +7,12 @@
   probe segments, read by its new model.
 * ``traversal``: CurriPO over the bank of the latest training job; the wake, competences and
   assignments (Eq. serve) written as rows, and for its scripted users the ground truth G of every
-  checkpoint (``competence.g``). Its state lives in the artifact directory, so a job taken up
-  again after its worker died resumes from the last finished stage.
+  checkpoint (``competence.g``). Its state lives in the artifact directory, published to the artifact
+  store after every stage, so a job taken up again after its worker died, by a worker on this machine or on
+  another, resumes from the last finished stage.
+
+Every file another process reads (a bank, a checkpoint, its probe segments, a built pool) goes into the artifact
+store (``app.store``) in the transaction of the rows that name it, and rows name files by store key.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
 from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool, file_sha256
-from curripo_core.probes import stored_indices, wake_competence
+from curripo_core.probes import PROBE_DIR, wake_competence
 from curripo_core.queries import PLAN_CANDIDATES, PLAN_SIZE, most_disagreed, plan_seed
 from curripo_core.reward_bank import (
     assemble_bank,
@@ -62,8 +66,9 @@ from .models import (
     utcnow,
 )
 from .pool_state import PoolState
-from .segment_source import SegmentSet, SegmentSource
+from .segment_source import SegmentSet, SegmentSource, stored_probes
 from .settings import Settings
+from .store import fetch, key_of, publish, publish_tree, restore_tree
 
 log = logging.getLogger("curripo.executors")
 
@@ -122,7 +127,7 @@ LABEL = {"a": 1.0, "b": 0.0, "equal": 0.5}  # y = 1: the first segment (a) prefe
 class Executors:
     def __init__(self, settings: Settings, engine, pool: PoolState):
         self.settings, self.engine, self.pool = settings, engine, pool
-        self.segments = SegmentSource(settings, pool)
+        self.segments = SegmentSource(settings, pool, engine)
 
     def table(self) -> dict:
         return {
@@ -136,6 +141,9 @@ class Executors:
         st = self.settings
         p = build_pool(st.task, st.pool_profile, st.data_dir, progress=lambda f, m: rep(0.95 * f, m))
         with Session(self.engine) as s:
+            if not self.pool.shipped():  # built here: processes elsewhere load it from the store
+                publish(s, st, p.path)
+                s.commit()
             n = self.pool.register_segments(s)
         return {"segments": n, "path": str(p.path), "velocity": p.velocity_summary()}
 
@@ -225,7 +233,7 @@ class Executors:
             lab = self._labels(s, [m.user_id for m in latest])
         plans = {}
         for m in latest:
-            bank, _ = assemble_bank([(m.bank_path, r) for r in member_rows(m.bank_index, m.members)])
+            bank, _ = self._assemble([(m.bank_path, r) for r in member_rows(m.bank_index, m.members)])
             seed = plan_seed(m.user_id, m.version)
             plans[pk(m)] = self._plan(bank, m.members, lab.segments, 0, seed, lab.asked[m.user_id])
         with Session(self.engine) as s:
@@ -279,6 +287,7 @@ class Executors:
         accuracy = [float(np.nanmean(a)) if np.isfinite(a).any() else None for a in fit.accuracy.reshape(-1, K)]
         onboard = self._onboarding(users, fit.bank, stats, K)
         with Session(self.engine) as s:
+            bank_key = publish(s, self.settings, path)
             onboarded = self._write_onboarding(s, users, onboard)
             for i, u in enumerate(users):
                 s.add(
@@ -287,7 +296,7 @@ class Executors:
                         version=versions[i],
                         accuracy=accuracy[i],
                         label_count=lab.counts[i],
-                        bank_path=str(path),
+                        bank_path=bank_key,
                         bank_index=i,
                         members=K,
                         query_plan=plans[i],
@@ -298,7 +307,7 @@ class Executors:
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()
         return {
-            "bank_path": str(path),
+            "bank_path": bank_key,
             "users": users,
             "members": K,
             "accuracy": accuracy,
@@ -306,6 +315,11 @@ class Executors:
             "labels_on_other_pools": lab.other_pool,
             "onboarded": onboarded,
         }
+
+    def _assemble(self, rows: list[tuple[str, int]]):
+        """assemble_bank over stored bank names (store keys, or the absolute paths of rows from before it)."""
+        local = {p: fetch(self.engine, self.settings, p) for p in {p for p, _ in rows}}
+        return assemble_bank([(local[p], r) for p, r in rows])
 
     # ------------------------------------------------------------------ onboarding
     def _onboarding(
@@ -344,7 +358,8 @@ class Executors:
                     ).all()
                     if c is not None
                 }
-                if ck and set(stored_indices(work)).issuperset(ck):
+                if ck and stored_probes(self.engine, self.settings, tid).issuperset(ck):
+                    restore_tree(self.engine, self.settings, work / PROBE_DIR)  # stored by a worker elsewhere
                     break
             else:
                 return None
@@ -388,11 +403,12 @@ class Executors:
             grow, dims = None, set()
             if trav.continued_from is not None:
                 parent = _traversal_row(s, trav.continued_from)
+                restore_tree(self.engine, self.settings, self.settings.traversal_dir(trav.continued_from))
                 grow = Grow(self.settings.traversal_dir(trav.continued_from), tuple(parent.user_ids), tuple(users))
                 dims = set(s.exec(select(Checkpoint.obs_dim).where(Checkpoint.traversal_id == parent.id)).all())
             rows = s.exec(select(User.id, User.scripted).where(col(User.id).in_(users))).all()
             profiles = {uid: p for uid, p in rows if uid is not None}  # primary keys: never NULL, all kept
-        bank, stats = assemble_bank(rows_)  # each user's latest model(s), from whichever job's file
+        bank, stats = self._assemble(rows_)  # each user's latest model(s), from whichever job's file
         if grow is not None and dims != {bank.obs_dim}:
             raise RuntimeError(
                 f"traversal {trav.continued_from}'s checkpoints take {sorted(dims)} observations, the users' current "
@@ -404,6 +420,7 @@ class Executors:
 
         seed = tid
         work = self.settings.traversal_dir(tid)
+        restore_tree(self.engine, self.settings, work)  # its stages so far, if another worker ran them
 
         def callback(ev: dict) -> None:
             frac = min(ev["steps_used"] / cfg.budget_steps, 1.0)
@@ -519,7 +536,7 @@ class Executors:
                     parent_id=None if node.parent is None else have[node.parent].id,
                     user_id=stage_user(node, users),
                     stage=node.stage,
-                    path=str(path),
+                    path=key_of(self.settings, path),
                     sha256=file_sha256(path),
                     obs_dim=pol.obs_dim,
                     act_dim=pol.act_dim,
@@ -538,5 +555,8 @@ class Executors:
             trav = _traversal_row(s, tid)
             trav.stage_count, trav.env_steps = own_stages(st), st.steps_used
             s.add(trav)
+            # the checkpoints, their probes and the state so far, with the rows that name them: another replica
+            # serves them, another worker resumes from them
+            publish_tree(s, self.settings, core.out_dir)
             rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
             s.commit()

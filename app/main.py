@@ -32,6 +32,7 @@ from .pool_state import PoolState
 from .segment_source import SegmentSource
 from .serving import PolicyCache
 from .settings import Settings, get_settings
+from .store import fetch
 from .ui import routes as ui_routes
 from .ui.scene import SceneRenderer
 
@@ -274,7 +275,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
         upgrade(settings.db_url)
     engine = make_engine(settings.db_url)
     token, created = settings.ensure_admin_token()
-    pool = PoolState(settings)
+    pool = PoolState(settings, engine)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -301,13 +302,13 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     )
     app.state.settings, app.state.engine, app.state.pool = settings, engine, pool
     app.state.admin_token, app.state.admin_token_created = token, created
-    app.state.policies = PolicyCache(settings.policy_cache)
+    app.state.policies = PolicyCache(settings.policy_cache, lambda stored: fetch(engine, settings, stored))
     app.state.token_cache = {}  # token hash -> user id (tokens never change; users are never deleted)
     app.state.assignment_cache = {}  # user id -> (expiry, checkpoint id, path, obs_dim); the worker may reassign
     app.state.rng = np.random.default_rng()
     app.state.metrics = Metrics()
     app.state.scenes = SceneRenderer(settings.artifacts / "scenes")  # the comparison page's pair recordings
-    app.state.segments = SegmentSource(settings, pool)  # a segment's arrays: the pool's, or a stored probe's
+    app.state.segments = SegmentSource(settings, pool, engine)  # a segment's arrays: the pool's, or a stored probe's
     app.state.workers = None  # a WorkerSupervisor under `curripo serve`; None: workers run elsewhere
     app.state.pool_info = pool.info  # the name the routes know
     app.state.health = health.HealthMonitor(app)

@@ -1,8 +1,9 @@
 """SQLModel tables (the schema itself lives in migrations/) and the public shapes of the API.
 
 Families as in full-stack-fastapi-template: ``XCreate`` (request body), ``X`` (table), ``XPublic``.
-Large data never goes in the database: segments are indices into the pool file (or into a checkpoint's
-stored probe segments), checkpoints and banks are paths under the artifact directory.
+Segments are indices into the pool file (or into a checkpoint's stored probe segments); checkpoints, banks,
+probe files and built pools are keys of the artifact store (``Artifact``, ``app.store``): paths relative to the
+artifact directory, which every process keeps as its own local copy of the table.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol, get_type_hi
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, create_model, model_validator
 from pydantic import Field as PField
-from sqlalchemy import JSON, Column, DateTime, ForeignKey, Integer, UniqueConstraint
+from sqlalchemy import JSON, Column, DateTime, ForeignKey, Integer, LargeBinary, UniqueConstraint
+from sqlalchemy import BigInteger as sa_BigInteger
 from sqlmodel import Field, SQLModel
 
 from curripo_core.traversal import CHOICES, SERVICE_TRAVERSAL_DEFAULTS, TRAVERSAL_BOUNDS, TraversalConfig
@@ -100,6 +102,22 @@ class LabelSession(SQLModel, table=True):
     link_id: int = Field(foreign_key="labellink.id")
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
     expires_at: datetime = Field(sa_column=Column(DateTime(timezone=True), nullable=False))
+
+
+ARTIFACT_KEY_MAX = 300
+"""The longest artifact key (a relative path: traversals/t<id>/probes/probe_0001.npz and the like)."""
+
+
+class Artifact(SQLModel, table=True):
+    """A file every API replica and worker can read (``app.store``): its key (the path relative to the artifact
+    directory, or ``pools/<file>`` for a built pool, relative to the data directory), its sha256 and bytes.
+    A key's bytes change only for a traversal's ``state.json`` (its progress); every other key is written once."""
+
+    key: str = Field(primary_key=True, max_length=ARTIFACT_KEY_MAX)
+    sha256: str = Field(max_length=64)
+    size: int = Field(sa_column=Column(sa_BigInteger(), nullable=False))
+    data: bytes = Field(sa_column=Column(LargeBinary(), nullable=False))
+    created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 
 
 class Segment(SQLModel, table=True):

@@ -4,19 +4,24 @@
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 from sqlalchemy import Engine, func
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, col, select
 
-from curripo_core.pool import Pool, load_pool, locate_pool, pool_path, resolve_profile
+from curripo_core.pool import Pool, load_pool, locate_pool, pool_path, resolve_profile, shipped_path
 from curripo_core.queries import FIRST_SET, first_set
 from curripo_core.tasks import get_task
 
 from .jobs import enqueue
 from .models import Job, Segment
 from .settings import Settings
+from .store import POOLS, ArtifactMissing, fetch
+
+STORE_POLL_S = 1.0
+"""How often a process without the pool asks the artifact store for it (a worker elsewhere may have built it)."""
 
 
 @dataclass
@@ -27,8 +32,10 @@ class PoolInfo:
 
 
 class PoolState:
-    def __init__(self, settings: Settings):
-        self.settings = settings
+    def __init__(self, settings: Settings, engine: Engine | None = None):
+        """``engine``: the database whose artifact store may hold the pool a worker on another machine built
+        (None: this data directory and the package only)."""
+        self.settings, self.engine = settings, engine
         self.task = get_task(settings.task)
         name, cfg = resolve_profile(settings.pool_profile)
         self.path = pool_path(self.task, cfg, settings.data_dir, name)
@@ -37,14 +44,28 @@ class PoolState:
         self._lock = threading.Lock()
         self._segment_ids: list[int] | None = None
         self._first_set: list[tuple[int, int]] | None = None
+        self._store_asked = -float("inf")
 
     @property
     def key(self) -> str:
         return self.path.stem
 
     def located(self):
-        """The pool's file: the data directory's cache, else the package's shipped copy; None if neither."""
-        return locate_pool(self.task, self.settings.pool_profile, self.settings.data_dir)
+        """The pool's file: the data directory's cache, else the package's shipped copy, else the artifact store's
+        (a pool a worker built elsewhere, asked for at most every STORE_POLL_S); None if none has it."""
+        found = locate_pool(self.task, self.settings.pool_profile, self.settings.data_dir)
+        if found is None and self.engine is not None and time.monotonic() - self._store_asked >= STORE_POLL_S:
+            self._store_asked = time.monotonic()
+            try:
+                found = fetch(self.engine, self.settings, POOLS + self.path.name)
+            except ArtifactMissing:
+                return None
+        return found
+
+    def shipped(self) -> bool:
+        """Whether the package ships this pool (every process has it: nothing to put in the artifact store)."""
+        _, cfg = resolve_profile(self.settings.pool_profile)
+        return shipped_path(self.task, cfg, self.settings.pool_profile).exists()
 
     def exists(self) -> bool:
         """Whether the pool can be served (loads it on the first True, so later calls cost nothing)."""

@@ -12,18 +12,30 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import func
+from sqlalchemy import Engine, func
 from sqlmodel import Session, col, select
 
 from curripo_core.data import Segments
-from curripo_core.probes import load_probe, probe_path
+from curripo_core.probes import PROBE_DIR, load_probe, probe_path, stored_indices
 
 from .models import Checkpoint, Segment
 from .pool_state import PoolState
 from .settings import Settings
+from .store import fetch, key_of, stored_keys
 
 PROBE_CACHE = 32
 """probe files kept loaded per process (each a few hundred segments: about 1 MB)."""
+
+
+def stored_probes(engine: Engine | None, settings: Settings, traversal_id: int) -> set[int]:
+    """The wake indices of traversal ``traversal_id`` whose probe segments are stored: in the artifact store
+    (wherever the worker that ran it was), or in this process's directory (a traversal from before the store)."""
+    d = settings.traversal_dir(traversal_id)
+    here = set(stored_indices(d))
+    if engine is None:
+        return here
+    keys = stored_keys(engine, key_of(settings, d / PROBE_DIR) + "/")
+    return here | {int(k.rsplit("_", 1)[1].split(".")[0]) for k in keys}
 
 
 @dataclass(frozen=True)
@@ -43,8 +55,9 @@ def segment_ref(seg: Segment) -> str:
 
 
 class SegmentSource:
-    def __init__(self, settings: Settings, pool: PoolState):
-        self.settings, self.pool = settings, pool
+    def __init__(self, settings: Settings, pool: PoolState, engine: Engine | None = None):
+        """``engine``: the database whose artifact store holds the probe files of traversals run elsewhere."""
+        self.settings, self.pool, self.engine = settings, pool, engine
         self._probes: OrderedDict[tuple[int, int], Segments] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -55,7 +68,10 @@ class SegmentSource:
             if key in self._probes:
                 self._probes.move_to_end(key)
                 return self._probes[key]
-        seg, _alive = load_probe(self.settings.traversal_dir(traversal_id), wake_index)
+        d = self.settings.traversal_dir(traversal_id)
+        if self.engine is not None:  # a copy here first, from the store, if a worker elsewhere wrote it
+            fetch(self.engine, self.settings, key_of(self.settings, probe_path(d, wake_index)))
+        seg, _alive = load_probe(d, wake_index)
         with self._lock:
             self._probes[key] = seg
             while len(self._probes) > PROBE_CACHE:
@@ -133,7 +149,8 @@ class SegmentSource:
                 ).all()
             )
         places = self._probe_places(session, probes)
-        files = {c: probe_path(self.settings.traversal_dir(t), w).exists() for c, (t, w) in places.items()}
+        stored = {t: stored_probes(self.engine, self.settings, t) for t in {t for t, _ in places.values()}}
+        files = {c: w in stored[t] for c, (t, w) in places.items()}
         probes = [p for p in probes if p.checkpoint_id is not None and files.get(p.checkpoint_id, False)]
         seg = pool.segments if not probes else _concat([_core(pool.segments), self.take(session, probes)])
         ids += [int(s.id) for s in probes if s.id is not None]

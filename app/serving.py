@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
+from pathlib import Path
 
 from curripo_core.policy import ServedPolicy, load_checkpoint
 
 
 class PolicyCache:
-    def __init__(self, capacity: int = 64):
-        self.capacity = capacity
+    def __init__(self, capacity: int = 64, resolve: Callable[[str], Path] = Path):
+        """``resolve``: a checkpoint's stored name -> a local file (``app.store.fetch``: from the artifact store
+        when this process has no copy)."""
+        self.capacity, self.resolve = capacity, resolve
         self._items: OrderedDict[int, ServedPolicy] = OrderedDict()
         self._lock = threading.Lock()
         self.loads = 0
@@ -24,11 +28,11 @@ class PolicyCache:
             return pol
 
     def get(self, checkpoint_id: int, path: str) -> ServedPolicy:
-        """The policy, read from its checkpoint file on a miss (blocking: a worker thread)."""
+        """The policy, read from its checkpoint (a stored name) on a miss (blocking: a worker thread)."""
         pol = self.peek(checkpoint_id)
         if pol is not None:
             return pol
-        pol = ServedPolicy(load_checkpoint(path)[0])  # outside the lock: a slow read never blocks others
+        pol = ServedPolicy(load_checkpoint(self.resolve(path))[0])  # outside the lock: a slow read never blocks others
         with self._lock:
             self.loads += 1
             self._items[checkpoint_id] = pol

@@ -12,6 +12,7 @@ own browser client (served here at ``/label/viser/``) from ``/label/scenes/{quer
 
 from __future__ import annotations
 
+import os
 import secrets
 from datetime import timedelta
 from pathlib import Path
@@ -47,6 +48,7 @@ from ..models import (
     utcnow,
 )
 from ..segment_source import segment_ref
+from ..store import fetch
 from .scene import ASPECT, LANES, SPEEDS, SceneSpeed, client_index, framing, playback
 
 STATIC = Path(__file__).resolve().parent.parent / "static"
@@ -273,7 +275,7 @@ ROBOT_WARMUP_SEGMENTS = 3
 """Segments the served robot runs from its reset before the stretch the "my robot" view replays (past the start)."""
 
 
-def robot_stretch(task, ck_path: str, segment_len: int) -> tuple[np.ndarray, float]:
+def robot_stretch(task, ck_path: str | os.PathLike, segment_len: int) -> tuple[np.ndarray, float]:
     """The qpos (L, nq) and mean velocity of the last whole segment of ``ROBOT_WARMUP_SEGMENTS + 1`` segments'
     worth of the checkpoint's deterministic gait from a reset (after a fall the episode starts again, so it
     is the last segment before or after one). Seeded: the same checkpoint always replays the same stretch."""
@@ -341,9 +343,10 @@ def robot_scene(
     if not path.exists():  # (the renderer checks again under its lock: two first requests record once)
         from curripo_core.reward_bank import assemble_bank, member_rows
 
-        bank, _ = assemble_bank([(bank_path, r) for r in member_rows(bank_index, members)])
+        bank_file = fetch(state.engine, state.settings, bank_path)  # from the artifact store if not here
+        bank, _ = assemble_bank([(bank_file, r) for r in member_rows(bank_index, members)])
         best = int(np.argmax(bank.segment_scores(pool.segments.obs, pool.segments.act).mean(axis=0)))  # members' mean
-        mine, _ = robot_stretch(pool.task, ck_path, pool.segments.length)
+        mine, _ = robot_stretch(pool.task, fetch(state.engine, state.settings, ck_path), pool.segments.length)
         path = state.scenes.pair(pool.task, key, mine, pool.segments.qpos[best], speed=speed)
     return FileResponse(path, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
 

@@ -155,7 +155,22 @@ def run_worker(client) -> None:
     """Run every queued job in this process, to the end."""
     app = client.app
     st = app.state.settings
-    work_loop(app.state.engine, Executors(st, app.state.engine, PoolState(st)).table(), once=True)
+    work_loop(app.state.engine, Executors(st, app.state.engine, PoolState(st, app.state.engine)).table(), once=True)
+
+
+def forget_artifact(client, path) -> None:
+    """Remove a file here and from the artifact store: what a file of a row from before the store, removed by
+    hand, looks like to the service."""
+    from app.models import Artifact
+    from app.store import key_of
+
+    key = key_of(client.app.state.settings, path)
+    Path(path).unlink()
+    with Session(client.app.state.engine) as s:
+        row = s.get(Artifact, key)
+        assert row is not None, key
+        s.delete(row)
+        s.commit()
 
 
 def make_user(client, name="ann", scripted: dict | None = None) -> tuple[int, str]:

@@ -53,7 +53,8 @@ def test_the_weights_of_the_served_checkpoint_download_for_its_user_only(served)
 
 def test_the_onnx_export_acts_as_act_does_for_its_user_only(served, tmp_path):
     """GET /checkpoints/{id}/onnx: onnxruntime on the downloaded model answers what POST /act answers
-    (deterministic) to 1e-5, normaliser included; another user's checkpoint is unknown, a removed file is 410."""
+    (deterministic) to 1e-5, normaliser included; another user's checkpoint is unknown; a file removed here comes
+    back from the artifact store, one gone from the store too is 410."""
     import shutil
 
     import onnxruntime as ort
@@ -77,18 +78,34 @@ def test_the_onnx_export_acts_as_act_does_for_its_user_only(served, tmp_path):
     assert client.get(f"/checkpoints/{others[0]}/onnx", headers=auth(ta)).status_code == 404
     assert client.get(f"/checkpoints/{ck}/onnx").status_code == 401
     assert client.get("/checkpoints/999999/onnx", headers=auth(ADMIN)).status_code == 404
-    # the admin reads any; a checkpoint whose file was removed by hand answers 410 and nothing else breaks
+    # the admin reads any. A checkpoint whose file was removed here is copied back from the artifact store (the
+    # same bytes); one gone from both (a row from before the store whose file was removed) answers 410
     from sqlmodel import Session
 
-    from app.models import Checkpoint
+    from app.models import Artifact, Checkpoint
+    from app.store import local
 
+    st = client.app.state.settings
     with Session(client.app.state.engine) as db:
-        file = db.get(Checkpoint, others[0]).path
+        row = db.get(Checkpoint, others[0])
+        file = local(st, row.path)
+        assert not row.path.startswith("/") and db.get(Artifact, row.path).sha256 == row.sha256
     shutil.move(file, tmp_path / "moved")
+    assert client.get(f"/checkpoints/{others[0]}/onnx", headers=auth(ADMIN)).status_code == 200
+    assert file.read_bytes() == (tmp_path / "moved").read_bytes()
+    file.unlink()
+    with Session(client.app.state.engine) as db:
+        kept = db.get(Artifact, row.path)
+        db.delete(kept)
+        db.commit()
+        kept = Artifact(key=kept.key, sha256=kept.sha256, size=kept.size, data=kept.data)
     try:
         assert client.get(f"/checkpoints/{others[0]}/onnx", headers=auth(ADMIN)).status_code == 410
+        assert client.get(f"/checkpoints/{others[0]}/weights", headers=auth(ADMIN)).status_code == 410
     finally:
-        shutil.move(tmp_path / "moved", file)
+        with Session(client.app.state.engine) as db:
+            db.add(kept)
+            db.commit()
     assert client.get(f"/checkpoints/{others[0]}/onnx", headers=auth(ADMIN)).status_code == 200
 
 

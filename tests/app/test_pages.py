@@ -26,6 +26,7 @@ from app.main import create_app
 from app.models import LabelSession, PairQuery
 from app.pool_state import PoolState
 from app.settings import Settings
+from app.store import local
 from app.ui.scene import LANES, node_names
 from curripo_core.pool import build_pool
 from curripo_core.traversal import TraversalConfig
@@ -794,7 +795,9 @@ def test_a_new_person_answers_20_pairs_and_undoes_one_and_is_shown_exactly_the_p
         first = [(ids[a], ids[b]) for a, b in first_set(pool.segments.features, FIRST_SET)]
         held = [(ids[a], ids[b]) for a, b in held_out_pairs(len(ids), HELDOUT_SIZE, uid)]
         K = rm.members
-        bank, _ = assemble_bank([(rm.bank_path, rm.bank_index * K + k) for k in range(K)])
+        bank, _ = assemble_bank(
+            [(local(live.app.state.settings, rm.bank_path), rm.bank_index * K + k) for k in range(K)]
+        )
         before = {(index[q.seg_a], index[q.seg_b]) for q in asked if q.id <= drawn_before}
         plan = most_disagreed(
             bank, K, pool.segments.obs, pool.segments.act, 0, PLAN_SIZE, plan_seed(uid, 1), PLAN_CANDIDATES, before

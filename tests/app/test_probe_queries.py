@@ -9,10 +9,11 @@ import json
 
 import numpy as np
 import pytest
-from conftest import ADMIN, TINY, auth, make_user, run_worker
+from conftest import ADMIN, TINY, auth, forget_artifact, make_user, run_worker
 from sqlmodel import Session, col, select
 
 from app.models import Checkpoint, PairQuery, RewardModel, Segment
+from app.store import local
 from curripo_core.data import Segments
 from curripo_core.probes import load_probe, probe_path
 from curripo_core.queries import HELDOUT_EVERY, PLAN_CANDIDATES, PLAN_SIZE, most_disagreed, plan_seed
@@ -90,7 +91,7 @@ def test_a_traversals_probe_segments_are_asked_replayed_exported_and_trained_on(
     )
     where = {sid: i for i, sid in enumerate(ids)}
     K = rm.members
-    bank, _ = assemble_bank([(rm.bank_path, rm.bank_index * K + k) for k in range(K)])
+    bank, _ = assemble_bank([(local(client.app.state.settings, rm.bank_path), rm.bank_index * K + k) for k in range(K)])
     exclude = {(where[q.seg_a], where[q.seg_b]) for q in asked}
     plan = most_disagreed(bank, K, every.obs, every.act, 0, PLAN_SIZE, plan_seed(ann[0], 1), PLAN_CANDIDATES, exclude)
     assert rm.query_plan == [[ids[a], ids[b]] for a, b in plan]
@@ -130,7 +131,7 @@ def test_a_traversals_probe_segments_are_asked_replayed_exported_and_trained_on(
     # a probe file removed by hand: its segments answer 410 and their labels are left out of training, loudly
     gone = next(r for r in rows if r.id in probe_ids & set(q["segments"]))
     ck = next(c for c in cks if c.id == gone.checkpoint_id)
-    probe_path(work, ck.wake_index).unlink()
+    forget_artifact(client, probe_path(work, ck.wake_index))  # here and in the artifact store
     client.app.state.segments._probes.clear()  # this process's cache of loaded probe files
     r = client.get(f"/segments/{gone.id}", headers=auth(ann[1]))
     assert r.status_code == 410 and "gone" in r.json()["detail"]

@@ -12,6 +12,7 @@ from sqlmodel import Session, select
 
 from app.main import create_app
 from app.models import PairQuery, Preference, RewardModel
+from app.store import local
 from curripo_core.queries import (
     FIRST_SET,
     HELDOUT_EVERY,
@@ -79,7 +80,7 @@ def test_after_training_the_next_pairs_are_the_prepared_list_its_ensemble_disagr
         answers = {p.query_id: p.choice for p in s.exec(select(Preference).where(Preference.user_id == uid)).all()}
     K = client.app.state.settings.reward_ensemble
     assert rm.members == K >= 2 and len(rm.query_plan) == PLAN_SIZE
-    bank, _ = assemble_bank([(rm.bank_path, rm.bank_index * K + k) for k in range(K)])
+    bank, _ = assemble_bank([(local(client.app.state.settings, rm.bank_path), rm.bank_index * K + k) for k in range(K)])
     segs = pool.segments
     exclude = {(index[q.seg_a], index[q.seg_b]) for q in asked}
     plan = most_disagreed(bank, K, segs.obs, segs.act, 0, PLAN_SIZE, plan_seed(uid, 1), PLAN_CANDIDATES, exclude)

@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import ADMIN, TINY, auth, count, detail, label, make_user, run_worker, train_and_traverse
+from conftest import ADMIN, TINY, auth, count, detail, forget_artifact, label, make_user, run_worker, train_and_traverse
 from sqlmodel import Session, col, select
 
 from app.models import (
@@ -20,6 +20,7 @@ from app.models import (
     TraversalRun,
     attribute_docs,
 )
+from app.store import local
 from curripo_core.traversal import TraversalConfig
 
 
@@ -175,7 +176,7 @@ def test_traversal_over_scripted_users_stores_g_of_every_checkpoint_and_reports_
     # G is the served file's, from a seed fixed by the traversal and the checkpoint: measured again, the same
     with Session(client.app.state.engine) as s:
         last = s.get(Checkpoint, cks[-1])
-    policy, _ = load_checkpoint(last.path)
+    policy, _ = load_checkpoint(local(client.app.state.settings, last.path))
     pop = Population(targets=[[0.0], [1.0]], eta=[[0.5], [0.5]], b=[1.0, 1.0], task="hc-1d")
     again = checkpoint_g(get_task("hc-1d"), policy, pop, TINY["probe_steps"], tid, last.wake_index)
     np.testing.assert_array_equal(again, g[cks.index(last.id), cols])
@@ -327,7 +328,9 @@ def test_a_user_who_joins_after_a_traversal_is_served_from_its_wake_by_its_own_m
     work = client.app.state.settings.artifacts / "traversals" / f"t{tid}"
     assert stored_indices(work) == [c.wake_index for c in cks]
     K = rm.members  # the service's ensemble: dan's K models, read as their mean
-    bank, stats = assemble_bank([(rm.bank_path, rm.bank_index * K + k) for k in range(K)])
+    bank, stats = assemble_bank(
+        [(local(client.app.state.settings, rm.bank_path), rm.bank_index * K + k) for k in range(K)]
+    )
     comp = wake_competence(bank, stats, work, [c.wake_index for c in cks], K)[0][:, 0]
     assert pol["checkpoint_id"] == cks[int(np.argmax(comp))].id and pol["competence"] == pytest.approx(comp.max())
     r = client.post(f"/users/{dan[0]}/act", json={"observation": [0.0] * pol["obs_dim"]}, headers=auth(dan[1]))
@@ -453,7 +456,7 @@ def test_continuing_a_traversal_unknown_unfinished_of_another_task_or_without_pr
             s.add(ck)
         s.commit()
     probes = client.app.state.settings.traversal_dir(tid) / "probes"
-    (probes / "probe_0000.npz").unlink()
+    forget_artifact(client, probes / "probe_0000.npz")  # here and in the artifact store: as a wake from before it
     r = client.post("/traversals", json={"continue": tid}, headers=auth(ADMIN))
     assert r.status_code == 409 and "no stored probe segments of checkpoints [0]" in detail(r)
     assert (count(client, TraversalRun), count(client, Job)) == (before[0] + 1, before[1] + 1)  # the queued one only

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from fastapi import APIRouter, HTTPException, Request, status
 from fastapi.responses import FileResponse, JSONResponse, Response
 from sqlmodel import Session
@@ -9,6 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ...crud import assigned
 from ...models import ActBody, ActionPublic, ActionsPublic, AssignedBy, Assignment, Checkpoint, DbId, PolicyPublic, pk
+from ...store import fetch
 from ..act import ACT_PATH, cached_assignment, check_batch, remember_assignment
 from ..deps import BODY, ActorDep, CallerDep, SessionDep, SessionRoute, not_found, refusals, user_or_admin
 
@@ -39,13 +42,15 @@ def get_policy(user_id: DbId, session: SessionDep, caller: CallerDep) -> PolicyP
             "description": "The checkpoint (safetensors; curripo_core.policy.load_checkpoint reads it)",
             "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
         },
-        **refusals(401, 404),
+        **refusals(401, 404, 410),
     },
 )
-def get_weights(checkpoint_id: DbId, session: SessionDep, caller: CallerDep) -> FileResponse:
+def get_weights(checkpoint_id: DbId, request: Request, session: SessionDep, caller: CallerDep) -> FileResponse:
     """A checkpoint's weights: the admin any, a user only the one it is served."""
     ck = _readable_checkpoint(session, caller, checkpoint_id)
-    return FileResponse(ck.path, media_type="application/octet-stream", filename=f"checkpoint-{ck.id}.safetensors")
+    return FileResponse(
+        _checkpoint_file(request, ck), media_type="application/octet-stream", filename=f"checkpoint-{ck.id}.safetensors"
+    )
 
 
 @router.get(
@@ -61,7 +66,7 @@ def get_weights(checkpoint_id: DbId, session: SessionDep, caller: CallerDep) -> 
         **refusals(401, 404, 410),
     },
 )
-def get_onnx(checkpoint_id: DbId, session: SessionDep, caller: CallerDep) -> Response:
+def get_onnx(checkpoint_id: DbId, request: Request, session: SessionDep, caller: CallerDep) -> Response:
     """A checkpoint's policy as ONNX, for a robot that runs it without a round trip per action: the admin any, a
     user only the one it is served. Built from the stored weights on each call (a few milliseconds, in a worker
     thread: this route is sync)."""
@@ -69,15 +74,22 @@ def get_onnx(checkpoint_id: DbId, session: SessionDep, caller: CallerDep) -> Res
     from curripo_core.policy import load_checkpoint
 
     ck = _readable_checkpoint(session, caller, checkpoint_id)
-    try:
-        pol, _ = load_checkpoint(ck.path)
-    except FileNotFoundError:
-        raise HTTPException(status.HTTP_410_GONE, f"checkpoint {checkpoint_id}'s stored file is gone") from None
+    pol, _ = load_checkpoint(_checkpoint_file(request, ck))
     return Response(
         policy_onnx(pol, name=f"curripo-checkpoint-{ck.id}"),
         media_type="application/octet-stream",
         headers={"Content-Disposition": f'attachment; filename="checkpoint-{ck.id}.onnx"', "ETag": f'"{ck.id}"'},
     )
+
+
+def _checkpoint_file(request: Request, ck: Checkpoint) -> Path:
+    """The checkpoint's file here (from the artifact store when this replica has no copy, checked against its
+    sha256); 410 when neither has it (a row from before the store whose file was removed)."""
+    st = request.app.state
+    try:
+        return fetch(st.engine, st.settings, ck.path, ck.sha256)
+    except FileNotFoundError:
+        raise HTTPException(status.HTTP_410_GONE, f"checkpoint {ck.id}'s stored file is gone") from None
 
 
 def _readable_checkpoint(session: Session, caller, checkpoint_id: int) -> Checkpoint:

@@ -10,7 +10,6 @@ from fastapi import APIRouter, HTTPException, Query, Request, status
 from pydantic import ValidationError
 from sqlmodel import Session, col, select
 
-from curripo_core.probes import stored_indices
 from curripo_core.traversal import TraversalConfig
 
 from ...crud import latest_reward_models
@@ -38,6 +37,7 @@ from ...models import (
     pk,
     utcnow,
 )
+from ...segment_source import stored_probes
 from ..deps import BODY, AdminDep, SessionDep, SessionRoute, not_found, refusals, unprocessable
 
 router = APIRouter(tags=["work"], route_class=SessionRoute)
@@ -164,7 +164,7 @@ def continuable(request: Request, session: Session, tid: int) -> TraversalRun:
             f"{pool.task.name} pool {obs_dim}",
         )
     wake = session.exec(select(Checkpoint.wake_index).where(col(Checkpoint.traversal_id) == tid)).all()
-    missing = sorted(set(wake) - set(stored_indices(request.app.state.settings.traversal_dir(tid))))
+    missing = sorted(set(wake) - stored_probes(request.app.state.engine, request.app.state.settings, tid))
     if missing:
         raise HTTPException(
             status.HTTP_409_CONFLICT,

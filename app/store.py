@@ -1,0 +1,167 @@
+"""The artifact store: the files that more than one process reads, kept in the database (``Artifact``), so that
+API replicas and workers on other machines, each with a working directory of its own, read what one worker wrote.
+
+A key is the file's path relative to the artifact directory (``traversals/t3/ckpt_0002.safetensors``), or
+``pools/<file>`` relative to the data directory for a built pool. Each process's artifact directory is its local
+copy: a writer publishes a finished file (``publish``) in the transaction of the rows that name it, so no
+replica ever sees a row whose file it cannot get; a reader asks for a stored name (``fetch``) and gets a local
+path, copied from the table on a miss and checked against its sha256. A row written before the store (an
+absolute path) names a file on the machine that wrote it, and is read from there as before.
+Why the database and not an object store or a shared disk: docs/decisions.md ("the artifact store").
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path, PurePosixPath
+
+from sqlalchemy import Engine
+from sqlmodel import Session, col, select
+
+from curripo_core.atomic import atomic_path
+
+from .models import ARTIFACT_KEY_MAX, Artifact
+from .settings import Settings
+
+POOLS = "pools/"
+"""The key prefix of a built pool (a file in data_dir/pools, beside the artifacts)."""
+STATE = "state.json"
+"""The one file whose bytes change under its key: a traversal's progress, rewritten after every stage."""
+
+
+class ArtifactMissing(FileNotFoundError):
+    """A stored name that is neither here nor in the artifact store."""
+
+
+def _root(settings: Settings, key: str) -> Path:
+    return settings.data_dir if key.startswith(POOLS) else settings.artifacts
+
+
+def key_of(settings: Settings, path: str | os.PathLike) -> str:
+    """The key of a file under this process's artifact directory (or its data directory's pools)."""
+    p = Path(path).resolve()
+    for root, prefix in ((settings.data_dir / "pools", POOLS), (settings.artifacts, "")):
+        try:
+            rel = p.relative_to(root.resolve())
+        except ValueError:
+            continue
+        key = prefix + rel.as_posix()
+        if len(key) > ARTIFACT_KEY_MAX:
+            raise ValueError(f"{key!r} is longer than an artifact key can be ({ARTIFACT_KEY_MAX})")
+        return key
+    raise ValueError(f"{path} is outside the artifact directory {settings.artifacts}")
+
+
+def local(settings: Settings, stored: str | os.PathLike) -> Path:
+    """Where a stored name lives in this process: a key under its own roots; an absolute path (a row from before
+    the store) as it is."""
+    s = os.fspath(stored)
+    if os.path.isabs(s):
+        return Path(s)
+    key = PurePosixPath(s)
+    if ".." in key.parts:
+        raise ValueError(f"{s!r} is not an artifact key")
+    return _root(settings, s) / key
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _file_sha(path: Path) -> str:
+    return _sha(path.read_bytes())
+
+
+def publish(session: Session, settings: Settings, path: str | os.PathLike) -> str:
+    """Put a finished file in the store under its key, in the caller's transaction (the caller commits, with the
+    rows that name it); a key already holding these bytes is left alone. Returns the key."""
+    p = Path(path)
+    key = key_of(settings, p)
+    data = p.read_bytes()
+    sha = _sha(data)
+    row = session.get(Artifact, key)
+    if row is None:
+        session.add(Artifact(key=key, sha256=sha, size=len(data), data=data))
+    elif row.sha256 != sha:
+        row.sha256, row.size, row.data = sha, len(data), data
+        session.add(row)
+    return key
+
+
+def publish_tree(session: Session, settings: Settings, directory: str | os.PathLike) -> list[str]:
+    """Every finished file under ``directory`` (not a writer's temporary: names starting with a dot), as
+    ``publish``; unchanged ones cost a hash each. Returns their keys."""
+    d = Path(directory)
+    files = sorted(f for f in d.rglob("*") if f.is_file() and not f.name.startswith(".")) if d.is_dir() else []
+    return [publish(session, settings, f) for f in files]
+
+
+def _write(path: Path, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def fetch(engine: Engine, settings: Settings, stored: str | os.PathLike, sha256: str | None = None) -> Path:
+    """A local path for a stored name: this process's copy when it is there (and holds ``sha256``, when given),
+    else the store's bytes, checked against the sha256 the store holds (and ``sha256``), written there first.
+    Blocking (a worker thread). ArtifactMissing when neither has it; ValueError when the bytes are damaged."""
+    p = local(settings, stored)
+    if p.is_file() and (sha256 is None or _file_sha(p) == sha256):
+        return p
+    if os.path.isabs(os.fspath(stored)):
+        raise ArtifactMissing(f"{stored} is not on this machine (a row from before the artifact store)")
+    key = PurePosixPath(os.fspath(stored)).as_posix()
+    with Session(engine) as s:
+        row = s.get(Artifact, key)
+        if row is None:
+            raise ArtifactMissing(f"{key} is neither in {_root(settings, key)} nor in the artifact store")
+        data, want = row.data, row.sha256
+    got = _sha(data)
+    if got != want or (sha256 is not None and got != sha256):
+        raise ValueError(f"the artifact store's {key} is damaged: sha256 {got}, expected {sha256 or want}")
+    _write(p, data)
+    return p
+
+
+def stored_keys(engine: Engine, prefix: str) -> dict[str, str]:
+    """key -> sha256 of every stored artifact under ``prefix`` (no bytes read)."""
+    like = prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
+    with Session(engine) as s:
+        rows = s.exec(select(Artifact.key, Artifact.sha256).where(col(Artifact.key).like(like, escape="\\"))).all()
+    return dict(rows)
+
+
+def _wake_size(path: Path) -> int:
+    try:
+        return len(json.loads(path.read_text())["state"]["wake"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return -1
+
+
+def restore_tree(engine: Engine, settings: Settings, directory: str | os.PathLike) -> int:
+    """Bring this process's copy of ``directory`` (a traversal's) up to the store: every stored file missing here,
+    and the stored ``state.json`` when it holds more of the wake than the local one (another worker went further;
+    a local copy ahead of the store, from a worker killed before it published, is kept). Returns files written."""
+    prefix = key_of(settings, Path(directory)).rstrip("/") + "/"
+    n = 0
+    for key, sha in stored_keys(engine, prefix).items():
+        p = local(settings, key)
+        if p.is_file():
+            if not key.endswith("/" + STATE) or _file_sha(p) == sha:
+                continue
+            with Session(engine) as s:
+                row = s.get(Artifact, key)
+                data = b"" if row is None else row.data
+            theirs = p.with_name(f".{p.name}.store")
+            _write(theirs, data)
+            if _wake_size(theirs) > _wake_size(p):
+                os.replace(theirs, p)
+                n += 1
+            else:
+                theirs.unlink()
+            continue
+        fetch(engine, settings, key, sha)
+        n += 1
+    return n
