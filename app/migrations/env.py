@@ -15,6 +15,7 @@ if not config.get_main_option("sqlalchemy.url"):
 
     config.set_main_option("sqlalchemy.url", get_settings().db_url.replace("%", "%%"))
 target_metadata = SQLModel.metadata
+MIGRATION_LOCK = 0x63757272  # "curr": the advisory lock key that serialises migrations on PostgreSQL
 
 
 def run_migrations_offline() -> None:
@@ -37,6 +38,10 @@ def run_migrations_online() -> None:
             connection=connection, target_metadata=target_metadata, render_as_batch=True, compare_type=True
         )
         with context.begin_transaction():
+            if connection.dialect.name == "postgresql":
+                # processes that start together (API replicas, workers) migrate one at a time: the others wait
+                # here, then find the schema at head (without it, two saw no alembic_version and both created it)
+                connection.exec_driver_sql(f"SELECT pg_advisory_xact_lock({MIGRATION_LOCK})")
             context.run_migrations()
 
 

@@ -540,7 +540,11 @@ def test_a_run_presumed_dead_stops_and_writes_nothing_once_its_job_was_taken(db_
 
 
 @pytest.mark.pg_slow
-def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, settings):
+@pytest.mark.parametrize("where", ["here", "elsewhere"])
+def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, settings, where, tmp_path):
+    """SIGKILL the worker after its first stage; a new worker takes the job up again and runs only the stages left.
+    ``elsewhere``: the killed worker had an artifact directory of its own (another machine): the new one has none
+    of its files and resumes from what the artifact store holds."""
     scripted = {"target": [0.0], "eta": [0.5], "bandwidth": 1.0}  # "a" has a ground truth: G of every checkpoint
     ids = {}
     for name, target in (("a", 0.0), ("b", 0.7), ("c", 1.4)):  # three users: three stages (each used once)
@@ -553,12 +557,13 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
     env = dict(
         os.environ,
         CURRIPO_DATA_DIR=str(settings.data_dir),
-        CURRIPO_ARTIFACT_DIR=str(settings.artifact_dir),
+        CURRIPO_ARTIFACT_DIR=str(settings.artifact_dir if where == "here" else tmp_path / "elsewhere"),
         CURRIPO_DATABASE_URL=settings.db_url,
         CURRIPO_POOL_PROFILE="tiny",
         CURRIPO_ADMIN_TOKEN=ADMIN,
     )
     eng = client.app.state.engine
+    work = settings.traversal_dir(r["traversal_id"])
 
     def stages() -> list[Checkpoint]:
         with Session(eng) as s:
@@ -582,6 +587,7 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
     assert 2 <= len(before) < 4, "the worker finished before it was killed; the test needs a longer traversal"
     with Session(eng) as s:
         assert s.get(Job, r["job_id"]).status == "running"  # died holding the job
+    assert (work / "state.json").exists() == (where == "here")  # elsewhere: nothing of it on this machine
     time.sleep(0.05)
     assert requeue_stale(eng, stale_s=0.0) == [r["job_id"]]
     run_worker(client)  # a new worker takes it up again
