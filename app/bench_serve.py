@@ -3,6 +3,12 @@ concurrent keep-alive connections on ``POST /users/{id}/act`` and, in the same r
 (its peer: the cheapest authenticated-free route, same server, same client). Prints requests/s,
 p50 and p99 of both, their ratio, and the batched /act throughput in actions/s.
 
+Also in the same run, the ceiling: ``ceiling_app``, an ASGI app that answers every request with a fixed /act
+answer and does nothing else, under the same uvicorn settings and the same client, so /act's figures can be
+read as a fraction of what this machine's server and client can do at all. ``replicas=2`` starts a second API
+process (``serve --workers 0``, an empty data directory of its own, the same database: it reads the checkpoint
+from the artifact store) and drives /act on both at once, half the connections each, for the same user.
+
 The load generator is a raw HTTP/1.1 client on asyncio streams over uvloop (no client library in the
 loop), one process, so the numbers include its cost on the same 2 cores; both endpoints pay it alike.
 """
@@ -20,6 +26,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from types import SimpleNamespace
 
 import httpx
@@ -60,6 +67,57 @@ async def _load(port: int, request: bytes, concurrency: int, seconds: float) -> 
 
     await asyncio.gather(*(conn() for _ in range(concurrency)))
     return latencies, errors
+
+
+CEILING_BODY = b'{"action":[0.1,0.2,0.3,0.4,0.5,0.6]}'
+
+
+async def ceiling_app(scope, receive, send) -> None:
+    """The peer: reads the request, answers a fixed 200 of /act's size; no routing, no checks, no inference."""
+    if scope["type"] != "http":
+        return
+    more = True
+    while more:
+        msg = await receive()
+        if msg["type"] != "http.request":
+            return
+        more = msg.get("more_body", False)
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(CEILING_BODY)).encode())]
+    await send({"type": "http.response.start", "status": 200, "headers": headers})
+    await send({"type": "http.response.body", "body": CEILING_BODY})
+
+
+async def _load_many(targets: list[tuple[int, bytes, int]], seconds: float) -> tuple[list[float], int]:
+    """``_load`` on several (port, request, connections) at once, latencies pooled."""
+    got = await asyncio.gather(*(_load(port, req, n, seconds) for port, req, n in targets))
+    return [x for lat, _ in got for x in lat], sum(e for _, e in got)
+
+
+@contextmanager
+def _process(args: list[str], env: dict[str, str], port: int, ready: str = "/health") -> Iterator[None]:
+    """A server process of its own process group, until it answers ``ready``; stopped, the whole group, on exit."""
+    proc = subprocess.Popen(
+        [sys.executable, *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    try:
+        c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
+        for _ in range(600):
+            try:
+                if c.get(ready).status_code < 500:
+                    break
+            except httpx.HTTPError:
+                pass
+            if proc.poll() is not None:
+                raise RuntimeError(f"{' '.join(args)} exited with {proc.returncode} before it answered")
+            time.sleep(0.2)
+        c.close()
+        yield
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
 
 
 def _request(method: str, path: str, token: str | None = None, body: dict | None = None) -> bytes:
@@ -136,7 +194,14 @@ def served_service(env: dict[str, str] | None = None, log=print) -> Iterator[Sim
             pol = c.get(f"/users/{u['id']}/policy", headers=ut).json()
             c.close()
             yield SimpleNamespace(
-                url=url, port=port, admin=admin, user_id=u["id"], token=u["token"], obs_dim=pol["obs_dim"]
+                url=url,
+                port=port,
+                admin=admin,
+                user_id=u["id"],
+                token=u["token"],
+                obs_dim=pol["obs_dim"],
+                env=full,
+                checkpoint_id=pol["checkpoint_id"],
             )
         finally:  # the server and its worker are one process group
             os.killpg(proc.pid, signal.SIGTERM)
@@ -146,7 +211,9 @@ def served_service(env: dict[str, str] | None = None, log=print) -> Iterator[Sim
                 os.killpg(proc.pid, signal.SIGKILL)
 
 
-def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024, log=print) -> dict:
+def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024, replicas: int = 1, log=print) -> dict:
+    if replicas not in (1, 2):
+        raise ValueError("replicas is 1 or 2")
     with served_service({"CURRIPO_MAX_BATCH": str(batch)}, log) as svc:
         port = svc.port
         obs = np.random.default_rng(0).standard_normal(svc.obs_dim).round(4).tolist()
@@ -160,6 +227,11 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
         health = _summary(*uvloop.run(_load(port, health_req, concurrency, seconds)), seconds)
         batch_req = _request("POST", f"/users/{svc.user_id}/act", svc.token, {"observations": [obs] * batch})
         b = _summary(*uvloop.run(_load(port, batch_req, 4, min(seconds, 5.0))), min(seconds, 5.0))
+        two = None
+        if replicas == 2:
+            two = _two_replicas(svc, act_req, obs, concurrency, seconds, log)
+    ceiling = _ceiling(svc.env, act_req, concurrency, seconds, log)
+    extra = {} if two is None else {"replicas": two}
     return {
         "act_rps": round(act["rps"], 1),
         "act_p50_ms": round(act["p50_ms"], 3),
@@ -172,8 +244,63 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
         "batch": batch,
         "concurrency": concurrency,
         "seconds": seconds,
-        "errors": act["errors"] + health["errors"] + b["errors"],
+        "ceiling_rps": round(ceiling["rps"], 1),
+        "ceiling_p50_ms": round(ceiling["p50_ms"], 3),
+        "ceiling_p99_ms": round(ceiling["p99_ms"], 3),
+        "act_of_ceiling": round(act["rps"] / ceiling["rps"], 3),
+        "errors": act["errors"] + health["errors"] + b["errors"] + ceiling["errors"] + (two or {}).get("errors", 0),
+        **extra,
     }
+
+
+def _two_replicas(svc: SimpleNamespace, act_req: bytes, obs: list, concurrency: int, seconds: float, log) -> dict:
+    """A second API replica (``serve --workers 0``, its own empty data directory, the same database), checked
+    to answer what the first answers, then /act on both at once, half the connections each, and on the first
+    alone in the same way for the same seconds (its peer in this run)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        port2 = _free_port()
+        env = dict(svc.env, CURRIPO_DATA_DIR=tmp, CURRIPO_PORT=str(port2))
+        if "CURRIPO_DATABASE_URL" not in env:  # the first replica's SQLite file, shared (one machine)
+            env["CURRIPO_DATABASE_URL"] = f"sqlite:///{Path(svc.env['CURRIPO_DATA_DIR']) / 'curripo.db'}"
+        log("starting a second API replica (its own empty data directory, the same database) ...")
+        with _process(["-m", "app.cli", "serve", "--workers", "0"], env, port2):
+            h = {"Authorization": f"Bearer {svc.token}"}
+            answers = [
+                httpx.post(f"http://127.0.0.1:{p}/users/{svc.user_id}/act", json={"observation": obs}, headers=h).json()
+                for p in (svc.port, port2)
+            ]
+            if answers[0] != answers[1]:
+                raise RuntimeError(f"the replicas answer differently: {answers}")
+            for p in (svc.port, port2):
+                uvloop.run(_load(p, act_req, 4, 1.0))
+            half = max(concurrency // 2, 1)
+            log(f"driving /act on both replicas, {half} connections each, for {seconds:.0f} s ...")
+            both = _summary(
+                *uvloop.run(_load_many([(svc.port, act_req, half), (port2, act_req, half)], seconds)), seconds
+            )
+            log(f"driving /act on the first alone, {2 * half} connections, for {seconds:.0f} s ...")
+            one = _summary(*uvloop.run(_load(svc.port, act_req, 2 * half, seconds)), seconds)
+    return {
+        "one_rps": round(one["rps"], 1),
+        "one_p50_ms": round(one["p50_ms"], 3),
+        "one_p99_ms": round(one["p99_ms"], 3),
+        "two_rps": round(both["rps"], 1),
+        "two_p50_ms": round(both["p50_ms"], 3),
+        "two_p99_ms": round(both["p99_ms"], 3),
+        "two_over_one": round(both["rps"] / one["rps"], 3),
+        "same_actions": True,
+        "errors": one["errors"] + both["errors"],
+    }
+
+
+def _ceiling(env: dict[str, str], act_req: bytes, concurrency: int, seconds: float, log) -> dict:
+    """``ceiling_app`` under uvicorn as ``serve`` runs it (httptools, uvloop, no access log), the same client."""
+    port = _free_port()
+    args = ["-m", "uvicorn", "app.bench_serve:ceiling_app", "--port", str(port), "--log-level", "warning"]
+    with _process([*args, "--no-access-log", "--no-proxy-headers"], env, port, ready="/"):
+        uvloop.run(_load(port, act_req, 4, 1.0))
+        log(f"driving the ceiling (a fixed answer under the same uvicorn) with {concurrency} connections ...")
+        return _summary(*uvloop.run(_load(port, act_req, concurrency, seconds)), seconds)
 
 
 def _wait(c: httpx.Client, job: int, h: dict) -> None:

@@ -295,15 +295,17 @@ def simulate_cmd(
 
 def bench_serve_cmd(
     seconds: float = typer.Option(15.0, help="seconds of load per endpoint"),
-    concurrency: int = typer.Option(32, help="concurrent keep-alive connections"),
+    concurrency: int = typer.Option(32, min=2, max=1024, help="concurrent keep-alive connections"),
+    replicas: int = typer.Option(1, min=1, max=2, help="2: also /act on two API replicas at once"),
     as_json: bool = typer.Option(False, "--json"),
 ):
-    """/act vs /health on loopback with a real assigned checkpoint: requests/s, p50, p99, ratio."""
+    """/act vs /health on loopback with a real assigned checkpoint: requests/s, p50, p99, ratio; the ceiling (a
+    fixed answer under the same uvicorn and client); with --replicas 2, one replica against two."""
     import json
 
     from .bench_serve import bench_serve
 
-    res = bench_serve(seconds, concurrency, log=lambda m: typer.echo(m, err=True))
+    res = bench_serve(seconds, concurrency, replicas=replicas, log=lambda m: typer.echo(m, err=True))
     if as_json:
         sys.stdout.write(json.dumps(res) + "\n")
         return
@@ -315,6 +317,16 @@ def bench_serve_cmd(
         f"ratio act/health {res['ratio']:.2f}; "
         f"batched /act ({res['batch']} obs) {res['batch_actions_per_s']:.0f} actions/s"
     )
+    typer.echo(
+        f"ceiling  {res['ceiling_rps']:8.0f} req/s  p50 {res['ceiling_p50_ms']:.2f} ms  "
+        f"p99 {res['ceiling_p99_ms']:.2f} ms  (/act at {res['act_of_ceiling']:.2f} of it)"
+    )
+    if "replicas" in res:
+        r = res["replicas"]
+        typer.echo(
+            f"replicas one {r['one_rps']:.0f} req/s (p99 {r['one_p99_ms']:.2f} ms), two {r['two_rps']:.0f} req/s "
+            f"(p99 {r['two_p99_ms']:.2f} ms): {r['two_over_one']:.2f}x, the same actions"
+        )
 
 
 def bench_mixed_cmd(

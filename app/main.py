@@ -305,6 +305,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.policies = PolicyCache(settings.policy_cache, lambda stored: fetch(engine, settings, stored))
     app.state.token_cache = {}  # token hash -> user id (tokens never change; users are never deleted)
     app.state.assignment_cache = {}  # user id -> (expiry, checkpoint id, path, obs_dim); the worker may reassign
+    app.state.assignment_refresh = {}  # user id -> the task reading its assignment again (act.cached_assignment)
     app.state.rng = np.random.default_rng()
     app.state.metrics = Metrics()
     app.state.scenes = SceneRenderer(settings.artifacts / "scenes")  # the comparison page's pair recordings

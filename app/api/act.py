@@ -8,6 +8,7 @@ and ``deps.self_only``, the functions the route's dependency calls), the cached 
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 from typing import Any
@@ -15,22 +16,62 @@ from typing import Any
 import numpy as np
 from fastapi import HTTPException, status
 from fastapi.security.utils import get_authorization_scheme_param
+from sqlmodel import Session
+from starlette.concurrency import run_in_threadpool
 
-from ..models import DB_INT_MAX
+from ..crud import assigned
+from ..models import DB_INT_MAX, pk
 from .deps import cached_caller, self_only, unprocessable
 
 ACT_PATH = "/users/{user_id}/act"
 """The route's path template (its /metrics label too)."""
 ASSIGNMENT_TTL_S = 2.0
 """How long a user's cached assignment is trusted (a finishing traversal in the worker process may reassign)."""
+ASSIGNMENT_STALE_S = 10.0
+"""How long past its TTL a cached assignment still answers while one read of it runs in the background (a user
+acting without pause never waits on the database); later, the request reads it itself."""
+
+
+def read_assignment(state: Any, user_id: int) -> tuple[int, str, int]:
+    """(checkpoint id, stored name, obs_dim) of the user's assignment from the database, remembered for
+    ``ASSIGNMENT_TTL_S``. Blocking: a worker thread, with a session of its own. 404 if the user has none."""
+    with Session(state.engine) as session:
+        _, ck = assigned(session, user_id)
+    remember_assignment(state, user_id, pk(ck), ck.path, ck.obs_dim)
+    return pk(ck), ck.path, ck.obs_dim
 
 
 def cached_assignment(state: Any, user_id: int) -> tuple[int, str, int] | None:
-    """(checkpoint id, path, obs_dim) of the user's assignment from the cache while it is fresh, else None."""
+    """(checkpoint id, stored name, obs_dim) of the user's assignment from the cache while it is fresh; past its
+    TTL, for ``ASSIGNMENT_STALE_S`` more, the cached one while a single read of it runs in a worker thread (on
+    the running event loop: request handlers only); else None (the caller reads it)."""
     hit = state.assignment_cache.get(user_id)
-    if hit is None or hit[0] <= time.monotonic():
+    if hit is None:
         return None
+    now = time.monotonic()
+    if hit[0] <= now:
+        if hit[0] + ASSIGNMENT_STALE_S <= now:
+            return None
+        _refresh(state, user_id)
     return hit[1], hit[2], hit[3]
+
+
+def _refresh(state: Any, user_id: int) -> None:
+    """One background read of the user's assignment at a time; if it fails (the user lost it, the database is
+    away) the cached one is dropped, so the next request asks the route, which answers why."""
+    busy = state.assignment_refresh
+    if user_id in busy:
+        return
+
+    async def run() -> None:
+        try:
+            await run_in_threadpool(read_assignment, state, user_id)
+        except Exception:
+            state.assignment_cache.pop(user_id, None)
+        finally:
+            busy.pop(user_id, None)
+
+    busy[user_id] = asyncio.get_running_loop().create_task(run())  # kept here until it ends (tasks are weak)
 
 
 def remember_assignment(state: Any, user_id: int, checkpoint_id: int, path: str, obs_dim: int) -> None:

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import ADMIN, auth
+from conftest import ADMIN, auth, make_user
 
 import app.api.act as act_module
 import app.api.deps as deps
@@ -133,6 +133,42 @@ def test_warm_act_calls_take_the_fast_path_and_answer_the_routes_very_bytes(serv
         assert state.metrics.act_fast == n0 + 1, "the warm call did not take the fast path"
         assert warm.status_code == 200 and warm.content == ref.content
         assert warm.headers["content-type"] == ref.headers["content-type"] == "application/json"
+
+
+def test_an_expired_assignment_answers_while_one_background_read_renews_it_and_a_failed_read_drops_it(served):
+    """Past its TTL a cached assignment still answers /act (no request waits on the database) while one read of it
+    runs in a worker thread; a read that fails (here: the user has no assignment) drops it, so the next call
+    asks the route, which says why (404). Past TTL + ASSIGNMENT_STALE_S the request reads it itself."""
+    import time
+
+    from app.api.act import ASSIGNMENT_STALE_S, ASSIGNMENT_TTL_S
+
+    client, (uid, tok) = served.client, served.users[0]
+    url, state, obs = f"/users/{uid}/act", client.app.state, {"observation": [0.0] * 17}
+    assert client.post(url, json=obs, headers=auth(tok)).status_code == 200  # cached, policy loaded
+    expiry, *rest = state.assignment_cache[uid]
+    state.assignment_cache[uid] = (time.monotonic() - 1.0, *rest)  # expired a second ago
+    n0 = state.metrics.act_fast
+    assert client.post(url, json=obs, headers=auth(tok)).status_code == 200
+    assert state.metrics.act_fast == n0 + 1  # answered from the stale entry, on the fast path
+    deadline = time.monotonic() + 10
+    while state.assignment_cache[uid][0] <= time.monotonic():  # the background read renews it
+        assert time.monotonic() < deadline, "the background read did not renew the assignment"
+        time.sleep(0.01)
+    assert state.assignment_cache[uid][1:] == tuple(rest) and not state.assignment_refresh
+    # too old to answer: the route reads it (and answers alike)
+    state.assignment_cache[uid] = (time.monotonic() - ASSIGNMENT_TTL_S - ASSIGNMENT_STALE_S, *rest)
+    n0 = state.metrics.act_fast
+    assert client.post(url, json=obs, headers=auth(tok)).status_code == 200 and state.metrics.act_fast == n0
+    # a user with no assignment whose stale entry a read cannot renew: dropped, then the route's 404
+    new, new_tok = make_user(client, "carl")
+    state.assignment_cache[new] = (time.monotonic() - 1.0, *rest)
+    assert client.post(f"/users/{new}/act", json=obs, headers=auth(new_tok)).status_code == 200  # (stale, served)
+    while new in state.assignment_cache:
+        assert time.monotonic() < deadline, "the failed read did not drop the entry"
+        time.sleep(0.01)
+    r = client.post(f"/users/{new}/act", json=obs, headers=auth(new_tok))
+    assert r.status_code == 404 and not state.assignment_refresh
 
 
 def test_act_refuses_bad_observations_from_the_route_even_on_warm_caches(served):

@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from ...crud import assigned
 from ...models import ActBody, ActionPublic, ActionsPublic, AssignedBy, Assignment, Checkpoint, DbId, PolicyPublic, pk
 from ...store import fetch
-from ..act import ACT_PATH, cached_assignment, check_batch, remember_assignment
+from ..act import ACT_PATH, cached_assignment, check_batch, read_assignment
 from ..deps import BODY, ActorDep, CallerDep, SessionDep, SessionRoute, not_found, refusals, user_or_admin
 
 router = APIRouter(tags=["policies"], route_class=SessionRoute)
@@ -105,16 +105,6 @@ def _readable_checkpoint(session: Session, caller, checkpoint_id: int) -> Checkp
     return ck
 
 
-def _read_assignment(state, user_id: int) -> tuple[int, str, int]:
-    """(checkpoint id, path, obs_dim) of the user's assignment from the database, remembered for
-    ``ASSIGNMENT_TTL_S`` (a finishing traversal in the worker process may reassign). Blocking: a worker
-    thread, with a session of its own."""
-    with Session(state.engine) as session:
-        _, ck = assigned(session, user_id)
-    remember_assignment(state, user_id, pk(ck), ck.path, ck.obs_dim)
-    return pk(ck), ck.path, ck.obs_dim
-
-
 @router.post(
     ACT_PATH,
     response_model=ActionPublic | ActionsPublic,  # the OpenAPI shape the JSONResponse body has
@@ -129,7 +119,7 @@ async def act(user_id: ActorDep, body: ActBody, request: Request) -> JSONRespons
     state = request.app.state
     # a miss (cold cache, or expired) reads the database in a worker thread, never on the event loop
     hit = cached_assignment(state, user_id)
-    ck_id, ck_path, obs_dim = hit if hit is not None else await run_in_threadpool(_read_assignment, state, user_id)
+    ck_id, ck_path, obs_dim = hit if hit is not None else await run_in_threadpool(read_assignment, state, user_id)
     if body.observations is None:
         assert body.observation is not None  # ActBody: exactly one of the two
         batch, single = [body.observation], True
