@@ -20,7 +20,7 @@ from pathlib import Path, PurePosixPath
 from sqlalchemy import Engine
 from sqlmodel import Session, col, select
 
-from curripo_core.atomic import atomic_path
+from curripo_core.atomic import atomic_write_bytes
 
 from .models import ARTIFACT_KEY_MAX, Artifact
 from .settings import Settings
@@ -98,11 +98,6 @@ def publish_tree(session: Session, settings: Settings, directory: str | os.PathL
     return [publish(session, settings, f) for f in files]
 
 
-def _write(path: Path, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-
-
 def fetch(engine: Engine, settings: Settings, stored: str | os.PathLike, sha256: str | None = None) -> Path:
     """A local path for a stored name: this process's copy when it is there (and holds ``sha256``, when given),
     else the store's bytes, checked against the sha256 the store holds (and ``sha256``), written there first.
@@ -121,7 +116,7 @@ def fetch(engine: Engine, settings: Settings, stored: str | os.PathLike, sha256:
     got = _sha(data)
     if got != want or (sha256 is not None and got != sha256):
         raise ValueError(f"the artifact store's {key} is damaged: sha256 {got}, expected {sha256 or want}")
-    _write(p, data)
+    atomic_write_bytes(p, data)
     return p
 
 
@@ -155,7 +150,7 @@ def restore_tree(engine: Engine, settings: Settings, directory: str | os.PathLik
                 row = s.get(Artifact, key)
                 data = b"" if row is None else row.data
             theirs = p.with_name(f".{p.name}.store")
-            _write(theirs, data)
+            atomic_write_bytes(theirs, data)
             if _wake_size(theirs) > _wake_size(p):
                 os.replace(theirs, p)
                 n += 1
