@@ -22,7 +22,7 @@ from sqlmodel import Session, col, select
 
 from curripo_core.atomic import atomic_write_bytes
 
-from .models import ARTIFACT_KEY_MAX, Artifact
+from .models import ARTIFACT_KEY_MAX, Artifact, utcnow
 from .settings import Settings
 
 POOLS = "pools/"
@@ -76,17 +76,23 @@ def _file_sha(path: Path) -> str:
 
 def publish(session: Session, settings: Settings, path: str | os.PathLike) -> str:
     """Put a finished file in the store under its key, in the caller's transaction (the caller commits, with the
-    rows that name it); a key already holding these bytes is left alone. Returns the key."""
+    rows that name it); a key already holding these bytes is left alone (its sha256 compared, its bytes not
+    read). One statement writes it (INSERT ... ON CONFLICT DO UPDATE, SQLite and PostgreSQL), so two workers
+    publishing one key at once (a pool both built) never fail on it. Returns the key."""
+    from sqlalchemy.dialects import postgresql, sqlite
+
     p = Path(path)
     key = key_of(settings, p)
     data = p.read_bytes()
     sha = _sha(data)
-    row = session.get(Artifact, key)
-    if row is None:
-        session.add(Artifact(key=key, sha256=sha, size=len(data), data=data))
-    elif row.sha256 != sha:
-        row.sha256, row.size, row.data = sha, len(data), data
-        session.add(row)
+    if session.exec(select(Artifact.sha256).where(Artifact.key == key)).first() == sha:
+        return key
+    insert = postgresql.insert if session.get_bind().dialect.name == "postgresql" else sqlite.insert
+    stmt = insert(Artifact).values(key=key, sha256=sha, size=len(data), data=data, created_at=utcnow())
+    stmt = stmt.on_conflict_do_update(
+        index_elements=["key"], set_={c: stmt.excluded[c] for c in ("sha256", "size", "data", "created_at")}
+    )
+    session.execute(stmt)
     return key
 
 

@@ -44,6 +44,36 @@ def test_a_published_file_is_read_back_elsewhere_with_its_bytes_and_a_republish_
         assert publish(s, w, f) == key
         s.commit()
         assert s.get(Artifact, key).created_at == created and row.size == 9_000
+    # two writers of one new key at once (two workers that both built a pool): the second waits for the first's
+    # commit and neither fails
+    import threading
+
+    g = w.data_dir / "pools" / "twice.npz"
+    g.parent.mkdir(parents=True, exist_ok=True)
+    g.write_bytes(b"pool" * 100)
+    errors = []
+
+    def second() -> None:
+        try:
+            with Session(engine) as s2:
+                publish(s2, w, g)
+                s2.commit()
+        except Exception as e:  # reported below
+            errors.append(e)
+
+    try:
+        with Session(engine) as s1:
+            publish(s1, w, g)  # inserted, not committed: the second's insert waits on it
+            t = threading.Thread(target=second)
+            t.start()
+            t.join(0.5)
+            s1.commit()
+        t.join(30)
+        assert not t.is_alive() and not errors, errors
+        with Session(engine) as s:
+            assert s.get(Artifact, "pools/twice.npz").data == b"pool" * 100
+    finally:
+        g.unlink()
 
 
 def test_damaged_stored_bytes_a_wrong_sha256_and_a_missing_key_are_refused_and_write_nothing(two):
