@@ -308,7 +308,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.assignment_refresh = {}  # user id -> the task reading its assignment again (act.cached_assignment)
     app.state.rng = np.random.default_rng()
     app.state.metrics = Metrics()
-    app.state.scenes = SceneRenderer(settings.artifacts / "scenes")  # the comparison page's pair recordings
+    app.state.scenes = SceneRenderer(settings.artifacts / "scenes", engine, settings)  # pair recordings, stored
     app.state.segments = SegmentSource(settings, pool, engine)  # a segment's arrays: the pool's, or a stored probe's
     app.state.workers = None  # a WorkerSupervisor under `curripo serve`; None: workers run elsewhere
     app.state.pool_info = pool.info  # the name the routes know

@@ -339,8 +339,8 @@ def robot_scene(
     ck_path, bank_path, bank_index, members, rm_id = ck.path, rm.bank_path, rm.bank_index, rm.members, rm.id
     session.close()  # its connection back to the pool before the rollout and the render
     key = f"{state.pool.key}/robot-{checkpoint_id}-rm{rm_id}"  # the pool's run on the right: per pool, as pairs
-    path = state.scenes.path_of(key, speed)
-    if not path.exists():  # (the renderer checks again under its lock: two first requests record once)
+    path = state.scenes.cached(key, speed)  # here, or made by another replica
+    if path is None:  # (the renderer checks again under its lock: two first requests record once)
         from curripo_core.reward_bank import assemble_bank, member_rows
 
         bank_file = fetch(state.engine, state.settings, bank_path)  # from the artifact store if not here

@@ -353,10 +353,13 @@ def record_pair(server, model, dt: float, qpos_a: np.ndarray, qpos_b: np.ndarray
 
 
 class SceneRenderer:
-    """Pair recordings on demand, cached on disk (``<dir>/v<LAYOUT>/<key>.viser``), one at a time."""
+    """Pair recordings on demand, cached on disk (``<dir>/v<LAYOUT>/<key>.viser``), one at a time. With
+    ``engine`` and ``settings`` (``cache_dir`` under their artifact directory) the cache is the artifact store's:
+    a recording another replica made is fetched instead of made again, and one made here is published."""
 
-    def __init__(self, cache_dir: Path):
+    def __init__(self, cache_dir: Path, engine=None, settings=None):
         self.cache_dir = Path(cache_dir)
+        self.engine, self.settings = engine, settings
         self.lock = threading.RLock()  # viser's scene is shared state: one recording at a time
         self._server = None
         self._models: dict[str, mujoco.MjModel] = {}
@@ -384,18 +387,48 @@ class SceneRenderer:
             raise ValueError(f"playback speed must be one of {SPEEDS}, got {speed!r}")
         return self.cache_dir / f"v{LAYOUT}" / (f"{key}.viser" if speed == "1" else f"{key}@{speed}x.viser")
 
+    def cached(self, key: str, speed: str = "1") -> Path | None:
+        """The recording of ``key`` at ``speed`` if it was made, here or by another replica (blocking: a worker
+        thread); None if it must be made."""
+        path = self.path_of(key, speed)
+        return path if path.exists() or self._fetched(path) else None
+
     def pair(self, task, key: str, qpos_a: np.ndarray, qpos_b: np.ndarray, speed: str = "1") -> Path:
         path = self.path_of(key, speed)
         if path.exists():
             return path
         with self.lock:
-            if path.exists():
+            if path.exists() or self._fetched(path):
                 return path
             model = self.model(task)
             dt = float(model.opt.timestep) * task.env.frame_skip
             blob = self._record(model, dt, qpos_a, qpos_b, float(speed))
             atomic_write_bytes(path, blob)
+            self._publish(path)
         return path
+
+    def _fetched(self, path: Path) -> bool:
+        """Whether the store had this recording (another replica made it): then it is here now."""
+        if self.engine is None:
+            return False
+        from ..store import ArtifactMissing, fetch, key_of
+
+        try:
+            fetch(self.engine, self.settings, key_of(self.settings, path))
+        except ArtifactMissing:
+            return False
+        return True
+
+    def _publish(self, path: Path) -> None:
+        if self.engine is None:
+            return
+        from sqlmodel import Session
+
+        from ..store import publish
+
+        with Session(self.engine) as s:
+            publish(s, self.settings, path)
+            s.commit()
 
     def _record(self, model, dt: float, qpos_a: np.ndarray, qpos_b: np.ndarray, speed: float = 1.0) -> bytes:
         """One recording, under the lock (reentrant: ``pair`` holds it across its cache check)."""

@@ -213,3 +213,33 @@ def test_camera_has_both_robots_in_view_and_filling_it(task_name):
         span = ndc.max(0) - ndc.min(0)  # of 2 (the whole view)
         assert span[0] >= 0.25 or span[1] >= 0.6, span  # HalfCheetah long, Hopper tall
     assert fr.camera["position"][1] < 0  # from the robots' side: LEFT (-x) is on the left
+
+
+def test_a_pair_one_replica_recorded_is_fetched_by_another_from_the_artifact_store_not_recorded_again(
+    renderer, db_url, data_dir, tmp_path
+):
+    """Two replicas (their own artifact directories, one database): the second finds the first's recording in
+    the store (``cached``, then ``pair``) with the same bytes, and never starts a viser server of its own."""
+    from conftest import make_settings
+
+    from app.db import make_engine, upgrade
+
+    upgrade(db_url)
+    engine = make_engine(db_url)
+    st = [make_settings(db_url, data_dir, tmp_path / n) for n in ("a", "b")]
+    first = SceneRenderer(st[0].artifacts / "scenes", engine, st[0])
+    first._server = renderer._viser()  # the module's server (one recording at a time: its lock is not shared)
+    second = SceneRenderer(st[1].artifacts / "scenes", engine, st[1])
+    task = get_task("hc-1d")
+    q = np.tile(renderer.model(task).qpos0, (25, 1))
+    try:
+        assert second.cached("pool/1-2") is None
+        with renderer.lock:
+            made = first.pair(task, "pool/1-2", q, q)
+        got = second.cached("pool/1-2")
+        assert got is not None and got != made and got.read_bytes() == made.read_bytes()
+        assert second.pair(task, "pool/1-2", q, q) == got and second._server is None  # fetched, not recorded
+        assert second.cached("pool/1-2", "0.5") is None  # another speed is another recording
+    finally:
+        first._server = None  # the module's server stays the module's
+        engine.dispose()
