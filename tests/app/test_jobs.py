@@ -540,7 +540,7 @@ def test_a_run_presumed_dead_stops_and_writes_nothing_once_its_job_was_taken(db_
 
 
 @pytest.mark.pg_slow
-@pytest.mark.parametrize("where", ["here", "elsewhere"])
+@pytest.mark.parametrize("where", ["here", pytest.param("elsewhere", marks=pytest.mark.slow)])  # (15 s more)
 def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, settings, where, tmp_path):
     """SIGKILL the worker after its first stage; a new worker takes the job up again and runs only the stages left.
     ``elsewhere``: the killed worker had an artifact directory of its own (another machine): the new one has none
