@@ -94,8 +94,9 @@ async def _load_many(targets: list[tuple[int, bytes, int]], seconds: float) -> t
 
 
 @contextmanager
-def _process(args: list[str], env: dict[str, str], port: int, ready: str = "/health") -> Iterator[None]:
-    """A server process of its own process group, until it answers ``ready``; stopped, the whole group, on exit."""
+def _process(args: list[str], env: dict[str, str], port: int, ready: str = "/health") -> Iterator[subprocess.Popen]:
+    """A server process (``python args``) in a process group of its own, yielded once it answers ``ready``;
+    stopped, the whole group (a server and its workers), on exit."""
     proc = subprocess.Popen(
         [sys.executable, *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )
@@ -111,7 +112,7 @@ def _process(args: list[str], env: dict[str, str], port: int, ready: str = "/hea
                 raise RuntimeError(f"{' '.join(args)} exited with {proc.returncode} before it answered")
             time.sleep(0.2)
         c.close()
-        yield
+        yield proc
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
@@ -128,6 +129,15 @@ def _request(method: str, path: str, token: str | None = None, body: dict | None
     if body is not None:
         lines += ["Content-Type: application/json", f"Content-Length: {len(data)}"]
     return ("\r\n".join(lines) + "\r\n\r\n").encode() + data
+
+
+def _figures(prefix: str, summary: dict) -> dict:
+    """``<prefix>_rps``, ``_p50_ms`` and ``_p99_ms`` of a ``_summary``, rounded as the JSON keeps them."""
+    return {
+        f"{prefix}_rps": round(summary["rps"], 1),
+        f"{prefix}_p50_ms": round(summary["p50_ms"], 3),
+        f"{prefix}_p99_ms": round(summary["p99_ms"], 3),
+    }
 
 
 def _summary(lat: list[float], errors: int, seconds: float) -> dict:
@@ -161,14 +171,7 @@ def served_service(env: dict[str, str] | None = None, log=print) -> Iterator[Sim
             CURRIPO_PORT=str(port),
             **(env or {}),
         )
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve"],
-            env=full,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        try:
+        with _process(["-m", "app.cli", "serve"], full, port) as proc:
             url = f"http://127.0.0.1:{port}"
             c = httpx.Client(base_url=url, timeout=60)
             h = {"Authorization": f"Bearer {admin}"}
@@ -201,14 +204,7 @@ def served_service(env: dict[str, str] | None = None, log=print) -> Iterator[Sim
                 token=u["token"],
                 obs_dim=pol["obs_dim"],
                 env=full,
-                checkpoint_id=pol["checkpoint_id"],
             )
-        finally:  # the server and its worker are one process group
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
 
 
 def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024, replicas: int = 1, log=print) -> dict:
@@ -233,20 +229,14 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
     ceiling = _ceiling(svc.env, act_req, concurrency, seconds, log)
     extra = {} if two is None else {"replicas": two}
     return {
-        "act_rps": round(act["rps"], 1),
-        "act_p50_ms": round(act["p50_ms"], 3),
-        "act_p99_ms": round(act["p99_ms"], 3),
-        "health_rps": round(health["rps"], 1),
-        "health_p50_ms": round(health["p50_ms"], 3),
-        "health_p99_ms": round(health["p99_ms"], 3),
+        **_figures("act", act),
+        **_figures("health", health),
         "ratio": round(act["rps"] / health["rps"], 3),
         "batch_actions_per_s": round(b["rps"] * batch, 1),
         "batch": batch,
         "concurrency": concurrency,
         "seconds": seconds,
-        "ceiling_rps": round(ceiling["rps"], 1),
-        "ceiling_p50_ms": round(ceiling["p50_ms"], 3),
-        "ceiling_p99_ms": round(ceiling["p99_ms"], 3),
+        **_figures("ceiling", ceiling),
         "act_of_ceiling": round(act["rps"] / ceiling["rps"], 3),
         "errors": act["errors"] + health["errors"] + b["errors"] + ceiling["errors"] + (two or {}).get("errors", 0),
         **extra,
@@ -281,12 +271,8 @@ def _two_replicas(svc: SimpleNamespace, act_req: bytes, obs: list, concurrency: 
             log(f"driving /act on the first alone, {2 * half} connections, for {seconds:.0f} s ...")
             one = _summary(*uvloop.run(_load(svc.port, act_req, 2 * half, seconds)), seconds)
     return {
-        "one_rps": round(one["rps"], 1),
-        "one_p50_ms": round(one["p50_ms"], 3),
-        "one_p99_ms": round(one["p99_ms"], 3),
-        "two_rps": round(both["rps"], 1),
-        "two_p50_ms": round(both["p50_ms"], 3),
-        "two_p99_ms": round(both["p99_ms"], 3),
+        **_figures("one", one),
+        **_figures("two", both),
         "two_over_one": round(both["rps"] / one["rps"], 3),
         "same_actions": True,
         "errors": one["errors"] + both["errors"],

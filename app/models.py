@@ -18,8 +18,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol, get_type_hi
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, create_model, model_validator
 from pydantic import Field as PField
-from sqlalchemy import JSON, Column, DateTime, ForeignKey, Integer, LargeBinary, UniqueConstraint
-from sqlalchemy import BigInteger as sa_BigInteger
+from sqlalchemy import JSON, BigInteger, Column, DateTime, ForeignKey, Integer, LargeBinary, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
 from curripo_core.traversal import CHOICES, SERVICE_TRAVERSAL_DEFAULTS, TRAVERSAL_BOUNDS, TraversalConfig
@@ -115,7 +114,7 @@ class Artifact(SQLModel, table=True):
 
     key: str = Field(primary_key=True, max_length=ARTIFACT_KEY_MAX)
     sha256: str = Field(max_length=64)
-    size: int = Field(sa_column=Column(sa_BigInteger(), nullable=False))
+    size: int = Field(sa_column=Column(BigInteger(), nullable=False))
     data: bytes = Field(sa_column=Column(LargeBinary(), nullable=False))
     created_at: datetime = Field(default_factory=utcnow, sa_column=Column(DateTime(timezone=True), nullable=False))
 

@@ -16,7 +16,7 @@ from sqlalchemy import Engine, func
 from sqlmodel import Session, col, select
 
 from curripo_core.data import Segments
-from curripo_core.probes import PROBE_DIR, load_probe, probe_path, stored_indices
+from curripo_core.probes import PROBE_DIR, load_probe, probe_index, probe_path, stored_indices
 
 from .models import Checkpoint, Segment
 from .pool_state import PoolState
@@ -34,8 +34,8 @@ def stored_probes(engine: Engine | None, settings: Settings, traversal_id: int) 
     here = set(stored_indices(d))
     if engine is None:
         return here
-    keys = stored_keys(engine, key_of(settings, d / PROBE_DIR) + "/")
-    return here | {int(k.rsplit("_", 1)[1].split(".")[0]) for k in keys}
+    found = (probe_index(k) for k in stored_keys(engine, key_of(settings, d / PROBE_DIR) + "/"))
+    return here | {i for i in found if i is not None}
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ replayed on screen from their qpos). Probes stored before qpos was kept load wit
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -35,10 +36,17 @@ def load_probe(out_dir: str | os.PathLike, index: int) -> tuple[Segments, np.nda
         return Segments(z["obs"], z["act"], z["features"], qpos), z["alive"]
 
 
+def probe_index(name: str) -> int | None:
+    """The wake index of a probe file's name (``probe_0003.npz`` -> 3; a path's last part is read), else None."""
+    m = re.fullmatch(r"probe_(\d{4})\.npz", name.rsplit("/", 1)[-1])
+    return None if m is None else int(m.group(1))
+
+
 def stored_indices(out_dir: str | os.PathLike) -> list[int]:
     """The wake indices whose probes are stored, in order."""
     d = Path(out_dir) / PROBE_DIR
-    return sorted(int(p.stem.split("_")[1]) for p in d.glob("probe_[0-9][0-9][0-9][0-9].npz")) if d.is_dir() else []
+    found = (probe_index(p.name) for p in d.iterdir()) if d.is_dir() else ()
+    return sorted(i for i in found if i is not None)
 
 
 def wake_competence(

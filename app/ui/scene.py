@@ -42,8 +42,11 @@ from typing import Any, Literal, get_args
 
 import mujoco
 import numpy as np
+from sqlmodel import Session
 
 from curripo_core.atomic import atomic_write_bytes
+
+from ..store import ArtifactMissing, fetch, key_of, publish
 
 
 @dataclass(frozen=True)
@@ -411,8 +414,6 @@ class SceneRenderer:
         """Whether the store had this recording (another replica made it): then it is here now."""
         if self.engine is None:
             return False
-        from ..store import ArtifactMissing, fetch, key_of
-
         try:
             fetch(self.engine, self.settings, key_of(self.settings, path))
         except ArtifactMissing:
@@ -422,10 +423,6 @@ class SceneRenderer:
     def _publish(self, path: Path) -> None:
         if self.engine is None:
             return
-        from sqlmodel import Session
-
-        from ..store import publish
-
         with Session(self.engine) as s:
             publish(s, self.settings, path)
             s.commit()

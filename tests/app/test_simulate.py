@@ -87,6 +87,19 @@ def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_p
     assert list(tmp_path.iterdir()) == []  # not even an admin token was written
 
 
+@pytest.mark.parametrize(
+    "args, words",
+    [(["--replicas", "3"], "--replicas"), (["--concurrency", "1"], "--concurrency"), (["--seconds", "x"], "--seconds")],
+)
+def test_bench_serve_refuses_bad_options_with_exit_2_before_it_starts_a_service(tmp_path, args, words):
+    env = dict(os.environ, CURRIPO_DATA_DIR=str(tmp_path), TMPDIR=str(tmp_path))
+    r = subprocess.run(
+        [sys.executable, "-m", "app.cli", "bench", "serve", *args], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert r.returncode == 2 and words in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []  # no service's data directory was made
+
+
 @pytest.mark.slow  # the CLI against a live service: four trainings and three traversals (~60 s)
 def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
     """The command itself (a subprocess, as a person runs it) against a live service: users at the given

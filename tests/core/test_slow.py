@@ -25,7 +25,7 @@ def test_ppo_learns_a_target_speed_from_scratch():
     -0.02 m/s after one rollout, seeds 0-2) to running near the target. Measured on seeds 0-4 (2026-12-21, after
     the fresh policy's weights got a seed stream of their own): G 0.499, 0.548, 0.914, 0.881, 0.517 and
     0.70-0.98 m/s, so the bar is twice the start's G and 0.6 m/s; G > 0.5 on seed 0 alone (the test before) sat
-    on that spread's lower edge and failed at 0.499."""
+    on that spread's lower edge and failed at 0.499 (docs/runs/issue21/ppo-target-speed-s0-4.json)."""
     task = get_task("hc-1d")
     res = train_ppo(task, target_speed_reward(1.0), 400_000, PPOConfig(), seed=0)
     pop = Population(np.array([[1.0]]), np.array([[0.5]]), np.array([1.0]), task.name)
