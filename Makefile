@@ -42,7 +42,7 @@ lint: $(STAMP)
 ## the test suite (CI): lint first, then the tests in two worker processes (pytest-xdist, one per core; three
 ## were slower); under 10 minutes on 2 cores (docs/development.md)
 test: $(STAMP) browser lint
-	$(BIN)/python -m pytest -q -n 2 --dist load
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 ## long checks kept out of `make test` (minutes each); CI (.ci/run) runs them after it
 test-slow: $(STAMP)

@@ -64,3 +64,23 @@ def atomic_save_npz(path: str | os.PathLike, **arrays) -> Path:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
     return Path(path)
+
+
+def atomic_save_safetensors(path: str | os.PathLike, tensors: dict, metadata: dict[str, str]) -> Path:
+    """``tensors`` (all numpy arrays, or all torch tensors) and ``metadata`` as one safetensors file, atomically
+    and byte-stable: safetensors writes its header's metadata in a hash map's order, which differs from one
+    write to the next (the same policy saved four times gave four sha256s), so the header is written again
+    with sorted keys. Equal contents give equal bytes, which the artifact store's sha256 and the test that
+    a traversal on Ray writes the local wake file for file rely on."""
+    import json
+
+    first = next(iter(tensors.values()), None)
+    if first is not None and type(first).__module__.startswith("torch"):
+        from safetensors.torch import save
+    else:
+        from safetensors.numpy import save  # type: ignore[assignment]
+    raw = save(tensors, metadata=metadata)
+    n = int.from_bytes(raw[:8], "little")
+    header = json.dumps(json.loads(raw[8 : 8 + n]), sort_keys=True, separators=(",", ":")).encode()
+    header += b" " * (-len(header) % 8)  # the data stays 8-byte aligned, as safetensors writes it
+    return atomic_write_bytes(path, len(header).to_bytes(8, "little") + header + raw[8 + n :])

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .atomic import atomic_path
+from .atomic import atomic_path, atomic_save_safetensors
 from .data import Preferences
 
 __all__ = ["decided_held_out", "pair_accuracy", "read_fit", "save_state", "write_fit"]
@@ -19,11 +19,8 @@ __all__ = ["decided_held_out", "pair_accuracy", "read_fit", "save_state", "write
 
 def write_fit(path: str | os.PathLike, fmt: str, tensors: dict[str, torch.Tensor], **fields: Any) -> None:
     """``tensors`` and ``fields`` (each JSON-encoded) as one safetensors file of format ``fmt``, atomically."""
-    from safetensors.torch import save_file
-
     md = {"format": fmt, **{k: json.dumps(v) for k, v in fields.items()}}
-    with atomic_path(path) as tmp:
-        save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp), metadata=md)
+    atomic_save_safetensors(path, {k: v.detach().contiguous() for k, v in tensors.items()}, md)
 
 
 def read_fit(path: str | os.PathLike, fmt: str, what: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

@@ -282,9 +282,10 @@ class FollowingRuler:
         ]
         atomic_write_text(self.out_dir / "history.json", json.dumps(self.history, indent=1))
 
-    def refit(self, state, stage: int) -> tuple[np.ndarray, np.ndarray]:
-        """traversal.Ruler: every user asked about checkpoint ``stage``, then the whole wake re-read."""
-        self.ask(stage, [stage] * self.pop.n_users)
+    def refit(self, state, stage: int, sources: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """traversal.Ruler: every user asked about checkpoint ``stage`` (or user u about ``sources[u]``, a round
+        of several stages: traversal.round_sources), then the whole wake re-read."""
+        self.ask(stage, list(sources) if sources is not None else [stage] * self.pop.n_users)
         table = [self._competence(w) for w in range(len(state.wake))]
         return np.stack([r[0] for r in table]), np.stack([r[1] for r in table])
 

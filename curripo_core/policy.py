@@ -251,10 +251,8 @@ def gaussian_kl(mu: np.ndarray, log_std: np.ndarray, mu_ref: np.ndarray, log_std
 # -- checkpoints ---------------------------------------------------------------------------------
 def save_checkpoint(path, policy: ActorCritic, meta: dict | None = None) -> None:
     """Write the policy (weights, value, normaliser, config, schema version) as one safetensors file,
-    atomically (atomic.atomic_path): a reader never sees half a checkpoint."""
-    from safetensors.numpy import save_file
-
-    from .atomic import atomic_path
+    atomically and byte-stable (atomic.atomic_save_safetensors): a reader never sees half a checkpoint."""
+    from .atomic import atomic_save_safetensors
 
     tensors = {name: np.ascontiguousarray(v) for name, v in policy.p.items()}
     tensors["obs_rms.mean"] = policy.obs_rms.mean.copy()
@@ -266,8 +264,7 @@ def save_checkpoint(path, policy: ActorCritic, meta: dict | None = None) -> None
         "config": json.dumps(policy.config()),
         "meta": json.dumps(meta or {}),
     }
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=metadata)
+    atomic_save_safetensors(path, tensors, metadata)
 
 
 def load_checkpoint(path) -> tuple[ActorCritic, dict]:

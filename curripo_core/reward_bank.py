@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .atomic import atomic_path
+from .atomic import atomic_save_safetensors
 from .config import BankConfig
 from .data import Preferences, Segments
 
@@ -621,8 +621,6 @@ def save_bank(
     """Write the bank (and optionally its stats and a JSON-able ``meta`` dict) as ONE safetensors
     file: tensors only; config, schema_version and meta as JSON in the file's metadata. Written to
     a temporary file and renamed, so a reader never sees half a file."""
-    from safetensors.torch import save_file
-
     tensors: dict[str, torch.Tensor] = {
         "input_mean": bank.input_mean.detach().contiguous().clone(),
         "input_std": bank.input_std.detach().contiguous().clone(),
@@ -646,8 +644,7 @@ def save_bank(
         "config": json.dumps(bank.config()),
         "meta": meta_json,
     }
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=metadata)
+    atomic_save_safetensors(path, tensors, metadata)
 
 
 def load_bank(path: str | os.PathLike) -> tuple[RewardBank, BankStats | None, dict]:

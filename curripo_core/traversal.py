@@ -29,6 +29,7 @@ from typing import Protocol
 import numpy as np
 
 from .atomic import atomic_write_text
+from .compute import Compute, LocalCompute
 from .config import PPOConfig, _check
 from .policy import ActorCritic, load_checkpoint, save_checkpoint
 
@@ -49,6 +50,8 @@ service's schema."""
 MAX_REUSE_MARGIN = 10.0
 MAX_KAPPA = 10.0
 """largest weight of an ensemble's spread (lcb_kappa, reward_kappa)."""
+MAX_PARALLEL = 64
+"""most stages one round may run at once (TraversalConfig.parallel)."""
 TRAVERSAL_BOUNDS: dict[str, tuple[float, float | None]] = {
     "c_lo": (0.0, 1.0),
     "c_stop": (0.0, 1.0),
@@ -62,6 +65,7 @@ TRAVERSAL_BOUNDS: dict[str, tuple[float, float | None]] = {
     "budget_steps": (1, None),
     "probe_episodes": (1, None),
     "probe_steps": (1, None),
+    "parallel": (1, MAX_PARALLEL),
 }
 """[low, high] of each numeric TraversalConfig field (None: no ceiling of the core's own); the one
 source of the rules ``TraversalConfig.__post_init__`` checks and the bounds the service's schema states."""
@@ -134,7 +138,14 @@ class TraversalConfig:
     """the form of a stage's beta * KL to its start (PPOConfig.kl_mode): "logratio", a reward-side
     per-step log-ratio penalty, or "loss", a KL term in the policy loss."""
 
+    parallel: int = 1
+    """stages a round runs at once (beyond the paper, which runs one: 1, the default, is its algorithm): up to
+    ``parallel`` (user, checkpoint) picks by Eq. pick, each made as if the earlier picks' users were already
+    covered (:func:`select_round`), their stages run together (on Ray, on as many CPUs), and a following
+    ruler refits once per round. Chain continues one newest checkpoint, so it takes 1 only."""
+
     def __post_init__(self) -> None:
+        _check(self.branch or self.parallel == 1, "parallel must be 1 for Chain (branch=False): it has one frontier")
         for name, (lo, hi) in TRAVERSAL_BOUNDS.items():
             v = getattr(self, name)
             _check(
@@ -331,6 +342,50 @@ def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None
     return Selection(user=u, start=w, reuse=state.uses[u] > 0, fallback=fallback)
 
 
+def select_round(state: TraversalState, cfg: TraversalConfig) -> list[Selection]:
+    """Up to ``cfg.parallel`` picks for one round, distinct users: the first is :func:`select_next`'s; each next
+    one is select_next's on the state as if every earlier pick's stage had already run and covered its user
+    fully (a checkpoint of competence 1 for that user and 0 for the others, its stage_steps spent), and starts
+    from the best real checkpoint. Picking stops early when that imagined state would stop (coverage or
+    budget) or has no candidate. ``parallel`` = 1: ``[select_next(state, cfg)]`` (or [])."""
+    first = select_next(state, cfg)
+    if first is None:
+        return []
+    picks, n = [first], state.n_users
+    if cfg.parallel == 1:
+        return picks
+    real = state.comp_array
+    virt = TraversalState(
+        n_users=n,
+        wake=list(state.wake),
+        comp=[list(r) for r in state.comp],
+        comp_se=[list(r) for r in state.comp_se],
+        uses=list(state.uses),
+        last_start=list(state.last_start),
+        last_stage=list(state.last_stage),
+        steps_used=state.steps_used,
+    )
+    while True:
+        sel = picks[-1]
+        w = len(virt.wake)
+        virt.wake.append(
+            WakeNode(index=w, parent=sel.start, user=sel.user, stage=w, steps=cfg.stage_steps, wall_time_s=0)
+        )
+        virt.comp.append([1.0 if u == sel.user else 0.0 for u in range(n)])
+        virt.comp_se.append([0.0] * n)
+        virt.uses[sel.user] += 1
+        virt.last_start[sel.user], virt.last_stage[sel.user] = sel.start, w
+        virt.steps_used += cfg.stage_steps
+        if len(picks) == cfg.parallel or stop_reason(virt, cfg) is not None:
+            return picks
+        nxt = select_next(virt, cfg)
+        if nxt is None:
+            return picks
+        if nxt.start >= len(state.wake):  # an imagined checkpoint: start from the best real one instead
+            nxt.start = 0 if nxt.fallback and cfg.on_empty == "fresh" else best_checkpoint(real, nxt.user)
+        picks.append(nxt)
+
+
 def _selectable(state: TraversalState, cfg: TraversalConfig, u: int) -> bool:
     """Never optimised, or reuse-triggered with reuses left (Chain: never optimised only)."""
     if state.uses[u] == 0:
@@ -429,8 +484,11 @@ class Ruler(Protocol):
     """Reward models that follow the policies: after each stage they learn about the new checkpoint and
     the whole comp table is re-read before any rule reads it (curripo_core/following.py)."""
 
-    def refit(self, state: TraversalState, stage: int) -> tuple[np.ndarray, np.ndarray]:
-        """After stage ``stage`` joined the wake: refit, return the new comp table (W, N) and its se."""
+    def refit(
+        self, state: TraversalState, stage: int, sources: list[int] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """After the round whose last stage is ``stage`` joined the wake: refit, having asked user u about
+        checkpoint ``sources[u]`` (None: ``stage`` for everyone), and return the new comp table (W, N) and its se."""
         ...
 
     def restore(self, state: TraversalState) -> None:
@@ -472,11 +530,15 @@ class Traversal:
         callback: Callback | None = None,
         ruler: Ruler | None = None,
         start: tuple[TraversalState, list[ActorCritic]] | None = None,
+        compute: Compute | None = None,
     ):
         """``start``: a continued traversal's first state and the policies of its inherited wake
         (:func:`continuation`); taken up and saved (checkpoints first, then the state) unless ``out_dir``
-        already holds a state, which is resumed as always."""
+        already holds a state, which is resumed as always. ``compute`` runs a round's stage calls (a race's two
+        racers, ``cfg.parallel`` picks): in this process by default, or as Ray tasks (compute.RayCompute); the
+        probes run here, in order."""
         self.cfg, self.n_users, self.pi0, self.ruler = cfg, n_users, pi0, ruler
+        self.compute: Compute = compute if compute is not None else LocalCompute()
         self.stage_fn, self.probe_fn, self.callback = stage_fn, probe_fn, callback
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.state = TraversalState(n_users=n_users)
@@ -562,15 +624,23 @@ class Traversal:
                 raise ValueError(f"probe returned a {name} row of shape {a.shape} (want ({self.n_users},), finite)")
         return row, se
 
-    def _race(self, sel: Selection, k: int) -> tuple[ActorCritic, int, dict, int, tuple[np.ndarray, np.ndarray]]:
-        """start_rule "race": a warm and a fresh stage of half the steps each; the user's probe keeps one.
-        Both use the stage's seed (common random numbers) and are probed with the stage's probe seed."""
-        half = max(1, self.cfg.stage_steps // 2)
+    def _stage_calls(self, sel: Selection, k: int) -> list[tuple[ActorCritic, int, int, int]]:
+        """The stage calls of pick ``sel`` as wake index ``k``: one, or a race's warm and fresh racer (start_rule
+        "race", a start other than pi_0, not Chain) of stage_steps // 2 each, with the stage's seed (common
+        random numbers)."""
+        if self.cfg.start_rule == "race" and self.cfg.branch and sel.start != 0:
+            half = max(1, self.cfg.stage_steps // 2)
+            return [(self.policies[sel.start], sel.user, k, half), (self.policies[0], sel.user, k, half)]
+        return [(self.policies[sel.start], sel.user, k, self.cfg.stage_steps)]
+
+    def _race(
+        self, sel: Selection, k: int, outs: list[tuple[ActorCritic, int, dict]]
+    ) -> tuple[ActorCritic, int, dict, int, tuple[np.ndarray, np.ndarray]]:
+        """start_rule "race": of the warm and the fresh racer (``outs``), the one whose probe (the stage's probe
+        seed) rates the user higher joins the wake (ties: the warm one)."""
         racers = {}
-        for name, start in (("warm", sel.start), ("fresh", 0)):
-            policy, steps, info = self.stage_fn(self.policies[start], sel.user, k, half)
+        for name, start, (policy, steps, info) in zip(("warm", "fresh"), (sel.start, 0), outs, strict=True):
             racers[name] = (policy, int(steps), info, start, self._probe(policy, k))
-            self.steps_in_stage += int(steps)
         cw, cf = (float(racers[n][4][0][sel.user]) for n in ("warm", "fresh"))
         kept = "fresh" if cf > cw else "warm"
         policy, _, info, start, probed = racers[kept]
@@ -597,6 +667,11 @@ class Traversal:
         self.state.comp_se.append([float(x) for x in se])
         self.policies.append(policy)
 
+    def _stop(self, reason: str) -> None:
+        self.state.stop_reason = reason
+        self.state.stop_detail = stop_explained(self.state, self.cfg, reason)
+        self._save()
+
     def run(self) -> TraversalResult:
         st, cfg = self.state, self.cfg
         if not st.wake:
@@ -605,62 +680,94 @@ class Traversal:
             st.wake[0].wall_time_s = time.perf_counter() - t0
             self._save()
             self._emit("probed", user=None)
+        rounds = sum(1 for n in st.wake if n.info.get("round_start"))
         while st.stop_reason is None:
             reason = stop_reason(st, cfg)
-            sel = None if reason else select_next(st, cfg)
-            if reason is None and sel is None:
-                reason = "no_candidate"
             if reason is not None:
-                st.stop_reason = reason
-                st.stop_detail = stop_explained(st, cfg, reason)
-                self._save()
+                self._stop(reason)
                 break
-            assert sel is not None  # reason is None here, so select_next found a candidate
-            k = len(st.wake)
-            self._emit("stage_start", stage=k, user=sel.user, start=sel.start, reuse=sel.reuse, fallback=sel.fallback)
+            picks = select_round(st, cfg)
+            if not picks:
+                self._stop("no_candidate")
+                break
+            base = len(st.wake)
+            for i, sel in enumerate(picks):
+                self._emit(
+                    "stage_start",
+                    stage=base + i,
+                    user=sel.user,
+                    start=sel.start,
+                    reuse=sel.reuse,
+                    fallback=sel.fallback,
+                )
             t0 = time.perf_counter()
             self.steps_in_stage = 0
-            probed, start = None, sel.start
-            if self.cfg.start_rule == "race" and self.cfg.branch and sel.start != 0:
-                policy, steps, info, start, probed = self._race(sel, k)
-            else:
-                policy, steps, info = self.stage_fn(self.policies[sel.start], sel.user, k, self.cfg.stage_steps)
-            kl = info.get("kl_ref")
-            node = WakeNode(
-                index=k,
-                parent=start,
-                user=sel.user,
-                stage=k,
-                steps=int(steps),
-                wall_time_s=0.0,
-                kl_ref=None if kl is None else float(kl),
-                info={
-                    **{k_: v for k_, v in info.items() if k_ != "kl_ref"},
-                    **({"fallback": True} if sel.fallback else {}),
-                },
-            )
-            self._add(policy, node, probed)
-            node.wall_time_s = time.perf_counter() - t0
-            st.uses[sel.user] += 1
-            st.last_start[sel.user] = sel.start  # a race's fresh win: reuse still asks to beat the warm start
-            st.last_stage[sel.user] = k
-            st.steps_used += int(steps)
+            calls = [self._stage_calls(sel, base + i) for i, sel in enumerate(picks)]
+            outs = self.compute.map(self.stage_fn, [c for cs in calls for c in cs])
+            self.steps_in_stage = sum(int(o[1]) for o in outs)
+            trained = time.perf_counter() - t0
+            done = []
+            for i, (sel, cs) in enumerate(zip(picks, calls, strict=True)):
+                k, mine, outs = base + i, outs[: len(cs)], outs[len(cs) :]
+                t1 = time.perf_counter()
+                if len(mine) == 2:
+                    policy, steps, info, start, probed = self._race(sel, k, mine)
+                else:
+                    (policy, steps, info), start, probed = mine[0], sel.start, None
+                kl = info.get("kl_ref")
+                node = WakeNode(
+                    index=k,
+                    parent=start,
+                    user=sel.user,
+                    stage=k,
+                    steps=int(steps),
+                    wall_time_s=0.0,
+                    kl_ref=None if kl is None else float(kl),
+                    info={
+                        **{k_: v for k_, v in info.items() if k_ != "kl_ref"},
+                        **({"fallback": True} if sel.fallback else {}),
+                        **(
+                            {"round": rounds, "round_start": i == 0, "round_size": len(picks)}
+                            if cfg.parallel > 1
+                            else {}
+                        ),
+                    },
+                )
+                self._add(policy, node, probed)
+                node.wall_time_s = (trained if i == 0 else 0.0) + time.perf_counter() - t1
+                st.uses[sel.user] += 1
+                st.last_start[sel.user] = sel.start  # a race's fresh win: reuse still asks to beat the warm start
+                st.last_stage[sel.user] = k
+                st.steps_used += int(steps)
+                done.append((sel, start, k))
+            rounds += 1
             self.steps_in_stage = 0
             if self.ruler is not None:
-                comp, se = self.ruler.refit(st, k)
+                k = len(st.wake) - 1
+                comp, se = self.ruler.refit(st, k, round_sources([s.user for s, _, _ in done], base, self.n_users))
                 if comp.shape != (len(st.wake), self.n_users) or not np.all(np.isfinite(comp)):
                     raise ValueError(f"the ruler's refit returned a comp table of shape {comp.shape}")
                 st.comp, st.comp_se = comp.tolist(), np.asarray(se, dtype=np.float64).tolist()
                 st.bank_version = k
             self._save()
-            self._emit(
-                "stage_done",
-                user=sel.user,
-                start=start,
-                comp_gain=float(st.comp[k][sel.user] - st.comp[start][sel.user]),
-            )
+            for sel, start, k in done:
+                self._emit(
+                    "stage_done",
+                    stage=k,
+                    user=sel.user,
+                    start=start,
+                    comp_gain=float(st.comp[k][sel.user] - st.comp[start][sel.user]),
+                )
         self._emit("done", stop_reason=st.stop_reason, stop_detail=st.stop_detail)
         return TraversalResult(st, self.policies, serve(st.comp_array))
+
+
+def round_sources(users: list[int], base: int, n_users: int) -> list[int]:
+    """Which of a round's new checkpoints (wake indices base, base + 1, ...; ``users[i]`` the user of the i-th)
+    a following ruler asks each of the ``n_users`` users about: its own stage's if it had one this round, else
+    the round's checkpoints in turn (u mod their count). One stage a round: its checkpoint, for everyone."""
+    own = {u: base + i for i, u in enumerate(users)}
+    return [own.get(u, base + u % len(users)) for u in range(n_users)]
 
 
 # ====================================================================== the real stage and probe
@@ -670,36 +777,40 @@ def stage_ppo_config(ppo_cfg: PPOConfig, cfg: TraversalConfig) -> PPOConfig:
     return replace(ppo_cfg, kl_beta=cfg.beta, kl_mode=cfg.stage_kl_mode, target_kl=cfg.stage_target_kl or None)
 
 
-def ppo_stage(
-    task,
-    bank,
-    stats,
-    ppo_cfg: PPOConfig,
-    cfg: TraversalConfig,
-    seed: int,
-    progress: Callable[[dict], None] | None = None,
-    members: int = 1,
-    models: Callable[[], tuple] | None = None,
-) -> StageFn:
-    """Eq. stage: PPO from pi_{w_k} on r̂_{u_k}, beta * KL to the frozen pi_{w_k} (ppo_cfg.kl_mode's form),
-    the steps it is given, seeded by (seed, stage); ``members`` models per user (cfg.reward_kappa).
-    ``models`` (a following ruler's) returns the current (bank, stats) at each stage's start."""
-    from .ppo import train_ppo
-    from .reward_bank import user_reward
+@dataclass
+class PPOStage:
+    """Eq. stage (:func:`ppo_stage`) as a callable StageFn. Pickled to run elsewhere (a Ray task), it leaves
+    its progress hook behind (it reports into this process) and travels with the models current at that
+    moment instead of the hook that reads them (a following ruler's, with its pool and probes)."""
 
-    pcfg = stage_ppo_config(ppo_cfg, cfg)
+    task: object
+    bank: object
+    stats: object
+    pcfg: PPOConfig
+    cfg: TraversalConfig
+    seed: int
+    progress: Callable[[dict], None] | None = None
+    members: int = 1
+    models: Callable[[], tuple] | None = None
 
-    def stage(start: ActorCritic, user: int, k: int, steps: int) -> tuple[ActorCritic, int, dict]:
-        cur_bank, cur_stats = models() if models is not None else (bank, stats)
+    def __getstate__(self) -> dict:
+        bank, stats = self.models() if self.models is not None else (self.bank, self.stats)
+        return {**self.__dict__, "bank": bank, "stats": stats, "models": None, "progress": None}
+
+    def __call__(self, start: ActorCritic, user: int, k: int, steps: int) -> tuple[ActorCritic, int, dict]:
+        from .ppo import train_ppo
+        from .reward_bank import user_reward
+
+        cur_bank, cur_stats = self.models() if self.models is not None else (self.bank, self.stats)
         res = train_ppo(
-            task,
-            user_reward(cur_bank, cur_stats, user, members, cfg.reward_kappa),
+            self.task,  # type: ignore[arg-type]
+            user_reward(cur_bank, cur_stats, user, self.members, self.cfg.reward_kappa),  # type: ignore[arg-type]
             steps,
-            pcfg,
-            seed=seed * 1000 + k,
+            self.pcfg,
+            seed=self.seed * 1000 + k,
             init=start,
             ref=start,
-            progress=progress or False,
+            progress=self.progress or False,
         )
         rms = res.policy.obs_rms
         if not (np.isfinite(res.policy.theta).all() and np.isfinite(rms.mean).all() and np.isfinite(rms.var).all()):
@@ -714,7 +825,22 @@ def ppo_stage(
             {"kl_ref": float(np.mean(kls)) if kls else None, "mean_velocity": float(np.mean(vel)) if vel else None},
         )
 
-    return stage
+
+def ppo_stage(
+    task,
+    bank,
+    stats,
+    ppo_cfg: PPOConfig,
+    cfg: TraversalConfig,
+    seed: int,
+    progress: Callable[[dict], None] | None = None,
+    members: int = 1,
+    models: Callable[[], tuple] | None = None,
+) -> PPOStage:
+    """Eq. stage: PPO from pi_{w_k} on r̂_{u_k}, beta * KL to the frozen pi_{w_k} (ppo_cfg.kl_mode's form),
+    the steps it is given, seeded by (seed, stage); ``members`` models per user (cfg.reward_kappa).
+    ``models`` (a following ruler's) returns the current (bank, stats) at each stage's start."""
+    return PPOStage(task, bank, stats, stage_ppo_config(ppo_cfg, cfg), cfg, seed, progress, members, models)
 
 
 def probe_rollout(task, policy: ActorCritic, episodes: int, steps: int, seed: int, segment_len: int):
@@ -840,6 +966,7 @@ def build_traversal(
     ruler=None,
     store_probes: bool = False,
     grow: Grow | None = None,
+    compute: Compute | None = None,
 ) -> Traversal:
     """The real traversal of ``bank``'s users: the seed's pi_0 (policy.make_pi0), PPO stages
     (:func:`ppo_stage`) and the batched probe (:func:`probe_competence`), wired the same way for the
@@ -847,7 +974,8 @@ def build_traversal(
     (following.FollowingRuler) the probe is the ruler's and each stage reads the ruler's current models (it
     stores its probes); ``store_probes`` keeps the plain probe's segments in ``out_dir`` (probes.py). With
     ``grow`` it continues that finished traversal's wake (:func:`continuation`; its probes are copied beside
-    the new ones) unless ``out_dir`` already holds this continuation's state, which is resumed."""
+    the new ones) unless ``out_dir`` already holds this continuation's state, which is resumed. ``compute``
+    runs the stages (Traversal); on one that is remote a stage reports no progress of its own."""
     if store_probes and out_dir is None:
         raise ValueError("store_probes needs an out_dir to store the probes in")
     from .policy import make_pi0
@@ -887,4 +1015,5 @@ def build_traversal(
         callback=callback,
         ruler=ruler,
         start=start,
+        compute=compute,
     )

@@ -65,3 +65,24 @@ def test_no_module_writes_a_file_in_place_but_through_atomic():
             if re.search(r"\.write_(text|bytes)\(", line) and rel not in allowed:
                 found.append(f"{rel}:{i}: {line.strip()}")
     assert not found, "in-place writes:\n" + "\n".join(found)
+
+
+def test_a_checkpoint_and_a_bank_saved_twice_are_the_same_bytes(tmp_path):
+    """safetensors writes its metadata in a hash map's order (four saves of one policy gave four sha256s before
+    atomic_save_safetensors sorted the header); equal contents must give equal bytes, and still load."""
+    import torch
+
+    from curripo_core.policy import ActorCritic, load_checkpoint, save_checkpoint
+    from curripo_core.reward_bank import RewardBank, load_bank, save_bank
+
+    p = ActorCritic(3, 1, hidden=4, seed=0)
+    bank = RewardBank(2, 3, 1, hidden=8, seed=0)
+    for i in range(3):
+        save_checkpoint(tmp_path / f"c{i}.safetensors", p, {"wake_index": 7, "user": "a"})
+        save_bank(tmp_path / f"b{i}.safetensors", bank, meta={"z": 1, "a": 2})
+    for stem in ("c", "b"):
+        assert len({(tmp_path / f"{stem}{i}.safetensors").read_bytes() for i in range(3)}) == 1
+    q, meta = load_checkpoint(tmp_path / "c0.safetensors")
+    assert meta == {"wake_index": 7, "user": "a"} and (q.theta == p.theta).all()
+    b, _, bmeta = load_bank(tmp_path / "b0.safetensors")
+    assert bmeta == {"z": 1, "a": 2} and all(torch.equal(x, y) for x, y in zip(b.weights, bank.weights))

@@ -562,3 +562,69 @@ def test_only_a_finished_wake_with_a_whole_table_can_be_continued(tmp_path):
     # the saved state keeps what it inherited
     again = TraversalState.from_dict(st.to_dict())
     assert (again.inherited, again.inherited_steps) == (W, done.state.steps_used)
+
+
+# ---------------------------------------------------------------------- parallel rounds (TraversalConfig.parallel)
+def test_select_round_of_one_is_select_next():
+    st = state_from([[0.95, 0.7, 0.65, 0.3]], users=[None])
+    from curripo_core.traversal import select_round
+
+    assert [(s.user, s.start) for s in select_round(st, CFG)] == [(2, 0)]
+    assert select_round(state_from([[0.1, 0.2]]), CFG) == []  # nobody admissible, on_empty "stop"
+
+
+def test_select_round_picks_each_user_as_if_the_earlier_ones_were_covered():
+    from curripo_core.traversal import select_round
+
+    # admissible: 1 (.7), 2 (.65), 0 (.95); least covered first, then the next least, then the covered one
+    st = state_from([[0.95, 0.7, 0.65, 0.3], [0.9, 0.75, 0.6, 0.2]], users=[None, 0], uses=[1, 0, 0, 0],
+                    last_start=[0, None, None, None], last_stage=[1, None, None, None])  # fmt: skip
+    picks = select_round(st, replace(CFG, parallel=3))
+    assert [(s.user, s.start) for s in picks] == [(2, 0), (1, 1)]  # user 0 has no reuse trigger, 3 not admissible
+    assert len({s.user for s in picks}) == len(picks)
+    # a round stops where the imagined state would: the budget left covers two stages of 10
+    assert len(select_round(replace(st, steps_used=980), replace(CFG, parallel=3))) == 2
+    assert len(select_round(replace(st, steps_used=990), replace(CFG, parallel=3))) == 1
+
+
+def test_select_round_never_starts_from_an_imagined_checkpoint():
+    from curripo_core.traversal import select_round
+
+    # user 1's column is 0 everywhere real: after user 0's imagined checkpoint (0 for user 1) the tie toward the
+    # most recent would name it; the pick starts from the best real checkpoint instead
+    cfg = replace(CFG, c_lo=0.0, parallel=2)
+    picks = select_round(state_from([[0.5, 0.0], [0.4, 0.0]], users=[None, 1]), cfg)
+    assert [(s.user, s.start) for s in picks] == [(1, 1), (0, 0)]
+
+
+def test_chain_refuses_parallel_rounds():
+    with pytest.raises(ValueError, match="parallel must be 1 for Chain"):
+        TraversalConfig(branch=False, parallel=2)
+    with pytest.raises(ValueError, match="parallel must be in"):
+        TraversalConfig(parallel=0)
+
+
+def test_parallel_traversal_is_a_tree_in_rounds_within_budget_and_resumes(tmp_path):
+    cfg = TraversalConfig(c_lo=0.6, c_stop=0.9, q=2, stage_steps=10, budget_steps=400, parallel=3)
+    full = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe).run()
+    assert wake_is_tree(full.wake) and full.state.steps_used <= cfg.budget_steps
+    rounds = [n.info["round"] for n in full.wake[1:]]
+    assert rounds == sorted(rounds) and max(n.info["round_size"] for n in full.wake[1:]) > 1
+    for r in set(rounds):  # a round's stages are distinct users, none started from a sibling of its round
+        nodes = [n for n in full.wake[1:] if n.info["round"] == r]
+        assert len({n.user for n in nodes}) == len(nodes)
+        assert all(n.parent < nodes[0].index for n in nodes)
+    # the same users are served as well as by one stage a round, in fewer rounds
+    one = Traversal(replace(cfg, parallel=1), len(TARGETS), pi0(), toy_stage, toy_probe).run()
+    assert np.all(full.coverage[:6] >= 0.9) and len(set(rounds)) < len(one.wake) - 1
+
+    def kill_in_round_2(ev):
+        if ev["event"] == "stage_start" and full.wake[ev["stage"]].info["round"] == 2:
+            raise Killed
+
+    d = tmp_path / "run"
+    with pytest.raises(Killed):
+        Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=d, callback=kill_in_round_2).run()
+    resumed = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=d).run()
+    key = lambda r: [(n.parent, n.user, n.steps, n.info["round"]) for n in r.wake[1:]]  # noqa: E731
+    assert key(resumed) == key(full) and resumed.state.comp == full.state.comp

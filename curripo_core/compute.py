@@ -1,0 +1,147 @@
+"""Where the expensive, independent pieces run: in this process (:class:`LocalCompute`), or as Ray tasks
+(:class:`RayCompute`) on a local Ray started here or on the cluster at ``CURRIPO_RAY_ADDRESS``.
+
+Both answer ``map(fn, calls)`` with ``[fn(*c) for c in calls]`` in order; Ray runs the calls at once, one CPU
+each. What a call computes does not depend on where it runs: a Ray worker runs with one OpenMP/BLAS thread
+(``RAY_ENV``), the setting the experiments and the test suite run under, and returns the same bits
+(tests/core/test_compute.py). ``fn`` and the calls' arguments reach the workers pickled (cloudpickle), so an
+object that knows it is about to travel can drop what only this process can use (traversal.PPOStage drops
+its progress hook and resolves its following models)."""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+RAY_ADDRESS_ENV = "CURRIPO_RAY_ADDRESS"
+"""the Ray cluster to join ("auto", "ray://host:10001" or "host:6379"); unset: a local Ray starts in-process."""
+COMPUTE_ENV = "CURRIPO_COMPUTE"
+""""local" or "ray": where :func:`default_compute` runs the pieces."""
+OBJECT_STORE_BYTES = 100 * 1024**2
+"""a local Ray's object store (Ray's own default is ~30 % of RAM): the objects that travel are checkpoints
+(~46 KB), banks (9 KB a model), probe segments (~0.2 MB) and at most a pool (21 MB, the Hopper paper pool)."""
+RAY_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+"""every Ray worker's threads: one, as the experiments run (and the bits of a PPO run depend on them)."""
+
+
+class Compute(Protocol):
+    remote: bool
+    """True when the calls leave this process (they must pickle, and cannot call back into it)."""
+
+    def map(self, fn: Callable[..., Any], calls: Sequence[tuple]) -> list:
+        """``[fn(*c) for c in calls]``, in order."""
+        ...
+
+
+class LocalCompute:
+    """Each call in turn, in this process."""
+
+    remote = False
+
+    def map(self, fn: Callable[..., Any], calls: Sequence[tuple]) -> list:
+        return [fn(*c) for c in calls]
+
+    def __repr__(self) -> str:
+        return "LocalCompute()"
+
+
+_INIT_LOCK = threading.Lock()
+_REMOTE: dict[str, Any] = {}
+
+
+def _run(fn: Callable[..., Any], *args: Any) -> tuple[Any, str]:
+    """What a Ray task runs: the call, and the id of the node it ran on."""
+    import ray
+
+    return fn(*args), ray.get_runtime_context().get_node_id()
+
+
+class RayCompute:
+    """Each call as a Ray task of ``num_cpus`` CPUs (and ``resources``, e.g. a custom resource only some nodes
+    have), all at once; ``map`` returns when every call has. Joins ``address`` (default: CURRIPO_RAY_ADDRESS)
+    or, with none, starts a local Ray of ``local_cpus`` CPUs (default: this machine's) and an object store of
+    ``object_store_bytes``, without the dashboard. Ray starts on the first map, not before (about 4 s here:
+    docs/decisions.md). ``nodes`` lists the node id each call of the last map ran on."""
+
+    remote = True
+
+    def __init__(
+        self,
+        address: str | None = None,
+        local_cpus: int | None = None,
+        object_store_bytes: int = OBJECT_STORE_BYTES,
+        num_cpus: float = 1,
+        resources: dict[str, float] | None = None,
+    ):
+        self.address = address if address is not None else (os.environ.get(RAY_ADDRESS_ENV) or None)
+        self.local_cpus = local_cpus
+        self.object_store_bytes = int(object_store_bytes)
+        self.num_cpus, self.resources = num_cpus, dict(resources or {})
+        self.nodes: list[str] = []
+
+    def __repr__(self) -> str:
+        return f"RayCompute(address={self.address!r})"
+
+    def start(self) -> None:
+        """Join the cluster, or start the local Ray (once per process; a Ray already started here is used)."""
+        import ray
+
+        with _INIT_LOCK:
+            if not ray.is_initialized():
+                common: dict[str, Any] = {
+                    "runtime_env": {"env_vars": dict(RAY_ENV)},
+                    "log_to_driver": False,
+                    "configure_logging": False,
+                }
+                if self.address:
+                    ray.init(address=self.address, **common)
+                else:
+                    ray.init(
+                        address="local",
+                        num_cpus=self.local_cpus or os.cpu_count() or 1,
+                        object_store_memory=self.object_store_bytes,
+                        include_dashboard=False,
+                        **common,
+                    )
+            if "run" not in _REMOTE:
+                _REMOTE["run"] = ray.remote(_run)
+
+    def map(self, fn: Callable[..., Any], calls: Sequence[tuple]) -> list:
+        import ray
+
+        if not calls:
+            return []
+        self.start()
+        opts: dict[str, Any] = {"num_cpus": self.num_cpus, "max_retries": 0}
+        if self.resources:
+            opts["resources"] = self.resources
+        fn_ref = ray.put(fn)  # pickled once for every call of this map
+        remote = _REMOTE["run"].options(**opts)
+        got = ray.get([remote.remote(fn_ref, *c) for c in calls])
+        self.nodes = [node for _, node in got]
+        return [out for out, _ in got]
+
+
+def default_compute(kind: str | None = None) -> Compute:
+    """``kind`` ("local" or "ray"; default: CURRIPO_COMPUTE, else "ray" when CURRIPO_RAY_ADDRESS is set, else
+    "local")."""
+    kind = kind or os.environ.get(COMPUTE_ENV) or ("ray" if os.environ.get(RAY_ADDRESS_ENV) else "local")
+    if kind == "local":
+        return LocalCompute()
+    if kind == "ray":
+        return RayCompute()
+    raise ValueError(f"compute must be 'local' or 'ray', not {kind!r}")
+
+
+__all__ = [
+    "COMPUTE_ENV",
+    "OBJECT_STORE_BYTES",
+    "RAY_ADDRESS_ENV",
+    "RAY_ENV",
+    "Compute",
+    "LocalCompute",
+    "RayCompute",
+    "default_compute",
+]

@@ -1,0 +1,138 @@
+"""The compute layer: a local Ray in the suite (capped at 2 CPUs and 100 MB of object store), whose tasks return
+what this process computes, bit for bit: a PPO run, and a whole traversal (a race's racers and a round's stages
+run as tasks at once)."""
+
+import hashlib
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from curripo_core.compute import OBJECT_STORE_BYTES, LocalCompute, RayCompute, default_compute
+from curripo_core.config import BankConfig, PPOConfig
+
+pytestmark = pytest.mark.xdist_group("ray")  # one xdist worker starts the suite's local Ray
+
+
+@pytest.fixture(scope="module")
+def ray_compute():
+    import sys
+
+    import ray
+    import ray.cloudpickle
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # pytest's test modules are not importable there
+    c = RayCompute(local_cpus=2)
+    c.start()
+    yield c
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def setting(tmp_path_factory):
+    from curripo_core.pipeline import population_for
+    from curripo_core.pool import build_pool
+    from curripo_core.reward_bank import compute_stats, fit_bank
+    from curripo_core.users import make_preferences
+
+    pool = build_pool("hc-1d", "tiny", tmp_path_factory.mktemp("data"))
+    pop = population_for(pool, 3, seed=0)
+    prefs = make_preferences(pop, pool.segments, 400, "oracle", 0)
+    fit = fit_bank(pool.segments, prefs, BankConfig(max_steps=300, eval_every=100), 0)
+    return pool, pop, fit, compute_stats(fit.bank, pool.segments)
+
+
+def square(x, y=0):
+    return x * x + y
+
+
+def fails(x):
+    raise ValueError(f"no good: {x}")
+
+
+def test_local_and_ray_map_give_the_calls_results_in_order(ray_compute):
+    import ray
+
+    calls = [(i, 1) for i in range(5)]
+    assert LocalCompute().map(square, calls) == ray_compute.map(square, calls) == [1, 2, 5, 10, 17]
+    assert ray_compute.map(square, []) == []
+    # the suite's Ray is the capped local one: 2 CPUs, the 100 MB object store (Ray's default is ~30 % of RAM)
+    res = ray.cluster_resources()
+    assert res["CPU"] == 2 and res["object_store_memory"] == pytest.approx(OBJECT_STORE_BYTES, rel=0.01)
+
+
+def test_a_failing_ray_task_raises_its_own_error_here(ray_compute):
+    with pytest.raises(ValueError, match="no good: 2"):
+        ray_compute.map(fails, [(2,)])
+
+
+def test_default_compute_reads_the_environment(monkeypatch):
+    monkeypatch.delenv("CURRIPO_COMPUTE", raising=False)
+    monkeypatch.delenv("CURRIPO_RAY_ADDRESS", raising=False)
+    assert isinstance(default_compute(), LocalCompute)
+    monkeypatch.setenv("CURRIPO_RAY_ADDRESS", "10.0.0.9:6379")
+    c = default_compute()
+    assert isinstance(c, RayCompute) and c.address == "10.0.0.9:6379"  # joins it on its first map, not now
+    monkeypatch.setenv("CURRIPO_COMPUTE", "local")
+    assert isinstance(default_compute(), LocalCompute)
+    with pytest.raises(ValueError, match="compute must be"):
+        default_compute("spark")
+
+
+def _ppo_run(pool, fit, stats, user, seed):
+    from curripo_core.ppo import train_ppo
+    from curripo_core.reward_bank import user_reward
+
+    res = train_ppo(pool.task, user_reward(fit.bank, stats, user), 192, PPOConfig(n_steps=64), seed=seed)
+    return res.policy
+
+
+def test_a_ppo_run_on_ray_is_bit_identical_to_the_run_here(ray_compute, setting):
+    pool, pop, fit, stats = setting
+    calls = [(pool, fit, stats, 0, 0), (pool, fit, stats, 2, 1)]
+    here, there = LocalCompute().map(_ppo_run, calls), ray_compute.map(_ppo_run, calls)
+    for a, b in zip(here, there, strict=True):
+        assert np.array_equal(a.theta, b.theta)
+        assert np.array_equal(a.obs_rms.mean, b.obs_rms.mean) and np.array_equal(a.obs_rms.var, b.obs_rms.var)
+    assert not np.array_equal(here[0].theta, here[1].theta)
+
+
+def _files(d: Path) -> dict:
+    """Every file's sha256; state.json without its wall times (the one thing that differs run to run)."""
+    out = {}
+    for p in sorted(d.rglob("*")):
+        if p.name == "state.json":
+            doc = json.loads(p.read_text())
+            for n in doc["state"]["wake"]:
+                n["wall_time_s"] = 0.0
+            out[p.name] = doc
+        elif p.is_file():
+            out[str(p.relative_to(d))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+@pytest.mark.parametrize("parallel", [1, 2])
+def test_a_traversal_on_ray_writes_the_local_wake_file_for_file(ray_compute, setting, tmp_path, parallel):
+    """k = 1 is the paper's algorithm, on Ray as here; k = 2 runs a round's two stages (and a race's two
+    racers) as tasks at once, and its wake is the one this process computes running them in turn."""
+    from curripo_core.traversal import TraversalConfig, build_traversal, wake_is_tree
+
+    pool, pop, fit, stats = setting
+    cfg = TraversalConfig(c_lo=0.0, stage_steps=512, budget_steps=2048, probe_episodes=2, probe_steps=100)
+    cfg = replace(cfg, start_rule="race", on_empty="closest", parallel=parallel)
+    runs = {}
+    for name, compute in (("here", LocalCompute()), ("ray", ray_compute)):
+        d = tmp_path / name
+        res = build_traversal(
+            pool.task, fit.bank, stats, cfg, PPOConfig(n_steps=64), 0, pool.segments.length, d,
+            store_probes=True, compute=compute,
+        ).run()  # fmt: skip
+        runs[name] = (res, _files(d))
+    res = runs["ray"][0]
+    assert wake_is_tree(res.wake) and res.state.stop_reason == "budget"
+    assert runs["here"][1] == runs["ray"][1]
+    assert any("race" in n.info for n in res.wake)  # a stage raced: two racers ran as two tasks
+    if parallel == 2:
+        assert max(n.info["round_size"] for n in res.wake[1:]) == 2
