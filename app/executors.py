@@ -27,6 +27,7 @@ import numpy as np
 from sqlalchemy import func
 from sqlmodel import Session, col, select
 
+from curripo_core.compute import Compute, LocalCompute, RayCompute
 from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
 from curripo_core.policy import load_checkpoint
@@ -128,6 +129,9 @@ class Executors:
     def __init__(self, settings: Settings, engine, pool: PoolState):
         self.settings, self.engine, self.pool = settings, engine, pool
         self.segments = SegmentSource(settings, pool, engine)
+        self.compute: Compute = (
+            RayCompute(address=settings.ray_address) if settings.compute == "ray" else LocalCompute()
+        )  # a RayCompute starts or joins Ray on its first stage, not here
 
     def table(self) -> dict:
         return {
@@ -451,6 +455,7 @@ class Executors:
             store_probes=True,  # every checkpoint's probe segments: users who join later are served from them
             grow=grow,
             members=K,
+            compute=self.compute,
         )
         if core.state.inherited:
             with Session(self.engine) as s:

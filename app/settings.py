@@ -7,6 +7,7 @@ import os
 import secrets
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -68,6 +69,19 @@ class Settings(BaseSettings):
         default="active",
         description="how a person's next pair is chosen: active (a fixed first set, then the pairs the person's "
         "ensemble disagrees on most) or uniform (at random); GET /users/{id}/queries/next?strategy= overrides it",
+    )
+    compute: Literal["ray", "local"] = Field(
+        default="ray",
+        description="where a traversal's stages run: ray (as Ray tasks: on the cluster at CURRIPO_RAY_ADDRESS, or on "
+        "a local Ray the worker starts on its first traversal, capped at this machine's CPUs and a 100 MB object "
+        "store) | local (in the worker process, one after the other)",
+    )
+    ray_address: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=500,
+        description="the Ray cluster a worker joins (ray.init's address: auto, host:6379, ray://host:10001); unset: "
+        "the local Ray",
     )
     reward_ensemble: int = Field(
         default=REWARD_ENSEMBLE,

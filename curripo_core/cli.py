@@ -336,9 +336,15 @@ def run_cmd(
         [], "--follow", help="reward models follow the policies: FollowConfig field=value (pairs_per_stage=80, ...)"
     ),
     tag: str = typer.Option("", help="suffix of the method name in results (e.g. -clo0.5)"),
+    compute: str = typer.Option(
+        "local",
+        help="where the PPO runs go: local (this process) | ray (Ray tasks: a traversal's stages, the per-user runs; "
+        "the cluster at CURRIPO_RAY_ADDRESS, else a local Ray). The results are the same bits on either",
+    ),
     as_json: bool = JsonOpt,
 ):
     """Run one setting end to end and write its results JSON (resumes a killed run in the same --out)."""
+    from .compute import default_compute
     from .experiments import run_setting
 
     if users < 1:
@@ -357,6 +363,7 @@ def run_cmd(
             tag,
             bank=_parse_overrides(bank, "--bank"),
             follow=_parse_overrides(follow, "--follow") if follow else None,
+            compute=default_compute(compute),
         )
     except ValueError as e:
         _fail(str(e))

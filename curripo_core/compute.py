@@ -22,6 +22,8 @@ COMPUTE_ENV = "CURRIPO_COMPUTE"
 OBJECT_STORE_BYTES = 100 * 1024**2
 """a local Ray's object store (Ray's own default is ~30 % of RAM): the objects that travel are checkpoints
 (~46 KB), banks (9 KB a model), probe segments (~0.2 MB) and at most a pool (21 MB, the Hopper paper pool)."""
+POLL_S = 1.0
+"""how often a Ray map calls its ``poll`` hook while its tasks run."""
 RAY_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 """every Ray worker's threads: one, as the experiments run (and the bits of a PPO run depend on them)."""
 
@@ -30,8 +32,13 @@ class Compute(Protocol):
     remote: bool
     """True when the calls leave this process (they must pickle, and cannot call back into it)."""
 
-    def map(self, fn: Callable[..., Any], calls: Sequence[tuple]) -> list:
-        """``[fn(*c) for c in calls]``, in order."""
+    def map(self, fn: Callable[..., Any], calls: Sequence[tuple], poll: Callable[[], None] | None = None) -> list:
+        """``[fn(*c) for c in calls]``, in order. ``poll`` is called about every POLL_S while remote calls run
+        (a job's cancel check); what it raises cancels the calls still running and is raised here."""
+        ...
+
+    def slots(self) -> int:
+        """How many calls run at once (a Ray cluster's CPUs; 1 here)."""
         ...
 
 
@@ -40,8 +47,11 @@ class LocalCompute:
 
     remote = False
 
-    def map(self, fn: Callable[..., Any], calls: Sequence[tuple]) -> list:
-        return [fn(*c) for c in calls]
+    def map(self, fn: Callable[..., Any], calls: Sequence[tuple], poll: Callable[[], None] | None = None) -> list:
+        return [fn(*c) for c in calls]  # in-process calls report (and cancel) through their own hooks
+
+    def slots(self) -> int:
+        return 1
 
     def __repr__(self) -> str:
         return "LocalCompute()"
@@ -108,7 +118,13 @@ class RayCompute:
             if "run" not in _REMOTE:
                 _REMOTE["run"] = ray.remote(_run)
 
-    def map(self, fn: Callable[..., Any], calls: Sequence[tuple]) -> list:
+    def slots(self) -> int:
+        import ray
+
+        self.start()
+        return max(1, int(ray.cluster_resources().get("CPU", 1) // self.num_cpus))
+
+    def map(self, fn: Callable[..., Any], calls: Sequence[tuple], poll: Callable[[], None] | None = None) -> list:
         import ray
 
         if not calls:
@@ -119,7 +135,18 @@ class RayCompute:
             opts["resources"] = self.resources
         fn_ref = ray.put(fn)  # pickled once for every call of this map
         remote = _REMOTE["run"].options(**opts)
-        got = ray.get([remote.remote(fn_ref, *c) for c in calls])
+        refs = [remote.remote(fn_ref, *c) for c in calls]
+        pending = list(refs)
+        try:
+            while pending:
+                _, pending = ray.wait(pending, num_returns=len(pending), timeout=POLL_S)
+                if pending and poll is not None:
+                    poll()
+        except BaseException:
+            for r in pending:  # cancelled (or interrupted) here: the tasks stop there too
+                ray.cancel(r, force=True)
+            raise
+        got = ray.get(refs)
         self.nodes = [node for _, node in got]
         return [out for out, _ in got]
 

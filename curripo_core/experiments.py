@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write_text
+from .compute import Compute, LocalCompute
 from .config import BankConfig, EvalConfig, PPOConfig, TeacherConfig, from_dict
 from .following import FollowConfig
 from .methods import METHODS, REGISTRY, Setting, get_method
@@ -122,10 +123,13 @@ def run_setting(
     log: Log | None = None,
     bank: dict | None = None,
     follow: dict | None = None,
+    compute: Compute | None = None,
 ) -> dict:
     """One results JSON: see the module docstring; returns the same object it writes. ``bank``:
     BankConfig field overrides (e.g. {"stop": "plateau"}) on top of the profile's; ``follow``: FollowConfig
-    fields (traversal methods only): the reward models follow the policies (following.py)."""
+    fields (traversal methods only): the reward models follow the policies (following.py); ``compute``: where
+    the PPO runs go (compute.py; default: this process), recorded in the results, not in the setting: a run
+    resumes on either."""
     spec = get_method(method)
     if feedback not in FEEDBACK:
         raise ValueError(f"unknown feedback {feedback!r}; choose one of {', '.join(FEEDBACK)}")
@@ -216,6 +220,7 @@ def run_setting(
             pool=pool.segments,
             prefs=prefs,
             held_out=bank_cfg.held_out,
+            compute=compute or LocalCompute(),
         )
     )
     if spec.table == "analysis":  # (random-order: its own shape, no welfare of a served set)
@@ -244,6 +249,7 @@ def run_setting(
         "labels_per_user": body.get("follow", {}).get("labels_per_user", bank_cfg.pairs_per_user),
         "bank": {"accuracy": summary["accuracy"], "below_90": summary["below_90"], "path": summary["path"]},
         "pool": {"path": str(pool.path), "segments": len(pool.segments), "velocity": pool.velocity_summary()},
+        "compute": "ray" if compute is not None and compute.remote else "local",
         "wall_time_s": round(time.perf_counter() - t_all, 1),
     }
     result["config"] = {

@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path, atomic_write_text, temporaries
+from .compute import Compute
 from .config import PPOConfig, from_dict
 from .policy import ActorCritic, flat_views, gaussian_kl, gaussian_log_prob
 from .rnd import RND
@@ -930,6 +931,7 @@ def train(
     checkpoint_every: int = 5,
     progress: bool | Callable[[list[dict]], None] = False,
     workers: int = 1,
+    compute: Compute | None = None,
 ) -> list[PPOResult]:
     """Train K runs to ``total_steps`` env steps each; with ``checkpoint_dir``, resume from the state
     saved there if there is one (so a killed job is restarted by calling this again) and checkpoint
@@ -939,7 +941,9 @@ def train(
     process as a batch of its own (both cores of a machine; the physics of a part on one thread). A run's
     numbers do not depend on which runs share its batch, so the results are bit for bit those of
     ``workers=1`` (tests/core/test_ppo_batches.py). Each part checkpoints in ``checkpoint_dir/part-i-of-n``
-    and resumes there; the reward functions reach the workers by fork, so they need not pickle."""
+    and resumes there; the reward functions reach the workers by fork, so they need not pickle. With a remote
+    ``compute`` (compute.RayCompute) each part is a Ray task instead (the reward functions then travel pickled,
+    and ``checkpoint_dir`` must be a directory every node sees)."""
     K = len(reward_fns)
     n = max(1, min(int(workers), K))
     if n == 1:
@@ -954,12 +958,16 @@ def train(
         raise ValueError(f"{checkpoint_dir} holds a batch trained in one process; resume it with workers=1")
     seeds = list(range(K)) if seeds is None else list(seeds)
     parts = [[int(k) for k in p] for p in np.array_split(np.arange(K), n)]
-    global _FORKED
-    _FORKED = _Parts(
+    job = _Parts(
         task, list(reward_fns), total_steps, replace(cfg, env_threads=1), seeds,
         None if inits is None else list(inits), None if refs is None else list(refs),
         None if checkpoint_dir is None else Path(checkpoint_dir), checkpoint_every, parts,
     )  # fmt: skip
+    if compute is not None and compute.remote:
+        got = compute.map(_train_part_of, [(job, i) for i in range(n)])
+        return [res for part in got for res in part]
+    global _FORKED
+    _FORKED = job
     try:
         import multiprocessing as mp
 
@@ -993,6 +1001,11 @@ _FORKED: _Parts | None = None
 def _train_part(i: int) -> list[PPOResult]:
     job = _FORKED
     assert job is not None, "a train() worker runs only in a process forked by train()"
+    return _train_part_of(job, i)
+
+
+def _train_part_of(job: _Parts, i: int) -> list[PPOResult]:
+    """Part ``i`` of ``job``, in a process of its own (forked, or a Ray worker)."""
     if "torch" in sys.modules:  # an OpenMP pool the parent started does not survive fork: RND runs on one thread
         sys.modules["torch"].set_num_threads(1)
     rows = job.parts[i]

@@ -703,7 +703,7 @@ class Traversal:
             t0 = time.perf_counter()
             self.steps_in_stage = 0
             calls = [self._stage_calls(sel, base + i) for i, sel in enumerate(picks)]
-            outs = self.compute.map(self.stage_fn, [c for cs in calls for c in cs])
+            outs = self.compute.map(self.stage_fn, [c for cs in calls for c in cs], poll=lambda: self._emit("running"))
             self.steps_in_stage = sum(int(o[1]) for o in outs)
             trained = time.perf_counter() - t0
             done = []

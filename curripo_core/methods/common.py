@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..compute import Compute, LocalCompute
 from ..config import BankConfig, EvalConfig, PPOConfig
 from ..data import Preferences, Segments
 from ..users import Population
@@ -61,6 +62,8 @@ class Setting:
     """the share of each user's pairs the bank held out (BankConfig.held_out): a method that learns from the
     labels itself holds out the same pairs (reward_bank.held_out_mask, the run's seed), so every method
     trains on the same labels."""
+    compute: Compute = field(default_factory=LocalCompute)
+    """where the method's PPO runs go: a traversal's stages, the per-user runs (compute.py)."""
 
 
 def evaluate_nodes(

@@ -58,7 +58,7 @@ def per_user_ppo(
     resumes mid-batch. Then each user's own policy is measured, and the "served from own pool" variant
     (Tables 3/4): Eq. serve over the method's own policies under the bank ``s.bank`` (the same ruler for
     every method). ``real_steps``: count env steps as the checkpoints record them (runs in rounds)."""
-    from ..ppo import batch_members, train
+    from ..ppo import PPO, batch_members, train
 
     task, pop, seed, prof, work = s.task, s.pop, s.seed, s.prof, s.work
     paths = [work / f"user_{u:03d}.safetensors" for u in range(pop.n_users)]
@@ -69,6 +69,9 @@ def per_user_ppo(
         t1 = time.perf_counter()
         state_dir = work / f"batch_{lo:03d}"
         batch = batch_members(state_dir / "users.json", batch)
+        # on Ray: the batch split into one task per CPU of the cluster, each a batched loop over its share (the
+        # same bits: ppo.train); a batch begun in one process resumes in one
+        workers = 1 if PPO.has_state(state_dir) else s.compute.slots()
         results = train(
             task,
             [reward_of(u) for u in batch],
@@ -77,6 +80,8 @@ def per_user_ppo(
             seeds=[seed * 1000 + 500 + u for u in batch],
             inits=[pi0] * len(batch),
             checkpoint_dir=state_dir,
+            workers=workers,
+            compute=s.compute,
         )
         for u, res in zip(batch, results, strict=True):
             if paths[u].exists():  # saved before a kill

@@ -67,6 +67,7 @@ def run(s: Setting) -> dict:
         callback=callback,
         members=members,
         ruler=ruler,
+        compute=s.compute,
     )
     res = trav.run()
     train_s = time.perf_counter() - t0

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from alembic.autogenerate import compare_metadata
@@ -540,11 +541,16 @@ def test_a_run_presumed_dead_stops_and_writes_nothing_once_its_job_was_taken(db_
 
 
 @pytest.mark.pg_slow
-@pytest.mark.parametrize("where", ["here", pytest.param("elsewhere", marks=pytest.mark.slow)])  # (15 s more)
+@pytest.mark.parametrize(
+    "where",
+    ["here", pytest.param("elsewhere", marks=pytest.mark.slow), pytest.param("ray", marks=pytest.mark.slow)],
+)  # (elsewhere 15 s more; ray 80 s: it waits for Ray's node agents to notice the kill)
 def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, settings, where, tmp_path):
     """SIGKILL the worker after its first stage; a new worker takes the job up again and runs only the stages left.
     ``elsewhere``: the killed worker had an artifact directory of its own (another machine): the new one has none
-    of its files and resumes from what the artifact store holds."""
+    of its files and resumes from what the artifact store holds. ``ray``: the killed worker ran its stages as
+    tasks on the local Ray it started (the service's default): the Ray processes die with it, and the new worker
+    (in-process stages) resumes from the last stage the Ray one finished."""
     scripted = {"target": [0.0], "eta": [0.5], "bandwidth": 1.0}  # "a" has a ground truth: G of every checkpoint
     ids = {}
     for name, target in (("a", 0.0), ("b", 0.7), ("c", 1.4)):  # three users: three stages (each used once)
@@ -561,6 +567,7 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
         CURRIPO_DATABASE_URL=settings.db_url,
         CURRIPO_POOL_PROFILE="tiny",
         CURRIPO_ADMIN_TOKEN=ADMIN,
+        CURRIPO_COMPUTE="ray" if where == "ray" else "local",
     )
     eng = client.app.state.engine
     work = settings.traversal_dir(r["traversal_id"])
@@ -581,8 +588,16 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
     deadline = time.time() + 240
     while len(stages()) < 2 and time.time() < deadline:  # pi_0 and stage 1 recorded
         time.sleep(0.2)
+    ray_procs = descendants(proc.pid)
+    assert (len(ray_procs) > 0) == (where == "ray")  # the local Ray: its GCS, raylet and the task workers
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    killed_at = time.time()
+    agents = [p for p in ray_procs if "Agent" in _cmdline(p)]  # Ray's per-node agents notice it last (~40 s)
+    core = [p for p in ray_procs if p not in agents]
+    while (alive := [p for p in core if Path(f"/proc/{p}").exists()]) and time.time() < killed_at + 30:
+        time.sleep(0.2)
+    assert not alive, f"Ray processes {alive} ({[_cmdline(p) for p in alive]}) outlived the worker that started them"
     before, g_before = stages(), g_of_a()
     assert 2 <= len(before) < 4, "the worker finished before it was killed; the test needs a longer traversal"
     with Session(eng) as s:
@@ -604,6 +619,33 @@ def test_worker_killed_mid_traversal_resumes_from_its_last_stage(client, setting
     assert t["agreement"]["user_ids"] == [a_id] and t["agreement"]["checkpoints"] == 4
     with Session(eng) as s:
         assert s.get(Job, r["job_id"]).attempts == 2
+    while (alive := [p for p in agents if Path(f"/proc/{p}").exists()]) and time.time() < killed_at + 120:
+        time.sleep(0.5)
+    assert not alive, f"Ray's agents {alive} outlived their node by two minutes"
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live process below ``pid`` (children, their children, ...), read from /proc."""
+    parent = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, frontier = [], [pid]
+    while frontier:
+        kids = [p for p, pp in parent.items() if pp in frontier]
+        out += kids
+        frontier = kids
+    return out
 
 
 @pytest.mark.slow  # real serve and worker processes, a SIGKILL and a restart (~40 s)

@@ -136,3 +136,33 @@ def test_a_traversal_on_ray_writes_the_local_wake_file_for_file(ray_compute, set
     assert any("race" in n.info for n in res.wake)  # a stage raced: two racers ran as two tasks
     if parallel == 2:
         assert max(n.info["round_size"] for n in res.wake[1:]) == 2
+
+
+def test_ppo_train_split_into_ray_tasks_gives_the_one_process_batch(ray_compute, setting, tmp_path):
+    """The baselines' per-user runs on Ray: a batch of 3 split into 2 tasks, each the batched loop over its share,
+    equals the batch trained in this process, run for run; each part checkpoints in its own directory."""
+    from curripo_core.ppo import train
+    from curripo_core.reward_bank import user_reward
+
+    pool, pop, fit, stats = setting
+    fns = [user_reward(fit.bank, stats, u) for u in range(3)]
+    cfg = PPOConfig(n_steps=64)
+    one = train(pool.task, fns, 192, cfg, seeds=[5, 6, 7])
+    split = train(pool.task, fns, 192, cfg, seeds=[5, 6, 7], workers=2, compute=ray_compute, checkpoint_dir=tmp_path)
+    assert len(set(ray_compute.nodes)) == 1 and len(ray_compute.nodes) == 2  # two tasks on the one local node
+    for a, b in zip(one, split, strict=True):
+        assert np.array_equal(a.policy.theta, b.policy.theta) and a.steps == b.steps
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["part-0-of-2", "part-1-of-2"]
+    assert ray_compute.slots() == 2
+
+
+@pytest.mark.slow  # two RM runs of the tiny profile (~30 s)
+def test_rm_run_on_ray_gives_the_local_results(ray_compute, tmp_path):
+    from curripo_core.experiments import run_setting
+
+    kw = dict(task="hc-1d", users=3, feedback="oracle", method="rm", seed=0, profile="tiny", log=lambda m: None)
+    here = run_setting(**kw, out=tmp_path / "here", data_dir=tmp_path / "data")
+    there = run_setting(**kw, out=tmp_path / "ray", data_dir=tmp_path / "data", compute=ray_compute)
+    assert there["compute"] == "ray" and here["compute"] == "local"
+    assert [u["G"] for u in there["per_user"]] == [u["G"] for u in here["per_user"]]
+    assert there["W_util"] == here["W_util"]
