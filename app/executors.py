@@ -143,7 +143,9 @@ class Executors:
     # ------------------------------------------------------------------ pool
     def pool_build(self, job: Job, rep: Reporter) -> dict:
         st = self.settings
-        p = build_pool(st.task, st.pool_profile, st.data_dir, progress=lambda f, m: rep(0.95 * f, m))
+        p = build_pool(
+            st.task, st.pool_profile, st.data_dir, progress=lambda f, m: rep(0.95 * f, m), compute=self.compute
+        )
         with Session(self.engine) as s:
             if not self.pool.shipped():  # built here: processes elsewhere load it from the store
                 publish(s, st, p.path)

@@ -64,15 +64,20 @@ def pool_build(
     data_dir: Path | None = DataOpt,
     force: bool = typer.Option(False, help="rebuild even if cached"),
     workers: int = typer.Option(0, help="processes (0 = both cores)"),
+    compute: str = typer.Option("local", help="local (--workers processes) | ray (Ray tasks; CURRIPO_RAY_ADDRESS)"),
     figure: Path | None = typer.Option(None, help="also draw the velocity histogram (PNG) here"),
     as_json: bool = JsonOpt,
 ):
     """Build (or load from cache) the pool of a task's env; report its velocity range and bin coverage."""
+    from .compute import default_compute
     from .pool import build_pool
 
     try:
         t0 = time.perf_counter()
-        p = build_pool(task, profile, data_dir, workers=workers or None, progress=_progress("pool"), force=force)
+        p = build_pool(
+            task, profile, data_dir, workers=workers or None, progress=_progress("pool"), force=force,
+            compute=default_compute(compute),
+        )  # fmt: skip
     except ValueError as e:
         _fail(str(e))
     cov = p.coverage()

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path
+from .compute import Compute
 from .config import POOL_PROFILES, PoolConfig, PPOConfig, to_dict
 from .data import Segments
 from .policy import ActorCritic
@@ -501,6 +502,7 @@ def build_pool(
     workers: int | None = None,
     progress: Progress | None = None,
     force: bool = False,
+    compute: Compute | None = None,
 ) -> Pool:
     """Build (or load: the cache, then the package's shipped copy) the pool of ``task``'s env under ``profile``.
 
@@ -508,7 +510,8 @@ def build_pool(
     per coverage bin out of the *raw* build (the same config with no cap, cached on its own as
     ``<env>-<profile>-raw-<key>.npz``, so choosing a cap never retrains); the random policy's
     segments are always kept. ``info["coverage_raw"]`` / ``info["coverage"]`` hold the coverage
-    rule's report before and after the selection.
+    rule's report before and after the selection. ``compute``: a remote one (compute.RayCompute) trains the
+    policy batches as Ray tasks instead of ``workers`` local processes; the arrays are the same bits.
     """
     task = get_task(task) if isinstance(task, str) else task
     name, cfg = resolve_profile(profile)
@@ -520,12 +523,13 @@ def build_pool(
     t0 = time.perf_counter()
     edges = coverage_edges(task)
     if cfg.bin_cap is None:
-        policy_segs = _train_policies(task, cfg, workers, progress)
+        policy_segs = _train_policies(task, cfg, workers, progress, compute)
         rnd = collect_segments(task, None, cfg.random_steps, seed=cfg.seed + 99_991, segment_len=cfg.segment_len)
         rnd.source = np.full((len(rnd), 2), -1, np.int32)
         raw_cov = None
     else:
-        raw = build_pool(task, (f"{name}-raw", dataclasses.replace(cfg, bin_cap=None)), data_dir, workers, progress)
+        raw_profile = (f"{name}-raw", dataclasses.replace(cfg, bin_cap=None))
+        raw = build_pool(task, raw_profile, data_dir, workers, progress, compute=compute)
         is_policy = _present(raw.segments.source, "source")[:, 0] >= 0
         all_segs = Segments(
             raw.segments.obs,
@@ -578,7 +582,9 @@ def build_pool(
     return load_pool(task, path)
 
 
-def _train_policies(task: Task, cfg: PoolConfig, workers: int | None, progress: Progress | None) -> Segments:
+def _train_policies(
+    task: Task, cfg: PoolConfig, workers: int | None, progress: Progress | None, compute: Compute | None = None
+) -> Segments:
     """Train the pool's policies (in parallel unless chained) and return their checkpoints' segments."""
     parts: list[Segments] = []
     specs = pool_policies(task, cfg)
@@ -601,7 +607,11 @@ def _train_policies(task: Task, cfg: PoolConfig, workers: int | None, progress: 
     size = -(-len(specs) // (2 * workers))
     jobs = [(task.name, to_dict(cfg), list(range(lo, min(len(specs), lo + size)))) for lo in range(0, len(specs), size)]
     by_policy: dict[int, list[Segments]] = {}
-    if workers > 1:
+    if compute is not None and compute.remote:
+        for got in compute.map(_train_pool_group, [(job,) for job in jobs]):
+            by_policy.update(got)
+        report(len(by_policy))
+    elif workers > 1:
         import multiprocessing as mp
 
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

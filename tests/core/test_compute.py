@@ -166,3 +166,16 @@ def test_rm_run_on_ray_gives_the_local_results(ray_compute, tmp_path):
     assert there["compute"] == "ray" and here["compute"] == "local"
     assert [u["G"] for u in there["per_user"]] == [u["G"] for u in here["per_user"]]
     assert there["W_util"] == here["W_util"]
+
+
+def test_a_pool_built_on_ray_is_the_pool_built_here_array_for_array(ray_compute, tmp_path):
+    """The pool's policy batches as Ray tasks: the same segments, bit for bit (the shipped pools' premise: a
+    rebuild from their command gives their arrays; docs/runs/issue21 checks the HC-1D paper pool on Ray)."""
+    from curripo_core.pool import build_pool
+
+    here = build_pool("hc-1d", "tiny", tmp_path / "here", workers=1)
+    there = build_pool("hc-1d", "tiny", tmp_path / "ray", compute=ray_compute)
+    assert len(ray_compute.nodes) > 1  # the policy batches ran as tasks
+    for f in ("obs", "act", "features", "qpos", "qvel", "source", "start"):
+        np.testing.assert_array_equal(getattr(there.segments, f), getattr(here.segments, f), err_msg=f)
+    assert there.info["key"] == here.info["key"]
