@@ -67,18 +67,22 @@ class Setting:
 
 
 def evaluate_nodes(
-    task, policies: list[ActorCritic], pop: Population, ev: EvalConfig, seed: int
+    task, policies: list[ActorCritic], pop: Population, ev: EvalConfig, seed: int, compute: Compute | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """G_u of every user under every policy, each policy's rollouts shared by all users: (P, N) G and se."""
+    """G_u of every user under every policy, each policy's rollouts shared by all users: (P, N) G and se; one
+    call per policy through ``compute`` (Ray tasks at once, or in turn here: the same numbers)."""
+    calls = [(task, pol, pop, ev, seed * 977 + w) for w, pol in enumerate(policies)]
+    got = (compute or LocalCompute()).map(_evaluate_one, calls)
+    if not got:
+        return np.zeros((0, pop.n_users)), np.zeros((0, pop.n_users))
+    return np.stack([g for g, _ in got]), np.stack([e for _, e in got])
+
+
+def _evaluate_one(task, pol: ActorCritic, pop: Population, ev: EvalConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
     from ..metrics import evaluate_policy
 
-    G = np.zeros((len(policies), pop.n_users))
-    se = np.zeros_like(G)
-    for w, pol in enumerate(policies):
-        G[w], se[w], _ = evaluate_policy(
-            task, pol, pop, ev.episodes, ev.horizon, seed=seed * 977 + w, deterministic=ev.deterministic
-        )
-    return G, se
+    G, se, _ = evaluate_policy(task, pol, pop, ev.episodes, ev.horizon, seed=seed, deterministic=ev.deterministic)
+    return np.asarray(G, dtype=np.float64), np.asarray(se, dtype=np.float64)
 
 
 def per_user(

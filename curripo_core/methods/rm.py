@@ -121,7 +121,7 @@ def measure_policies(s: Setting, policies: list, train_s: float) -> dict:
     probe = probe_competence(s.task, s.bank, s.stats, tcfg, seed, s.segment_len, s.members)
     comp = np.stack([probe(p, i)[0] for i, p in enumerate(policies)])
     pooled = serve(comp)
-    G_table, se_table = evaluate_nodes(s.task, policies, pop, s.ev, seed)
+    G_table, se_table = evaluate_nodes(s.task, policies, pop, s.ev, seed, s.compute)
     G, G_pool = G_table[own, own], G_table[pooled, own]
     return {
         "per_user": per_user(pop, G, se_table[own, own], own, comp),

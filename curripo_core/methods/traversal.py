@@ -74,7 +74,7 @@ def run(s: Setting) -> dict:
     assert wake_is_tree(res.wake)
     comp = res.state.comp_array
     # G of every user at every wake node (for the wake figure and diagnosis), then the served G
-    G_nodes, se_nodes = evaluate_nodes(task, res.policies, pop, ev, seed)
+    G_nodes, se_nodes = evaluate_nodes(task, res.policies, pop, ev, seed, s.compute)
     idx = np.arange(pop.n_users)
     G, se = G_nodes[res.assignment, idx], se_nodes[res.assignment, idx]
     out = {
