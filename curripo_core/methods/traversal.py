@@ -99,6 +99,7 @@ def run(s: Setting) -> dict:
                 "mean_velocity": n.info.get("mean_velocity"),
                 "fallback": bool(n.info.get("fallback")),
                 "race": n.info.get("race"),
+                **({"round": n.info["round"], "round_size": n.info["round_size"]} if "round" in n.info else {}),
                 "G_user": None if n.user is None else float(G_nodes[n.index, n.user]),
                 "G_user_at_parent": None if n.user is None else float(G_nodes[n.parent, n.user]),
             }
