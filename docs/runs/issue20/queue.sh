@@ -2,7 +2,7 @@
 # issue 20 part 5: the settings of PLAN.md, from the code snapshot named there. Waits for the issue-17 queue.
 SNAP=$(cat /work/main/docs/runs/issue20/SNAP)
 cd /work/main
-while pgrep -f "queue_check3.sh|issue17/queue_rest.sh|issue19/grow.sh|issue19/queue_active.sh" > /dev/null; do sleep 20; done
+while pgrep -f "queue_check3.sh|issue17/queue_rest.sh|issue19/grow.sh|issue19/queue_active.sh|issue21/queue_k.sh" > /dev/null; do sleep 20; done  # (2026-12-22: and issue 21's k runs)
 export PYTHONPATH=/work/snap-$SNAP OMP_NUM_THREADS=1
 D=docs/runs/issue20
 one() {  # one <task> <profile> <method>
