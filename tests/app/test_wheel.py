@@ -64,7 +64,7 @@ def test_the_installed_wheel_serves_from_outside_the_repository(installed, tmp_p
             sys.executable,
             "-c",
             "import app, curripo_core, curripo_client; print(app.__file__); print(curripo_core.__file__); "
-            "print(curripo_client.__file__); import onnxruntime",
+            "print(curripo_client.__file__); import onnxruntime, ray",
         ],
         cwd=tmp_path,
         env=env,

@@ -179,3 +179,18 @@ def test_a_pool_built_on_ray_is_the_pool_built_here_array_for_array(ray_compute,
     for f in ("obs", "act", "features", "qpos", "qvel", "source", "start"):
         np.testing.assert_array_equal(getattr(there.segments, f), getattr(here.segments, f), err_msg=f)
     assert there.info["key"] == here.info["key"]
+
+
+def test_ray_and_onnxruntime_are_dependencies_the_installed_package_declares():
+    """The wheel test installs without dependencies (they are this venv's), so it cannot see one missing from
+    pyproject: the installed distribution's metadata must name both, in a range the installed versions meet."""
+    from importlib.metadata import requires, version
+
+    from packaging.requirements import Requirement
+
+    declared = {r.name: r for r in map(Requirement, requires("curripo") or []) if r.marker is None}
+    for name in ("ray", "onnxruntime"):
+        assert name in declared, f"{name} is not a dependency of the installed curripo"
+        assert declared[name].specifier.contains(version(name)), (name, version(name), str(declared[name]))
+    import onnxruntime  # noqa: F401
+    import ray  # noqa: F401
