@@ -130,12 +130,21 @@ class FollowingRuler:
         )
 
     # ---------------------------------------------------------------- the probe (traversal.ProbeFn)
+    def __call__(self, policy, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """traversal.ProbeFn: :meth:`probe`."""
+        return self.probe(policy, index)
+
     def probe(self, policy, index: int) -> tuple[np.ndarray, np.ndarray]:
         from .traversal import probe_rollout
 
-        seg, alive = probe_rollout(
-            self.task, policy, self.probe_episodes, self.probe_steps, self.seed * 7919 + index, self.pool.length
-        )
+        return self.take(index, *probe_rollout(*self.rollout_args(policy, index)))
+
+    def rollout_args(self, policy, index: int) -> tuple:
+        """traversal.probe_rollout's arguments for checkpoint ``index`` (a remote compute runs the rollout)."""
+        return (self.task, policy, self.probe_episodes, self.probe_steps, self.seed * 7919 + index, self.pool.length)
+
+    def take(self, index: int, seg, alive) -> tuple[np.ndarray, np.ndarray]:
+        """Store checkpoint ``index``'s probe segments and read its competence under the current models."""
         self.store(index, seg, alive)
         return self._competence(index)
 

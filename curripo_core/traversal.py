@@ -18,6 +18,7 @@ state needs no RNG object. The stage and probe are injected callables; :func:`pp
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -515,6 +516,15 @@ class TraversalResult:
         return coverage(self.state.comp_array)
 
 
+@dataclass
+class Probed:
+    """A probe's (comp row, standard errors) and how to take it again (a race keeps its warm racer: the probe
+    that stores segments must store that racer's last)."""
+
+    row: tuple[np.ndarray, np.ndarray]
+    again: Callable[[], tuple[np.ndarray, np.ndarray]]
+
+
 class Traversal:
     """The CurriPO loop. With ``out_dir`` its state and every checkpoint are saved after each stage,
     and a new Traversal over the same directory resumes where the last finished stage left off."""
@@ -615,8 +625,24 @@ class Traversal:
                 }
             )
 
+    def _probe_many(self, items: list[tuple[ActorCritic, int]]) -> list[Probed]:
+        """Probe (policy, wake index) pairs, in order. On a remote compute, with a probe that can split its
+        rollout from its reading (``rollout_args`` and ``take``: ProbeCompetence, the following ruler's), the
+        rollouts run as tasks at once and are read here, in order; otherwise each is probed here in turn."""
+        args_of, take = getattr(self.probe_fn, "rollout_args", None), getattr(self.probe_fn, "take", None)
+        if self.compute.remote and args_of is not None and take is not None and items:
+            got = self.compute.map(probe_rollout, [args_of(p, i) for p, i in items], poll=lambda: self._emit("running"))
+            out = []
+            for (_, i), (seg, alive) in zip(items, got, strict=True):
+                again = functools.partial(lambda i_, s_, a_: self._checked(take(i_, s_, a_)), i, seg, alive)
+                out.append(Probed(again(), again))
+            return out
+        return [Probed(self._probe(p, i), functools.partial(self._probe, p, i)) for p, i in items]
+
     def _probe(self, policy: ActorCritic, index: int) -> tuple[np.ndarray, np.ndarray]:
-        out = self.probe_fn(policy, index)
+        return self._checked(self.probe_fn(policy, index))
+
+    def _checked(self, out) -> tuple[np.ndarray, np.ndarray]:
         row, se = out if isinstance(out, tuple) else (out, np.zeros(self.n_users))
         row, se = np.asarray(row, dtype=np.float64), np.asarray(se, dtype=np.float64)
         for name, a in (("comp", row), ("standard-error", se)):
@@ -634,13 +660,13 @@ class Traversal:
         return [(self.policies[sel.start], sel.user, k, self.cfg.stage_steps)]
 
     def _race(
-        self, sel: Selection, k: int, outs: list[tuple[ActorCritic, int, dict]]
+        self, sel: Selection, k: int, outs: list[tuple[ActorCritic, int, dict]], probes: list[Probed]
     ) -> tuple[ActorCritic, int, dict, int, tuple[np.ndarray, np.ndarray]]:
-        """start_rule "race": of the warm and the fresh racer (``outs``), the one whose probe (the stage's probe
-        seed) rates the user higher joins the wake (ties: the warm one)."""
+        """start_rule "race": of the warm and the fresh racer (``outs``, probed as ``probes``), the one whose probe
+        (the stage's probe seed) rates the user higher joins the wake (ties: the warm one)."""
         racers = {}
-        for name, start, (policy, steps, info) in zip(("warm", "fresh"), (sel.start, 0), outs, strict=True):
-            racers[name] = (policy, int(steps), info, start, self._probe(policy, k))
+        for name, start, (policy, steps, info), pr in zip(("warm", "fresh"), (sel.start, 0), outs, probes, strict=True):
+            racers[name] = (policy, int(steps), info, start, pr.row)
         cw, cf = (float(racers[n][4][0][sel.user]) for n in ("warm", "fresh"))
         kept = "fresh" if cf > cw else "warm"
         policy, _, info, start, probed = racers[kept]
@@ -656,7 +682,7 @@ class Traversal:
             # a probe that stores what it saw (a ruler's, for its next refit; the service's, for onboarding)
             # must hold the kept racer's segments, and the fresh racer was probed last: the kept one is probed
             # again (the probe's seed is the stage's, so the same rollouts and the same row)
-            probed = self._probe(policy, k)
+            probed = probes[0].again()
         return policy, steps, {**info, "race": race}, start, probed
 
     def _add(self, policy: ActorCritic, node: WakeNode, probed: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -706,14 +732,18 @@ class Traversal:
             outs = self.compute.map(self.stage_fn, [c for cs in calls for c in cs], poll=lambda: self._emit("running"))
             self.steps_in_stage = sum(int(o[1]) for o in outs)
             trained = time.perf_counter() - t0
+            ks = [base + i for i, cs in enumerate(calls) for _ in cs]
+            probes = self._probe_many([(o[0], k) for o, k in zip(outs, ks, strict=True)])
+            probed_s = time.perf_counter() - t0 - trained
             done = []
             for i, (sel, cs) in enumerate(zip(picks, calls, strict=True)):
                 k, mine, outs = base + i, outs[: len(cs)], outs[len(cs) :]
+                prs, probes = probes[: len(cs)], probes[len(cs) :]
                 t1 = time.perf_counter()
                 if len(mine) == 2:
-                    policy, steps, info, start, probed = self._race(sel, k, mine)
+                    policy, steps, info, start, probed = self._race(sel, k, mine, prs)
                 else:
-                    (policy, steps, info), start, probed = mine[0], sel.start, None
+                    (policy, steps, info), start, probed = mine[0], sel.start, prs[0].row
                 kl = info.get("kl_ref")
                 node = WakeNode(
                     index=k,
@@ -734,7 +764,7 @@ class Traversal:
                     },
                 )
                 self._add(policy, node, probed)
-                node.wall_time_s = (trained if i == 0 else 0.0) + time.perf_counter() - t1
+                node.wall_time_s = (trained + probed_s if i == 0 else 0.0) + time.perf_counter() - t1
                 st.uses[sel.user] += 1
                 st.last_start[sel.user] = sel.start  # a race's fresh win: reuse still asks to beat the warm start
                 st.last_stage[sel.user] = k
@@ -873,6 +903,38 @@ def probe_segments(task, policy: ActorCritic, episodes: int, steps: int, seed: i
     return seg.obs, seg.act, alive
 
 
+@dataclass
+class ProbeCompetence:
+    """Eq. comp for every user at once on a checkpoint's probe rollouts (:func:`segment_competence`); a ProbeFn.
+    With ``store`` (a traversal's directory) every probe's segments are kept there (probes.save_probe): the last
+    probe of a wake index is always of the checkpoint the wake keeps (Traversal._race). Its rollout
+    (:func:`probe_rollout` of ``rollout_args``) and its reading (``take``) are apart, so that a remote compute
+    runs the rollouts and this process reads and stores them (Traversal._probe_many)."""
+
+    task: object
+    bank: object
+    stats: object
+    cfg: TraversalConfig
+    seed: int
+    segment_len: int
+    members: int = 1
+    store: str | os.PathLike | None = None
+
+    def rollout_args(self, policy: ActorCritic, index: int) -> tuple:
+        c = self.cfg
+        return (self.task, policy, c.probe_episodes, c.probe_steps, self.seed * 7919 + index, self.segment_len)
+
+    def take(self, index: int, seg, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from .probes import save_probe
+
+        if self.store is not None:
+            save_probe(self.store, index, seg, alive)
+        return segment_competence(self.bank, self.stats, seg.obs, seg.act, alive, self.members, self.cfg.lcb_kappa)
+
+    def __call__(self, policy: ActorCritic, index: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.take(index, *probe_rollout(*self.rollout_args(policy, index)))
+
+
 def probe_competence(
     task,
     bank,
@@ -882,21 +944,9 @@ def probe_competence(
     segment_len: int,
     members: int = 1,
     store: str | os.PathLike | None = None,
-) -> ProbeFn:
-    """Eq. comp for every user at once on a checkpoint's probe rollouts (:func:`segment_competence`). With
-    ``store`` (a traversal's directory) every probe's segments are kept there (probes.save_probe): the last
-    probe of a wake index is always of the checkpoint the wake keeps (Traversal._race)."""
-    from .probes import save_probe
-
-    def probe(policy: ActorCritic, index: int) -> tuple[np.ndarray, np.ndarray]:
-        seg, seg_alive = probe_rollout(
-            task, policy, cfg.probe_episodes, cfg.probe_steps, seed * 7919 + index, segment_len
-        )
-        if store is not None:
-            save_probe(store, index, seg, seg_alive)
-        return segment_competence(bank, stats, seg.obs, seg.act, seg_alive, members, cfg.lcb_kappa)
-
-    return probe
+) -> ProbeCompetence:
+    """The real probe (:class:`ProbeCompetence`)."""
+    return ProbeCompetence(task, bank, stats, cfg, seed, segment_len, members, store)
 
 
 def segment_competence(
@@ -1006,7 +1056,7 @@ def build_traversal(
             members=members,
             models=None if ruler is None else (lambda: (ruler.bank, ruler.stats)),
         ),  # fmt: skip
-        ruler.probe
+        ruler  # its probe (it is called as one, and splits its rollout from its reading as ProbeCompetence does)
         if ruler is not None
         else probe_competence(
             task, bank, stats, cfg, seed, segment_len, members, store=out_dir if store_probes else None
