@@ -90,6 +90,11 @@ class Settings(BaseSettings):
         description="reward models trained per user (an ensemble: active queries read their disagreement)",
     )
 
+    @field_validator("ray_address", mode="before")
+    @classmethod
+    def _ray_address(cls, v: object) -> object:
+        return None if isinstance(v, str) and not v.strip() else v  # CURRIPO_RAY_ADDRESS= (empty): the local Ray
+
     @field_validator("task")
     @classmethod
     def _task(cls, v: str) -> str:

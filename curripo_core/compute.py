@@ -34,7 +34,8 @@ class Compute(Protocol):
 
     def map(self, fn: Callable[..., Any], calls: Sequence[tuple], poll: Callable[[], None] | None = None) -> list:
         """``[fn(*c) for c in calls]``, in order. ``poll`` is called about every POLL_S while remote calls run
-        (a job's cancel check); what it raises cancels the calls still running and is raised here."""
+        (a job's cancel check); what it raises cancels the calls still running and is raised here, and so does
+        the first call that fails."""
         ...
 
     def slots(self) -> int:
@@ -73,7 +74,8 @@ class RayCompute:
     have), all at once; ``map`` returns when every call has. Joins ``address`` (default: CURRIPO_RAY_ADDRESS)
     or, with none, starts a local Ray of ``local_cpus`` CPUs (default: this machine's) and an object store of
     ``object_store_bytes``, without the dashboard. Ray starts on the first map, not before (about 4 s here:
-    docs/decisions.md). ``nodes`` lists the node id each call of the last map ran on."""
+    docs/decisions.md). ``nodes`` lists the node id each call of the last map ran on. A Ray already started in
+    this process (by another RayCompute, or a test's cluster) is used as it is, whatever this one's address."""
 
     remote = True
 
@@ -133,17 +135,22 @@ class RayCompute:
         opts: dict[str, Any] = {"num_cpus": self.num_cpus, "max_retries": 0}
         if self.resources:
             opts["resources"] = self.resources
-        fn_ref = ray.put(fn)  # pickled once for every call of this map
         remote = _REMOTE["run"].options(**opts)
-        refs = [remote.remote(fn_ref, *c) for c in calls]
-        pending = list(refs)
+        refs: list = []
+        pending: list = []
         try:
+            fn_ref = ray.put(fn)  # pickled once for every call of this map
+            for c in calls:
+                refs.append(remote.remote(fn_ref, *c))
+                pending.append(refs[-1])
             while pending:
-                _, pending = ray.wait(pending, num_returns=len(pending), timeout=POLL_S)
+                ready, pending = ray.wait(pending, num_returns=len(pending), timeout=POLL_S)
+                if ready:
+                    ray.get(ready)  # a call that failed raises here, before its siblings end
                 if pending and poll is not None:
                     poll()
         except BaseException:
-            for r in pending:  # cancelled (or interrupted) here: the tasks stop there too
+            for r in pending:  # failed, cancelled or interrupted here: the calls still running stop there too
                 ray.cancel(r, force=True)
             raise
         got = ray.get(refs)

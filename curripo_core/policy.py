@@ -167,6 +167,15 @@ class ActorCritic:
             raise ValueError(f"observation has {obs.shape[1]} entries, this policy takes {self.obs_dim}")
         return box_action(self.actor(self.normalize(obs)).mu, np.exp(self.log_std), rng, deterministic)
 
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "p"}  # the views are rebuilt from theta
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if not self.theta.flags.writeable:  # a zero-copy array from Ray's object store is read-only
+            self.theta = self.theta.copy()
+        self.p = flat_views(self.theta, self.layout)
+
     def copy(self) -> ActorCritic:
         c = ActorCritic.__new__(ActorCritic)
         c.__dict__.update(self.__dict__)

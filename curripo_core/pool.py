@@ -608,7 +608,8 @@ def _train_policies(
     jobs = [(task.name, to_dict(cfg), list(range(lo, min(len(specs), lo + size)))) for lo in range(0, len(specs), size)]
     by_policy: dict[int, list[Segments]] = {}
     if compute is not None and compute.remote:
-        for got in compute.map(_train_pool_group, [(job,) for job in jobs]):
+        # (progress moves when the batches end; the poll lets a job's cancel check run while they train)
+        for got in compute.map(_train_pool_group, [(job,) for job in jobs], poll=lambda: report(len(by_policy))):
             by_policy.update(got)
         report(len(by_policy))
     elif workers > 1:

@@ -347,8 +347,9 @@ def select_round(state: TraversalState, cfg: TraversalConfig) -> list[Selection]
     """Up to ``cfg.parallel`` picks for one round, distinct users: the first is :func:`select_next`'s; each next
     one is select_next's on the state as if every earlier pick's stage had already run and covered its user
     fully (a checkpoint of competence 1 for that user and 0 for the others, its stage_steps spent), and starts
-    from the best real checkpoint. Picking stops early when that imagined state would stop (coverage or
-    budget) or has no candidate. ``parallel`` = 1: ``[select_next(state, cfg)]`` (or [])."""
+    from the best real checkpoint. Picking stops early when that imagined state would stop (coverage, or the
+    budget counted in stage_steps), has no candidate, or has only on_empty's fallback to offer (only a round's
+    first pick may be one). ``parallel`` = 1: ``[select_next(state, cfg)]`` (or [])."""
     first = select_next(state, cfg)
     if first is None:
         return []
@@ -380,7 +381,9 @@ def select_round(state: TraversalState, cfg: TraversalConfig) -> list[Selection]
         if len(picks) == cfg.parallel or stop_reason(virt, cfg) is not None:
             return picks
         nxt = select_next(virt, cfg)
-        if nxt is None:
+        if nxt is None or nxt.fallback:
+            # (a fallback is on_empty's guess when nobody is admissible; in the imagined state the others read 0
+            # on the imagined checkpoints, so a guess there is not one the real state would make: the round ends)
             return picks
         if nxt.start >= len(state.wake):  # an imagined checkpoint: start from the best real one instead
             nxt.start = 0 if nxt.fallback and cfg.on_empty == "fresh" else best_checkpoint(real, nxt.user)
@@ -706,7 +709,7 @@ class Traversal:
             st.wake[0].wall_time_s = time.perf_counter() - t0
             self._save()
             self._emit("probed", user=None)
-        rounds = sum(1 for n in st.wake if n.info.get("round_start"))
+        rounds = sum(1 for n in st.wake[st.inherited :] if n.info.get("round_start"))  # this traversal's own
         while st.stop_reason is None:
             reason = stop_reason(st, cfg)
             if reason is not None:
@@ -729,7 +732,18 @@ class Traversal:
             t0 = time.perf_counter()
             self.steps_in_stage = 0
             calls = [self._stage_calls(sel, base + i) for i, sel in enumerate(picks)]
-            outs = self.compute.map(self.stage_fn, [c for cs in calls for c in cs], poll=lambda: self._emit("running"))
+            flat = [c for cs in calls for c in cs]
+            if self.compute.remote:  # only the round's users' models travel (a service bank may hold thousands)
+                only = getattr(self.stage_fn, "only", None)
+                fn = only(sorted({c[1] for c in flat})) if only is not None else self.stage_fn
+            else:
+
+                def fn(*c, _stage=self.stage_fn):  # the round's finished calls count in progress reports
+                    out = _stage(*c)
+                    self.steps_in_stage += int(out[1])
+                    return out
+
+            outs = self.compute.map(fn, flat, poll=lambda: self._emit("running"))
             self.steps_in_stage = sum(int(o[1]) for o in outs)
             trained = time.perf_counter() - t0
             ks = [base + i for i, cs in enumerate(calls) for _ in cs]
@@ -823,18 +837,37 @@ class PPOStage:
     members: int = 1
     models: Callable[[], tuple] | None = None
 
+    users: tuple[int, ...] | None = None
+    """set by :meth:`only`: the users whose rows ``bank`` holds, in its order (None: every user's)."""
+
     def __getstate__(self) -> dict:
         bank, stats = self.models() if self.models is not None else (self.bank, self.stats)
-        return {**self.__dict__, "bank": bank, "stats": stats, "models": None, "progress": None}
+        # one env thread: a task holds one CPU (the physics thread count does not change the numbers)
+        pcfg = replace(self.pcfg, env_threads=1)
+        return {**self.__dict__, "bank": bank, "stats": stats, "models": None, "progress": None, "pcfg": pcfg}
+
+    def only(self, users: Sequence[int]) -> PPOStage:
+        """This stage with only ``users``' models (and the following models current now), to travel light: the
+        same calls give the same results (each call reads its user's own rows either way)."""
+        from .reward_bank import member_rows
+
+        bank, stats = self.models() if self.models is not None else (self.bank, self.stats)
+        have = self.users if self.users is not None else None
+        pos = {u: i for i, u in enumerate(have)} if have is not None else None
+        rows = [r for u in users for r in member_rows(u if pos is None else pos[u], self.members)]
+        return replace(
+            self, bank=bank.select(rows), stats=stats.select(rows), models=None, progress=None, users=tuple(users)
+        )
 
     def __call__(self, start: ActorCritic, user: int, k: int, steps: int) -> tuple[ActorCritic, int, dict]:
         from .ppo import train_ppo
         from .reward_bank import user_reward
 
         cur_bank, cur_stats = self.models() if self.models is not None else (self.bank, self.stats)
+        row = user if self.users is None else self.users.index(user)
         res = train_ppo(
             self.task,  # type: ignore[arg-type]
-            user_reward(cur_bank, cur_stats, user, self.members, self.cfg.reward_kappa),  # type: ignore[arg-type]
+            user_reward(cur_bank, cur_stats, row, self.members, self.cfg.reward_kappa),  # type: ignore[arg-type]
             steps,
             self.pcfg,
             seed=self.seed * 1000 + k,

@@ -70,8 +70,14 @@ def per_user_ppo(
         state_dir = work / f"batch_{lo:03d}"
         batch = batch_members(state_dir / "users.json", batch)
         # on Ray: the batch split into one task per CPU of the cluster, each a batched loop over its share (the
-        # same bits: ppo.train); a batch begun in one process resumes in one
-        workers = 1 if PPO.has_state(state_dir) else s.compute.slots()
+        # same bits: ppo.train); a batch begun resumes split as it began (one process, or its n parts), wherever
+        parts = sorted(state_dir.glob("part-*-of-*"))
+        if PPO.has_state(state_dir):
+            workers = 1
+        elif parts:
+            workers = int(parts[0].name.rsplit("-", 1)[1])
+        else:
+            workers = s.compute.slots()
         results = train(
             task,
             [reward_of(u) for u in batch],

@@ -37,6 +37,10 @@ def _trained(c) -> None:
 
 
 def test_a_traversal_job_on_ray_writes_the_wake_of_in_process_stages(tmp_path, data_dir):
+    import ray
+
+    if ray.is_initialized():
+        ray.shutdown()  # (so that the Ray seen below is the one this service's worker started)
     wakes = {}
     for compute in ("local", "ray"):
         with _served(tmp_path, data_dir, compute) as c:
@@ -46,6 +50,7 @@ def test_a_traversal_job_on_ray_writes_the_wake_of_in_process_stages(tmp_path, d
             job = c.get(f"/jobs/{r['job_id']}", headers=auth(ADMIN)).json()
             assert job["status"] == "succeeded", job
             wakes[compute] = _wake(c, r["traversal_id"])
+            assert ray.is_initialized() == (compute == "ray")  # the local service never started one
     assert len(wakes["ray"]) == 3 and wakes["ray"] == wakes["local"]
 
 
@@ -69,3 +74,9 @@ def test_a_cancel_stops_a_stage_running_on_ray(tmp_path, data_dir):
         assert job["status"] == "cancelled", job
         assert time.monotonic() - asked < 30  # a 400K-step stage takes minutes: it was stopped, not waited for
         assert _wake(c, r["traversal_id"]) == []  # the wake is recorded at a stage's end: none ended
+        import ray
+
+        total = ray.cluster_resources()["CPU"]
+        while ray.available_resources().get("CPU", 0) < total:  # the task was cancelled, not left running
+            assert time.monotonic() - asked < 30, f"Ray still holds {total - ray.available_resources().get('CPU', 0)}"
+            time.sleep(0.2)

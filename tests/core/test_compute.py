@@ -194,3 +194,19 @@ def test_ray_and_onnxruntime_are_dependencies_the_installed_package_declares():
         assert declared[name].specifier.contains(version(name)), (name, version(name), str(declared[name]))
     import onnxruntime  # noqa: F401
     import ray  # noqa: F401
+
+
+def test_a_policy_that_travels_keeps_its_parameter_views_on_its_own_writable_vector():
+    """ActorCritic's named parameters are views of one flat vector; pickled (as Ray does) they must come back as
+    views of the new vector, writable, not copies that a later update of theta would leave behind."""
+    import pickle
+
+    from curripo_core.policy import ActorCritic
+
+    p = ActorCritic(4, 2, hidden=8, seed=3)
+    q = pickle.loads(pickle.dumps(p))
+    assert np.array_equal(q.theta, p.theta) and q.theta.flags.writeable
+    q.theta[:] = 0.5
+    assert all(np.all(v == 0.5) for v in q.p.values())  # every view follows the vector
+    assert not np.all(p.theta == 0.5)
+    assert len(pickle.dumps(p)) < 1.2 * p.theta.nbytes + 4096  # the views are not pickled as arrays of their own

@@ -597,6 +597,19 @@ def test_select_round_never_starts_from_an_imagined_checkpoint():
     assert [(s.user, s.start) for s in picks] == [(1, 1), (0, 0)]
 
 
+def test_a_round_takes_no_fallback_after_its_first_pick():
+    """on_empty's fallback guesses a user when nobody is admissible; in the imagined state the others read 0 on the
+    imagined checkpoints, so a later pick would be such a guess where one stage at a time might find the user
+    admissible from the new checkpoint: the round ends instead. A round's first pick may be a fallback."""
+    from curripo_core.traversal import select_round
+
+    cfg = replace(CFG, c_lo=0.5, on_empty="closest", parallel=3)
+    picks = select_round(state_from([[0.6, 0.2, 0.1]], users=[None]), cfg)
+    assert [(s.user, s.fallback) for s in picks] == [(0, False)]
+    picks = select_round(state_from([[0.3, 0.2, 0.1]], users=[None]), cfg)
+    assert [(s.user, s.fallback) for s in picks] == [(0, True)]
+
+
 def test_chain_refuses_parallel_rounds():
     with pytest.raises(ValueError, match="parallel must be 1 for Chain"):
         TraversalConfig(branch=False, parallel=2)
@@ -628,3 +641,19 @@ def test_parallel_traversal_is_a_tree_in_rounds_within_budget_and_resumes(tmp_pa
     resumed = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=d).run()
     key = lambda r: [(n.parent, n.user, n.steps, n.info["round"]) for n in r.wake[1:]]  # noqa: E731
     assert key(resumed) == key(full) and resumed.state.comp == full.state.comp
+
+    # killed inside a round, after its first stage ran and its checkpoint may be written, before the state is
+    calls = []
+
+    def dies_in_round_2(start, user, k, steps):
+        calls.append(k)
+        if full.wake[k].info["round"] == 2 and k != min(n.index for n in full.wake if n.info.get("round") == 2):
+            raise Killed
+        return toy_stage(start, user, k, steps)
+
+    d2 = tmp_path / "mid-round"
+    with pytest.raises(Killed):
+        Traversal(cfg, len(TARGETS), pi0(), dies_in_round_2, toy_probe, out_dir=d2).run()
+    mid = Traversal(cfg, len(TARGETS), pi0(), toy_stage, toy_probe, out_dir=d2)
+    assert all(n.info["round"] < 2 for n in mid.state.wake[1:])  # the state is the round before's
+    assert key(mid.run()) == key(full)

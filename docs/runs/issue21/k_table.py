@@ -51,14 +51,16 @@ def main() -> None:
     one = runs[1]
     t = sum(n["wall_time_s"] for n in one["wake"][1:]) / sum(calls(n)[1] for n in one["wake"][1:])
     print(f"seconds per env step of one stage call (k = 1 run, probes included): {t * 1e6:.1f} us\n")
-    print("| k | W_util | W_nash | W_egal | env steps | stages | rounds | train wall (this machine) |"
-          " projected: 1 machine | k machines | 4 machines |")
+    print(
+        "| k | W_util | W_nash | W_egal | env steps | stages | rounds | train wall (this machine) |"
+        " projected: 1 machine | k machines | 4 machines |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for k, r in runs.items():
         print(
             f"| {k} | {r['W_util']:.3f} | {r['W_nash']:.3f} | {r['W_egal']:.3f} | {r['env_steps']:,} | {r['stages']} |"
-            f" {len(rounds(r))} | {r['train_time_s']:,.0f} s | {projected(r, t, 1):,.0f} s | {projected(r, t, k):,.0f} s"
-            f" | {projected(r, t, 4):,.0f} s |"
+            f" {len(rounds(r))} | {r['train_time_s']:,.0f} s | {projected(r, t, 1):,.0f} s |"
+            f" {projected(r, t, k):,.0f} s | {projected(r, t, 4):,.0f} s |"
         )
 
 
