@@ -12,10 +12,13 @@ RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 COPY pyproject.toml README.md ./
 COPY curripo_core ./curripo_core
 COPY app ./app
+COPY curripo_client ./curripo_client
 # the pages (app/static) and the migrations (app/migrations) are package data: a plain install serves
 RUN pip install .
 
 VOLUME /data
 EXPOSE 8000
-# migrations run at start (alembic upgrade head); the admin token is printed once and kept in /data
+# migrations run at start (alembic upgrade head); the admin token is printed once and kept in /data.
+# The worker's local Ray keeps a 100 MB object store in /dev/shm: run with --shm-size=256m (Docker's default
+# is 64 MB, and Ray then falls back to /tmp, slower), or set CURRIPO_RAY_ADDRESS to a cluster.
 CMD ["curripo", "serve"]

@@ -110,3 +110,19 @@ def test_the_installed_wheel_serves_from_outside_the_repository(installed, tmp_p
             proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def test_the_dockerfile_copies_every_package_the_pyproject_ships():
+    """The image installs with `pip install .` from what the Dockerfile copies: a package the pyproject ships but
+    the Dockerfile leaves out would be missing from the image (curripo_client was, until 2026-12-22)."""
+    import tomllib
+
+    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = {pattern.rstrip("*") for pattern in include}
+    copied = {
+        line.split()[1]
+        for line in (REPO / "Dockerfile").read_text().splitlines()
+        if line.startswith("COPY ") and len(line.split()) == 3
+    }
+    assert packages and packages <= copied, f"the Dockerfile does not copy {sorted(packages - copied)}"
+    assert all((REPO / p).is_dir() for p in packages)
