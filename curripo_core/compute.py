@@ -108,6 +108,7 @@ class RayCompute:
                     "configure_logging": False,
                 }
                 if self.address:
+                    _check_reachable(self.address)
                     ray.init(address=self.address, **common)
                 else:
                     ray.init(
@@ -156,6 +157,30 @@ class RayCompute:
         got = ray.get(refs)
         self.nodes = [node for _, node in got]
         return [out for out, _ in got]
+
+
+CONNECT_S = 10.0
+"""how long a cluster's address may take to accept a connection before RayCompute gives up on it."""
+
+
+def _check_reachable(address: str, timeout: float = CONNECT_S) -> None:
+    """ConnectionError, in words, when ``address`` ("host:port" or "ray://host:port") accepts no TCP connection
+    within ``timeout``: ray.init on an address nobody answers waits on its own retries without end (measured: no
+    answer after 2 minutes), which would leave a job running with nothing behind it. "auto" is Ray's to resolve."""
+    import socket
+
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto", "local" or a form Ray resolves itself
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except OSError as e:
+        raise ConnectionError(
+            f"no Ray cluster answers at {address} ({type(e).__name__}: {e}); check CURRIPO_RAY_ADDRESS, or unset it "
+            "to run on a local Ray"
+        ) from e
 
 
 def default_compute(kind: str | None = None) -> Compute:

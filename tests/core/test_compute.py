@@ -210,3 +210,22 @@ def test_a_policy_that_travels_keeps_its_parameter_views_on_its_own_writable_vec
     assert all(np.all(v == 0.5) for v in q.p.values())  # every view follows the vector
     assert not np.all(p.theta == 0.5)
     assert len(pickle.dumps(p)) < 1.2 * p.theta.nbytes + 4096  # the views are not pickled as arrays of their own
+
+
+def test_a_cluster_address_nobody_answers_fails_in_words_instead_of_waiting(monkeypatch):
+    """ray.init on a dead address waits on its retries without end (measured: still waiting after 2 minutes); a job
+    on it would stay running with nothing behind it. RayCompute refuses it in seconds, naming the address."""
+    import socket
+    import time
+
+    import ray
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    if ray.is_initialized():
+        ray.shutdown()
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match=f"no Ray cluster answers at 127.0.0.1:{port}"):
+        RayCompute(address=f"127.0.0.1:{port}").map(square, [(1,)])
+    assert time.monotonic() - t0 < 15 and not ray.is_initialized()
