@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import threading
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, Protocol
 
 RAY_ADDRESS_ENV = "CURRIPO_RAY_ADDRESS"
@@ -62,11 +63,33 @@ _INIT_LOCK = threading.Lock()
 _REMOTE: dict[str, Any] = {}
 
 
-def _run(fn: Callable[..., Any], *args: Any) -> tuple[Any, str]:
-    """What a Ray task runs: the call, and the id of the node it ran on."""
+_RUN_SOURCE = """
+def curripo_run(root, fn_bytes, args_bytes):
+    import sys
+    if sys.path[:1] != [root]:
+        sys.path.insert(0, root)
     import ray
+    from ray import cloudpickle
+    out = cloudpickle.loads(fn_bytes)(*cloudpickle.loads(args_bytes))
+    return out, ray.get_runtime_context().get_node_id()
+"""
 
-    return fn(*args), ray.get_runtime_context().get_node_id()
+
+def _make_run() -> Callable[..., tuple[Any, str]]:
+    """What a Ray task runs: put the directory this process imported curripo_core from first on the worker's
+    sys.path, then unpickle the call and run it; returns its result and the node it ran on. A Ray worker starts
+    with the driver's working directory first on its path, so a driver run from one checkout with another on
+    PYTHONPATH (the experiments run from code snapshots) had its tasks import the working directory's curripo_core
+    (measured): hence the call travels as bytes, unpickled only once the path is right, and this function is
+    compiled outside any importable module so that Ray ships it by value (unpickling it imports nothing). On a
+    node where that directory does not exist, the node's own installation is used."""
+    ns: dict[str, Any] = {"__name__": "__curripo_ray_task__"}
+    exec(_RUN_SOURCE, ns)
+    return ns["curripo_run"]
+
+
+SOURCE_ROOT = str(Path(__file__).resolve().parents[1])
+"""the directory this process imports curripo_core from (a checkout, a snapshot, or site-packages)."""
 
 
 class RayCompute:
@@ -119,7 +142,7 @@ class RayCompute:
                         **common,
                     )
             if "run" not in _REMOTE:
-                _REMOTE["run"] = ray.remote(_run)
+                _REMOTE["run"] = ray.remote(_make_run())
 
     def slots(self) -> int:
         import ray
@@ -140,9 +163,11 @@ class RayCompute:
         refs: list = []
         pending: list = []
         try:
-            fn_ref = ray.put(fn)  # pickled once for every call of this map
+            from ray import cloudpickle
+
+            fn_ref = ray.put(cloudpickle.dumps(fn))  # pickled once for every call of this map
             for c in calls:
-                refs.append(remote.remote(fn_ref, *c))
+                refs.append(remote.remote(SOURCE_ROOT, fn_ref, cloudpickle.dumps(tuple(c))))
                 pending.append(refs[-1])
             while pending:
                 ready, pending = ray.wait(pending, num_returns=len(pending), timeout=POLL_S)

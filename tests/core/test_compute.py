@@ -4,6 +4,7 @@ run as tasks at once)."""
 
 import hashlib
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -229,3 +230,34 @@ def test_a_cluster_address_nobody_answers_fails_in_words_instead_of_waiting(monk
     with pytest.raises(ConnectionError, match=f"no Ray cluster answers at 127.0.0.1:{port}"):
         RayCompute(address=f"127.0.0.1:{port}").map(square, [(1,)])
     assert time.monotonic() - t0 < 15 and not ray.is_initialized()
+
+
+def test_ray_tasks_import_the_drivers_curripo_core_not_the_working_directorys(tmp_path):
+    """A Ray worker starts with the driver's working directory first on its path: a driver run from this checkout
+    with a snapshot of the code on PYTHONPATH (how the experiments run) had its tasks import this checkout's
+    curripo_core. A driver in a subprocess, its curripo_core a copy, its working directory the repository."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    shutil.copytree(repo / "curripo_core", tmp_path / "snap" / "curripo_core", ignore=shutil.ignore_patterns("pools"))
+    script = (
+        "import curripo_core\n"
+        "from curripo_core.compute import RayCompute\n"
+        "def where(_):\n"
+        "    import curripo_core\n"
+        "    return curripo_core.__file__\n"
+        "print(curripo_core.__file__)\n"
+        "print(RayCompute(local_cpus=1).map(where, [(0,)])[0])\n"
+    )
+    (tmp_path / "driver.py").write_text(script)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "snap"), "OMP_NUM_THREADS": "1"}
+    env.pop("CURRIPO_RAY_ADDRESS", None)
+    out = subprocess.run(
+        [sys.executable, str(tmp_path / "driver.py")], cwd=repo, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    driver, task = out.stdout.split()[-2:]
+    assert driver.startswith(str(tmp_path / "snap")) and task == driver
