@@ -6,8 +6,10 @@
 #     the table and the projection for k nodes from the measured stage times (a projection, not a measurement).
 #  2. The HC-1D paper pool rebuilt from its MANIFEST command with its policy batches on Ray, compared array for
 #     array with the shipped pool (pool_check.py).
-# (SNAP_K moved from f142bb3 to e26cba6 at 02:13, before any run: the review's fixes, among them a stage on Ray on one env
-# thread, which the wall times read.) One heavy job at a time: runs after issue 17's and issue 19's queues, before issue 20's (which waits for this one).
+# (SNAP_K moved before any run: f142bb3 -> e26cba6 at 02:13 (the review's fixes: a stage on Ray runs on one env
+# thread, which the wall times read) -> b76d4f0 at 02:55 (Ray tasks import the snapshot's code, not the working
+# directory's).) One heavy job at a time: runs after issue 17's and issue 19's queues, before issue 20's (which waits
+# for this one).
 SNAP=$(cat /work/main/docs/runs/issue21/SNAP_K)
 cd /work/main
 while pgrep -f "queue_check3.sh|issue17/queue_rest.sh|issue19/grow.sh|issue19/queue_active.sh" > /dev/null; do sleep 20; done
