@@ -71,7 +71,7 @@ def curripo_run(root, fn_bytes, args_bytes):
     import ray
     from ray import cloudpickle
     out = cloudpickle.loads(fn_bytes)(*cloudpickle.loads(args_bytes))
-    return out, ray.get_runtime_context().get_node_id()
+    return cloudpickle.dumps(out), ray.get_runtime_context().get_node_id()
 """
 
 
@@ -80,7 +80,8 @@ def _make_run() -> Callable[..., tuple[Any, str]]:
     sys.path, then unpickle the call and run it; returns its result and the node it ran on. A Ray worker starts
     with the driver's working directory first on its path, so a driver run from one checkout with another on
     PYTHONPATH (the experiments run from code snapshots) had its tasks import the working directory's curripo_core
-    (measured): hence the call travels as bytes, unpickled only once the path is right, and this function is
+    (measured): hence the call travels as bytes, unpickled only once the path is right (its result goes back as
+    bytes too), and this function is
     compiled outside any importable module so that Ray ships it by value (unpickling it imports nothing). On a
     node where that directory does not exist, the node's own installation is used."""
     ns: dict[str, Any] = {"__name__": "__curripo_ray_task__"}
@@ -181,7 +182,9 @@ class RayCompute:
             raise
         got = ray.get(refs)
         self.nodes = [node for _, node in got]
-        return [out for out, _ in got]
+        # (a result comes back as bytes: arrays unpickled from them are this process's own and writable, where
+        # Ray's zero-copy arrays are read-only views of its object store, which torch warned about)
+        return [cloudpickle.loads(out) for out, _ in got]
 
 
 CONNECT_S = 10.0
