@@ -8,7 +8,7 @@
 #     array with the shipped pool (pool_check.py).
 # (SNAP_K moved before any run: f142bb3 -> e26cba6 at 02:13 (the review's fixes: a stage on Ray runs on one env
 # thread, which the wall times read) -> b76d4f0 at 02:42 (Ray tasks import the snapshot's code, not the working
-# directory's).) One heavy job at a time: runs after issue 17's and issue 19's queues, before issue 20's (which waits
+# directory's) -> c48d490 at 03:14 (results come back writable; no number changes).) One heavy job at a time: runs after issue 17's and issue 19's queues, before issue 20's (which waits
 # for this one).
 SNAP=$(cat /work/main/docs/runs/issue21/SNAP_K)
 cd /work/main
