@@ -81,9 +81,9 @@ def _make_run() -> Callable[..., tuple[Any, str]]:
     with the driver's working directory first on its path, so a driver run from one checkout with another on
     PYTHONPATH (the experiments run from code snapshots) had its tasks import the working directory's curripo_core
     (measured): hence the call travels as bytes, unpickled only once the path is right (its result goes back as
-    bytes too), and this function is
-    compiled outside any importable module so that Ray ships it by value (unpickling it imports nothing). On a
-    node where that directory does not exist, the node's own installation is used."""
+    bytes too), and this function is compiled outside any importable module so that Ray ships it by value
+    (unpickling it imports nothing). On a node where that directory does not exist, the node's own installation
+    is used."""
     ns: dict[str, Any] = {"__name__": "__curripo_ray_task__"}
     exec(_RUN_SOURCE, ns)
     return ns["curripo_run"]
@@ -163,6 +163,7 @@ class RayCompute:
         remote = _REMOTE["run"].options(**opts)
         refs: list = []
         pending: list = []
+        got: dict = {}  # ref -> (result bytes, node), fetched once, as each call ends
         try:
             from ray import cloudpickle
 
@@ -172,19 +173,17 @@ class RayCompute:
                 pending.append(refs[-1])
             while pending:
                 ready, pending = ray.wait(pending, num_returns=len(pending), timeout=POLL_S)
-                if ready:
-                    ray.get(ready)  # a call that failed raises here, before its siblings end
+                got.update(zip(ready, ray.get(ready)))  # a call that failed raises here, before its siblings end
                 if pending and poll is not None:
                     poll()
         except BaseException:
             for r in pending:  # failed, cancelled or interrupted here: the calls still running stop there too
                 ray.cancel(r, force=True)
             raise
-        got = ray.get(refs)
-        self.nodes = [node for _, node in got]
+        self.nodes = [got[r][1] for r in refs]
         # (a result comes back as bytes: arrays unpickled from them are this process's own and writable, where
         # Ray's zero-copy arrays are read-only views of its object store, which torch warned about)
-        return [cloudpickle.loads(out) for out, _ in got]
+        return [cloudpickle.loads(got[r][0]) for r in refs]
 
 
 CONNECT_S = 10.0

@@ -637,13 +637,17 @@ class Traversal:
             got = self.compute.map(probe_rollout, [args_of(p, i) for p, i in items], poll=lambda: self._emit("running"))
             out = []
             for (_, i), (seg, alive) in zip(items, got, strict=True):
-                again = functools.partial(lambda i_, s_, a_: self._checked(take(i_, s_, a_)), i, seg, alive)
+                again = functools.partial(self._take, take, i, seg, alive)
                 out.append(Probed(again(), again))
             return out
         return [Probed(self._probe(p, i), functools.partial(self._probe, p, i)) for p, i in items]
 
     def _probe(self, policy: ActorCritic, index: int) -> tuple[np.ndarray, np.ndarray]:
         return self._checked(self.probe_fn(policy, index))
+
+    def _take(self, take: Callable, index: int, seg, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A rollout done elsewhere, read (and stored) by the probe's ``take``."""
+        return self._checked(take(index, seg, alive))
 
     def _checked(self, out) -> tuple[np.ndarray, np.ndarray]:
         row, se = out if isinstance(out, tuple) else (out, np.zeros(self.n_users))
@@ -840,8 +844,16 @@ class PPOStage:
     users: tuple[int, ...] | None = None
     """set by :meth:`only`: the users whose rows ``bank`` holds, in its order (None: every user's)."""
 
+    def _current(self) -> tuple:
+        """(bank, stats) now: the following ruler's current models, or the ones this stage was built with."""
+        return self.models() if self.models is not None else (self.bank, self.stats)
+
+    def _row(self, user: int) -> int:
+        """``user``'s position among the users whose rows ``bank`` holds."""
+        return user if self.users is None else self.users.index(user)
+
     def __getstate__(self) -> dict:
-        bank, stats = self.models() if self.models is not None else (self.bank, self.stats)
+        bank, stats = self._current()
         # one env thread: a task holds one CPU (the physics thread count does not change the numbers)
         pcfg = replace(self.pcfg, env_threads=1)
         return {**self.__dict__, "bank": bank, "stats": stats, "models": None, "progress": None, "pcfg": pcfg}
@@ -851,10 +863,8 @@ class PPOStage:
         same calls give the same results (each call reads its user's own rows either way)."""
         from .reward_bank import member_rows
 
-        bank, stats = self.models() if self.models is not None else (self.bank, self.stats)
-        have = self.users if self.users is not None else None
-        pos = {u: i for i, u in enumerate(have)} if have is not None else None
-        rows = [r for u in users for r in member_rows(u if pos is None else pos[u], self.members)]
+        bank, stats = self._current()
+        rows = [r for u in users for r in member_rows(self._row(u), self.members)]
         return replace(
             self, bank=bank.select(rows), stats=stats.select(rows), models=None, progress=None, users=tuple(users)
         )
@@ -863,11 +873,10 @@ class PPOStage:
         from .ppo import train_ppo
         from .reward_bank import user_reward
 
-        cur_bank, cur_stats = self.models() if self.models is not None else (self.bank, self.stats)
-        row = user if self.users is None else self.users.index(user)
+        cur_bank, cur_stats = self._current()
         res = train_ppo(
             self.task,  # type: ignore[arg-type]
-            user_reward(cur_bank, cur_stats, row, self.members, self.cfg.reward_kappa),  # type: ignore[arg-type]
+            user_reward(cur_bank, cur_stats, self._row(user), self.members, self.cfg.reward_kappa),  # type: ignore[arg-type]
             steps,
             self.pcfg,
             seed=self.seed * 1000 + k,

@@ -201,6 +201,21 @@ def test_timing_settings_out_of_bounds_are_refused(settings, bad):
         Settings(**{**settings.model_dump(), **bad})
 
 
+def test_compute_settings_refuse_an_unknown_kind_and_read_an_empty_ray_address_as_none(settings, monkeypatch):
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    with pytest.raises(ValidationError, match="compute"):
+        Settings(**{**settings.model_dump(), "compute": "spark"})
+    with pytest.raises(ValidationError, match="ray_address"):
+        Settings(**{**settings.model_dump(), "ray_address": "x" * 501})
+    monkeypatch.setenv("CURRIPO_RAY_ADDRESS", "  ")  # set but empty: the local Ray, not a refusal
+    monkeypatch.setenv("CURRIPO_COMPUTE", "ray")
+    st = Settings(data_dir=settings.data_dir, database_url=settings.db_url)
+    assert st.ray_address is None and st.compute == "ray"
+
+
 # -- moved from test_api.py's scenarios (issue 12: the API tests split per resource) ----------------
 def test_health_needs_no_token_and_says_the_database_and_the_pool_are_ready(client):
     r = client.get("/health")

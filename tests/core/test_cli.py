@@ -87,6 +87,7 @@ def test_bench_ppo_json_with_sb3_peer(data_dir):
         (["bank", "fit", "--users", "0"], "--users"),
         (["bank", "fit", "--pairs", "-3"], "--pairs"),
         (["bench", "ppo", "--seeds", "0"], "--seeds"),
+        (["pool", "build", "--profile", "tiny", "--compute", "spark"], "compute must be 'local' or 'ray'"),
     ],
 )
 def test_bad_input_is_a_clear_error(data_dir, args, needle):
@@ -241,6 +242,7 @@ def test_run_curripo_and_rm_then_report(data_dir, tmp_path):
         (["--method", "cpl", "--bank", "ensemble=2"], "cpl learns from the users' labels itself"),
         (["--method", "cpl", "--follow", "pairs_per_stage=8"], "not cpl"),
         (["--method", "ipl", "--bank", "ensemble=2"], "ipl learns from the users' labels itself"),
+        (["--compute", "spark"], "compute must be 'local' or 'ray'"),
     ],
 )
 def test_run_rejects_bad_arguments(data_dir, tmp_path, args, msg):
