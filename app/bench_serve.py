@@ -33,6 +33,8 @@ import httpx
 import numpy as np
 import uvloop
 
+from .api.act import ActProtocol
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -85,6 +87,31 @@ async def ceiling_app(scope, receive, send) -> None:
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(CEILING_BODY)).encode())]
     await send({"type": "http.response.start", "status": 200, "headers": headers})
     await send({"type": "http.response.body", "body": CEILING_BODY})
+
+
+class CeilingProtocol(ActProtocol):
+    """The protocol-level peer: ``ActProtocol`` as ``serve`` runs it, with an answer that costs nothing (the fixed
+    body of ``ceiling_app``) for every request it holds; what our /act protocol path can do at all here."""
+
+    def _small(self, headers) -> bool:
+        return True
+
+    def answer(self, cycle) -> bytes:
+        return CEILING_BODY
+
+    def answered(self, seconds: float) -> None:
+        pass
+
+
+def run_ceiling(port: int, layer: str) -> None:
+    """``ceiling_app`` under uvicorn as ``serve`` configures it (``server_config``): ``layer`` "asgi" with uvicorn's
+    own httptools protocol (every answer an ASGI call), "protocol" with ``CeilingProtocol``."""
+    import uvicorn
+
+    from .main import server_config
+
+    http = {"asgi": "httptools", "protocol": CeilingProtocol}[layer]
+    uvicorn.Server(server_config(ceiling_app, "127.0.0.1", port, http=http, lifespan="off")).run()
 
 
 async def _load_many(targets: list[tuple[int, bytes, int]], seconds: float) -> tuple[list[float], int]:
@@ -226,7 +253,8 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
         two = None
         if replicas == 2:
             two = _two_replicas(svc, act_req, obs, concurrency, seconds, log)
-    ceiling = _ceiling(svc.env, act_req, concurrency, seconds, log)
+    ceiling = _ceiling(svc.env, act_req, concurrency, seconds, log, "asgi")
+    ceiling_protocol = _ceiling(svc.env, act_req, concurrency, seconds, log, "protocol")
     extra = {} if two is None else {"replicas": two}
     return {
         **_figures("act", act),
@@ -238,7 +266,14 @@ def bench_serve(seconds: float = 15.0, concurrency: int = 32, batch: int = 1024,
         "seconds": seconds,
         **_figures("ceiling", ceiling),
         "act_of_ceiling": round(act["rps"] / ceiling["rps"], 3),
-        "errors": act["errors"] + health["errors"] + b["errors"] + ceiling["errors"] + (two or {}).get("errors", 0),
+        **_figures("ceiling_protocol", ceiling_protocol),
+        "act_of_ceiling_protocol": round(act["rps"] / ceiling_protocol["rps"], 3),
+        "errors": act["errors"]
+        + health["errors"]
+        + b["errors"]
+        + ceiling["errors"]
+        + ceiling_protocol["errors"]
+        + (two or {}).get("errors", 0),
         **extra,
     }
 
@@ -279,13 +314,12 @@ def _two_replicas(svc: SimpleNamespace, act_req: bytes, obs: list, concurrency: 
     }
 
 
-def _ceiling(env: dict[str, str], act_req: bytes, concurrency: int, seconds: float, log) -> dict:
-    """``ceiling_app`` under uvicorn as ``serve`` runs it (httptools, uvloop, no access log), the same client."""
+def _ceiling(env: dict[str, str], act_req: bytes, concurrency: int, seconds: float, log, layer: str) -> dict:
+    """``ceiling_app`` (``run_ceiling``: ASGI, or inside the protocol), the same client."""
     port = _free_port()
-    args = ["-m", "uvicorn", "app.bench_serve:ceiling_app", "--port", str(port), "--log-level", "warning"]
-    with _process([*args, "--no-access-log", "--no-proxy-headers"], env, port, ready="/"):
+    with _process(["-c", f"from app.bench_serve import run_ceiling; run_ceiling({port}, {layer!r})"], env, port, "/"):
         uvloop.run(_load(port, act_req, 4, 1.0))
-        log(f"driving the ceiling (a fixed answer under the same uvicorn) with {concurrency} connections ...")
+        log(f"driving the {layer} ceiling (a fixed answer, the same uvicorn) with {concurrency} connections ...")
         return _summary(*uvloop.run(_load(port, act_req, concurrency, seconds)), seconds)
 
 

@@ -31,7 +31,7 @@ def serve(
     """Start the API (uvicorn) and its worker process(es), restarted when they die; migrations run first."""
     import uvicorn
 
-    from .main import create_app
+    from .main import create_app, server_config
     from .settings import get_settings
     from .supervisor import WorkerSupervisor
 
@@ -58,10 +58,7 @@ def serve(
             if self.started:
                 typer.echo(announcement(api, bind_host, bind_port), err=True)
 
-    # no proxy-header rewriting: nothing here reads the client address, and it costs every request
-    config = uvicorn.Config(
-        api, host=bind_host, port=bind_port, log_level="warning", access_log=False, proxy_headers=False
-    )
+    config = server_config(api, bind_host, bind_port)
     try:
         Announcing(config).run()
     finally:
@@ -299,8 +296,9 @@ def bench_serve_cmd(
     replicas: int = typer.Option(1, min=1, max=2, help="2: also /act on two API replicas at once"),
     as_json: bool = typer.Option(False, "--json"),
 ):
-    """/act vs /health on loopback with a real assigned checkpoint: requests/s, p50, p99, ratio; the ceiling (a
-    fixed answer under the same uvicorn and client); with --replicas 2, one replica against two."""
+    """/act vs /health on loopback with a real assigned checkpoint: requests/s, p50, p99, ratio; two ceilings (a
+    fixed answer under the same uvicorn and client: as an ASGI app, and inside the /act protocol); with
+    --replicas 2, one replica against two."""
     import json
 
     from .bench_serve import bench_serve
@@ -317,10 +315,11 @@ def bench_serve_cmd(
         f"ratio act/health {res['ratio']:.2f}; "
         f"batched /act ({res['batch']} obs) {res['batch_actions_per_s']:.0f} actions/s"
     )
-    typer.echo(
-        f"ceiling  {res['ceiling_rps']:8.0f} req/s  p50 {res['ceiling_p50_ms']:.2f} ms  "
-        f"p99 {res['ceiling_p99_ms']:.2f} ms  (/act at {res['act_of_ceiling']:.2f} of it)"
-    )
+    for name, key in (("ceiling (ASGI)", "ceiling"), ("ceiling (protocol)", "ceiling_protocol")):
+        typer.echo(
+            f"{name:19s} {res[f'{key}_rps']:8.0f} req/s  p50 {res[f'{key}_p50_ms']:.2f} ms  "
+            f"p99 {res[f'{key}_p99_ms']:.2f} ms  (/act at {res[f'act_of_{key}']:.2f} of it)"
+        )
     if "replicas" in res:
         r = res["replicas"]
         typer.echo(

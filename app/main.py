@@ -6,7 +6,9 @@ from __future__ import annotations
 import gc
 import json
 import logging
+import math
 import time
+from bisect import bisect_left
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -25,7 +27,7 @@ from curripo_core.tasks import get_task
 from curripo_core.vecenv import observation_dim
 
 from . import __version__
-from .api.act import ActFastPath
+from .api.act import ACT_PATH, ActFastPath
 from .api.routes import health, policies, segments, users, work
 from .db import make_engine, upgrade
 from .pool_state import PoolState
@@ -65,9 +67,12 @@ class Metrics:
             "curripo_act_fast_path", "/act answers given by the ASGI fast path (warm caches)", registry=self.registry
         )
         self.act_fast = 0  # the same count, as a plain number for tests
+        self.act_fast_by = {"protocol": 0, "asgi": 0}  # ... by the layer that answered (act.ActProtocol, ActFastPath)
+        self._fast_bounds = [*self.BUCKETS, math.inf]  # the histogram's buckets, +Inf last, as it keeps them
+        self._fast_counts, self._fast_sum = [0] * len(self._fast_bounds), 0.0
         self._children: dict[tuple[str, str, int], tuple[Any, Any]] = {}  # label lookups cached per key
 
-    def observe(self, route: str, method: str, code: int, seconds: float) -> None:
+    def _child(self, route: str, method: str, code: int) -> tuple[Any, Any]:
         key = (route, method, code)
         ch = self._children.get(key)
         if ch is None:
@@ -75,13 +80,39 @@ class Metrics:
                 self.requests.labels(route, method, str(code)),
                 self.latency.labels(route, method),
             )
+        return ch
+
+    def observe(self, route: str, method: str, code: int, seconds: float) -> None:
+        ch = self._child(route, method, code)
         ch[0].inc()
         ch[1].observe(seconds)
 
-    def observe_fast_act(self, route: str, seconds: float) -> None:
+    def observe_fast_act(self, seconds: float, layer: str) -> None:
+        """A fast-path /act answer (on the event loop): tallied in plain numbers, folded into the Prometheus
+        series by ``flush_fast`` before each scrape (measured: the series' own locked updates cost ~12 us of an
+        answer's ~170 under load, docs/performance.md)."""
         self.act_fast += 1
-        self.fast.inc()
-        self.observe(route, "POST", 200, seconds)
+        self.act_fast_by[layer] += 1
+        self._fast_counts[bisect_left(self._fast_bounds, seconds)] += 1
+        self._fast_sum += seconds
+
+    def flush_fast(self) -> None:
+        """Fold the fast path's tally into the request counter, the latency histogram and the fast-path counter,
+        as ``observe`` would have put each answer there. On the event loop (where the tally is written)."""
+        counts, total = self._fast_counts, self._fast_sum
+        n = sum(counts)
+        if n == 0:
+            return
+        self._fast_counts, self._fast_sum = [0] * len(self._fast_bounds), 0.0
+        requests, latency = self._child(ACT_PATH, "POST", 200)
+        requests.inc(n)
+        self.fast.inc(n)
+        # Histogram has no public "observe many": its sum and per-bucket values, as Histogram.observe fills them
+        # (the bucket of the first bound >= the value; tested against observe itself)
+        latency._sum.inc(total)
+        for bucket, k in zip(latency._buckets, counts, strict=True):
+            if k:
+                bucket.inc(k)
 
 
 class MetricsMiddleware:
@@ -268,6 +299,27 @@ class CurripoAPI(FastAPI):
         return Guard(inner, self.state.settings.max_body_bytes)
 
 
+def server_config(app: Any, host: str, port: int, http: Any = None, **extra: Any) -> Any:
+    """The uvicorn settings ``serve`` runs the app under (and the tests' live server and the bench's peers):
+    httptools with /act answered inside the protocol (``ActProtocol``, unless ``http`` names another), uvloop, no
+    access log, no proxy-header rewriting (nothing here reads the client address, and it costs every request)."""
+    import uvicorn
+
+    from .api.act import act_protocol
+
+    return uvicorn.Config(
+        app,
+        host=host,
+        port=port,
+        http=act_protocol(app) if http is None else http,
+        loop="uvloop",
+        log_level="warning",
+        access_log=False,
+        proxy_headers=False,
+        **extra,
+    )
+
+
 def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAPI:
     settings = settings or get_settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -304,6 +356,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.state.admin_token, app.state.admin_token_created = token, created
     app.state.policies = PolicyCache(settings.policy_cache, lambda stored: fetch(engine, settings, stored))
     app.state.token_cache = {}  # token hash -> user id (tokens never change; users are never deleted)
+    app.state.act_callers = {}  # "Bearer <token>" as sent -> user id, the /act fast paths' (act._may_act)
     app.state.assignment_cache = {}  # user id -> (expiry, checkpoint id, path, obs_dim); the worker may reassign
     app.state.assignment_refresh = {}  # user id -> the task reading its assignment again (act.cached_assignment)
     app.state.rng = np.random.default_rng()

@@ -9,15 +9,19 @@ and ``deps.self_only``, the functions the route's dependency calls), the cached 
 from __future__ import annotations
 
 import asyncio
-import json
+import math
 import time
+from collections.abc import Iterable
 from typing import Any
 
+import msgspec
 import numpy as np
 from fastapi import HTTPException, status
 from fastapi.security.utils import get_authorization_scheme_param
 from sqlmodel import Session
 from starlette.concurrency import run_in_threadpool
+from uvicorn.protocols.http.flow_control import HIGH_WATER_LIMIT
+from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol, RequestResponseCycle
 
 from ..crud import assigned
 from ..models import DB_INT_MAX, pk
@@ -104,11 +108,6 @@ def check_batch(batch: list, obs_dim: int, limit: int, single: bool = False) -> 
     return obs
 
 
-def _numbers(row) -> bool:
-    """A JSON array of numbers, as ActBody's strict ``list[float]`` takes it (ints yes, bools no)."""
-    return type(row) is list and all(type(x) is float or type(x) is int for x in row)
-
-
 def _user_id(path: str) -> int | None:
     """The id in ``/users/{id}/act`` when it is one the route's ``DbId`` path parameter takes as written
     (ASCII digits, in range), else None (the route then answers, 404 or 422)."""
@@ -129,7 +128,9 @@ class ActFastPath:
     ``observations`` (+ optional bool ``deterministic``), a bearer token the route's own functions accept
     for this very user from memory, an unexpired cached assignment, its policy loaded. Anything else --
     a cold cache, a bad token, a malformed body, a wrong length, NaN -- is handed, body replayed, to the
-    route, so every error answer comes from one place."""
+    route, so every error answer comes from one place. Under ``serve`` most warm calls are answered a layer
+    further out, by ``ActProtocol``; this one answers what that one does not hold (a large batch, a pipelined
+    request) and every caller without uvicorn's httptools protocol (the test client)."""
 
     def __init__(self, app, fastapi_app):  # the inner stack, and the FastAPI app (its state)
         self.app, self.fa = app, fastapi_app
@@ -147,7 +148,7 @@ class ActFastPath:
             more = msg.get("more_body", False)
         body = b"".join(chunks)
         try:
-            out = self._answer(scope, body)
+            out = fast_answer(self.fa.state, scope["path"], scope["headers"], body)
         except Exception:  # e.g. a checkpoint file gone: the route answers it, with the app's error handling
             out = None
         if out is None:
@@ -169,57 +170,193 @@ class ActFastPath:
             }
         )
         await send({"type": "http.response.body", "body": out})
-        self.fa.state.metrics.observe_fast_act(ACT_PATH, time.perf_counter() - t0)
+        self.fa.state.metrics.observe_fast_act(time.perf_counter() - t0, "asgi")
 
-    def _answer(self, scope, body: bytes) -> bytes | None:
-        """The response body, or None: let the route answer."""
-        user_id = _user_id(scope["path"])
-        if user_id is None:
-            return None
-        auth = ctype = None
-        for k, v in scope["headers"]:  # the first of each, as Starlette's headers.get reads them
-            if k == b"authorization" and auth is None:
-                auth = v
-            elif k == b"content-type" and ctype is None:
-                ctype = v
-        if auth is None or ctype is None or ctype.split(b";")[0].strip().lower() != b"application/json":
-            return None
-        # the bearer token as the route's HTTPBearer reads it (Starlette decodes headers as latin-1)
-        scheme, token = get_authorization_scheme_param(auth.decode("latin-1"))
-        if scheme.lower() != "bearer" or not token:
-            return None
-        state = self.fa.state
-        caller = cached_caller(state, token)
-        if caller is None:  # not known from memory: the route looks it up
-            return None
+
+class _Body(msgspec.Struct, forbid_unknown_fields=True):
+    """An /act body as the fast path takes it: ``ActBody``'s fields with strict JSON types (floats or ints, never
+    bools; no NaN or out-of-range number, which JSON cannot write); anything else goes to the route."""
+
+    observation: list[float] | None = None
+    observations: list[list[float]] | None = None
+    deterministic: bool = True
+
+
+_decode_body = msgspec.json.Decoder(_Body).decode
+_encode = msgspec.json.Encoder().encode
+
+
+def action_body(a: np.ndarray, single: bool) -> bytes:
+    """/act's answer, the route's and the fast paths' alike: ``{"action": [...]}`` for one observation, else
+    ``{"actions": [[...], ...]}``; a non-finite action is a ValueError (a 500 from the route, never a null)."""
+    if single:
+        row = a[0].tolist()
+        if not all(map(math.isfinite, row)):  # a few floats: cheaper in Python than a numpy call
+            raise ValueError("the policy produced a non-finite action")
+        return _encode({"action": row})
+    if not np.isfinite(a).all():
+        raise ValueError("the policy produced a non-finite action")
+    return _encode({"actions": a.tolist()})
+
+
+def fast_answer(state: Any, path: str, headers: Iterable[tuple[bytes, bytes]], body: bytes | bytearray) -> bytes | None:
+    """The answer to a warm, well-formed ``POST {path}`` with these headers and body, from memory alone (safe on
+    the event loop), or None: let the route answer. Both fast paths (``ActFastPath``, ``ActProtocol``) call it."""
+    user_id = _user_id(path)
+    if user_id is None:
+        return None
+    auth = ctype = None
+    for k, v in headers:  # the first of each, as Starlette's headers.get reads them
+        if k == b"authorization" and auth is None:
+            auth = v
+        elif k == b"content-type" and ctype is None:
+            ctype = v
+    if auth is None or ctype is None:
+        return None
+    if ctype != b"application/json" and ctype.split(b";")[0].strip().lower() != b"application/json":
+        return None
+    if state.act_callers.get(auth) != user_id and not _may_act(state, auth, user_id):
+        return None
+    hit = cached_assignment(state, user_id)
+    if hit is None:
+        return None
+    ck_id, _, obs_dim = hit
+    try:
+        data = _decode_body(body)
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        return None
+    one, many = data.observation, data.observations
+    if (one is None) == (many is None):
+        return None
+    if one is not None:
+        batch = [one]
+        if len(one) != obs_dim:
+            return None  # the route says so
+    elif many is not None:
+        batch = many
+        if not 1 <= len(batch) <= state.settings.max_batch or any(len(o) != obs_dim for o in batch):
+            return None  # the route says which rule it breaks
+    pol = state.policies.peek(ck_id)
+    if pol is None:  # not loaded: the route reads its file, in a worker thread
+        return None
+    a = pol.act(np.array(batch, dtype=np.float64), state.rng, deterministic=data.deterministic)
+    return action_body(a, one is not None)
+
+
+def _may_act(state: Any, auth: bytes, user_id: int) -> bool:
+    """Whether this Authorization header lets its holder act for ``user_id``, by the route's own functions from
+    memory (False: the route decides, and answers). A yes for a header written as ``Bearer <token>`` is kept in
+    ``state.act_callers`` (header -> user id; tokens never change and users are never deleted, as the token
+    cache), so the next call skips the parsing and the hash: one entry per user token, none for a bogus one."""
+    # the bearer token as the route's HTTPBearer reads it (Starlette decodes headers as latin-1)
+    scheme, token = get_authorization_scheme_param(auth.decode("latin-1"))
+    if scheme.lower() != "bearer" or not token:
+        return False
+    caller = cached_caller(state, token)
+    if caller is None:  # not known from memory: the route looks it up
+        return False
+    try:
+        self_only(caller, user_id)  # who may act: the route's own rule
+    except HTTPException:
+        return False
+    if auth == b"Bearer " + token.encode("latin-1"):
+        state.act_callers[auth] = user_id
+    return True
+
+
+class ActProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol with /act answered inside it: a ``POST /users/{id}/act`` is held back from the
+    ASGI app until its body is in, then ``fast_answer`` is asked; its answer is written straight to the socket
+    (the default headers, the status line and the connection rule as uvicorn writes them), with no ASGI task,
+    no walk through the middleware and no await. Whatever it declines -- and every request it does not hold:
+    another route, ``Expect: 100-continue``, a body without a Content-Length or over ``HOLD_LIMIT`` or the app's
+    body limit, a client not reading, the concurrency limit -- starts the ASGI app as uvicorn would, body
+    included, so ``ActFastPath`` or the route answers it. Built per app by ``act_protocol`` (it needs the app's
+    state); ``serve`` and the live test server use it. What it saves is measured in docs/performance.md."""
+
+    state: Any = None
+    HOLD_LIMIT = HIGH_WATER_LIMIT
+    """A held body larger than this goes to the app (uvicorn pauses reading there; the app's receive resumes it)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._held: tuple[RequestResponseCycle, Any, float] | None = None
+
+    def _start_asgi_task(self, cycle: RequestResponseCycle, app: Any) -> None:
+        scope = cycle.scope
+        if (
+            self._held is None
+            and cycle.more_body
+            and app is self.app
+            and not cycle.waiting_for_100_continue
+            and scope["method"] == "POST"
+            and _user_id(scope["path"]) is not None
+            and self._small(scope["headers"])
+        ):
+            self._held = (cycle, app, time.perf_counter())
+            return
+        super()._start_asgi_task(cycle, app)
+
+    def _small(self, headers: Iterable[tuple[bytes, bytes]]) -> bool:  # (a method: the bench's ceiling has no app)
+        """A Content-Length within the hold limit and the app's body limit: a body with none (chunked) or a larger
+        one goes to the app at once, whose ``Guard`` refuses one over its limit before reading it."""
+        for k, v in headers:
+            if k == b"content-length":
+                return v.isdigit() and int(v) <= min(self.HOLD_LIMIT, self.state.settings.max_body_bytes)
+        return False
+
+    def _release(self) -> None:
+        """The held request to the ASGI app, as uvicorn would have started it (its body so far in the cycle)."""
+        held, self._held = self._held, None
+        if held is not None:
+            super()._start_asgi_task(held[0], held[1])
+
+    def on_body(self, body: bytes) -> None:
+        super().on_body(body)
+        if self._held is not None and len(self._held[0].body) > self.HOLD_LIMIT:
+            self._release()
+
+    def on_message_complete(self) -> None:
+        super().on_message_complete()
+        held = self._held
+        if held is None:
+            return
+        cycle, _, t0 = held
+        if cycle is not self.cycle or self.flow.write_paused or self.transport.is_closing():
+            return self._release()
         try:
-            self_only(caller, user_id)  # who may act: the route's own rule
-        except HTTPException:
-            return None
-        hit = cached_assignment(state, user_id)
-        if hit is None:
-            return None
-        ck_id, _, obs_dim = hit
-        try:
-            data = json.loads(body)
-        except ValueError:
-            return None
-        if type(data) is not dict or not data.keys() <= {"observation", "observations", "deterministic"}:
-            return None
-        det = data.get("deterministic", True)
-        single = "observation" in data
-        if type(det) is not bool or single == ("observations" in data):
-            return None
-        batch = [data["observation"]] if single else data["observations"]
-        if type(batch) is not list or not all(_numbers(row) for row in batch):
-            return None
-        try:
-            obs = check_batch(batch, obs_dim, state.settings.max_batch, single)
-        except HTTPException:
-            return None
-        pol = state.policies.peek(ck_id)
-        if pol is None:  # not loaded: the route reads its file, in a worker thread
-            return None
-        a = pol.act(obs, state.rng, deterministic=det)
-        out = {"action": a[0].tolist()} if single else {"actions": a.tolist()}
-        return json.dumps(out, separators=(",", ":"), allow_nan=False).encode()  # NaN: ValueError -> the route
+            out = self.answer(cycle)
+        except Exception:  # e.g. a checkpoint gone: the route answers it, with the app's error handling
+            out = None
+        if out is None:
+            return self._release()
+        self._held = None
+        head = [STATUS_LINE[200]]
+        for name, value in self.server_state.default_headers:
+            head += [name, b": ", value, b"\r\n"]
+        head.append(b"content-type: application/json\r\ncontent-length: %d\r\n" % len(out))
+        if not cycle.keep_alive:
+            head.append(b"connection: close\r\n")
+        head += [b"\r\n", out]
+        self.transport.write(b"".join(head))
+        cycle.response_started = cycle.response_complete = True
+        self.answered(time.perf_counter() - t0)
+        if not cycle.keep_alive:
+            self.transport.close()
+        cycle.on_response()
+
+    def answer(self, cycle: RequestResponseCycle) -> bytes | None:
+        """The held request's answer, or None (the app answers)."""
+        return fast_answer(self.state, cycle.scope["path"], cycle.scope["headers"], cycle.body)
+
+    def answered(self, seconds: float) -> None:
+        self.state.metrics.observe_fast_act(seconds, "protocol")
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._held = None  # nothing to answer; uvicorn tidies the rest
+        super().connection_lost(exc)
+
+
+def act_protocol(api: Any) -> type[ActProtocol]:
+    """``ActProtocol`` bound to this app's state, for ``uvicorn.Config(http=...)``."""
+    return type("ActProtocol", (ActProtocol,), {"state": api.state})

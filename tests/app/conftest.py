@@ -225,11 +225,14 @@ def free_port() -> int:
 
 @contextmanager
 def live_server(app):
-    """The app under a real uvicorn server in a thread (lifespan included); yields its port."""
+    """The app under a real uvicorn server in a thread (lifespan included), as ``serve`` configures it (the /act
+    protocol included); yields its port."""
     import uvicorn
 
+    from app.main import server_config
+
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False))
+    server = uvicorn.Server(server_config(app, "127.0.0.1", port))
     t = threading.Thread(target=server.run, daemon=True)
     t.start()
     deadline = time.monotonic() + 30

@@ -100,6 +100,20 @@ def test_bench_serve_refuses_bad_options_with_exit_2_before_it_starts_a_service(
     assert list(tmp_path.iterdir()) == []  # no service's data directory was made
 
 
+@pytest.mark.slow  # a served service, a training and a traversal, then six short loads (~60 s)
+def test_bench_serve_drives_act_health_a_batch_and_both_ceilings_without_an_error():
+    """``bench serve`` end to end: /act (answered inside the protocol: the service is ``serve`` itself), /health,
+    the batched /act and the two ceilings each answer every request with a 200; the figures it reports are there.
+    (Nothing about speed: that is the bench's to print, not a test's to assert.)"""
+    from app.bench_serve import bench_serve
+
+    res = bench_serve(seconds=1.0, concurrency=4, batch=16, log=lambda m: None)
+    assert res["errors"] == 0
+    for key in ("act", "health", "ceiling", "ceiling_protocol"):
+        assert res[f"{key}_rps"] > 0 and 0 < res[f"{key}_p50_ms"] <= res[f"{key}_p99_ms"]
+    assert res["batch_actions_per_s"] > 0 and res["act_of_ceiling_protocol"] > 0
+
+
 @pytest.mark.slow  # the CLI against a live service: four trainings and three traversals (~60 s)
 def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
     """The command itself (a subprocess, as a person runs it) against a live service: users at the given

@@ -196,9 +196,12 @@ async def health(request: Request, deep: bool = False) -> Response:
 
 
 @router.get("/metrics", response_class=Response, responses=refusals(401, 403))
-def metrics(request: Request, cred: CredDep) -> Response:
+async def metrics(request: Request, cred: CredDep) -> Response:
     """Prometheus text: requests and latency histograms by route, jobs by status, workers. The admin
-    token is needed unless the service is configured with ``CURRIPO_METRICS_PUBLIC=true``."""
-    if not request.app.state.settings.metrics_public and not resolve_caller(request, cred).admin:
+    token is needed unless the service is configured with ``CURRIPO_METRICS_PUBLIC=true``. Async so that the
+    fast path's tally is folded in on the event loop that writes it; the lookups and the text in a thread."""
+    st = request.app.state
+    if not st.settings.metrics_public and not (await run_in_threadpool(resolve_caller, request, cred)).admin:
         raise HTTPException(403, "/metrics needs the admin token (or CURRIPO_METRICS_PUBLIC=true)")
-    return Response(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    st.metrics.flush_fast()
+    return Response(await run_in_threadpool(generate_latest, st.metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -5,14 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Request, status
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, Response
 from sqlmodel import Session
 from starlette.concurrency import run_in_threadpool
 
 from ...crud import assigned
 from ...models import ActBody, ActionPublic, ActionsPublic, AssignedBy, Assignment, Checkpoint, DbId, PolicyPublic, pk
 from ...store import fetch
-from ..act import ACT_PATH, cached_assignment, check_batch, read_assignment
+from ..act import ACT_PATH, action_body, cached_assignment, check_batch, read_assignment
 from ..deps import BODY, ActorDep, CallerDep, SessionDep, SessionRoute, not_found, refusals, user_or_admin
 
 router = APIRouter(tags=["policies"], route_class=SessionRoute)
@@ -107,10 +107,10 @@ def _readable_checkpoint(session: Session, caller, checkpoint_id: int) -> Checkp
 
 @router.post(
     ACT_PATH,
-    response_model=ActionPublic | ActionsPublic,  # the OpenAPI shape the JSONResponse body has
+    response_model=ActionPublic | ActionsPublic,  # the OpenAPI shape of the body action_body writes
     responses=refusals(*BODY, 401, 403, 404),
 )
-async def act(user_id: ActorDep, body: ActBody, request: Request) -> JSONResponse:
+async def act(user_id: ActorDep, body: ActBody, request: Request) -> Response:
     """Actions of the user's served policy: ``{observation}`` -> ``{action}``, ``{observations}`` ->
     ``{actions}``. Async: a warm call reads no table and no file (token, assignment and policy cached)
     and runs numpy inference on the cached policy on the loop; each miss is read in a worker thread.
@@ -128,7 +128,5 @@ async def act(user_id: ActorDep, body: ActBody, request: Request) -> JSONRespons
     obs = check_batch(batch, obs_dim, state.settings.max_batch, single)
     pol = state.policies.peek(ck_id) or await run_in_threadpool(state.policies.get, ck_id, ck_path)
     a = pol.act(obs, state.rng, deterministic=body.deterministic)
-    # plain floats straight to JSON (skips FastAPI's recursive jsonable_encoder on a big batch)
-    if single:
-        return JSONResponse({"action": a[0].tolist()})
-    return JSONResponse({"actions": a.tolist()})
+    # the fast paths' very bytes (one encoder; skips FastAPI's recursive jsonable_encoder on a big batch)
+    return Response(action_body(a, single), media_type="application/json")

@@ -3,6 +3,9 @@
 A served service is prepared by ``bench_serve.served_service`` in a kept directory; the app is then built in this
 process on that directory, warmed, and each part of ``ActFastPath._answer`` timed over 2,000 calls (under the 2 s
 assignment TTL). Run: ``.venv/bin/python docs/runs/issue21/act_parts.py`` with nothing else running.
+
+It measures the code of its day (up to 7944326: ``ActFastPath._answer``, gone since); run it from a worktree of that
+commit. The act path after 2026-12-22 (``ActProtocol``, ``fast_answer``) is measured by act_layers.py.
 """
 
 import asyncio
