@@ -64,7 +64,7 @@ class Metrics:
             registry=self.registry,
         )
         self.fast = Counter(
-            "curripo_act_fast_path", "/act answers given by the ASGI fast path (warm caches)", registry=self.registry
+            "curripo_act_fast_path", "/act answers given by the fast paths (warm caches)", registry=self.registry
         )
         self.act_fast = 0  # the same count, as a plain number for tests
         self.act_fast_by = {"protocol": 0, "asgi": 0}  # ... by the layer that answered (act.ActProtocol, ActFastPath)

@@ -276,7 +276,8 @@ class ActProtocol(HttpToolsProtocol):
 
     state: Any = None
     HOLD_LIMIT = HIGH_WATER_LIMIT
-    """A held body larger than this goes to the app (uvicorn pauses reading there; the app's receive resumes it)."""
+    """A Content-Length over this goes to the app at once (uvicorn pauses reading past it; the app's receive resumes
+    it); a held body cannot pass its Content-Length, so a held request never pauses reading."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -311,10 +312,13 @@ class ActProtocol(HttpToolsProtocol):
         if held is not None:
             super()._start_asgi_task(held[0], held[1])
 
-    def on_body(self, body: bytes) -> None:
-        super().on_body(body)
-        if self._held is not None and len(self._held[0].body) > self.HOLD_LIMIT:
-            self._release()
+    def on_message_begin(self) -> None:
+        # a request has begun: no keep-alive timeout while it is read and answered. uvicorn cancels its timer only
+        # in data_received, and arms it when a response completes with nothing queued; a fast answer completes
+        # inside the parser, so a pipelined request after it would otherwise run with the timer armed (and be cut
+        # off at timeout_keep_alive; found in review, tested)
+        self._unset_keepalive_if_required()
+        super().on_message_begin()
 
     def on_message_complete(self) -> None:
         super().on_message_complete()
@@ -355,6 +359,12 @@ class ActProtocol(HttpToolsProtocol):
     def connection_lost(self, exc: Exception | None) -> None:
         self._held = None  # nothing to answer; uvicorn tidies the rest
         super().connection_lost(exc)
+
+    def shutdown(self) -> None:
+        # a held request becomes the task uvicorn would have made, so a graceful shutdown waits for it, or cancels it
+        # with a 500 at its timeout, as for any other request (held, it had no task to wait for or cancel)
+        self._release()
+        super().shutdown()
 
 
 def act_protocol(api: Any) -> type[ActProtocol]:

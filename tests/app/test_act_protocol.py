@@ -6,8 +6,11 @@ are test_act's.)"""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import socket
+import threading
+import time
 from types import SimpleNamespace
 
 import httpx
@@ -15,7 +18,8 @@ import numpy as np
 import pytest
 from conftest import ADMIN, auth, label, live_server, make_settings, make_user, train_and_traverse
 
-from app.main import Metrics, create_app
+from app.bench_serve import CEILING_BODY, CeilingProtocol
+from app.main import Metrics, create_app, server_config
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +94,8 @@ def test_warm_act_is_answered_inside_the_protocol_with_the_routes_very_bytes(liv
     for r in warm:
         assert r.status_code == 200 and r.content == cold.content
         assert r.headers["content-type"] == "application/json" and "date" in r.headers and "server" in r.headers
+    text = live.http.get("/metrics", headers=auth(ADMIN)).text  # the answers given inside the protocol, counted
+    assert f"curripo_act_fast_path_total {float(m.act_fast)}" in text
     # one observation, ints taken as floats, deterministic by default: the route's answer too
     one = {"observation": [1] * 17}
     a = live.http.post(f"/users/{uid}/act", json=one, headers=auth(tok))
@@ -100,8 +106,11 @@ def test_warm_act_is_answered_inside_the_protocol_with_the_routes_very_bytes(liv
 def test_every_refusal_is_the_routes_and_nothing_is_answered_on_the_fast_path(live):
     """A bogus token, another user's, the admin's, a wrong length, NaN, a bool, an unknown field, both fields,
     neither, a non-JSON content type, a malformed body: each the route's 4xx, none counted as a fast answer."""
-    (uid, tok), (_, other) = live.users
+    (uid, tok), (other_id, other) = live.users
     _warm(live, uid, tok)
+    _warm(live, other_id, other)  # bob's header is now known to the fast path, as bob's
+    live.http.post(f"/users/{other_id}/act", json={"observation": _obs()}, headers=auth(other))
+    assert live.app.state.act_callers[f"Bearer {other}".encode()] == other_id
     m = live.app.state.metrics
     n0 = m.act_fast
     url, obs = f"/users/{uid}/act", _obs()
@@ -164,7 +173,7 @@ def test_keep_alive_pipelining_and_connection_close_behave_as_uvicorn_does(live)
 
 def test_a_request_the_protocol_does_not_hold_is_answered_by_the_app(live):
     """``Expect: 100-continue`` (the client waits for the 100 before its body) and a batch body over the hold limit
-    go to the ASGI app, whose own fast path or route answers them; a client gone mid-body leaves the server well."""
+    go to the ASGI app, whose own fast path or route answers them."""
     uid, tok = live.users[0]
     _warm(live, uid, tok)
     m = live.app.state.metrics
@@ -197,10 +206,6 @@ def test_a_request_the_protocol_does_not_hold_is_answered_by_the_app(live):
         assert m.act_fast_by["asgi"] == n0["asgi"] + 1 and m.act_fast_by["protocol"] == n0["protocol"]
     finally:
         ActProtocol.HOLD_LIMIT = limit
-    with socket.create_connection(("127.0.0.1", live.port)) as s:  # gone after half its body
-        s.sendall(_request(uid, tok, body)[: -len(body) // 2])
-    r = live.http.post(f"/users/{uid}/act", json={"observation": _obs(4)}, headers=auth(tok))
-    assert r.status_code == 200 and r.content == ref.content
 
 
 def test_the_fast_tally_folds_into_the_series_as_each_observation_would():
@@ -228,3 +233,97 @@ def test_the_fast_tally_folds_into_the_series_as_each_observation_would():
 
     assert lines(tallied) == lines(observed) and tallied.act_fast == len(seconds)
     assert tallied.act_fast_by == {"protocol": len(seconds), "asgi": 0}
+
+
+async def _small_app(scope, receive, send) -> None:
+    """Behind the protocol in the mechanics tests: reads the body; ``/slow`` answers after 1.5 s."""
+    if scope["type"] != "http":
+        return
+    more = True
+    while more:
+        msg = await receive()
+        if msg["type"] != "http.request":
+            return
+        more = msg.get("more_body", False)
+    if scope["path"] == "/slow":
+        await asyncio.sleep(1.5)
+    await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"4")]})
+    await send({"type": "http.response.body", "body": b"slow" if scope["path"] == "/slow" else b"app!"})
+
+
+@pytest.fixture
+def mechanics():
+    """``CeilingProtocol`` (``ActProtocol`` with a fixed answer for every request it holds) in front of
+    ``_small_app``, as ``server_config`` sets it, with a 1 s keep-alive timeout and a 1 s graceful-shutdown timeout:
+    the protocol's own rules, without a service. Yields the uvicorn server (and its port)."""
+    from conftest import free_port
+
+    port = free_port()
+    cfg = server_config(
+        _small_app,
+        "127.0.0.1",
+        port,
+        http=CeilingProtocol,
+        lifespan="off",
+        timeout_keep_alive=1,
+        timeout_graceful_shutdown=1,
+    )
+    import uvicorn
+
+    server = uvicorn.Server(cfg)
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline and t.is_alive(), "uvicorn did not start"
+        time.sleep(0.02)
+    server.port = port
+    yield server
+    server.should_exit = True
+    t.join(15)
+
+
+ACT = _request(1, "t", b'{"observation": [0]}')
+
+
+def test_a_request_pipelined_after_a_fast_answer_is_not_cut_off_by_the_keep_alive_timeout(mechanics):
+    """A fast answer completes inside the parser; a slow request pipelined behind it (1.5 s, past the 1 s keep-alive
+    timeout) must still be answered, as uvicorn answers it after any other response (the timer cut it off at 1 s
+    before the fix)."""
+    with socket.create_connection(("127.0.0.1", mechanics.port)) as s:
+        s.settimeout(10)
+        s.sendall(ACT + b"GET /slow HTTP/1.1\r\nHost: x\r\n\r\n")
+        buf = bytearray()
+        first, second = _read_response(s, buf), _read_response(s, buf)
+        assert (first[0], first[2]) == (200, CEILING_BODY) and (second[0], second[2]) == (200, b"slow")
+        s.sendall(ACT)  # and the connection is still in use after both
+        assert _read_response(s, buf)[2] == CEILING_BODY
+
+
+def test_a_held_request_at_shutdown_is_answered_as_uvicorn_answers_any_unfinished_request(mechanics):
+    """Headers and half a body, then a graceful shutdown: the held request becomes the app's task, which uvicorn
+    cancels at the shutdown timeout with a 500 and ``Connection: close`` (held without a task, it got no answer)."""
+    with socket.create_connection(("127.0.0.1", mechanics.port)) as s:
+        s.settimeout(10)
+        s.sendall(ACT[:-5])
+        time.sleep(0.3)
+        assert mechanics.server_state.connections and not mechanics.server_state.tasks  # held: no task
+        mechanics.should_exit = True
+        status, headers, _ = _read_response(s, bytearray())
+        assert status == 500 and headers["connection"] == "close"
+
+
+def test_a_client_gone_while_its_request_is_held_leaves_no_connection_and_no_task(mechanics):
+    state = mechanics.server_state
+    with socket.create_connection(("127.0.0.1", mechanics.port)) as s:
+        s.sendall(ACT[:-5])
+        time.sleep(0.3)
+        assert len(state.connections) == 1 and not state.tasks
+    deadline = time.monotonic() + 5
+    while state.connections:
+        assert time.monotonic() < deadline, "the connection was not dropped"
+        time.sleep(0.02)
+    assert not state.tasks
+    with socket.create_connection(("127.0.0.1", mechanics.port)) as s:  # and the server answers as before
+        s.sendall(ACT)
+        assert _read_response(s, bytearray())[2] == CEILING_BODY
