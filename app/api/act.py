@@ -27,6 +27,9 @@ from ..crud import assigned
 from ..models import DB_INT_MAX, pk
 from .deps import cached_caller, self_only, unprocessable
 
+DECLINED = "curripo.act_declined"
+"""Set in the scope of a request ``ActProtocol`` held and ``fast_answer`` declined: ``ActFastPath`` passes it to
+the route at once instead of asking ``fast_answer`` the same question again (the same state, the same answer)."""
 ACT_PATH = "/users/{user_id}/act"
 """The route's path template (its /metrics label too)."""
 ASSIGNMENT_TTL_S = 2.0
@@ -136,7 +139,12 @@ class ActFastPath:
         self.app, self.fa = app, fastapi_app
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or scope["method"] != "POST" or _user_id(scope.get("path", "")) is None:
+        if (
+            scope["type"] != "http"
+            or scope["method"] != "POST"
+            or DECLINED in scope
+            or _user_id(scope.get("path", "")) is None
+        ):
             return await self.app(scope, receive, send)
         t0 = time.perf_counter()
         chunks, more = [], True
@@ -333,6 +341,7 @@ class ActProtocol(HttpToolsProtocol):
         except Exception:  # e.g. a checkpoint gone: the route answers it, with the app's error handling
             out = None
         if out is None:
+            cycle.scope[DECLINED] = True  # type: ignore[literal-required]
             return self._release()
         self._held = None
         head = [STATUS_LINE[200]]

@@ -143,6 +143,27 @@ def test_every_refusal_is_the_routes_and_nothing_is_answered_on_the_fast_path(li
     assert live.http.post(url, json={"observation": obs}, headers=auth(tok)).status_code == 200  # still serving
 
 
+def test_a_request_the_protocol_declined_is_not_asked_again_by_the_asgi_fast_path(live, monkeypatch):
+    """A bogus token: ``fast_answer`` is asked once (by the protocol), not again by ``ActFastPath``; the route
+    answers 401. A warm call is asked once and answered."""
+    import app.api.act as act
+
+    uid, tok = live.users[0]
+    _warm(live, uid, tok)
+    calls = []
+    real = act.fast_answer
+
+    def spy(*args):
+        calls.append(args[1])
+        return real(*args)
+
+    monkeypatch.setattr(act, "fast_answer", spy)
+    assert live.http.post(f"/users/{uid}/act", json={"observation": _obs()}, headers=auth("y" * 40)).status_code == 401
+    assert calls == [f"/users/{uid}/act"]
+    assert live.http.post(f"/users/{uid}/act", json={"observation": _obs()}, headers=auth(tok)).status_code == 200
+    assert len(calls) == 2
+
+
 def test_keep_alive_pipelining_and_connection_close_behave_as_uvicorn_does(live):
     uid, tok = live.users[0]
     _warm(live, uid, tok)
