@@ -302,21 +302,15 @@ class CurripoAPI(FastAPI):
 def server_config(app: Any, host: str, port: int, http: Any = None, **extra: Any) -> Any:
     """The uvicorn settings ``serve`` runs the app under (and the tests' live server and the bench's peers):
     httptools with /act answered inside the protocol (``ActProtocol``, unless ``http`` names another), uvloop, no
-    access log, no proxy-header rewriting (nothing here reads the client address, and it costs every request)."""
+    access log, no proxy-header rewriting (nothing here reads the client address, and it costs every request);
+    ``extra`` overrides any of them or adds others (the tests' timeouts, the bench's ``lifespan="off"``)."""
     import uvicorn
 
     from .api.act import act_protocol
 
+    settings = dict(loop="uvloop", log_level="warning", access_log=False, proxy_headers=False)
     return uvicorn.Config(
-        app,
-        host=host,
-        port=port,
-        http=act_protocol(app) if http is None else http,
-        loop="uvloop",
-        log_level="warning",
-        access_log=False,
-        proxy_headers=False,
-        **extra,
+        app, host=host, port=port, http=act_protocol(app) if http is None else http, **{**settings, **extra}
     )
 
 
