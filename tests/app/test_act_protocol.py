@@ -307,6 +307,14 @@ def mechanics():
 ACT = _request(1, "t", b'{"observation": [0]}')
 
 
+def _wait_held(server) -> None:
+    """Until the server's one connection holds a request (its headers read, its body not yet in)."""
+    deadline = time.monotonic() + 10
+    while not any(getattr(c, "_held", None) for c in list(server.server_state.connections)):
+        assert time.monotonic() < deadline, "the request was not held"
+        time.sleep(0.01)
+
+
 def test_a_request_pipelined_after_a_fast_answer_is_not_cut_off_by_the_keep_alive_timeout(mechanics):
     """A fast answer completes inside the parser; a slow request pipelined behind it (1.5 s, past the 1 s keep-alive
     timeout) must still be answered, as uvicorn answers it after any other response (the timer cut it off at 1 s
@@ -327,8 +335,8 @@ def test_a_held_request_at_shutdown_is_answered_as_uvicorn_answers_any_unfinishe
     with socket.create_connection(("127.0.0.1", mechanics.port)) as s:
         s.settimeout(10)
         s.sendall(ACT[:-5])
-        time.sleep(0.3)
-        assert mechanics.server_state.connections and not mechanics.server_state.tasks  # held: no task
+        _wait_held(mechanics)
+        assert not mechanics.server_state.tasks  # held: no task
         mechanics.should_exit = True
         status, headers, _ = _read_response(s, bytearray())
         assert status == 500 and headers["connection"] == "close"
@@ -338,7 +346,7 @@ def test_a_client_gone_while_its_request_is_held_leaves_no_connection_and_no_tas
     state = mechanics.server_state
     with socket.create_connection(("127.0.0.1", mechanics.port)) as s:
         s.sendall(ACT[:-5])
-        time.sleep(0.3)
+        _wait_held(mechanics)
         assert len(state.connections) == 1 and not state.tasks
     deadline = time.monotonic() + 5
     while state.connections:
