@@ -74,16 +74,21 @@ async def _load(port: int, request: bytes, concurrency: int, seconds: float) -> 
 CEILING_BODY = b'{"action":[0.1,0.2,0.3,0.4,0.5,0.6]}'
 
 
-async def ceiling_app(scope, receive, send) -> None:
-    """The peer: reads the request, answers a fixed 200 of /act's size; no routing, no checks, no inference."""
-    if scope["type"] != "http":
-        return
+async def drained(receive) -> bool:
+    """Read an ASGI request's whole body; False if the client went away first."""
     more = True
     while more:
         msg = await receive()
         if msg["type"] != "http.request":
-            return
+            return False
         more = msg.get("more_body", False)
+    return True
+
+
+async def ceiling_app(scope, receive, send) -> None:
+    """The peer: reads the request, answers a fixed 200 of /act's size; no routing, no checks, no inference."""
+    if scope["type"] != "http" or not await drained(receive):
+        return
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(CEILING_BODY)).encode())]
     await send({"type": "http.response.start", "status": 200, "headers": headers})
     await send({"type": "http.response.body", "body": CEILING_BODY})

@@ -224,15 +224,11 @@ def free_port() -> int:
 
 
 @contextmanager
-def live_server(app):
-    """The app under a real uvicorn server in a thread (lifespan included), as ``serve`` configures it (the /act
-    protocol included); yields its port."""
+def threaded_server(config) -> Iterator:
+    """A uvicorn server of this ``uvicorn.Config`` in a thread, yielded once it listens; stopped on exit."""
     import uvicorn
 
-    from app.main import server_config
-
-    port = free_port()
-    server = uvicorn.Server(server_config(app, "127.0.0.1", port))
+    server = uvicorn.Server(config)
     t = threading.Thread(target=server.run, daemon=True)
     t.start()
     deadline = time.monotonic() + 30
@@ -240,10 +236,21 @@ def live_server(app):
         assert time.monotonic() < deadline and t.is_alive(), "uvicorn did not start"
         time.sleep(0.02)
     try:
-        yield port
+        yield server
     finally:
         server.should_exit = True
         t.join(15)
+
+
+@contextmanager
+def live_server(app):
+    """The app under a real uvicorn server in a thread (lifespan included), as ``serve`` configures it (the /act
+    protocol included); yields its port."""
+    from app.main import server_config
+
+    port = free_port()
+    with threaded_server(server_config(app, "127.0.0.1", port)):
+        yield port
 
 
 @pytest.hookimpl(tryfirst=True)  # before pytest's own -m selection reads the marks

@@ -9,16 +9,25 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
-import threading
 import time
 from types import SimpleNamespace
 
 import httpx
 import numpy as np
 import pytest
-from conftest import ADMIN, auth, label, live_server, make_settings, make_user, train_and_traverse
+from conftest import (
+    ADMIN,
+    auth,
+    free_port,
+    label,
+    live_server,
+    make_settings,
+    make_user,
+    threaded_server,
+    train_and_traverse,
+)
 
-from app.bench_serve import CEILING_BODY, CeilingProtocol
+from app.bench_serve import CEILING_BODY, CeilingProtocol, drained
 from app.main import Metrics, create_app, server_config
 
 
@@ -258,14 +267,8 @@ def test_the_fast_tally_folds_into_the_series_as_each_observation_would():
 
 async def _small_app(scope, receive, send) -> None:
     """Behind the protocol in the mechanics tests: reads the body; ``/slow`` answers after 1.5 s."""
-    if scope["type"] != "http":
+    if scope["type"] != "http" or not await drained(receive):
         return
-    more = True
-    while more:
-        msg = await receive()
-        if msg["type"] != "http.request":
-            return
-        more = msg.get("more_body", False)
     if scope["path"] == "/slow":
         await asyncio.sleep(1.5)
     await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"4")]})
@@ -277,8 +280,6 @@ def mechanics():
     """``CeilingProtocol`` (``ActProtocol`` with a fixed answer for every request it holds) in front of
     ``_small_app``, as ``server_config`` sets it, with a 1 s keep-alive timeout and a 1 s graceful-shutdown timeout:
     the protocol's own rules, without a service. Yields the uvicorn server (and its port)."""
-    from conftest import free_port
-
     port = free_port()
     cfg = server_config(
         _small_app,
@@ -289,19 +290,9 @@ def mechanics():
         timeout_keep_alive=1,
         timeout_graceful_shutdown=1,
     )
-    import uvicorn
-
-    server = uvicorn.Server(cfg)
-    t = threading.Thread(target=server.run, daemon=True)
-    t.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert time.monotonic() < deadline and t.is_alive(), "uvicorn did not start"
-        time.sleep(0.02)
-    server.port = port
-    yield server
-    server.should_exit = True
-    t.join(15)
+    with threaded_server(cfg) as server:
+        server.port = port
+        yield server
 
 
 ACT = _request(1, "t", b'{"observation": [0]}')
