@@ -76,7 +76,9 @@ def user_public(session: Session, user: User, admin: bool = False) -> UserPublic
         label_count=label_count(session, user_id),
         reward_model=None
         if rm is None
-        else RewardModelPublic(version=rm.version, accuracy=rm.accuracy, label_count=rm.label_count),
+        else RewardModelPublic(
+            version=rm.version, accuracy=rm.accuracy, heldout_pairs=rm.heldout_pairs, label_count=rm.label_count
+        ),
         policy=None
         if asg is None
         else PolicyRef(

@@ -114,6 +114,8 @@ class Labels:
     held_out: np.ndarray
     """(N, H + T) bool: the held-out columns (fit_bank's caller split)."""
     counts: list[int]
+    heldout: list[int]
+    """per user, its decided held-out answers (the pairs its accuracy is measured on: not equal, not skipped)."""
     other_pool: int
     through: int | None
     asked: dict[int, set[tuple[int, int]]]
@@ -194,6 +196,7 @@ class Executors:
             if a in index and b in index:
                 asked[uid].add((index[a], index[b]))
         counts = [sum(1 for x in hold[u] + train[u] if np.isfinite(x[2])) for u in users]
+        heldout = [sum(1 for x in hold[u] if np.isfinite(x[2]) and x[2] != 0.5) for u in users]  # fit_bank's "decided"
         H = max(1, max(len(v) for v in hold.values()))  # fit_bank holds out as many pairs in every row
         T = max(1, max(len(v) for v in train.values()))
         idx0 = np.zeros((len(users), H + T), np.int64)  # padding: NaN labels train on and count for nothing
@@ -204,7 +207,7 @@ class Executors:
                 idx0[i, j], idx1[i, j], y[i, j] = i0, i1, lab
         mask = np.zeros((len(users), H + T), dtype=bool)
         mask[:, :H] = True
-        return Labels(Preferences(idx0, idx1, y, y.copy()), mask, counts, other_pool, through, asked, sset)
+        return Labels(Preferences(idx0, idx1, y, y.copy()), mask, counts, heldout, other_pool, through, asked, sset)
 
     @staticmethod
     def _plan(bank, members: int, sset: SegmentSet, row: int, seed: int, exclude: set[tuple[int, int]]) -> list | None:
@@ -301,6 +304,7 @@ class Executors:
                         user_id=u,
                         version=versions[i],
                         accuracy=accuracy[i],
+                        heldout_pairs=lab.heldout[i],
                         label_count=lab.counts[i],
                         bank_path=bank_key,
                         bank_index=i,

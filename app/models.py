@@ -185,6 +185,9 @@ class RewardModel(SQLModel, table=True):
     user_id: int = Field(foreign_key="user.id", index=True)
     version: int
     accuracy: float | None = None
+    heldout_pairs: int | None = None
+    """the decided held-out answers (not equal, not skipped) ``accuracy`` is measured on (None: trained before
+    migration 0012 recorded it)."""
     label_count: int = 0
     bank_path: str = Field(max_length=500)
     bank_index: int
@@ -370,6 +373,9 @@ class UserCreated(BaseModel):
 class RewardModelPublic(BaseModel):
     version: int
     accuracy: float | None
+    """held-out accuracy: on the person's answers to held-out pairs, which the model never trained on."""
+    heldout_pairs: int | None
+    """how many decided held-out answers ``accuracy`` rests on (None: a model trained before this was kept)."""
     label_count: int
 
 
@@ -738,6 +744,9 @@ class PageUser(BaseModel):
 class PageRewardModel(BaseModel):
     version: int
     accuracy: float | None
+    """None until it rests on ``heldout_needed`` decided held-out answers (or when there is none)."""
+    heldout_pairs: int | None
+    heldout_needed: int
 
 
 class PagePolicy(BaseModel):

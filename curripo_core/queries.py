@@ -22,6 +22,9 @@ HELDOUT_EVERY = 5
 BankConfig.held_out's 20 %, so a model trains on as many labels as with a random split."""
 HELDOUT_SIZE = 200
 """the held-out set's size: after 1,000 queries a person is asked no more held-out pairs."""
+HELDOUT_SHOWN = 10
+"""the label page shows a person's held-out accuracy once it rests on this many decided held-out answers (50
+queries): before, one wrong answer in two reads 0.50 (a binomial's standard error at 10 is 0.16 at most)."""
 PLAN_SIZE = 100
 """pairs in a trained model's prepared list (the next active queries until the next training)."""
 PLAN_CANDIDATES = 20

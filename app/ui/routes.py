@@ -23,6 +23,8 @@ from fastapi import APIRouter, Cookie, Depends, HTTPException, Query, Request, R
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from sqlmodel import Session, col, select
 
+from curripo_core.queries import HELDOUT_SHOWN
+
 from ..api.deps import BODY, AdminDep, SessionDep, SessionRoute, hash_token, refusals
 from ..crud import draw_query, label_count, latest_reward_models, store_answers, undo_last, user_public
 from ..models import (
@@ -136,7 +138,15 @@ def _status(session: Session, user: User) -> dict:
     return {
         "user": {"id": up.id, "name": up.name},
         "answered": up.label_count,
-        "reward_model": None if rm is None else {"version": rm.version, "accuracy": rm.accuracy},
+        "reward_model": None
+        if rm is None
+        else {
+            "version": rm.version,
+            # shown once it rests on enough answers (a model from before heldout_pairs was kept: as it is)
+            "accuracy": rm.accuracy if rm.heldout_pairs is None or rm.heldout_pairs >= HELDOUT_SHOWN else None,
+            "heldout_pairs": rm.heldout_pairs,
+            "heldout_needed": HELDOUT_SHOWN,
+        },
         "policy": None
         if pol is None
         else {"checkpoint_id": pol.checkpoint_id, "competence": pol.competence, "how": pol.how},

@@ -239,6 +239,10 @@ def test_my_robot_view_replays_the_served_robot_beside_the_run_its_model_rates_b
             assert "your robot" in page.inner_text("#legend-l") and "favourite" in page.inner_text("#legend-r")
             assert page.inner_text("#policy").startswith("your robot: served") and page.inner_text("#notice") == ""
             assert page.inner_text("#answered") == "answered: 8"
+            # 8 answers hold one or two held-out ones: too few to show an accuracy; the header says how many it needs
+            n = c.get(f"/users/{uid}", headers=auth(tok)).json()["reward_model"]["heldout_pairs"]
+            assert 1 <= n < 10
+            assert page.inner_text("#rm") == f"reward model: v1 (held-out accuracy: {n} of 10 answers so far)"
             SHOTS.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(SHOTS / "label-page-my-robot.png"))
             qid = page.get_attribute("body", "data-query-id")

@@ -77,3 +77,54 @@ def test_labels_left_on_an_earlier_pool_are_skipped_and_counted_not_a_crash(clie
     assert j["status"] == "succeeded", j
     assert j["result"]["labels_on_other_pools"] == 1
     assert client.get(f"/users/{uid}", headers=auth(tok)).json()["reward_model"]["version"] == 1
+
+
+def _decided_heldout_answers(client, uid: int) -> int:
+    """Counted from the database, apart from the service's code: the user's a/b answers to held-out queries."""
+    from sqlmodel import Session, col, select
+
+    from app.models import PairQuery, Preference, QueryPurpose
+
+    with Session(client.app.state.engine) as s:
+        rows = s.exec(
+            select(Preference.choice)
+            .join(PairQuery, col(PairQuery.id) == Preference.query_id)
+            .where(Preference.user_id == uid, PairQuery.purpose == QueryPurpose.heldout)
+        ).all()
+    return sum(1 for c in rows if c in ("a", "b"))
+
+
+def test_the_accuracy_a_person_is_shown_waits_for_enough_held_out_answers_and_says_how_many(client):
+    """The API reports every model's accuracy with the number of decided held-out answers it rests on (an
+    "equal" answer decides nothing); the label page shows it only once that number reaches HELDOUT_SHOWN."""
+    from curripo_core.queries import HELDOUT_EVERY, HELDOUT_SHOWN
+
+    few, many = make_user(client, "few"), make_user(client, "many")
+    label(client, *few, 2 * HELDOUT_EVERY + 2, 0.0)  # 2 held-out answers
+    label(client, *many, HELDOUT_SHOWN * HELDOUT_EVERY + 3, 1.0)  # HELDOUT_SHOWN of them
+    # an "equal" on a held-out query of "many": answered, counted as a label, not a decided held-out pair
+    while True:
+        q = client.get(f"/users/{many[0]}/queries/next", headers=auth(many[1])).json()
+        r = client.post(
+            f"/users/{many[0]}/preferences", json={"query_id": q["query_id"], "choice": "equal"}, headers=auth(many[1])
+        )
+        assert r.status_code == 201, r.text
+        if q["purpose"] == "heldout":
+            break
+    assert client.post("/reward-models/train", json={}, headers=auth(ADMIN)).status_code == 202
+    run_worker(client)
+
+    shown = {}
+    for uid, tok in (few, many):
+        rm = client.get(f"/users/{uid}", headers=auth(tok)).json()["reward_model"]
+        assert rm["heldout_pairs"] == _decided_heldout_answers(client, uid)
+        assert 0 <= rm["accuracy"] <= 1  # the API always reports it, with its count
+        code = client.get(f"/users/{uid}/label-link", headers=auth(ADMIN)).json()["url"].split("#code=")[1]
+        assert client.post("/label/session", json={"code": code}).status_code == 200
+        page = client.get("/label/api/next").json()["reward_model"]
+        assert page["heldout_pairs"] == rm["heldout_pairs"] and page["heldout_needed"] == HELDOUT_SHOWN
+        shown[uid] = page["accuracy"]
+        if rm["heldout_pairs"] >= HELDOUT_SHOWN:
+            assert page["accuracy"] == rm["accuracy"]
+    assert client.get(f"/users/{few[0]}", headers=auth(few[1])).json()["reward_model"]["heldout_pairs"] == 2
+    assert shown[few[0]] is None and shown[many[0]] is not None
