@@ -32,12 +32,19 @@ class Settings(BaseSettings):
     pool_profile: str = Field(
         default="paper", description="behaviour pool profile: paper (shipped with the package) | tiny (tests)"
     )
-    admin_token: str | None = Field(default=None, description="admin bearer token (generated on first start if unset)")
-    host: str = "127.0.0.1"
-    port: int = 8000
-    max_batch: int = Field(default=1024, description="largest preference or observation batch one request may carry")
-    policy_cache: int = Field(default=64, description="loaded policies kept in the serving LRU")
-    label_link_days: float = Field(default=7.0, gt=0, description="how long a labelling link can be opened")
+    admin_token: str | None = Field(
+        default=None,
+        min_length=8,
+        max_length=512,
+        description="admin bearer token (generated on first start if unset)",
+    )
+    host: str = Field(default="127.0.0.1", min_length=1, max_length=253, description="the address serve listens on")
+    port: int = Field(default=8000, ge=1, le=65535, description="the port serve listens on")
+    max_batch: int = Field(
+        default=1024, ge=1, le=1 << 20, description="largest preference or observation batch one request may carry"
+    )
+    policy_cache: int = Field(default=64, ge=1, le=4096, description="loaded policies kept in the serving LRU")
+    label_link_days: float = Field(default=7.0, gt=0, le=3650, description="how long a labelling link can be opened")
     label_instruction: str | None = Field(
         default=None,
         min_length=1,
@@ -45,8 +52,12 @@ class Settings(BaseSettings):
         pattern=r"^[^\x00-\x1f\x7f]*$",
         description="what the label page asks a person to judge (default: the task's own words)",
     )
-    label_session_days: float = Field(default=30.0, gt=0, description="how long a browser's labelling session lasts")
-    public_url: str | None = Field(default=None, description="base URL for labelling links (default: the request's)")
+    label_session_days: float = Field(
+        default=30.0, gt=0, le=3650, description="how long a browser's labelling session lasts"
+    )
+    public_url: str | None = Field(
+        default=None, min_length=1, max_length=500, description="base URL for labelling links (default: the request's)"
+    )
     max_body_bytes: int = Field(
         default=4 << 20,
         ge=1024,

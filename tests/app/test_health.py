@@ -201,6 +201,50 @@ def test_timing_settings_out_of_bounds_are_refused(settings, bad):
         Settings(**{**settings.model_dump(), **bad})
 
 
+@pytest.mark.parametrize(
+    "env",
+    [
+        {"CURRIPO_LABEL_LINK_DAYS": "1e7"},  # past datetime's range: every label link answered 500
+        {"CURRIPO_LABEL_LINK_DAYS": "inf"},
+        {"CURRIPO_LABEL_SESSION_DAYS": "inf"},
+        {"CURRIPO_POLICY_CACHE": "-1"},  # an LRU that evicts from an empty dict: every cold /act answered 500
+        {"CURRIPO_POLICY_CACHE": "0"},
+        {"CURRIPO_MAX_BATCH": "0"},  # every preference post and /act refused
+        {"CURRIPO_PORT": "99999"},  # accepted, then failing only at bind
+        {"CURRIPO_ADMIN_TOKEN": "short"},
+        {"CURRIPO_PUBLIC_URL": "h" * 501},
+    ],
+)
+def test_a_setting_out_of_its_bounds_is_refused_at_start_naming_it(settings, monkeypatch, env):
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    name = next(iter(env)).removeprefix("CURRIPO_").lower()
+    with pytest.raises(ValidationError, match=name):
+        Settings(data_dir=settings.data_dir, database_url=settings.db_url)
+
+
+def test_every_numeric_setting_declares_both_bounds():
+    """A number read from the environment reaches timedeltas, dict sizes and sockets: each one has a floor and
+    a ceiling (a new setting without them fails here)."""
+    import annotated_types as at
+
+    from app.settings import Settings
+
+    unbounded = []
+    for name, f in Settings.model_fields.items():
+        if f.annotation not in (int, float):
+            continue
+        low = any(isinstance(m, (at.Ge, at.Gt)) for m in f.metadata)
+        high = any(isinstance(m, (at.Le, at.Lt)) for m in f.metadata)
+        if not (low and high):
+            unbounded.append(name)
+    assert unbounded == []
+
+
 def test_compute_settings_refuse_an_unknown_kind_and_read_an_empty_ray_address_as_none(settings, monkeypatch):
     from pydantic import ValidationError
 
