@@ -13,6 +13,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import aliased
 from sqlmodel import Session, col, select
 
+from curripo_core.pool import Pool
 from curripo_core.queries import HELDOUT_EVERY, HELDOUT_SIZE, held_out_pairs
 
 from .models import (
@@ -92,6 +93,26 @@ def user_public(session: Session, user: User, admin: bool = False) -> UserPublic
     )
 
 
+def ready_pool(request: Request, session: Session, then: str) -> Pool:
+    """The service's behaviour pool, or 503: while its build runs, how far it has got, with Retry-After (``then``:
+    what to do once GET /health says pool.ready); once its build has failed, why, and that a restart builds it."""
+    pool = request.app.state.pool.get()
+    if pool is not None:
+        return pool
+    info = request.app.state.pool_info(session)
+    if info.failed:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            f"the behaviour pool was not built ({info.message}); restarting the service queues its build again",
+        )
+    raise HTTPException(
+        status.HTTP_503_SERVICE_UNAVAILABLE,
+        f"the behaviour pool is still being built ({100 * info.progress:.0f}%: {info.message}); "
+        f"{then} once GET /health says pool.ready",
+        headers={"Retry-After": "30"},
+    )
+
+
 def draw_query(request: Request, session: Session, user_id: int, strategy: str | None = None) -> PairQuery:
     """The user's next pair of pool segments, one it has not been asked yet (either way round), by
     ``strategy`` (default: the service's ``query_strategy``; docs/decisions.md, "queries that teach"):
@@ -100,15 +121,7 @@ def draw_query(request: Request, session: Session, user_id: int, strategy: str |
     the user has no reward model, then its latest model's prepared list (the pairs its ensemble disagrees on
     most); "uniform", or once those run out: a uniform random pair. 503 while the pool is being built."""
     pool_state = request.app.state.pool
-    pool = pool_state.get()
-    if pool is None:
-        info = request.app.state.pool_info(session)
-        raise HTTPException(
-            status.HTTP_503_SERVICE_UNAVAILABLE,
-            f"the behaviour pool is still being built ({100 * info.progress:.0f}%: {info.message}); "
-            "try again when GET /health says pool.ready",
-            headers={"Retry-After": "30"},
-        )
+    ready_pool(request, session, "try again")
     ids = pool_state.segment_ids(session)
     strategy = strategy or request.app.state.settings.query_strategy
     mine = select(PairQuery.seg_a, PairQuery.seg_b).where(PairQuery.user_id == user_id)

@@ -29,6 +29,8 @@ class PoolInfo:
     ready: bool
     progress: float
     message: str
+    failed: bool = False
+    """its latest build job ended without a pool (failed; a restart queues it again)."""
 
 
 class PoolState:
@@ -90,7 +92,7 @@ class PoolState:
         msg = job.message or job.status
         if job.status == "failed":
             msg = f"the pool build failed: {(job.error or '').splitlines()[0] if job.error else 'unknown'}"
-        return PoolInfo(False, float(job.progress), msg)
+        return PoolInfo(False, float(job.progress), msg, failed=job.status in ("failed", "cancelled"))
 
     def ensure_build_job(self, engine: Engine) -> None:
         """On first start with no cached pool: queue its build (once)."""

@@ -26,7 +26,7 @@ from sqlmodel import Session, col, select
 from curripo_core.queries import HELDOUT_SHOWN
 
 from ..api.deps import BODY, AdminDep, SessionDep, SessionRoute, hash_token, refusals
-from ..crud import draw_query, label_count, latest_reward_models, store_answers, undo_last, user_public
+from ..crud import draw_query, label_count, latest_reward_models, ready_pool, store_answers, undo_last, user_public
 from ..models import (
     AnswerBody,
     Assignment,
@@ -199,7 +199,7 @@ def page_next(request: Request, session: SessionDep, user: LabelUser) -> dict:
             if e.status_code != 409:
                 raise
     q, upcoming = waiting[0], (waiting[1] if len(waiting) > 1 else None)
-    pool = request.app.state.pool.get()
+    pool = ready_pool(request, session, "try again")  # pairs waiting need no draw, but the scene needs the pool
     task = pool.task
     model = request.app.state.scenes.model(task)
     pb = playback(float(model.opt.timestep) * task.env.frame_skip, pool.segments.length)

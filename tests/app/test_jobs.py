@@ -13,13 +13,19 @@ from pathlib import Path
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from conftest import ADMIN, TINY, auth, label, make_user, run_worker
+from conftest import ADMIN, TINY, auth, count, label, make_user, run_worker
 from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
 
 from app.db import make_engine, upgrade
 from app.jobs import Superseded, claim, enqueue, requeue_stale, run_one
-from app.models import Checkpoint, Competence, Job  # importing app.models registers every table for the drift check
+from app.models import (  # importing app.models registers every table for the drift check
+    Checkpoint,
+    Competence,
+    Job,
+    JobStatus,
+    PairQuery,
+)
 
 TABLES = {
     "user",
@@ -813,16 +819,45 @@ def test_jobs_are_the_admins_and_a_bad_list_limit_is_422(client):
     assert [j["id"] for j in client.get("/jobs", headers=auth(ADMIN)).json()] == [jid]
 
 
-def test_a_queued_job_cancels_at_once_and_a_cancelled_one_cannot_be_cancelled_again(unbuilt_client):
+def test_a_queued_job_cancels_at_once_and_a_cancelled_one_cannot_be_cancelled_again(client):
+    uid, tok = make_user(client)
+    label(client, uid, tok, 2, 1.0)
+    jid = client.post("/reward-models/train", json={}, headers=auth(ADMIN)).json()["job_id"]  # no worker runs here
+    c = client.post(f"/jobs/{jid}/cancel", headers=auth(ADMIN))
+    assert c.status_code == 200 and c.json()["status"] == "cancelled"
+    assert c.json()["finished_at"].endswith(("Z", "+00:00"))
+    assert client.post(f"/jobs/{jid}/cancel", headers=auth(ADMIN)).status_code == 409
+    assert client.post("/jobs/999999/cancel", headers=auth(ADMIN)).status_code == 404
+    assert client.get("/jobs/999999", headers=auth(ADMIN)).status_code == 404
+
+
+def test_the_pool_build_cannot_be_cancelled_and_a_failed_one_is_named_in_every_503_without_retry_after(unbuilt_client):
+    """Nothing queues the pool's build again while the service runs, so cancelling it is refused (it would leave
+    a service that answers "still being built" for good); a build that failed is said to have, with its reason,
+    by every route that needs the pool, and no Retry-After promises it will be there in 30 s."""
     client = unbuilt_client
     with Session(client.app.state.engine) as s:
         job = s.exec(select(Job).where(Job.kind == "pool_build")).one()
-    c = client.post(f"/jobs/{job.id}/cancel", headers=auth(ADMIN))
-    assert c.status_code == 200 and c.json()["status"] == "cancelled"
-    assert c.json()["finished_at"].endswith(("Z", "+00:00"))
-    assert client.post(f"/jobs/{job.id}/cancel", headers=auth(ADMIN)).status_code == 409
-    assert client.post("/jobs/999999/cancel", headers=auth(ADMIN)).status_code == 404
-    assert client.get("/jobs/999999", headers=auth(ADMIN)).status_code == 404
+    r = client.post(f"/jobs/{job.id}/cancel", headers=auth(ADMIN))
+    assert r.status_code == 409 and "behaviour pool" in r.json()["detail"]
+    assert client.get(f"/jobs/{job.id}", headers=auth(ADMIN)).json()["status"] == "queued"
+    uid, tok = make_user(client)
+    before = client.get(f"/users/{uid}/queries/next", headers=auth(tok))
+    assert before.status_code == 503 and before.headers["retry-after"] == "30"
+    with Session(client.app.state.engine) as s:  # as the worker leaves a build that raised
+        row = s.get(Job, job.id)
+        assert row is not None
+        row.status, row.error = JobStatus.failed, "OSError: no space left on device\ntraceback ..."
+        s.add(row)
+        s.commit()
+    for r in (
+        client.get(f"/users/{uid}/queries/next", headers=auth(tok)),
+        client.post("/reward-models/train", json={}, headers=auth(ADMIN)),
+    ):
+        assert r.status_code == 503 and "retry-after" not in r.headers, r.text
+        assert "not built" in r.json()["detail"] and "no space left on device" in r.json()["detail"]
+        assert "restart" in r.json()["detail"]
+    assert count(client, PairQuery) == 0
 
 
 def test_a_worker_that_keeps_dying_is_reaped_and_restarted_after_a_doubling_backoff(tmp_path):

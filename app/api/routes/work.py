@@ -12,7 +12,7 @@ from sqlmodel import Session, col, select
 
 from curripo_core.traversal import TraversalConfig
 
-from ...crud import latest_reward_models
+from ...crud import latest_reward_models, ready_pool
 from ...ground_truth import agreement
 from ...jobs import enqueue
 from ...models import (
@@ -71,12 +71,7 @@ def job_public(job: Job) -> JobPublic:
 )
 def train(body: TrainBody, request: Request, session: SessionDep, _: AdminDep) -> TrainStarted:
     """Fit the bank for these users (default: every user with labels) in the worker."""
-    if request.app.state.pool.get() is None:
-        raise HTTPException(
-            status.HTTP_503_SERVICE_UNAVAILABLE,
-            "the behaviour pool is still being built; train once GET /health says pool.ready",
-            headers={"Retry-After": "30"},
-        )
+    ready_pool(request, session, "train")
     labelled = set(session.exec(select(Preference.user_id).where(col(Preference.choice) != "skip").distinct()).all())
     if body.user_ids is None:
         users = sorted(labelled)
@@ -148,13 +143,7 @@ def continuable(request: Request, session: Session, tid: int) -> TraversalRun:
             status.HTTP_409_CONFLICT,
             f"traversal {tid} is {status_.value}: only a finished (succeeded) one can be continued",
         )
-    pool = request.app.state.pool.get()
-    if pool is None:
-        raise HTTPException(
-            status.HTTP_503_SERVICE_UNAVAILABLE,
-            "the behaviour pool is still being built; continue once GET /health says pool.ready",
-            headers={"Retry-After": "30"},
-        )
+    pool = ready_pool(request, session, "continue")
     dims = set(session.exec(select(Checkpoint.obs_dim).where(col(Checkpoint.traversal_id) == tid)).all())
     obs_dim = int(pool.segments.obs.shape[-1])
     if dims - {obs_dim}:
@@ -301,6 +290,10 @@ def cancel_job(job_id: DbId, session: SessionDep, _: AdminDep) -> JobPublic:
         raise not_found("job", job_id)
     if job.status in JOB_FINAL:
         raise HTTPException(status.HTTP_409_CONFLICT, f"job {job_id} already {job.status}")
+    if job.kind == JobKind.pool_build:  # nothing queues it again while the service runs: no pairs, no training
+        raise HTTPException(
+            status.HTTP_409_CONFLICT, f"job {job_id} builds the behaviour pool, which the service cannot work without"
+        )
     job.cancel_requested = True
     if job.status == JobStatus.queued:  # never started: cancelled at once; a running one stops at its next check
         job.status, job.finished_at, job.error = JobStatus.cancelled, utcnow(), "cancelled before it started"
