@@ -27,14 +27,17 @@ PROBE_CACHE = 32
 """probe files kept loaded per process (each a few hundred segments: about 1 MB)."""
 
 
-def stored_probes(engine: Engine | None, settings: Settings, traversal_id: int) -> set[int]:
+def stored_probes(
+    engine: Engine | None, settings: Settings, traversal_id: int, session: Session | None = None
+) -> set[int]:
     """The wake indices of traversal ``traversal_id`` whose probe segments are stored: in the artifact store
-    (wherever the worker that ran it was), or in this process's directory (a traversal from before the store)."""
+    (wherever the worker that ran it was), or in this process's directory (a traversal from before the store).
+    ``session``: a request's own, read with it (store.fetch)."""
     d = settings.traversal_dir(traversal_id)
     here = set(stored_indices(d))
     if engine is None:
         return here
-    found = (probe_index(k) for k in stored_keys(engine, key_of(settings, d / PROBE_DIR) + "/"))
+    found = (probe_index(k) for k in stored_keys(engine, key_of(settings, d / PROBE_DIR) + "/", session))
     return here | {i for i in found if i is not None}
 
 
@@ -61,8 +64,9 @@ class SegmentSource:
         self._probes: OrderedDict[tuple[int, int], Segments] = OrderedDict()
         self._lock = threading.Lock()
 
-    def probe(self, traversal_id: int, wake_index: int) -> Segments:
-        """A checkpoint's stored probe segments (cached; the files never change once written)."""
+    def probe(self, traversal_id: int, wake_index: int, session: Session | None = None) -> Segments:
+        """A checkpoint's stored probe segments (cached; the files never change once written); ``session``: a
+        request's own, read with it (store.fetch)."""
         key = (traversal_id, wake_index)
         with self._lock:
             if key in self._probes:
@@ -70,7 +74,7 @@ class SegmentSource:
                 return self._probes[key]
         d = self.settings.traversal_dir(traversal_id)
         if self.engine is not None:  # a copy here first, from the store, if a worker elsewhere wrote it
-            fetch(self.engine, self.settings, key_of(self.settings, probe_path(d, wake_index)))
+            fetch(self.engine, self.settings, key_of(self.settings, probe_path(d, wake_index)), session=session)
         seg, _alive = load_probe(d, wake_index)
         with self._lock:
             self._probes[key] = seg
@@ -103,7 +107,7 @@ class SegmentSource:
         parts, order = [], []
         for src, js in groups.items():
             rows = np.array([segs[j].pool_index if src is None else segs[j].probe_index for j in js], np.int64)
-            parts.append((pool.segments if src is None else self.probe(*src)).take(rows))
+            parts.append((pool.segments if src is None else self.probe(*src, session=session)).take(rows))
             order += js
         out = _concat(parts)
         return out.take(np.argsort(np.array(order), kind="stable")) if len(parts) > 1 else out

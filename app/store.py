@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from contextlib import nullcontext
 from pathlib import Path, PurePosixPath
 
 from sqlalchemy import Engine
@@ -104,21 +105,29 @@ def publish_tree(session: Session, settings: Settings, directory: str | os.PathL
     return [publish(session, settings, f) for f in files]
 
 
-def fetch(engine: Engine, settings: Settings, stored: str | os.PathLike, sha256: str | None = None) -> Path:
+def fetch(
+    engine: Engine,
+    settings: Settings,
+    stored: str | os.PathLike,
+    sha256: str | None = None,
+    session: Session | None = None,
+) -> Path:
     """A local path for a stored name: this process's copy when it is there (and holds ``sha256``, when given),
     else the store's bytes, checked against the sha256 the store holds (and ``sha256``), written there first.
-    Blocking (a worker thread). ArtifactMissing when neither has it; ValueError when the bytes are damaged."""
+    Blocking (a worker thread). ArtifactMissing when neither has it; ValueError when the bytes are damaged.
+    ``session``: a request's own, read with it: a route that holds a pooled connection must not wait for a
+    second one (enough such requests at once take the whole pool and wait on each other until its timeout)."""
     p = local(settings, stored)
     if p.is_file() and (sha256 is None or _file_sha(p) == sha256):
         return p
     if os.path.isabs(os.fspath(stored)):
         raise ArtifactMissing(f"{stored} is not on this machine (a row from before the artifact store)")
     key = PurePosixPath(os.fspath(stored)).as_posix()
-    with Session(engine) as s:
-        row = s.get(Artifact, key)
+    with nullcontext(session) if session is not None else Session(engine) as s:
+        row = s.exec(select(Artifact.data, Artifact.sha256).where(col(Artifact.key) == key)).first()
         if row is None:
             raise ArtifactMissing(f"{key} is neither in {_root(settings, key)} nor in the artifact store")
-        data, want = row.data, row.sha256
+        data, want = row
     got = _sha(data)
     if got != want or (sha256 is not None and got != sha256):
         raise ValueError(f"the artifact store's {key} is damaged: sha256 {got}, expected {sha256 or want}")
@@ -126,10 +135,10 @@ def fetch(engine: Engine, settings: Settings, stored: str | os.PathLike, sha256:
     return p
 
 
-def stored_keys(engine: Engine, prefix: str) -> dict[str, str]:
-    """key -> sha256 of every stored artifact under ``prefix`` (no bytes read)."""
+def stored_keys(engine: Engine, prefix: str, session: Session | None = None) -> dict[str, str]:
+    """key -> sha256 of every stored artifact under ``prefix`` (no bytes read); ``session`` as for fetch."""
     like = prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
-    with Session(engine) as s:
+    with nullcontext(session) if session is not None else Session(engine) as s:
         rows = s.exec(select(Artifact.key, Artifact.sha256).where(col(Artifact.key).like(like, escape="\\"))).all()
     return dict(rows)
 

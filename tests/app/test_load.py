@@ -10,7 +10,7 @@ import threading
 import time
 
 import pytest
-from conftest import ADMIN, auth, make_settings, make_user, pg_database
+from conftest import ADMIN, auth, label, make_settings, make_user, pg_database, train_and_traverse
 from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.testclient import TestClient
@@ -63,6 +63,62 @@ def test_no_connection_is_checked_out_when_the_answer_starts(settings):
         ]
     assert [r.status_code for r in calls] == [200, 200, 200, 401, 401, 404, 201]
     assert seen[-len(calls) :] == [0] * len(calls), seen
+
+
+def test_a_file_read_from_the_artifact_store_is_read_on_the_requests_own_connection(client):
+    """A replica without a local copy reads a checkpoint or a probe file from the store. It must do so on the
+    connection its request already holds: with a second one, enough such requests at once hold every pooled
+    connection and each waits for another until the pool's timeout (the whole service stalls, then 503s)."""
+    from sqlalchemy import event
+    from sqlmodel import Session, col, select
+
+    from app.models import Checkpoint, Segment
+    from app.store import local
+
+    uid, tok = make_user(client)
+    label(client, uid, tok, 12, 1.0)
+    tid = train_and_traverse(client)
+    engine, st = client.app.state.engine, client.app.state.settings
+    with Session(engine) as s:
+        ck_id = client.get(f"/users/{uid}/policy", headers=auth(tok)).json()["checkpoint_id"]
+        ck = s.get(Checkpoint, ck_id)
+        assert ck is not None
+        seg = s.exec(select(Segment).where(col(Segment.checkpoint_id) == ck_id)).first()
+        assert seg is not None
+        d = st.traversal_dir(tid)
+    held = {"now": 0, "peak": 0}
+
+    def out(*_):
+        held["now"] += 1
+        held["peak"] = max(held["peak"], held["now"])
+
+    def back(*_):
+        held["now"] -= 1
+
+    event.listen(engine, "checkout", out)
+    event.listen(engine, "checkin", back)
+    try:
+        calls = {
+            "weights": lambda: client.get(f"/checkpoints/{ck_id}/weights", headers=auth(tok)),
+            "onnx": lambda: client.get(f"/checkpoints/{ck_id}/onnx", headers=auth(tok)),
+            "probe segment": lambda: client.get(f"/segments/{seg.id}", headers=auth(tok)),
+        }
+        for name, call in calls.items():
+            local(st, ck.path).unlink(missing_ok=True)  # this replica has no copy: the store has
+            for f in (d / "probes").glob("*.npz"):
+                f.unlink()
+            held["peak"] = held["now"] = 0
+            r = call()
+            assert r.status_code == 200, (name, r.text)
+            assert held["peak"] == 1, (name, held)
+            assert local(st, ck.path).is_file() or name == "probe segment"  # fetched from the store
+        held["peak"] = held["now"] = 0
+        r = client.post("/traversals", json={"continue": tid}, headers=auth(ADMIN))  # reads the store's probe keys
+        assert r.status_code == 202, r.text
+        assert held["peak"] == 1, held
+    finally:
+        event.remove(engine, "checkout", out)
+        event.remove(engine, "checkin", back)
 
 
 @pytest.mark.slow

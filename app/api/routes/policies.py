@@ -49,7 +49,9 @@ def get_weights(checkpoint_id: DbId, request: Request, session: SessionDep, call
     """A checkpoint's weights: the admin any, a user only the one it is served."""
     ck = _readable_checkpoint(session, caller, checkpoint_id)
     return FileResponse(
-        _checkpoint_file(request, ck), media_type="application/octet-stream", filename=f"checkpoint-{ck.id}.safetensors"
+        _checkpoint_file(request, session, ck),
+        media_type="application/octet-stream",
+        filename=f"checkpoint-{ck.id}.safetensors",
     )
 
 
@@ -74,20 +76,23 @@ def get_onnx(checkpoint_id: DbId, request: Request, session: SessionDep, caller:
     from curripo_core.policy import load_checkpoint
 
     ck = _readable_checkpoint(session, caller, checkpoint_id)
-    pol, _ = load_checkpoint(_checkpoint_file(request, ck))
+    ck_id, path = ck.id, _checkpoint_file(request, session, ck)
+    session.close()  # its connection back to the pool before the build
+    pol, _ = load_checkpoint(path)
     return Response(
-        policy_onnx(pol, name=f"curripo-checkpoint-{ck.id}"),
+        policy_onnx(pol, name=f"curripo-checkpoint-{ck_id}"),
         media_type="application/octet-stream",
-        headers={"Content-Disposition": f'attachment; filename="checkpoint-{ck.id}.onnx"', "ETag": f'"{ck.id}"'},
+        headers={"Content-Disposition": f'attachment; filename="checkpoint-{ck_id}.onnx"', "ETag": f'"{ck_id}"'},
     )
 
 
-def _checkpoint_file(request: Request, ck: Checkpoint) -> Path:
+def _checkpoint_file(request: Request, session: Session, ck: Checkpoint) -> Path:
     """The checkpoint's file here (from the artifact store when this replica has no copy, checked against its
-    sha256); 410 when neither has it (a row from before the store whose file was removed)."""
+    sha256, read with the request's own session); 410 when neither has it (a row from before the store whose
+    file was removed)."""
     st = request.app.state
     try:
-        return fetch(st.engine, st.settings, ck.path, ck.sha256)
+        return fetch(st.engine, st.settings, ck.path, ck.sha256, session=session)
     except FileNotFoundError:
         raise HTTPException(status.HTTP_410_GONE, f"checkpoint {ck.id}'s stored file is gone") from None
 

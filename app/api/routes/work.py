@@ -153,7 +153,7 @@ def continuable(request: Request, session: Session, tid: int) -> TraversalRun:
             f"{pool.task.name} pool {obs_dim}",
         )
     wake = session.exec(select(Checkpoint.wake_index).where(col(Checkpoint.traversal_id) == tid)).all()
-    missing = sorted(set(wake) - stored_probes(request.app.state.engine, request.app.state.settings, tid))
+    missing = sorted(set(wake) - stored_probes(request.app.state.engine, request.app.state.settings, tid, session))
     if missing:
         raise HTTPException(
             status.HTTP_409_CONFLICT,
