@@ -33,7 +33,7 @@ from sqlalchemy import ColumnElement, DateTime, bindparam, text, update
 from sqlalchemy.engine import CursorResult, Engine, Result
 from sqlmodel import Session, col, select
 
-from .models import Job, JobKind, JobStatus, pk, utcnow
+from .models import Job, JobKind, JobStatus, TraversalRun, pk, utcnow
 
 log = logging.getLogger("curripo.jobs")
 MAX_ATTEMPTS = 3
@@ -125,13 +125,16 @@ def _requeue(engine: Engine, which: list[ColumnElement[bool]], why: str) -> list
     with Session(engine) as s:
         found = s.exec(select(Job).where(col(Job.status) == JobStatus.running, *which)).all()
         for job in found:
+            final: JobStatus | None = None  # the end it gives the job (None: queued again)
             if job.cancel_requested:
+                final = JobStatus.cancelled
                 values = {
                     "status": JobStatus.cancelled,
                     "finished_at": utcnow(),
                     "error": "cancelled (its worker had died)",
                 }
             elif job.attempts >= MAX_ATTEMPTS:
+                final = JobStatus.failed
                 values = {
                     "status": JobStatus.failed,
                     "finished_at": utcnow(),
@@ -156,8 +159,22 @@ def _requeue(engine: Engine, which: list[ColumnElement[bool]], why: str) -> list
             )  # SQLite's naive datetimes
             if _rowcount(r) == 1:
                 out.append(pk(job))
+                if final is not None:
+                    end_traversal_row(s, pk(job), final)
         s.commit()
     return out
+
+
+def end_traversal_row(s: Session, job_id: int, status: JobStatus) -> None:
+    """A traversal job that ended without its results (failed, cancelled): its traversal row says so too (the
+    executor writes running and succeeded; without this a failed one's row stayed "running"). In ``s``'s
+    transaction; no row (another kind of job) changes nothing."""
+    s.execute(
+        update(TraversalRun)
+        .where(col(TraversalRun.job_id) == job_id, col(TraversalRun.status) != JobStatus.succeeded)
+        .values(status=status)
+        .execution_options(synchronize_session=False)
+    )
 
 
 class Reporter:
@@ -273,6 +290,8 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
         values.update(progress=1.0, result=result)
     with Session(engine) as s:
         r = s.execute(update(Job).where(*rep._mine()).values(**values))
+        if _rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
+            end_traversal_row(s, job_id, JobStatus(status))
         s.commit()
     if _rowcount(r) != 1:
         log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)

@@ -13,18 +13,19 @@ from pathlib import Path
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from conftest import ADMIN, TINY, auth, count, label, make_user, run_worker
+from conftest import ADMIN, TINY, auth, count, label, make_user, run_worker, train_and_traverse
 from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
 
 from app.db import make_engine, upgrade
-from app.jobs import Superseded, claim, enqueue, requeue_stale, run_one
+from app.jobs import Superseded, claim, end_traversal_row, enqueue, requeue_stale, run_one
 from app.models import (  # importing app.models registers every table for the drift check
     Checkpoint,
     Competence,
     Job,
     JobStatus,
     PairQuery,
+    TraversalRun,
 )
 
 TABLES = {
@@ -829,6 +830,57 @@ def test_a_queued_job_cancels_at_once_and_a_cancelled_one_cannot_be_cancelled_ag
     assert client.post(f"/jobs/{jid}/cancel", headers=auth(ADMIN)).status_code == 409
     assert client.post("/jobs/999999/cancel", headers=auth(ADMIN)).status_code == 404
     assert client.get("/jobs/999999", headers=auth(ADMIN)).status_code == 404
+
+
+def test_a_traversal_that_ends_without_results_says_so_in_its_own_row_too(client):
+    """Cancelled while queued, failed in its executor, and given up after its workers died: each traversal's row
+    ends as its job does (it stayed "running" or "queued"), and a succeeded one is never overwritten."""
+    from app.jobs import MAX_ATTEMPTS
+
+    uid, tok = make_user(client)
+    label(client, uid, tok, 12, 1.0)
+    assert client.post("/reward-models/train", json={}, headers=auth(ADMIN)).status_code == 202
+    run_worker(client)
+    eng = client.app.state.engine
+
+    def start() -> tuple[int, int]:
+        r = client.post("/traversals", json={"params": TINY}, headers=auth(ADMIN))
+        assert r.status_code == 202, r.text
+        return r.json()["traversal_id"], r.json()["job_id"]
+
+    def row(tid: int) -> str:
+        with Session(eng) as s:
+            t = s.get(TraversalRun, tid)
+            assert t is not None
+            return t.status
+
+    cancelled, cjob = start()
+    assert client.post(f"/jobs/{cjob}/cancel", headers=auth(ADMIN)).json()["status"] == "cancelled"
+    assert row(cancelled) == "cancelled"
+
+    failed, fjob = start()
+    assert claim(eng, "w-1") == fjob
+
+    def broken(job, rep):
+        raise RuntimeError("a stage's PPO diverged")
+
+    assert run_one(eng, fjob, {"traversal": broken}) == "failed"
+    assert row(failed) == "failed"
+
+    dead, djob = start()
+    for attempt in range(MAX_ATTEMPTS):
+        assert claim(eng, f"w-{attempt}") == djob
+        requeue_stale(eng, stale_s=-1.0)  # its worker stopped heartbeating
+    assert client.get(f"/jobs/{djob}", headers=auth(ADMIN)).json()["status"] == "failed"
+    assert row(dead) == "failed"
+
+    done = train_and_traverse(client)
+    assert row(done) == "succeeded"
+    with Session(eng) as s:
+        job_id = s.get(TraversalRun, done).job_id
+        end_traversal_row(s, job_id, JobStatus.failed)
+        s.commit()
+    assert row(done) == "succeeded"
 
 
 def test_the_pool_build_cannot_be_cancelled_and_a_failed_one_is_named_in_every_503_without_retry_after(unbuilt_client):

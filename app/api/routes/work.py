@@ -14,7 +14,7 @@ from curripo_core.traversal import TraversalConfig
 
 from ...crud import latest_reward_models, ready_pool
 from ...ground_truth import agreement
-from ...jobs import enqueue
+from ...jobs import end_traversal_row, enqueue
 from ...models import (
     JOB_FINAL,
     Checkpoint,
@@ -297,6 +297,7 @@ def cancel_job(job_id: DbId, session: SessionDep, _: AdminDep) -> JobPublic:
     job.cancel_requested = True
     if job.status == JobStatus.queued:  # never started: cancelled at once; a running one stops at its next check
         job.status, job.finished_at, job.error = JobStatus.cancelled, utcnow(), "cancelled before it started"
+        end_traversal_row(session, job_id, JobStatus.cancelled)
     session.add(job)
     session.commit()
     return job_public(job)
