@@ -66,31 +66,48 @@ def latest_reward_models(session: Session, user_ids: list[int] | None = None) ->
 
 def user_public(session: Session, user: User, admin: bool = False) -> UserPublic:
     """The user's public shape; the scripted profile (its ground truth) only for the admin."""
-    user_id = pk(user)
-    rm = session.exec(
-        select(RewardModel).where(col(RewardModel.user_id) == user_id).order_by(col(RewardModel.version).desc())
-    ).first()
-    asg = session.get(Assignment, user_id)
-    return UserPublic(
-        id=user_id,
-        name=user.name,
-        label_count=label_count(session, user_id),
-        reward_model=None
-        if rm is None
-        else RewardModelPublic(
-            version=rm.version, accuracy=rm.accuracy, heldout_pairs=rm.heldout_pairs, label_count=rm.label_count
-        ),
-        policy=None
-        if asg is None
-        else PolicyRef(
-            checkpoint_id=asg.checkpoint_id,
-            competence=asg.competence,
-            traversal_id=asg.traversal_id,
-            how=AssignedBy(asg.how),
-        ),
-        scripted=user.scripted is not None,
-        profile=ScriptedProfile(**user.scripted) if admin and user.scripted is not None else None,
+    return users_public(session, [user], admin)[0]
+
+
+def users_public(session: Session, users: list[User], admin: bool = False) -> list[UserPublic]:
+    """Their public shapes (user_public's), in three queries whatever their number: their label counts, latest
+    reward models and assignments, each read for all of them at once."""
+    ids = [pk(u) for u in users]
+    counts: dict[int, int] = dict(
+        session.exec(
+            select(Preference.user_id, func.count())
+            .where(col(Preference.user_id).in_(ids), col(Preference.choice) != "skip")
+            .group_by(col(Preference.user_id))
+        ).all()
     )
+    models = latest_reward_models(session, ids)
+    assigned = {a.user_id: a for a in session.exec(select(Assignment).where(col(Assignment.user_id).in_(ids))).all()}
+    out = []
+    for user, user_id in zip(users, ids):
+        rm, asg = models.get(user_id), assigned.get(user_id)
+        out.append(
+            UserPublic(
+                id=user_id,
+                name=user.name,
+                label_count=counts.get(user_id, 0),
+                reward_model=None
+                if rm is None
+                else RewardModelPublic(
+                    version=rm.version, accuracy=rm.accuracy, heldout_pairs=rm.heldout_pairs, label_count=rm.label_count
+                ),
+                policy=None
+                if asg is None
+                else PolicyRef(
+                    checkpoint_id=asg.checkpoint_id,
+                    competence=asg.competence,
+                    traversal_id=asg.traversal_id,
+                    how=AssignedBy(asg.how),
+                ),
+                scripted=user.scripted is not None,
+                profile=ScriptedProfile(**user.scripted) if admin and user.scripted is not None else None,
+            )
+        )
+    return out
 
 
 def ready_pool(request: Request, session: Session, then: str) -> Pool:

@@ -136,3 +136,47 @@ def test_a_scripted_user_shows_as_scripted_and_its_profile_only_to_the_admin(cli
     assert listed[person]["scripted"] is False and listed[person]["profile"] is None
     with Session(client.app.state.engine) as s:  # a person's profile is SQL NULL, not a JSON null
         assert s.exec(select(User.id).where(col(User.scripted).is_(None))).all() == [person]
+
+
+def test_the_users_list_is_paged_read_in_a_fixed_number_of_queries_and_says_what_each_user_page_says(client):
+    """GET /users answers each user as GET /users/{id} does (labels, latest model, policy), in pages (limit,
+    offset; out-of-range ones refused), and its query count does not grow with the users it lists (it made
+    three per user)."""
+    from conftest import label, train_and_traverse
+    from sqlalchemy import event
+
+    first = [make_user(client, f"u{i}") for i in range(3)]
+    for uid, tok in first[:2]:
+        label(client, uid, tok, 6, 1.0)
+    train_and_traverse(client)  # two with a model and a policy, one with neither
+    statements: list[str] = []
+
+    def seen(conn, cursor, statement, *rest):
+        statements.append(statement)
+
+    engine = client.app.state.engine
+
+    def queries_of_list() -> tuple[int, list[dict]]:
+        statements.clear()
+        event.listen(engine, "before_cursor_execute", seen)
+        try:
+            r = client.get("/users", headers=auth(ADMIN))
+        finally:
+            event.remove(engine, "before_cursor_execute", seen)
+        assert r.status_code == 200, r.text
+        return len(statements), r.json()
+
+    few, listed = queries_of_list()
+    for u in listed:
+        assert u == client.get(f"/users/{u['id']}", headers=auth(ADMIN)).json()
+    assert [u["reward_model"] is not None for u in listed] == [True, True, False]
+    assert [u["policy"] is not None for u in listed] == [True, True, False]
+    for i in range(9):
+        make_user(client, f"v{i}")
+    many, listed = queries_of_list()
+    assert len(listed) == 12 and many == few, (few, many)
+    ids = [u["id"] for u in listed]
+    page = client.get("/users", params={"limit": 2, "offset": 1}, headers=auth(ADMIN)).json()
+    assert [u["id"] for u in page] == ids[1:3]
+    for bad in ({"limit": 0}, {"limit": 1001}, {"offset": -1}, {"offset": 2**31}):
+        assert client.get("/users", params=bad, headers=auth(ADMIN)).status_code == 422, bad

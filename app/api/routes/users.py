@@ -11,7 +11,7 @@ from sqlmodel import col, select
 from curripo_core.queries import QueryStrategy
 from curripo_core.tasks import get_task
 
-from ...crud import draw_query, export_jsonl, label_count, store_answers, undo_last, user_public
+from ...crud import draw_query, export_jsonl, label_count, store_answers, undo_last, user_public, users_public
 from ...models import (
     DbId,
     DbOffset,
@@ -71,9 +71,16 @@ def create_user(body: UserCreate, request: Request, session: SessionDep, _: Admi
 
 
 @router.get("/users", response_model=list[UserPublic], responses=refusals(401, 403))
-def list_users(session: SessionDep, _: AdminDep) -> list[UserPublic]:
-    """Every user (admin), with label counts, reward models and policies."""
-    return [user_public(session, u, admin=True) for u in session.exec(select(User).order_by(col(User.id))).all()]
+def list_users(
+    session: SessionDep,
+    _: AdminDep,
+    limit: int = Query(1000, ge=1, le=1000),
+    offset: DbOffset = 0,
+) -> list[UserPublic]:
+    """The users (admin), by id, with label counts, reward models and policies: a page (limit, offset), read in
+    4 queries whatever its size."""
+    page = session.exec(select(User).order_by(col(User.id)).offset(offset).limit(limit)).all()
+    return users_public(session, list(page), admin=True)
 
 
 @router.get("/users/{user_id}", response_model=UserPublic, responses=refusals(401, 404))
