@@ -533,7 +533,15 @@ class TraversalParamsBase(Strict):
 
     @model_validator(mode="after")
     def _core_rules(self) -> TraversalParamsBase:
-        self.config()  # its ValueError becomes a validation error: 422
+        cfg = self.config()  # its ValueError becomes a validation error: 422
+        # a traversal stops once past its budget, by up to a round of stages (and a rollout of each): its
+        # env_steps, an integer column, must hold the most it can run
+        most = cfg.budget_steps + (cfg.parallel + 1) * cfg.stage_steps
+        if most > DB_INT_MAX:
+            raise ValueError(
+                f"budget_steps + (parallel + 1) x stage_steps is {most:,}: a traversal's env steps must stay within "
+                f"{DB_INT_MAX:,}"
+            )
         return self
 
     def config(self) -> TraversalConfig:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from conftest import ADMIN, auth, count, make_user
 
-from app.models import DB_INT_MAX, Job, Preference, User
+from app.models import DB_INT_MAX, Job, Preference, TraversalParams, TraversalRun, User
 
 HUGE = (DB_INT_MAX + 1, 2**63, 2**64, 10**30)
 """Beyond PostgreSQL's integer (2**31 - 1), beyond SQLite's (2**63 - 1), and beyond any."""
@@ -173,3 +173,15 @@ def test_a_405_names_every_method_its_path_serves(client):
     ):
         r = client.request(method, path, headers=auth(ADMIN))
         assert r.status_code == 405 and r.headers["allow"] == allow, (method, path, r.headers.get("allow"))
+
+
+def test_a_traversal_that_could_run_more_env_steps_than_its_column_holds_is_refused_and_writes_nothing(client):
+    """Each field in range, together past it: a traversal stops once past its budget, by up to a round of
+    stages, and its env_steps is an integer column (PostgreSQL's UPDATE overflowed after the stages ran)."""
+    before = count(client, TraversalRun), count(client, Job)
+    big = {"budget_steps": DB_INT_MAX, "stage_steps": 2**30, "parallel": 2}
+    r = client.post("/traversals", json={"params": big}, headers=auth(ADMIN))
+    assert r.status_code == 422 and "env steps must stay within" in r.text, r.text
+    edge = {"budget_steps": DB_INT_MAX - 3 * 1000, "stage_steps": 1000, "parallel": 2}  # exactly the most it holds
+    assert TraversalParams.model_validate(edge).config().budget_steps == DB_INT_MAX - 3000
+    assert (count(client, TraversalRun), count(client, Job)) == before
