@@ -85,6 +85,54 @@ def test_health_answers_from_the_background_snapshot_without_a_query_per_request
     assert "jobs" not in client.get("/health").json()  # the deeper check only behind the parameter
 
 
+def test_deep_health_requests_that_come_together_share_one_check_and_each_later_one_checks_again(settings):
+    """/health?deep=true needs no token and tries the database's write lock: 20 at once (over a real server)
+    run one check at a time (each used to take a worker thread and a connection of its own), all answered;
+    a deep request after them checks anew."""
+    import httpx
+
+    app = create_app(settings)
+    with live_server(app) as port:
+        mon = app.state.health
+        real = mon.check
+        state = {"now": 0, "most": 0, "calls": 0}
+        lock = threading.Lock()
+
+        def check(deep: bool = False) -> dict:
+            if not deep:
+                return real(deep)
+            with lock:
+                state["now"] += 1
+                state["calls"] += 1
+                state["most"] = max(state["most"], state["now"])
+            try:
+                time.sleep(0.2)  # a deep check that takes a while, so the requests overlap it
+                return real(deep)
+            finally:
+                with lock:
+                    state["now"] -= 1
+
+        mon.check = check
+        barrier = threading.Barrier(20)
+        codes: list[int] = []
+
+        def one() -> None:
+            barrier.wait()
+            r = httpx.get(f"http://127.0.0.1:{port}/health", params={"deep": "true"}, timeout=30)
+            codes.append(r.status_code if r.json().get("deep") is True else -1)
+
+        threads = [threading.Thread(target=one) for _ in range(20)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert codes == [200] * 20
+        assert state["most"] == 1 and state["calls"] < 20, state
+        before = state["calls"]
+        assert httpx.get(f"http://127.0.0.1:{port}/health", params={"deep": "true"}).json()["deep"] is True
+        assert state["calls"] == before + 1  # none in flight: a check of its own
+
+
 def test_health_is_degraded_while_jobs_wait_and_no_worker_heartbeats(client):
     eng = client.app.state.engine
     h = client.get("/health", params={"deep": "true"}).json()

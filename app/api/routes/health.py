@@ -8,6 +8,7 @@ unless ``metrics_public`` is set."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import os
@@ -42,6 +43,7 @@ class HealthMonitor:
         self.app = app
         self._body: bytes | None = None
         self._at = float("-inf")
+        self._deep_check: asyncio.Future[bytes] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -122,6 +124,14 @@ class HealthMonitor:
             self._body, self._at = body, at
         return body
 
+    async def deep(self) -> bytes:
+        """A deep check's answer: the check in flight if there is one, else a new one. On the event loop, so the
+        check is shared without a lock: however many (unauthenticated) deep requests come at once, one check runs
+        at a time (one connection trying the write lock), and the waiting ones hold no worker thread."""
+        if self._deep_check is None or self._deep_check.done():
+            self._deep_check = asyncio.ensure_future(run_in_threadpool(self.refresh, True))
+        return await asyncio.shield(self._deep_check)  # one client gone does not cancel the others' check
+
     def cached(self) -> bytes | None:
         """The snapshot, or None if it is older than MAX_AGE_S (never taken, or the refresher lags)."""
         return self._body if time.monotonic() - self._at <= MAX_AGE_S else None
@@ -185,13 +195,15 @@ router = APIRouter(tags=["health"], route_class=SessionRoute)
 @router.get("/health", response_model=dict)
 async def health(request: Request, deep: bool = False) -> Response:
     """Liveness and readiness from the background snapshot (at most 1 s old; no query per request);
-    ``deep=true``: everything checked now, plus the database's latency, jobs by status, the oldest
-    queued job's age and whether the artifact directory is writable. Always 200 while the API answers:
-    ``status`` says ok or degraded, and ``problems`` why."""
+    ``deep=true``: everything checked now (deep requests that come together share one check), plus the
+    database's latency, jobs by status, the oldest queued job's age and whether the artifact directory is
+    writable. Always 200 while the API answers: ``status`` says ok or degraded, and ``problems`` why."""
     mon = request.app.state.health
-    body = None if deep else mon.cached()
+    if deep:
+        return Response(await mon.deep(), media_type="application/json")
+    body = mon.cached()
     if body is None:
-        body = await run_in_threadpool(mon.refresh, deep)
+        body = await run_in_threadpool(mon.refresh)
     return Response(body, media_type="application/json")
 
 
