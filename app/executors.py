@@ -314,17 +314,18 @@ class Executors:
                         labels_through=lab.through,
                     )
                 )
-            rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
+            result = {
+                "bank_path": bank_key,
+                "users": users,
+                "members": K,
+                "accuracy": accuracy,
+                "steps": fit.steps,
+                "labels_on_other_pools": lab.other_pool,
+                "onboarded": onboarded,
+            }
+            rep.finish(s, result)  # still this run's job, and its end in the results' own commit
             s.commit()
-        return {
-            "bank_path": bank_key,
-            "users": users,
-            "members": K,
-            "accuracy": accuracy,
-            "steps": fit.steps,
-            "labels_on_other_pools": lab.other_pool,
-            "onboarded": onboarded,
-        }
+        return result
 
     def _assemble(self, rows: list[tuple[str, int]]):
         """assemble_bank over stored bank names (store keys, or the absolute paths of rows from before it)."""
@@ -404,6 +405,7 @@ class Executors:
             trav = _traversal_row(s, tid)
             trav.status = JobStatus.running
             s.add(trav)
+            rep.fence(s)  # a cancel or a re-queue meanwhile: this run writes nothing
             s.commit()
             if not trav.bank_members:
                 raise RuntimeError(f"traversal {tid} has no reward models to train against")
@@ -485,15 +487,16 @@ class Executors:
             trav.stop_detail = (res.state.stop_detail or "")[:500] or None
             trav.stage_count, trav.env_steps, trav.finished_at = own_stages(res.state), res.state.steps_used, utcnow()
             s.add(trav)
-            rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
+            result = {
+                "traversal_id": tid,
+                "stop_reason": res.state.stop_reason,
+                "stop_detail": res.state.stop_detail,
+                "stages": len(res.wake) - 1,
+                "env_steps": res.state.steps_used,
+            }
+            rep.finish(s, result)  # still this run's job, and its end in the results' own commit
             s.commit()
-        return {
-            "traversal_id": tid,
-            "stop_reason": res.state.stop_reason,
-            "stop_detail": res.state.stop_detail,
-            "stages": len(res.wake) - 1,
-            "env_steps": res.state.steps_used,
-        }
+        return result
 
     @staticmethod
     def _ground_truth(

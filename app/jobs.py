@@ -186,6 +186,8 @@ class Reporter:
         self._lock = threading.Lock()
         self.cancelled = False
         self.superseded = False
+        self.finished: dict | None = None
+        """the result ``finish`` wrote with the executor's own results (run_one then writes no end of its own)."""
 
     def _mine(self) -> list[ColumnElement[bool]]:
         cond = [col(Job.id) == self.job_id, col(Job.status) == JobStatus.running]
@@ -202,6 +204,20 @@ class Reporter:
         if _rowcount(r) != 1:
             session.rollback()
             raise self._lost()
+
+    def finish(self, session: Session, result: dict) -> None:
+        """Inside ``session``'s open transaction, with the results it commits: the job succeeded, with ``result``
+        (as ``fence``, Superseded if it is no longer this run's). One commit writes both, so no kill between the
+        results and the job's end can leave a finished job running, to run again over its own results."""
+        r = session.execute(
+            update(Job)
+            .where(*self._mine())
+            .values(status=JobStatus.succeeded, finished_at=utcnow(), progress=1.0, result=result, error=None)
+        )
+        if _rowcount(r) != 1:
+            session.rollback()
+            raise self._lost()
+        self.finished = result
 
     def __call__(self, frac: float, message: str = "", force: bool = False) -> None:
         now = time.monotonic()
@@ -285,17 +301,18 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
         t.join(timeout=5)
     if status == "superseded":
         return status
-    values = {"status": status, "finished_at": utcnow(), "error": error}
-    if status == "succeeded":
-        values.update(progress=1.0, result=result)
-    with Session(engine) as s:
-        r = s.execute(update(Job).where(*rep._mine()).values(**values))
-        if _rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
-            end_traversal_row(s, job_id, JobStatus(status))
-        s.commit()
-    if _rowcount(r) != 1:
-        log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
-        return "superseded"
+    if status != "succeeded" or rep.finished is None:  # else written with the results, in their commit
+        values = {"status": status, "finished_at": utcnow(), "error": error}
+        if status == "succeeded":
+            values.update(progress=1.0, result=result)
+        with Session(engine) as s:
+            r = s.execute(update(Job).where(*rep._mine()).values(**values))
+            if _rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
+                end_traversal_row(s, job_id, JobStatus(status))
+            s.commit()
+        if _rowcount(r) != 1:
+            log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
+            return "superseded"
     if status != "failed":  # a failure was logged where it happened (even if this write fails)
         took = time.monotonic() - t0
         log.info("job %s (%s) %s in %.1f s%s", job_id, job.kind, status, took, _summary(job.kind, result))

@@ -832,6 +832,42 @@ def test_a_queued_job_cancels_at_once_and_a_cancelled_one_cannot_be_cancelled_ag
     assert client.get("/jobs/999999", headers=auth(ADMIN)).status_code == 404
 
 
+def test_a_jobs_results_and_its_end_commit_together_so_a_worker_killed_after_them_leaves_nothing_to_run(client):
+    """The training's and the traversal's executors write the job's end in their results' own commit: killed
+    right after it (before run_one's end write, where this gap was), the job is already succeeded, so the dead
+    worker's clean-up re-queues nothing (a re-run had added a second model version, re-published the bank file
+    under the same key, and re-written a traversal's assignments over a newer one's)."""
+    from app.executors import Executors
+    from app.jobs import Reporter, requeue_dead
+    from app.pool_state import PoolState
+
+    eng, st = client.app.state.engine, client.app.state.settings
+    uid, tok = make_user(client)
+    label(client, uid, tok, 12, 1.0)
+    table = Executors(st, eng, PoolState(st, eng)).table()
+
+    def run_then_die(job_id: int) -> dict:
+        assert claim(eng, "doomed-1") == job_id
+        with Session(eng) as s:
+            job = s.get(Job, job_id)
+            assert job is not None
+            s.expunge(job)
+        returned = table[job.kind](job, Reporter(eng, job_id, attempt=job.attempts))  # no run_one: it dies here
+        assert requeue_dead(eng, ["doomed-1"]) == []
+        with Session(eng) as s:
+            row = s.get(Job, job_id)
+            assert row is not None and row.status == "succeeded" and row.progress == 1.0 and row.finished_at
+            assert row.result == returned
+        return returned
+
+    train = client.post("/reward-models/train", json={}, headers=auth(ADMIN)).json()["job_id"]
+    assert run_then_die(train)["users"] == [uid]
+    assert client.get(f"/users/{uid}", headers=auth(tok)).json()["reward_model"]["version"] == 1
+    trav = client.post("/traversals", json={"params": TINY}, headers=auth(ADMIN)).json()
+    assert run_then_die(trav["job_id"])["traversal_id"] == trav["traversal_id"]
+    assert client.get(f"/users/{uid}/policy", headers=auth(tok)).json()["traversal_id"] == trav["traversal_id"]
+
+
 def test_a_traversal_that_ends_without_results_says_so_in_its_own_row_too(client):
     """Cancelled while queued, failed in its executor, and given up after its workers died: each traversal's row
     ends as its job does (it stayed "running" or "queued"), and a succeeded one is never overwritten."""
