@@ -3,12 +3,9 @@ public shape, drawing a query, storing answers, a user's served checkpoint."""
 
 from __future__ import annotations
 
-from typing import Any, cast
-
 import numpy as np
 from fastapi import HTTPException, Request, status
 from sqlalchemy import delete, func
-from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import aliased
 from sqlmodel import Session, col, select
@@ -16,6 +13,7 @@ from sqlmodel import Session, col, select
 from curripo_core.pool import Pool
 from curripo_core.queries import HELDOUT_EVERY, HELDOUT_SIZE, held_out_pairs
 
+from .jobs import rowcount
 from .models import (
     AssignedBy,
     Assignment,
@@ -254,7 +252,7 @@ def undo_last(session: Session, user_id: int) -> tuple[PairQuery, Preference, bo
         session.expunge(pref)
         removed = session.execute(delete(Preference).where(col(Preference.id) == pref.id))
         session.commit()
-        if cast(CursorResult[Any], removed).rowcount == 1:
+        if rowcount(removed) == 1:
             return q, pref, trained_on
         # a concurrent undo removed this one first: read the latest again
     raise HTTPException(status.HTTP_409_CONFLICT, "this user's answers keep being undone concurrently; retry")

@@ -49,7 +49,7 @@ class Superseded(Exception):
     """Raised inside an executor whose job was taken from it (re-queued as stale, maybe re-claimed)."""
 
 
-def _rowcount(result: Result[Any]) -> int:
+def rowcount(result: Result[Any]) -> int:
     """Rows an UPDATE matched (``Session.execute`` is typed as returning a ``Result``; for an UPDATE
     it is a ``CursorResult``, which has ``rowcount``)."""
     return cast(CursorResult[Any], result).rowcount
@@ -157,7 +157,7 @@ def _requeue(engine: Engine, which: list[ColumnElement[bool]], why: str) -> list
                 .values(**values)
                 .execution_options(synchronize_session=False)
             )  # SQLite's naive datetimes
-            if _rowcount(r) == 1:
+            if rowcount(r) == 1:
                 out.append(pk(job))
                 if final is not None:
                     end_traversal_row(s, pk(job), final)
@@ -201,7 +201,7 @@ class Reporter:
         """Inside ``session``'s open transaction, before it commits results: confirm the job is still
         this run's, holding the job row's write lock until that commit; else roll back, Superseded."""
         r = session.execute(update(Job).where(*self._mine()).values(heartbeat_at=utcnow()))
-        if _rowcount(r) != 1:
+        if rowcount(r) != 1:
             session.rollback()
             raise self._lost()
 
@@ -214,7 +214,7 @@ class Reporter:
             .where(*self._mine())
             .values(status=JobStatus.succeeded, finished_at=utcnow(), progress=1.0, result=result, error=None)
         )
-        if _rowcount(r) != 1:
+        if rowcount(r) != 1:
             session.rollback()
             raise self._lost()
         self.finished = result
@@ -233,7 +233,7 @@ class Reporter:
                     .values(progress=float(min(max(frac, 0.0), 1.0)), message=message[:500], heartbeat_at=utcnow())
                 )
                 s.commit()
-                if _rowcount(r) != 1:
+                if rowcount(r) != 1:
                     raise self._lost()
                 self.cancelled = bool(s.exec(select(Job.cancel_requested).where(Job.id == self.job_id)).one())
         self.check_cancel()
@@ -248,7 +248,7 @@ class Reporter:
         with Session(self.engine) as s:
             r = s.execute(update(Job).where(*self._mine()).values(heartbeat_at=utcnow()))
             s.commit()
-            if _rowcount(r) != 1:
+            if rowcount(r) != 1:
                 self.superseded = True
                 return
             self.cancelled = self.cancelled or bool(
@@ -307,10 +307,10 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
             values.update(progress=1.0, result=result)
         with Session(engine) as s:
             r = s.execute(update(Job).where(*rep._mine()).values(**values))
-            if _rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
+            if rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
                 end_traversal_row(s, job_id, JobStatus(status))
             s.commit()
-        if _rowcount(r) != 1:
+        if rowcount(r) != 1:
             log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
             return "superseded"
     if status != "failed":  # a failure was logged where it happened (even if this write fails)

@@ -832,6 +832,26 @@ def test_a_queued_job_cancels_at_once_and_a_cancelled_one_cannot_be_cancelled_ag
     assert client.get("/jobs/999999", headers=auth(ADMIN)).status_code == 404
 
 
+def test_a_running_job_asked_to_cancel_keeps_its_worker_and_stops_at_its_next_check(client):
+    """A claimed job is not cancelled under its worker (the cancel wrote the whole row as it had read it, so a
+    claim between the read and the commit was overwritten): it stays running, held by that worker, with the
+    request recorded; the worker's next check stops it."""
+    from app.jobs import Cancelled, Reporter
+
+    uid, tok = make_user(client)
+    label(client, uid, tok, 2, 1.0)
+    jid = client.post("/reward-models/train", json={}, headers=auth(ADMIN)).json()["job_id"]
+    eng = client.app.state.engine
+    assert claim(eng, "w-9") == jid
+    r = client.post(f"/jobs/{jid}/cancel", headers=auth(ADMIN))
+    assert r.status_code == 200 and r.json()["status"] == "running", r.text
+    with Session(eng) as s:
+        row = s.get(Job, jid)
+        assert row is not None and row.worker_id == "w-9" and row.cancel_requested and row.finished_at is None
+    with pytest.raises(Cancelled):
+        Reporter(eng, jid, attempt=1)(0.5, "a stage done", force=True)  # the worker's next report
+
+
 def test_a_jobs_results_and_its_end_commit_together_so_a_worker_killed_after_them_leaves_nothing_to_run(client):
     """The training's and the traversal's executors write the job's end in their results' own commit: killed
     right after it (before run_one's end write, where this gap was), the job is already succeeded, so the dead

@@ -8,13 +8,14 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, status
 from pydantic import ValidationError
+from sqlalchemy import update
 from sqlmodel import Session, col, select
 
 from curripo_core.traversal import TraversalConfig
 
 from ...crud import latest_reward_models, ready_pool
 from ...ground_truth import agreement
-from ...jobs import end_traversal_row, enqueue
+from ...jobs import end_traversal_row, enqueue, rowcount
 from ...models import (
     JOB_FINAL,
     Checkpoint,
@@ -294,10 +295,25 @@ def cancel_job(job_id: DbId, session: SessionDep, _: AdminDep) -> JobPublic:
         raise HTTPException(
             status.HTTP_409_CONFLICT, f"job {job_id} builds the behaviour pool, which the service cannot work without"
         )
-    job.cancel_requested = True
-    if job.status == JobStatus.queued:  # never started: cancelled at once; a running one stops at its next check
-        job.status, job.finished_at, job.error = JobStatus.cancelled, utcnow(), "cancelled before it started"
+    # each write conditional on the status it was read with: a worker's claim between the read and the commit
+    # is not overwritten (a queued one cancelled at once; a running one stops at its next check)
+    r = session.execute(
+        update(Job)
+        .where(col(Job.id) == job_id, col(Job.status) == JobStatus.queued)
+        .values(
+            status=JobStatus.cancelled, cancel_requested=True, finished_at=utcnow(), error="cancelled before it started"
+        )
+        .execution_options(synchronize_session=False)
+    )
+    if rowcount(r) == 1:
         end_traversal_row(session, job_id, JobStatus.cancelled)
-    session.add(job)
+    else:
+        session.execute(
+            update(Job)
+            .where(col(Job.id) == job_id, col(Job.status).not_in(JOB_FINAL))
+            .values(cancel_requested=True)
+            .execution_options(synchronize_session=False)
+        )
     session.commit()
+    session.refresh(job)
     return job_public(job)
