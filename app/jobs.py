@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import os
+import secrets
 import socket
 import threading
 import time
@@ -337,9 +338,18 @@ def _summary(kind: str, result: dict | None) -> str:
     return ""
 
 
-def worker_id(pid: int | None = None) -> str:
-    """How a worker process names itself in ``job.worker_id``: host and pid (default: this process)."""
-    return f"{socket.gethostname()}:{os.getpid() if pid is None else pid}"
+WORKER_NONCE_ENV = "CURRIPO_WORKER_NONCE"
+"""a word naming one worker process, set by ``serve`` for each one it starts (so it can name one it reaps)."""
+_NONCE = os.environ.get(WORKER_NONCE_ENV) or secrets.token_hex(4)
+
+
+def worker_id(pid: int | None = None, nonce: str | None = None) -> str:
+    """How a worker process names itself in ``job.worker_id``: host, pid and a random word of the process's
+    (``CURRIPO_WORKER_NONCE`` from ``serve``, else its own), so containers of one host name and their small pids,
+    or a pid used again, never name two workers alike (a dead one's clean-up re-queued a live one's job).
+    Default: this process; ``pid`` and ``nonce``: a process ``serve`` started."""
+    me = pid is None
+    return f"{socket.gethostname()[:80]}:{os.getpid() if me else pid}:{_NONCE if me else nonce}"
 
 
 def work_loop(

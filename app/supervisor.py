@@ -11,6 +11,8 @@ until they are stopped."""
 from __future__ import annotations
 
 import logging
+import os
+import secrets
 import subprocess
 import sys
 import threading
@@ -19,7 +21,7 @@ from collections import deque
 
 from sqlalchemy.engine import Engine
 
-from .jobs import requeue_dead, requeue_stale, worker_id
+from .jobs import WORKER_NONCE_ENV, requeue_dead, requeue_stale, worker_id
 from .settings import Settings
 
 log = logging.getLogger("curripo.serve")
@@ -47,6 +49,7 @@ class WorkerSupervisor:
         self.events: deque[tuple[float, int, str, int, int | None]] = deque(maxlen=200)
         """(monotonic time, slot, "started" | "exited", pid, exit code): the recent history"""
         self._procs: list[subprocess.Popen | None] = [None] * self.count
+        self._nonces = [""] * self.count
         self._started = [0.0] * self.count
         self._due = [0.0] * self.count  # when a dead slot may start again (monotonic)
         self._delay = [settings.worker_restart_s] * self.count
@@ -88,7 +91,8 @@ class WorkerSupervisor:
             self._thread.join(timeout_s)
 
     def _spawn(self, i: int) -> None:
-        p = self._procs[i] = subprocess.Popen(self.cmds[i])
+        self._nonces[i] = secrets.token_hex(4)  # the name it gives itself, known here to name it once it dies
+        p = self._procs[i] = subprocess.Popen(self.cmds[i], env={**os.environ, WORKER_NONCE_ENV: self._nonces[i]})
         self._started[i] = time.monotonic()
         self.events.append((self._started[i], i, "started", p.pid, None))
         log.info("worker %d (lane %s) started (pid %d)", i, self.lanes[i], p.pid)
@@ -108,7 +112,7 @@ class WorkerSupervisor:
                 if p is not None and p.poll() is not None:  # poll() reaps it
                     self.deaths += 1
                     self.events.append((now, i, "exited", p.pid, p.returncode))
-                    dead.append(worker_id(p.pid))
+                    dead.append(worker_id(p.pid, self._nonces[i]))
                     lived = now - self._started[i]
                     if lived >= STABLE_S:
                         self._delay[i] = self.settings.worker_restart_s

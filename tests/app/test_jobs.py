@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -660,7 +661,6 @@ def test_serve_restarts_its_sigkilled_worker_and_the_job_finishes_without_a_hand
     """`curripo serve` (a real process, SQLite, the tiny pool): SIGKILL its worker while it trains. serve
     reaps it (no zombie), gives its job back to the queue, says degraded while no worker lives, restarts
     the worker after its backoff, and the job finishes there: succeeded, in its second attempt."""
-    import socket
 
     import httpx
     import sqlalchemy as sa
@@ -996,4 +996,54 @@ def test_a_worker_that_keeps_dying_is_reaped_and_restarted_after_a_doubling_back
     assert sup.restarts == len([e for e in events if e[2] == "started"]) - 1 and sup.alive() == 0
     for *_, pid, _ in events:
         assert not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split(") ")[1][0] != "Z"
+    eng.dispose()
+
+
+def test_serve_names_a_dead_worker_as_it_named_itself_and_gives_back_its_job_at_once(tmp_path):
+    """A worker's id is host, pid and a word serve hands it: serve's clean-up of a dead one re-queues exactly
+    the jobs that process claimed, at once (not after stale_s); a live process of the same host and pid but
+    another word (a container beside it) keeps its own."""
+    from app.jobs import worker_id
+    from app.settings import Settings
+    from app.supervisor import WorkerSupervisor
+
+    db_url = f"sqlite:///{tmp_path / 'ids.db'}"
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        mine, other = enqueue(s, "noop").id, enqueue(s, "noop").id
+    # the worker claims the first job under the id it gives itself, then dies holding it once told to
+    go = tmp_path / "go"
+    child = (
+        "import os, sys, time; from app.db import make_engine; from app.jobs import claim, worker_id; "
+        f"assert claim(make_engine({db_url!r}), worker_id()) == {mine}\n"
+        f"while not os.path.exists({str(go)!r}): time.sleep(0.02)\n"
+        "sys.exit(9)"
+    )
+    st = Settings(data_dir=tmp_path, database_url=db_url, worker_restart_s=30, worker_restart_max_s=30, stale_s=3600)
+    sup = WorkerSupervisor(1, eng, st, poll_s=0.02, cmd=[sys.executable, "-c", child])
+    sup.start()
+    deadline = time.monotonic() + 60
+
+    def status(job_id: int) -> Job:
+        with Session(eng) as s:
+            job = s.get(Job, job_id)
+            assert job is not None
+            return job
+
+    try:
+        while status(mine).status != "running":
+            assert time.monotonic() < deadline and sup.alive() == 1, list(sup.events)
+            time.sleep(0.05)
+        namesake = worker_id(sup.pids()[0], "not-its-word")  # the same host and pid, another process
+        assert claim(eng, namesake) == other
+        go.touch()
+        while (job := status(mine)).status != "queued":
+            assert time.monotonic() < deadline, (job, list(sup.events))
+            time.sleep(0.05)
+    finally:
+        sup.stop()
+    assert job.worker_id is None and "died" in (job.message or "")
+    kept = status(other)
+    assert kept.status == "running" and kept.worker_id == namesake
     eng.dispose()
