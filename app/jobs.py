@@ -32,6 +32,7 @@ from typing import Any, cast
 
 from sqlalchemy import ColumnElement, DateTime, bindparam, text, update
 from sqlalchemy.engine import CursorResult, Engine, Result
+from sqlalchemy.exc import DBAPIError
 from sqlmodel import Session, col, select
 
 from .models import Job, JobKind, JobStatus, TraversalRun, pk, utcnow
@@ -227,16 +228,19 @@ class Reporter:
                 self.check_cancel()
                 return
             self._last = now
-            with Session(self.engine) as s:
-                r = s.execute(
-                    update(Job)
-                    .where(*self._mine())
-                    .values(progress=float(min(max(frac, 0.0), 1.0)), message=message[:500], heartbeat_at=utcnow())
-                )
-                s.commit()
-                if rowcount(r) != 1:
-                    raise self._lost()
-                self.cancelled = bool(s.exec(select(Job.cancel_requested).where(Job.id == self.job_id)).one())
+            try:
+                with Session(self.engine) as s:
+                    r = s.execute(
+                        update(Job)
+                        .where(*self._mine())
+                        .values(progress=float(min(max(frac, 0.0), 1.0)), message=message[:500], heartbeat_at=utcnow())
+                    )
+                    s.commit()
+                    if rowcount(r) != 1:
+                        raise self._lost()
+                    self.cancelled = bool(s.exec(select(Job.cancel_requested).where(Job.id == self.job_id)).one())
+            except DBAPIError as e:  # progress is a report: the job goes on, and the next report tries again
+                log.warning("job %s: its progress could not be written (%s)", self.job_id, _first(e))
         self.check_cancel()
 
     def check_cancel(self) -> None:
@@ -306,11 +310,20 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
         values = {"status": status, "finished_at": utcnow(), "error": error}
         if status == "succeeded":
             values.update(progress=1.0, result=result)
-        with Session(engine) as s:
-            r = s.execute(update(Job).where(*rep._mine()).values(**values))
-            if rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
-                end_traversal_row(s, job_id, JobStatus(status))
-            s.commit()
+        for attempt in range(END_WRITE_TRIES):  # conditional on this run's ownership: safe to write again
+            try:
+                with Session(engine) as s:
+                    r = s.execute(update(Job).where(*rep._mine()).values(**values))
+                    if rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
+                        end_traversal_row(s, job_id, JobStatus(status))
+                    s.commit()
+                break
+            except DBAPIError as e:
+                if attempt == END_WRITE_TRIES - 1:  # the sweep re-queues it once its heartbeat is stale
+                    log.error("job %s: its end (%s) could not be written: %s", job_id, status, _first(e))
+                    return "unwritten"
+                log.warning("job %s: writing its end failed (%s); trying again", job_id, _first(e))
+                time.sleep(DB_RETRY_S[0] * 2**attempt)
         if rowcount(r) != 1:
             log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
             return "superseded"
@@ -343,6 +356,16 @@ WORKER_NONCE_ENV = "CURRIPO_WORKER_NONCE"
 _NONCE = os.environ.get(WORKER_NONCE_ENV) or secrets.token_hex(4)
 
 
+DB_RETRY_S = (0.5, 30.0)
+"""a worker's wait after the database did not answer, doubling per failure up to the second."""
+END_WRITE_TRIES = 6
+"""tries of a job's end write (waits 0.5, 1, 2, 4, 8 s between): about 15 s of a database away."""
+
+
+def _first(e: BaseException) -> str:
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
 def worker_id(pid: int | None = None, nonce: str | None = None) -> str:
     """How a worker process names itself in ``job.worker_id``: host, pid and a random word of the process's
     (``CURRIPO_WORKER_NONCE`` from ``serve``, else its own), so containers of one host name and their small pids,
@@ -370,11 +393,19 @@ def work_loop(
     stop = stop or threading.Event()
     last_sweep = 0.0
     sweep_s = min(5.0, stale_s / 4)
+    wait = DB_RETRY_S[0]
     while not stop.is_set():
-        if time.monotonic() - last_sweep > sweep_s:
-            requeue_stale(engine, stale_s)
-            last_sweep = time.monotonic()
-        jid = claim(engine, wid, LANES[lane])
+        try:
+            if time.monotonic() - last_sweep > sweep_s:
+                requeue_stale(engine, stale_s)
+                last_sweep = time.monotonic()
+            jid = claim(engine, wid, LANES[lane])
+        except DBAPIError as e:  # the database away (a restart, the network): wait for it, the worker lives on
+            log.warning("worker %s: the database did not answer (%s); trying again in %.1f s", wid, _first(e), wait)
+            stop.wait(wait)
+            wait = min(2 * wait, DB_RETRY_S[1])
+            continue
+        wait = DB_RETRY_S[0]
         if jid is None:
             if once:
                 return

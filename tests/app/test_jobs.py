@@ -19,7 +19,7 @@ from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
 
 from app.db import make_engine, upgrade
-from app.jobs import Superseded, claim, end_traversal_row, enqueue, requeue_stale, run_one
+from app.jobs import Superseded, claim, end_traversal_row, enqueue, requeue_stale, run_one, work_loop
 from app.models import (  # importing app.models registers every table for the drift check
     Checkpoint,
     Competence,
@@ -27,6 +27,7 @@ from app.models import (  # importing app.models registers every table for the d
     JobStatus,
     PairQuery,
     TraversalRun,
+    pk,
 )
 
 TABLES = {
@@ -1046,4 +1047,50 @@ def test_serve_names_a_dead_worker_as_it_named_itself_and_gives_back_its_job_at_
     assert job.worker_id is None and "died" in (job.message or "")
     kept = status(other)
     assert kept.status == "running" and kept.worker_id == namesake
+    eng.dispose()
+
+
+def test_a_worker_waits_out_a_database_that_is_away_and_runs_the_job_once_it_is_back(tmp_path):
+    """The worker's loop meets a database it cannot open (a restart, the network): it logs, waits with a
+    doubling backoff and lives on (it died of the first OperationalError, and a standalone worker never came
+    back); once the database answers, it claims and runs the queued job."""
+    from app.jobs import DB_RETRY_S
+
+    where = tmp_path / "not-yet"
+    db_url = f"sqlite:///{where / 'w.db'}"
+    eng = make_engine(db_url)
+    where.rmdir()  # (make_engine made it) its directory gone: every connection fails, "unable to open"
+    stop = threading.Event()
+    ran: list[int] = []
+
+    def noop(job, rep):
+        ran.append(pk(job))
+        return {"ok": True}
+
+    t = threading.Thread(target=work_loop, args=(eng, {"noop": noop}, stop, 0.05), daemon=True)
+    t.start()
+    try:
+        time.sleep(3 * DB_RETRY_S[0])  # a few failed tries
+        assert t.is_alive(), "the worker died of the database being away"
+        where.mkdir()
+        upgrade(db_url)
+        with Session(eng) as s:
+            jid = enqueue(s, "noop").id
+        deadline = time.monotonic() + 60
+        while not ran:
+            assert time.monotonic() < deadline and t.is_alive(), "the job was never run"
+            time.sleep(0.05)
+        assert ran == [jid]
+        while True:
+            with Session(eng) as s:
+                job = s.get(Job, jid)
+                assert job is not None
+                if job.status == "succeeded":
+                    break
+            assert time.monotonic() < deadline, job
+            time.sleep(0.05)
+    finally:
+        stop.set()
+        t.join(30)
+    assert not t.is_alive()
     eng.dispose()
