@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 from contextlib import nullcontext
 from pathlib import Path, PurePosixPath
@@ -26,8 +27,11 @@ from curripo_core.atomic import atomic_write_bytes
 from .models import ARTIFACT_KEY_MAX, Artifact, utcnow
 from .settings import Settings
 
+log = logging.getLogger("curripo.store")
+
 POOLS = "pools/"
 """The key prefix of a built pool (a file in data_dir/pools, beside the artifacts)."""
+
 STATE = "state.json"
 """The one file whose bytes change under its key: a traversal's progress, rewritten after every stage."""
 
@@ -153,25 +157,47 @@ def _wake_size(path: Path) -> int:
 def restore_tree(engine: Engine, settings: Settings, directory: str | os.PathLike) -> int:
     """Bring this process's copy of ``directory`` (a traversal's) up to the store: every stored file missing here,
     and the stored ``state.json`` when it holds more of the wake than the local one (another worker went further;
-    a local copy ahead of the store, from a worker killed before it published, is kept). Returns files written."""
-    prefix = key_of(settings, Path(directory)).rstrip("/") + "/"
+    a local copy ahead of the store, from a worker killed before it published, is kept). A local file of other
+    bytes than the store's under the same key (a checkpoint, a probe) is a run that did not count: another worker
+    ran that stage again and recorded its own. Then the store wins for every file, ``state.json`` included, and
+    the local files it does not hold are removed (they build on that run; published later, they would replace
+    what the rows name). Returns files written or removed."""
+    d = Path(directory)
+    prefix = key_of(settings, d).rstrip("/") + "/"
+    stored = stored_keys(engine, prefix)
+    here = (
+        {key_of(settings, f): f for f in d.rglob("*") if f.is_file() and not f.name.startswith(".")}
+        if d.is_dir()
+        else {}
+    )
+    diverged = any(
+        not key.endswith("/" + STATE) and key in here and _file_sha(here[key]) != sha for key, sha in stored.items()
+    )
     n = 0
-    for key, sha in stored_keys(engine, prefix).items():
+    for key, sha in stored.items():
         p = local(settings, key)
         if p.is_file():
-            if not key.endswith("/" + STATE) or _file_sha(p) == sha:
+            if _file_sha(p) == sha:
                 continue
-            with Session(engine) as s:
-                row = s.get(Artifact, key)
-                data = b"" if row is None else row.data
-            theirs = p.with_name(f".{p.name}.store")
-            atomic_write_bytes(theirs, data)
-            if _wake_size(theirs) > _wake_size(p):
-                os.replace(theirs, p)
-                n += 1
-            else:
-                theirs.unlink()
-            continue
+            if key.endswith("/" + STATE) and not diverged:
+                with Session(engine) as s:
+                    row = s.get(Artifact, key)
+                    data = b"" if row is None else row.data
+                theirs = p.with_name(f".{p.name}.store")
+                atomic_write_bytes(theirs, data)
+                if _wake_size(theirs) > _wake_size(p):
+                    os.replace(theirs, p)
+                    n += 1
+                else:
+                    theirs.unlink()
+                continue
+            p.unlink()  # the store's bytes are what the rows name
         fetch(engine, settings, key, sha)
         n += 1
+    if diverged:
+        for key, f in here.items():
+            if key not in stored:
+                log.warning("%s: removed, it followed a run of a stage that another worker recorded", key)
+                f.unlink()
+                n += 1
     return n

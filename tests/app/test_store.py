@@ -141,3 +141,27 @@ def test_restoring_a_traversal_brings_missing_files_and_a_longer_state_but_keeps
         s.commit()
     assert restore_tree(engine, r, dst) == 1 and len(json.loads((dst / "state.json").read_text())["state"]["wake"]) == 5
     assert sorted(p.name for p in dst.iterdir()) == ["ckpt_0000.safetensors", "probes", "state.json"]  # no leftovers
+
+
+def test_a_local_run_of_a_stage_another_worker_recorded_gives_way_to_the_store_whole(two):
+    """Worker M ran stage 1 and died before publishing it; N ran it again and recorded its own; the job comes back
+    to M. M's checkpoint 1 has other bytes than the store's (the rows name N's), so the store wins for every file,
+    state.json included though M's says more, and M's stage 2, built on its own stage 1, is removed: published
+    later it would have replaced what the rows name."""
+    engine, n_settings, m_settings = two
+    n_dir, m_dir = n_settings.traversal_dir(4), m_settings.traversal_dir(4)
+    for d, ck1 in ((n_dir, b"N's stage 1"), (m_dir, b"M's stage 1")):
+        d.mkdir(parents=True)
+        (d / "ckpt_0000.safetensors").write_bytes(b"pi_0")
+        (d / "ckpt_0001.safetensors").write_bytes(ck1)
+    (n_dir / "state.json").write_text(_state(2))
+    (m_dir / "ckpt_0002.safetensors").write_bytes(b"M's stage 2, from its stage 1")
+    (m_dir / "state.json").write_text(_state(3))
+    with Session(engine) as s:
+        publish_tree(s, n_settings, n_dir)
+        s.commit()
+    assert restore_tree(engine, m_settings, m_dir) == 3  # checkpoint 1 and state.json fetched, stage 2 removed
+    assert (m_dir / "ckpt_0001.safetensors").read_bytes() == b"N's stage 1"
+    assert len(json.loads((m_dir / "state.json").read_text())["state"]["wake"]) == 2
+    assert sorted(p.name for p in m_dir.iterdir()) == ["ckpt_0000.safetensors", "ckpt_0001.safetensors", "state.json"]
+    assert restore_tree(engine, m_settings, m_dir) == 0  # up to date
