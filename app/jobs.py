@@ -51,6 +51,11 @@ class Superseded(Exception):
     """Raised inside an executor whose job was taken from it (re-queued as stale, maybe re-claimed)."""
 
 
+class HandBack(Exception):
+    """Raised inside an executor whose worker was asked to stop (SIGTERM: a restart, a deploy): its job goes back to
+    the queue, this attempt not counted, and resumes elsewhere from what it recorded."""
+
+
 def rowcount(result: Result[Any]) -> int:
     """Rows an UPDATE matched (``Session.execute`` is typed as returning a ``Result``; for an UPDATE
     it is a ``CursorResult``, which has ``rowcount``)."""
@@ -182,8 +187,11 @@ def end_traversal_row(s: Session, job_id: int, status: JobStatus) -> None:
 class Reporter:
     """Progress and cancel for one running job (thread-safe; DB writes at most every 0.5 s)."""
 
-    def __init__(self, engine: Engine, job_id: int, attempt: int | None = None):
-        self.engine, self.job_id, self.attempt = engine, job_id, attempt
+    def __init__(
+        self, engine: Engine, job_id: int, attempt: int | None = None, stopping: threading.Event | None = None
+    ):
+        """``stopping``: set when the worker is to stop; the next report then hands the job back (HandBack)."""
+        self.engine, self.job_id, self.attempt, self.stopping = engine, job_id, attempt, stopping
         self._last = 0.0
         self._lock = threading.Lock()
         self.cancelled = False
@@ -248,6 +256,8 @@ class Reporter:
             raise self._lost()
         if self.cancelled:
             raise Cancelled()
+        if self.stopping is not None and self.stopping.is_set():
+            raise HandBack(f"job {self.job_id}: its worker is stopping")
 
     def heartbeat(self) -> None:
         with Session(self.engine) as s:
@@ -264,15 +274,22 @@ class Reporter:
 Executor = Callable[[Job, Reporter], dict]
 
 
-def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbeat_s: float = HEARTBEAT_S) -> str:
+def run_one(
+    engine: Engine,
+    job_id: int,
+    executors: dict[str, Executor],
+    heartbeat_s: float = HEARTBEAT_S,
+    stopping: threading.Event | None = None,
+) -> str:
     """Run a claimed job to its end state, heartbeating every ``heartbeat_s``; returns that status
-    ("superseded": the job was taken from this run meanwhile, and its row was left to its new owner)."""
+    ("superseded": the job was taken from this run meanwhile, and its row was left to its new owner; "queued":
+    ``stopping`` was set, and its next report handed the job back, this attempt not counted)."""
     with Session(engine) as s:
         job = s.get(Job, job_id)
         if job is None:
             raise LookupError(f"job {job_id} does not exist")
         s.expunge(job)
-    rep = Reporter(engine, job_id, attempt=job.attempts)
+    rep = Reporter(engine, job_id, attempt=job.attempts, stopping=stopping)
     stop = threading.Event()
 
     def beat() -> None:
@@ -296,6 +313,8 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
         status = "superseded"
     except Cancelled:
         status, error = "cancelled", "cancelled on request"
+    except HandBack:
+        status = "queued"
     except Exception as e:  # the job fails loudly, with the reason; the worker goes on
         status, error = "failed", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
         log.error(
@@ -306,6 +325,23 @@ def run_one(engine: Engine, job_id: int, executors: dict[str, Executor], heartbe
         t.join(timeout=5)
     if status == "superseded":
         return status
+    if status == "queued":  # conditional on this run's ownership, as every end
+        with Session(engine) as s:
+            r = s.execute(
+                update(Job)
+                .where(*rep._mine())
+                .values(
+                    status=JobStatus.queued,
+                    worker_id=None,
+                    attempts=col(Job.attempts) - 1,
+                    message="handed back: its worker was asked to stop (this attempt not counted)",
+                )
+            )
+            s.commit()
+        log.info(
+            "job %s (%s) handed back after %.1f s: its worker is stopping", job_id, job.kind, time.monotonic() - t0
+        )
+        return status if rowcount(r) == 1 else "superseded"
     if status != "succeeded" or rep.finished is None:  # else written with the results, in their commit
         values = {"status": status, "finished_at": utcnow(), "error": error}
         if status == "succeeded":
@@ -412,4 +448,4 @@ def work_loop(
             stop.wait(poll_s)
             continue
         log.info("job %s started (worker %s, lane %s)", jid, wid, lane)
-        run_one(engine, jid, executors, heartbeat_s)
+        run_one(engine, jid, executors, heartbeat_s, stopping=stop)

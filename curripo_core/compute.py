@@ -11,6 +11,7 @@ its progress hook and resolves its following models)."""
 from __future__ import annotations
 
 import os
+import signal
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -126,22 +127,29 @@ class RayCompute:
 
         with _INIT_LOCK:
             if not ray.is_initialized():
+                # ray.init sets SIGTERM to sys.exit (in the main thread): a process of ours that stops cleanly on
+                # SIGTERM (a worker hands its job back) would then die mid-job; its own handler is put back
+                own_sigterm = signal.getsignal(signal.SIGTERM)
                 common: dict[str, Any] = {
                     "runtime_env": {"env_vars": dict(RAY_ENV)},
                     "log_to_driver": False,
                     "configure_logging": False,
                 }
-                if self.address:
-                    _check_reachable(self.address)
-                    ray.init(address=self.address, **common)
-                else:
-                    ray.init(
-                        address="local",
-                        num_cpus=self.local_cpus or os.cpu_count() or 1,
-                        object_store_memory=self.object_store_bytes,
-                        include_dashboard=False,
-                        **common,
-                    )
+                try:
+                    if self.address:
+                        _check_reachable(self.address)
+                        ray.init(address=self.address, **common)
+                    else:
+                        ray.init(
+                            address="local",
+                            num_cpus=self.local_cpus or os.cpu_count() or 1,
+                            object_store_memory=self.object_store_bytes,
+                            include_dashboard=False,
+                            **common,
+                        )
+                finally:
+                    if threading.current_thread() is threading.main_thread() and own_sigterm is not None:
+                        signal.signal(signal.SIGTERM, own_sigterm)
             if "run" not in _REMOTE:
                 _REMOTE["run"] = ray.remote(_make_run())
 

@@ -1094,3 +1094,38 @@ def test_a_worker_waits_out_a_database_that_is_away_and_runs_the_job_once_it_is_
         t.join(30)
     assert not t.is_alive()
     eng.dispose()
+
+
+def test_a_worker_asked_to_stop_hands_its_running_job_back_at_its_next_report_without_counting_the_attempt(db_url):
+    """SIGTERM (a restart, a deploy) sets the worker's stop: its running job goes back to the queue at the next
+    report, this attempt not counted, and the worker exits. It used to run on until serve's SIGKILL, then wait
+    stale_s, each restart counting an attempt: a long traversal failed on the third deploy."""
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        jid = enqueue(s, "long").id
+    started, reports = threading.Event(), []
+
+    def long(job, rep):
+        started.set()
+        while True:  # a long job that reports its progress
+            reports.append(1)
+            rep(0.1, "working", force=True)
+            time.sleep(0.02)
+
+    stop = threading.Event()
+    t = threading.Thread(target=work_loop, args=(eng, {"long": long}, stop, 0.05), daemon=True)
+    t.start()
+    assert started.wait(30)
+    stop.set()
+    t.join(30)
+    assert not t.is_alive(), "the worker did not stop"
+    with Session(eng) as s:
+        job = s.get(Job, jid)
+        assert job is not None
+        assert (job.status, job.attempts, job.worker_id) == ("queued", 0, None), job
+        assert "handed back" in (job.message or "")
+    assert claim(eng, "next-worker") == jid  # another worker takes it, as its first attempt
+    with Session(eng) as s:
+        assert s.get(Job, jid).attempts == 1
+    eng.dispose()

@@ -5,6 +5,7 @@ run as tasks at once)."""
 import hashlib
 import json
 import os
+import signal
 from dataclasses import replace
 from pathlib import Path
 
@@ -26,9 +27,27 @@ def ray_compute():
 
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # pytest's test modules are not importable there
     c = RayCompute(local_cpus=2)
-    c.start()
+    before = signal.signal(signal.SIGTERM, _own_sigterm)
+    try:
+        c.start()
+        SIGTERM_AFTER_START.append(signal.getsignal(signal.SIGTERM))
+    finally:
+        signal.signal(signal.SIGTERM, before)
     yield c
     ray.shutdown()
+
+
+SIGTERM_AFTER_START: list = []
+
+
+def _own_sigterm(signum, frame):  # what a worker process of the service installs: hand the job back, then stop
+    pass
+
+
+def test_starting_ray_leaves_the_processs_own_sigterm_handler_in_place(ray_compute):
+    """ray.init sets SIGTERM to sys.exit; a service worker that stops cleanly on SIGTERM (it hands its running job
+    back) then died mid-job instead, its job waiting stale_s and counting an attempt."""
+    assert SIGTERM_AFTER_START == [_own_sigterm]
 
 
 @pytest.fixture(scope="module")
