@@ -86,14 +86,18 @@ def test_a_file_read_from_the_artifact_store_is_read_on_the_requests_own_connect
         seg = s.exec(select(Segment).where(col(Segment.checkpoint_id) == ck_id)).first()
         assert seg is not None
         d = st.traversal_dir(tid)
-    held = {"now": 0, "peak": 0}
+    # per thread: the request's (a worker thread of the server's); the health snapshot's refresher holds its own
+    held_by: dict[int, int] = {}
+    held = {"peak": 0}
 
     def out(*_):
-        held["now"] += 1
-        held["peak"] = max(held["peak"], held["now"])
+        me = threading.get_ident()
+        held_by[me] = held_by.get(me, 0) + 1
+        held["peak"] = max(held["peak"], held_by[me])
 
     def back(*_):
-        held["now"] -= 1
+        me = threading.get_ident()
+        held_by[me] = held_by.get(me, 0) - 1
 
     event.listen(engine, "checkout", out)
     event.listen(engine, "checkin", back)
@@ -107,12 +111,14 @@ def test_a_file_read_from_the_artifact_store_is_read_on_the_requests_own_connect
             local(st, ck.path).unlink(missing_ok=True)  # this replica has no copy: the store has
             for f in (d / "probes").glob("*.npz"):
                 f.unlink()
-            held["peak"] = held["now"] = 0
+            held["peak"] = 0
+            held_by.clear()
             r = call()
             assert r.status_code == 200, (name, r.text)
             assert held["peak"] == 1, (name, held)
             assert local(st, ck.path).is_file() or name == "probe segment"  # fetched from the store
-        held["peak"] = held["now"] = 0
+        held["peak"] = 0
+        held_by.clear()
         r = client.post("/traversals", json={"continue": tid}, headers=auth(ADMIN))  # reads the store's probe keys
         assert r.status_code == 202, r.text
         assert held["peak"] == 1, held
