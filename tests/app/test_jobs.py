@@ -853,6 +853,7 @@ def test_a_running_job_asked_to_cancel_keeps_its_worker_and_stops_at_its_next_ch
         Reporter(eng, jid, attempt=1)(0.5, "a stage done", force=True)  # the worker's next report
 
 
+@pytest.mark.pg_slow  # a training and a traversal: PostgreSQL in the slow tier
 def test_a_jobs_results_and_its_end_commit_together_so_a_worker_killed_after_them_leaves_nothing_to_run(client):
     """The training's and the traversal's executors write the job's end in their results' own commit: killed
     right after it (before run_one's end write, where this gap was), the job is already succeeded, so the dead
@@ -889,6 +890,7 @@ def test_a_jobs_results_and_its_end_commit_together_so_a_worker_killed_after_the
     assert client.get(f"/users/{uid}/policy", headers=auth(tok)).json()["traversal_id"] == trav["traversal_id"]
 
 
+@pytest.mark.pg_slow  # a training and a traversal: PostgreSQL in the slow tier
 def test_a_traversal_that_ends_without_results_says_so_in_its_own_row_too(client):
     """Cancelled while queued, failed in its executor, and given up after its workers died: each traversal's row
     ends as its job does (it stayed "running" or "queued"), and a succeeded one is never overwritten."""

@@ -65,6 +65,7 @@ def test_no_connection_is_checked_out_when_the_answer_starts(settings):
     assert seen[-len(calls) :] == [0] * len(calls), seen
 
 
+@pytest.mark.pg_slow  # a training and a traversal: PostgreSQL in the slow tier
 def test_a_file_read_from_the_artifact_store_is_read_on_the_requests_own_connection(client):
     """A replica without a local copy reads a checkpoint or a probe file from the store. It must do so on the
     connection its request already holds: with a second one, enough such requests at once hold every pooled

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from conftest import ADMIN, auth, count, detail, label, make_user, run_worker
 
 from app.models import Job
@@ -94,6 +95,7 @@ def _decided_heldout_answers(client, uid: int) -> int:
     return sum(1 for c in rows if c in ("a", "b"))
 
 
+@pytest.mark.pg_slow  # a training and a traversal: PostgreSQL in the slow tier
 def test_the_accuracy_a_person_is_shown_waits_for_enough_held_out_answers_and_says_how_many(client):
     """The API reports every model's accuracy with the number of decided held-out answers it rests on (an
     "equal" answer decides nothing); the label page shows it only once that number reaches HELDOUT_SHOWN."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from conftest import ADMIN, PROFILE, auth, count, detail, make_user
 from sqlmodel import Session, col, select
 
@@ -138,6 +139,7 @@ def test_a_scripted_user_shows_as_scripted_and_its_profile_only_to_the_admin(cli
         assert s.exec(select(User.id).where(col(User.scripted).is_(None))).all() == [person]
 
 
+@pytest.mark.pg_slow  # a training and a traversal: PostgreSQL in the slow tier
 def test_the_users_list_is_paged_read_in_a_fixed_number_of_queries_and_says_what_each_user_page_says(client):
     """GET /users answers each user as GET /users/{id} does (labels, latest model, policy), in pages (limit,
     offset; out-of-range ones refused), and its query count does not grow with the users it lists (it made
