@@ -730,7 +730,7 @@ def test_serve_restarts_its_sigkilled_worker_and_the_job_finishes_without_a_hand
             with eng.connect() as conn:
                 row = conn.execute(sa.text("SELECT status, worker_id, progress FROM job WHERE id = :j"), {"j": job})
                 status, wid, progress = row.one()
-            return int(wid.rsplit(":", 1)[1]) if status == "running" and progress > 0 else None
+            return int(wid.split(":")[-2]) if status == "running" and progress > 0 else None  # host:pid:word
 
         pid = until("the traversal to train", holder)
         h = health()
