@@ -32,7 +32,7 @@ from typing import Any, cast
 
 from sqlalchemy import ColumnElement, DateTime, bindparam, text, update
 from sqlalchemy.engine import CursorResult, Engine, Result
-from sqlalchemy.exc import DBAPIError
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
 from sqlmodel import Session, col, select
 
 from .models import Job, JobKind, JobStatus, TraversalRun, pk, utcnow
@@ -49,6 +49,11 @@ class Cancelled(Exception):
 
 class Superseded(Exception):
     """Raised inside an executor whose job was taken from it (re-queued as stale, maybe re-claimed)."""
+
+
+HAND_BACK_BEFORE = 0.9
+"""a job hands back only at a report below this fraction: in its last tenth it writes what it made (a fitted bank,
+a built pool), which a hand-back would throw away."""
 
 
 class HandBack(Exception):
@@ -192,6 +197,7 @@ class Reporter:
     ):
         """``stopping``: set when the worker is to stop; the next report then hands the job back (HandBack)."""
         self.engine, self.job_id, self.attempt, self.stopping = engine, job_id, attempt, stopping
+        self._frac = 0.0  # the latest report's
         self._last = 0.0
         self._lock = threading.Lock()
         self.cancelled = False
@@ -231,6 +237,7 @@ class Reporter:
 
     def __call__(self, frac: float, message: str = "", force: bool = False) -> None:
         now = time.monotonic()
+        self._frac = frac
         with self._lock:
             if not force and now - self._last < 0.5:
                 self.check_cancel()
@@ -256,7 +263,7 @@ class Reporter:
             raise self._lost()
         if self.cancelled:
             raise Cancelled()
-        if self.stopping is not None and self.stopping.is_set():
+        if self.stopping is not None and self.stopping.is_set() and self._frac < HAND_BACK_BEFORE:
             raise HandBack(f"job {self.job_id}: its worker is stopping")
 
     def heartbeat(self) -> None:
@@ -315,6 +322,9 @@ def run_one(
         status, error = "cancelled", "cancelled on request"
     except HandBack:
         status = "queued"
+    except (OperationalError, InterfaceError) as e:  # the database away mid-job: the job is not at fault
+        status, error = "requeued", f"{type(e).__name__}: {_first(e)}"
+        log.warning("job %s (%s): the database did not answer (%s); queued again", job_id, job.kind, error)
     except Exception as e:  # the job fails loudly, with the reason; the worker goes on
         status, error = "failed", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
         log.error(
@@ -327,6 +337,15 @@ def run_one(
         return status
     if status == "queued":  # conditional on this run's ownership, as every end
         with Session(engine) as s:
+            r = s.execute(  # a cancel asked meanwhile (not yet read by a heartbeat) is honoured, not queued again
+                update(Job)
+                .where(*rep._mine(), col(Job.cancel_requested))
+                .values(status=JobStatus.cancelled, finished_at=utcnow(), error="cancelled on request")
+            )
+            if rowcount(r) == 1:
+                end_traversal_row(s, job_id, JobStatus.cancelled)
+                s.commit()
+                return "cancelled"
             r = s.execute(
                 update(Job)
                 .where(*rep._mine())
@@ -342,10 +361,18 @@ def run_one(
             "job %s (%s) handed back after %.1f s: its worker is stopping", job_id, job.kind, time.monotonic() - t0
         )
         return status if rowcount(r) == 1 else "superseded"
-    if status != "succeeded" or rep.finished is None:  # else written with the results, in their commit
+    if status == "requeued":  # as a stale job is: queued again, failed once its attempts are used up
+        status = "failed" if job.attempts >= MAX_ATTEMPTS else "queued"
+        values: dict[str, Any] = (
+            {"status": status, "finished_at": utcnow(), "error": f"the database did not answer {job.attempts} times"}
+            if status == "failed"
+            else {"status": status, "worker_id": None, "message": f"re-queued: the database did not answer ({error})"}
+        )
+    else:
         values = {"status": status, "finished_at": utcnow(), "error": error}
         if status == "succeeded":
             values.update(progress=1.0, result=result)
+    if status != "succeeded" or rep.finished is None:  # else written with the results, in their commit
         for attempt in range(END_WRITE_TRIES):  # conditional on this run's ownership: safe to write again
             try:
                 with Session(engine) as s:
@@ -448,4 +475,8 @@ def work_loop(
             stop.wait(poll_s)
             continue
         log.info("job %s started (worker %s, lane %s)", jid, wid, lane)
-        run_one(engine, jid, executors, heartbeat_s, stopping=stop)
+        try:
+            run_one(engine, jid, executors, heartbeat_s, stopping=stop)
+        except DBAPIError as e:  # its first read or its hand-back: the stale sweep gives the job back
+            log.warning("worker %s: job %s: the database did not answer (%s)", wid, jid, _first(e))
+            stop.wait(wait)

@@ -191,13 +191,12 @@ def restore_tree(engine: Engine, settings: Settings, directory: str | os.PathLik
                 else:
                     theirs.unlink()
                 continue
-            p.unlink()  # the store's bytes are what the rows name
-        fetch(engine, settings, key, sha)
+        fetch(engine, settings, key, sha)  # other bytes here: replaced at once (the store's are what the rows name)
         n += 1
     if diverged:
         for key, f in here.items():
             if key not in stored:
                 log.warning("%s: removed, it followed a run of a stage that another worker recorded", key)
-                f.unlink()
+                f.unlink(missing_ok=True)  # another process restoring it too may have been first
                 n += 1
     return n

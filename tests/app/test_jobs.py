@@ -1131,3 +1131,60 @@ def test_a_worker_asked_to_stop_hands_its_running_job_back_at_its_next_report_wi
     with Session(eng) as s:
         assert s.get(Job, jid).attempts == 1
     eng.dispose()
+
+
+def test_a_stop_or_an_absent_database_mid_job_queues_it_again_and_a_cancel_asked_meanwhile_wins(db_url):
+    """Three ends besides success and failure: an executor whose database stops answering (OperationalError) is
+    queued again with its attempt counted (it was failed for good); a worker stopping hands a job back only before
+    its last tenth (after it, the job writes what it made); and a job handed back whose cancel was asked meanwhile
+    ends cancelled, not queued again."""
+    from sqlalchemy.exc import OperationalError
+
+    from app.jobs import Reporter
+
+    upgrade(db_url)
+    eng = make_engine(db_url)
+
+    def one(executor, stopping: threading.Event | None = None, cancel: bool = False) -> tuple[str, Job]:
+        with Session(eng) as s:
+            jid = enqueue(s, "x").id
+        assert claim(eng, "w-1") == jid
+        if cancel:
+            with Session(eng) as s:
+                row = s.get(Job, jid)
+                row.cancel_requested = True
+                s.add(row)
+                s.commit()
+        out = run_one(eng, jid, {"x": executor}, stopping=stopping)
+        with Session(eng) as s:
+            return out, s.get(Job, jid)
+
+    def db_gone(job, rep):
+        raise OperationalError("SELECT 1", {}, Exception("server closed the connection unexpectedly"))
+
+    out, job = one(db_gone)
+    assert (out, job.status, job.attempts, job.worker_id) == ("queued", "queued", 1, None), job
+    assert "database did not answer" in (job.message or "")
+    with Session(eng) as s:  # out of the way of the next ones' claims
+        row = s.get(Job, job.id)
+        row.status = "cancelled"
+        s.add(row)
+        s.commit()
+
+    stopping = threading.Event()
+    stopping.set()
+
+    def nearly_done(job, rep: Reporter):
+        rep(0.95, "writing what it made", force=True)  # past HAND_BACK_BEFORE: it goes on to the end
+        return {"made": True}
+
+    out, job = one(nearly_done, stopping)
+    assert (out, job.status, job.result) == ("succeeded", "succeeded", {"made": True})
+
+    def working(job, rep: Reporter):
+        rep(0.5, "halfway", force=True)
+        return {"made": True}
+
+    out, job = one(working, stopping, cancel=True)
+    assert (out, job.status, job.error) == ("cancelled", "cancelled", "cancelled on request"), job
+    eng.dispose()
