@@ -335,32 +335,6 @@ def run_one(
         t.join(timeout=5)
     if status == "superseded":
         return status
-    if status == "queued":  # conditional on this run's ownership, as every end
-        with Session(engine) as s:
-            r = s.execute(  # a cancel asked meanwhile (not yet read by a heartbeat) is honoured, not queued again
-                update(Job)
-                .where(*rep._mine(), col(Job.cancel_requested))
-                .values(status=JobStatus.cancelled, finished_at=utcnow(), error="cancelled on request")
-            )
-            if rowcount(r) == 1:
-                end_traversal_row(s, job_id, JobStatus.cancelled)
-                s.commit()
-                return "cancelled"
-            r = s.execute(
-                update(Job)
-                .where(*rep._mine())
-                .values(
-                    status=JobStatus.queued,
-                    worker_id=None,
-                    attempts=col(Job.attempts) - 1,
-                    message="handed back: its worker was asked to stop (this attempt not counted)",
-                )
-            )
-            s.commit()
-        log.info(
-            "job %s (%s) handed back after %.1f s: its worker is stopping", job_id, job.kind, time.monotonic() - t0
-        )
-        return status if rowcount(r) == 1 else "superseded"
     if status == "requeued":  # as a stale job is: queued again, failed once its attempts are used up
         status = "failed" if job.attempts >= MAX_ATTEMPTS else "queued"
         values: dict[str, Any] = (
@@ -368,6 +342,13 @@ def run_one(
             if status == "failed"
             else {"status": status, "worker_id": None, "message": f"re-queued: the database did not answer ({error})"}
         )
+    elif status == "queued":  # handed back
+        values = {
+            "status": status,
+            "worker_id": None,
+            "attempts": col(Job.attempts) - 1,
+            "message": "handed back: its worker was asked to stop (this attempt not counted)",
+        }
     else:
         values = {"status": status, "finished_at": utcnow(), "error": error}
         if status == "succeeded":
@@ -376,9 +357,7 @@ def run_one(
         for attempt in range(END_WRITE_TRIES):  # conditional on this run's ownership: safe to write again
             try:
                 with Session(engine) as s:
-                    r = s.execute(update(Job).where(*rep._mine()).values(**values))
-                    if rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
-                        end_traversal_row(s, job_id, JobStatus(status))
+                    matched, status = _write_end(s, rep, job_id, status, values)
                     s.commit()
                 break
             except DBAPIError as e:
@@ -387,13 +366,32 @@ def run_one(
                     return "unwritten"
                 log.warning("job %s: writing its end failed (%s); trying again", job_id, _first(e))
                 time.sleep(DB_RETRY_S[0] * 2**attempt)
-        if rowcount(r) != 1:
+        if matched != 1:
             log.warning("job %s was taken from this run (attempt %s); its end is not written", job_id, rep.attempt)
             return "superseded"
     if status != "failed":  # a failure was logged where it happened (even if this write fails)
         took = time.monotonic() - t0
         log.info("job %s (%s) %s in %.1f s%s", job_id, job.kind, status, took, _summary(job.kind, result))
     return status
+
+
+def _write_end(s: Session, rep: Reporter, job_id: int, status: str, values: dict[str, Any]) -> tuple[int, str]:
+    """A run's end, in ``s``, conditional on the job still being this run's: (rows matched, the status written). A
+    job to be queued again whose cancel was asked meanwhile (not yet read by a heartbeat) ends cancelled, as the
+    stale sweep ends it; a traversal job that ends without results says so in its traversal row too."""
+    r = None
+    if status == JobStatus.queued:
+        r = s.execute(
+            update(Job)
+            .where(*rep._mine(), col(Job.cancel_requested))
+            .values(status=JobStatus.cancelled, finished_at=utcnow(), error="cancelled on request")
+        )
+        status, r = (JobStatus.cancelled, r) if rowcount(r) == 1 else (status, None)
+    if r is None:
+        r = s.execute(update(Job).where(*rep._mine()).values(**values))
+    if rowcount(r) == 1 and status in (JobStatus.failed, JobStatus.cancelled):
+        end_traversal_row(s, job_id, JobStatus(status))
+    return rowcount(r), status
 
 
 def _summary(kind: str, result: dict | None) -> str:

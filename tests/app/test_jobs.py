@@ -1187,4 +1187,6 @@ def test_a_stop_or_an_absent_database_mid_job_queues_it_again_and_a_cancel_asked
 
     out, job = one(working, stopping, cancel=True)
     assert (out, job.status, job.error) == ("cancelled", "cancelled", "cancelled on request"), job
+    out, job = one(db_gone, cancel=True)  # nor is a job re-queued for its database once its cancel was asked
+    assert (out, job.status) == ("cancelled", "cancelled"), job
     eng.dispose()
