@@ -170,14 +170,13 @@ def restore_tree(engine: Engine, settings: Settings, directory: str | os.PathLik
         if d.is_dir()
         else {}
     )
-    diverged = any(
-        not key.endswith("/" + STATE) and key in here and _file_sha(here[key]) != sha for key, sha in stored.items()
-    )
+    differ = {key for key, sha in stored.items() if key in here and _file_sha(here[key]) != sha}  # one hash a file
+    diverged = any(not key.endswith("/" + STATE) for key in differ)
     n = 0
     for key, sha in stored.items():
         p = local(settings, key)
-        if p.is_file():
-            if _file_sha(p) == sha:
+        if key in here:
+            if key not in differ:
                 continue
             if key.endswith("/" + STATE) and not diverged:
                 with Session(engine) as s:
