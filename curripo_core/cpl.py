@@ -9,17 +9,17 @@ S = alpha * sum_t log pi(a_t | s_t) over a segment, a pair's loss is y * -log si
 -log sig(S0 - b S1), y = 1 when the second segment (xi^1) is preferred, b the conservative bias.
 
 Every user's copy is one slice of a batched network (weights (N, in, out)); their parameters are disjoint and
-Adam is elementwise, so fine-tuning them together is fine-tuning each alone (with other random draws). Every
-random draw of a step
-comes from a generator seeded by (seed, phase, step), so a fit resumed from its saved state ends bit for bit
-where the uninterrupted fit ends."""
+Adam is elementwise, so fine-tuning them together is fine-tuning each alone. Behaviour cloning's draws of a
+step come from a generator seeded by (seed, phase, step), user u's fine-tuning draws from one seeded by (seed, u,
+step), so a fit resumed from its saved state ends bit for bit where the uninterrupted fit ends, and a user
+fine-tuned alone draws what it draws beside others."""
 
 from __future__ import annotations
 
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -30,10 +30,10 @@ from torch import nn
 from .batched_mlp import BatchedMLP
 from .config import BankConfig
 from .data import Preferences, Segments
-from .fit_files import decided_held_out, pair_accuracy, read_fit, save_state, write_fit
+from .fit_files import decided_held_out, fit_users, pair_accuracy, read_fit, save_state, write_fit
 from .reward_bank import held_out_mask
 
-__all__ = ["CPLConfig", "CPLFit", "cpl_loss", "fit_cpl", "load_cpl", "save_cpl"]
+__all__ = ["CPLConfig", "CPLFit", "behaviour_clone", "cpl_loss", "fit_cpl", "load_cpl", "save_cpl"]
 
 
 @dataclass(frozen=True)
@@ -101,6 +101,51 @@ def _warmup(cfg: CPLConfig, step: int) -> float:
     return min(1.0, step / cfg.warmup)
 
 
+def behaviour_clone(
+    pool: Segments,
+    cfg: CPLConfig,
+    seed: int,
+    state_path: str | os.PathLike | None = None,
+    progress: Callable[[str, int, int, float], None] | None = None,
+) -> tuple[BatchedMLP, float]:
+    """Phase 1: one actor cloned on every pool segment -> (the actor, the seconds it took). With
+    ``state_path`` its state is saved every ``save_every`` updates (phase "bc") and resumed from; the file is
+    left for the fine-tuning that follows (:func:`fit_cpl`), which removes it."""
+    t0 = time.perf_counter()
+    obs = torch.from_numpy(np.asarray(pool.obs, np.float32))
+    act = torch.from_numpy(np.clip(np.asarray(pool.act, np.float32), -1, 1))
+    flat = pool.obs.reshape(-1, pool.obs.shape[-1])
+    state = Path(state_path) if state_path is not None else None
+    saved = torch.load(state, weights_only=True) if state is not None and state.exists() else None
+    if saved is not None and saved["phase"] != "bc":
+        raise ValueError(f"{state} holds a fine-tuning's state, not behaviour cloning's")
+    before = float(saved["seconds"]) if saved else 0.0
+    bc = _actors(1, pool.obs.shape[-1], pool.act.shape[-1], cfg, seed)
+    bc.set_input_stats(flat.mean(0), flat.std(0))
+    opt = torch.optim.Adam(bc.parameters(), lr=cfg.lr)
+    start = 0
+    if saved is not None:
+        bc.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        start = int(saved["step"])
+    for step in range(start, cfg.bc_steps):
+        g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, 0xBC, step]).generate_state(1)[0]))
+        idx = torch.randint(0, len(pool), (2 * cfg.batch,), generator=g)
+        mu = bc(obs[idx].reshape(1, -1, obs.shape[-1]), g)
+        loss = -log_likelihood(mu, act[idx].reshape(1, -1, act.shape[-1])).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if (step + 1) % cfg.save_every == 0:
+            if state is not None and step + 1 < cfg.bc_steps:
+                seconds = before + time.perf_counter() - t0
+                save_state(state, {"phase": "bc", "model": bc.state_dict(), "opt": opt.state_dict(),
+                                   "step": step + 1, "seconds": seconds})  # fmt: skip
+            if progress is not None:
+                progress("bc", step + 1, cfg.bc_steps, loss.item())
+    return bc, before + time.perf_counter() - t0
+
+
 def fit_cpl(
     pool: Segments,
     prefs: Preferences,
@@ -109,104 +154,73 @@ def fit_cpl(
     state_path: str | os.PathLike | None = None,
     progress: Callable[[str, int, int, float], None] | None = None,
     held_out: float = BankConfig.held_out,
+    users: Sequence[int] | None = None,
+    bc: tuple[BatchedMLP, float] | None = None,
 ) -> CPLFit:
-    """Behaviour cloning on the pool, then every user's contrastive fine-tuning (all users in one batched
-    network). With ``state_path`` the fit saves its state every ``save_every`` updates and resumes from it; the
-    file is removed when the fit ends. ``progress(phase, step, steps, loss)``."""
+    """Behaviour cloning on the pool (or ``bc``: a :func:`behaviour_clone` already made, and its seconds), then
+    the contrastive fine-tuning of the users ``users`` (default: all of ``prefs``' rows; row j of the fit is
+    user ``users[j]``), in one batched network. User u's draws come from its own generator, seeded by (seed, u,
+    step), so a user's fine-tuning does not depend on which other users share its batch. With ``state_path``
+    the fit saves its state every ``save_every`` updates and resumes from it; the file is removed when the fit
+    ends. ``progress(phase, step, steps, loss)``."""
     t0 = time.perf_counter()
-    n, p = prefs.idx0.shape
-    held = held_out_mask(n, p, held_out, seed)
-    labelled = [np.flatnonzero(~held[u] & np.isfinite(prefs.y[u])) for u in range(n)]
+    ids = fit_users(prefs, users)
+    n, p = len(ids), prefs.idx0.shape[1]
+    held = held_out_mask(prefs.n_users, p, held_out, seed)[ids]
+    prefs = prefs.rows(ids)
+    labelled = [np.flatnonzero(~held[j] & np.isfinite(prefs.y[j])) for j in range(n)]
     if any(len(ix) == 0 for ix in labelled):
-        empty = [len(i) for i in labelled].index(0)
+        empty = ids[[len(i) for i in labelled].index(0)]
         raise ValueError(f"CPL needs at least one labelled training pair per user; user {empty} has none")
     obs = torch.from_numpy(np.asarray(pool.obs, np.float32))
     act = torch.from_numpy(np.clip(np.asarray(pool.act, np.float32), -1, 1))
-    flat = pool.obs.reshape(-1, pool.obs.shape[-1])
     state = Path(state_path) if state_path is not None else None
     saved = torch.load(state, weights_only=True) if state is not None and state.exists() else None
-    before = float(saved["seconds"]) if saved else 0.0
-    bc = _actors(1, pool.obs.shape[-1], pool.act.shape[-1], cfg, seed)
-    bc.set_input_stats(flat.mean(0), flat.std(0))
-    if saved is None or saved["phase"] == "bc":
-        opt = torch.optim.Adam(bc.parameters(), lr=cfg.lr)
-        start = 0
-        if saved is not None:
-            bc.load_state_dict(saved["model"])
-            opt.load_state_dict(saved["opt"])
-            start = int(saved["step"])
-        for step in range(start, cfg.bc_steps):
-            g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, 0xBC, step]).generate_state(1)[0]))
-            idx = torch.randint(0, len(pool), (2 * cfg.batch,), generator=g)
-            mu = bc(obs[idx].reshape(1, -1, obs.shape[-1]), g)
-            loss = -log_likelihood(mu, act[idx].reshape(1, -1, act.shape[-1])).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if (step + 1) % cfg.save_every == 0:
-                if state is not None and step + 1 < cfg.bc_steps:
-                    save_state(
-                        state,
-                        {
-                            "phase": "bc",
-                            "model": bc.state_dict(),
-                            "opt": opt.state_dict(),
-                            "step": step + 1,
-                            "seconds": before + time.perf_counter() - t0,
-                        },
-                    )
-                if progress is not None:
-                    progress("bc", step + 1, cfg.bc_steps, loss.item())
-        actors = bc.copies(n)
-        opt = torch.optim.Adam(actors.parameters(), lr=cfg.lr)  # a fresh optimiser, as the code's switch
-        start = 0
-    else:
-        actors = bc.copies(n)
+    if saved is not None and saved["phase"] == "ft":
+        before, t0 = float(saved["seconds"]), time.perf_counter()
+        actors = _actors(n, pool.obs.shape[-1], pool.act.shape[-1], cfg, seed)
         actors.load_state_dict(saved["model"])
         opt = torch.optim.Adam(actors.parameters(), lr=cfg.lr)
         opt.load_state_dict(saved["opt"])
         start = int(saved["step"])
+    else:
+        cloned, before = bc if bc is not None else behaviour_clone(pool, cfg, seed, state, progress)
+        t0 = time.perf_counter()
+        actors = cloned.copies(n)
+        opt = torch.optim.Adam(actors.parameters(), lr=cfg.lr)  # a fresh optimiser, as the code's switch
+        start = 0
     idx0, idx1 = np.asarray(prefs.idx0, np.int64), np.asarray(prefs.idx1, np.int64)
     y = np.asarray(prefs.y, np.float32)
-    rows = np.arange(n)[:, None]
     for step in range(start, cfg.steps):
         for grp in opt.param_groups:
             grp["lr"] = cfg.lr * _warmup(cfg, step)
-        rng = np.random.default_rng([seed, 0xF7, step])
-        pick = np.stack([rng.choice(ix, cfg.batch) for ix in labelled])  # (N, batch) pair columns
-        a, b = idx0[rows, pick], idx1[rows, pick]
-        g = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        yy = torch.from_numpy(y[rows, pick])
         opt.zero_grad(set_to_none=True)
         total = 0.0
-        for u in range(n):  # one user's forward and backward at a time: its activations stay in cache
-            lp0, lp1 = _pair_lp(actors, obs, act, a[u : u + 1], b[u : u + 1], g, slice(u, u + 1))
-            loss = cpl_loss(lp0, lp1, yy[u : u + 1], cfg.alpha, cfg.bias).sum()
+        for j, u in enumerate(ids):  # one user's forward and backward at a time: its activations stay in cache
+            rng = np.random.default_rng([seed, 0xF7, u, step])
+            pick = rng.choice(labelled[j], cfg.batch)  # (batch,) pair columns
+            g = torch.Generator().manual_seed(int(rng.integers(2**62)))
+            a, b = idx0[j, pick][None], idx1[j, pick][None]
+            lp0, lp1 = _pair_lp(actors, obs, act, a, b, g, slice(j, j + 1))
+            loss = cpl_loss(lp0, lp1, torch.from_numpy(y[j, pick][None]), cfg.alpha, cfg.bias).sum()
             loss.backward()
             total += loss.item()
         opt.step()
         if (step + 1) % cfg.save_every == 0:
             if state is not None and step + 1 < cfg.steps:
-                save_state(
-                    state,
-                    {
-                        "phase": "ft",
-                        "model": actors.state_dict(),
-                        "opt": opt.state_dict(),
-                        "step": step + 1,
-                        "seconds": before + time.perf_counter() - t0,
-                    },
-                )
+                seconds = before + time.perf_counter() - t0
+                save_state(state, {"phase": "ft", "model": actors.state_dict(), "opt": opt.state_dict(),
+                                   "step": step + 1, "seconds": seconds})  # fmt: skip
             if progress is not None:
                 progress("fine-tune", step + 1, cfg.steps, total / n)
     actors.eval()
     acc = np.zeros(n)
     with torch.no_grad():
-        for u in range(n):
-            dec = decided_held_out(prefs, held, u)
+        for j in range(n):
+            dec = decided_held_out(prefs, held, j)
             if len(dec):
-                lp0, lp1 = _pair_lp(actors.copies(1, u), obs, act, idx0[u, dec][None], idx1[u, dec][None])
-                acc[u] = pair_accuracy((lp1[0].sum(-1) - lp0[0].sum(-1)).numpy(), prefs.y_oracle[u, dec])
+                lp0, lp1 = _pair_lp(actors.copies(1, j), obs, act, idx0[j, dec][None], idx1[j, dec][None])
+                acc[j] = pair_accuracy((lp1[0].sum(-1) - lp0[0].sum(-1)).numpy(), prefs.y_oracle[j, dec])
     if state is not None:
         state.unlink(missing_ok=True)
     return CPLFit(actors, acc, before + time.perf_counter() - t0)

@@ -91,3 +91,7 @@ class Preferences:
     @property
     def n_users(self) -> int:
         return int(self.idx0.shape[0])
+
+    def rows(self, users: list[int]) -> Preferences:
+        """The labels of the users ``users`` only, in that order (row j: user ``users[j]``)."""
+        return Preferences(self.idx0[users], self.idx1[users], self.y[users], self.y_oracle[users])

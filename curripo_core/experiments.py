@@ -236,6 +236,7 @@ def run_setting(
         }
         return _write_result(out, name, result, log)
     G = np.array([r["G"] for r in body["per_user"]])
+    earlier = float(body.pop("earlier_s", 0.0))  # what earlier processes spent on the units this one read back
     result = {
         "method": method + tag,
         "task": t.name,
@@ -250,8 +251,10 @@ def run_setting(
         "bank": {"accuracy": summary["accuracy"], "below_90": summary["below_90"], "path": summary["path"]},
         "pool": {"path": str(pool.path), "segments": len(pool.segments), "velocity": pool.velocity_summary()},
         "compute": "ray" if compute is not None and compute.remote else "local",
-        "wall_time_s": round(time.perf_counter() - t_all, 1),
+        "wall_time_s": round(time.perf_counter() - t_all + earlier, 1),
     }
+    if earlier:
+        result["wall_time_earlier_s"] = round(earlier, 1)
     result["config"] = {
         **result["config"],
         "profile": asdict(prof),

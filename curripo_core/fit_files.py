@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -14,7 +15,15 @@ import torch
 from .atomic import atomic_path, atomic_save_safetensors
 from .data import Preferences
 
-__all__ = ["decided_held_out", "pair_accuracy", "read_fit", "save_state", "write_fit"]
+__all__ = ["decided_held_out", "fit_users", "pair_accuracy", "read_fit", "save_state", "write_fit"]
+
+
+def fit_users(prefs: Preferences, users: Sequence[int] | None) -> list[int]:
+    """The rows of ``prefs`` a fit trains (all by default), checked: distinct, in range, at least one."""
+    ids = list(range(prefs.n_users)) if users is None else [int(u) for u in users]
+    if not ids or len(set(ids)) != len(ids) or not all(0 <= u < prefs.n_users for u in ids):
+        raise ValueError(f"users must be distinct rows of the {prefs.n_users} users' labels, got {list(users or [])}")
+    return ids
 
 
 def write_fit(path: str | os.PathLike, fmt: str, tensors: dict[str, torch.Tensor], **fields: Any) -> None:

@@ -8,15 +8,16 @@ around a tanh mean with a state-independent log-std, by advantage-weighted regre
 weights clipped). As the code: every batch joins the user's labelled pairs (their steps and s') with pool
 transitions drawn uniformly, each loss weighting the two halves equally (its *_replay_weight 0.5); V(s') is
 clipped to +-1 / (c (1 - gamma)); target Qs by Polyak averaging. Every user's networks are rows of batched
-networks, trained together (disjoint parameters, Adam), and every draw of step t comes from a generator seeded
-by (seed, t), so a fit resumed from its saved state ends bit for bit where the uninterrupted one ends."""
+networks, trained together (disjoint parameters, Adam), and user u's draws of step t come from a generator
+seeded by (seed, u, t), so a fit resumed from its saved state ends bit for bit where the uninterrupted one ends,
+and a user fitted alone draws what it draws beside others."""
 
 from __future__ import annotations
 
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -27,7 +28,7 @@ from torch import nn
 from .batched_mlp import BatchedMLP
 from .config import BankConfig
 from .data import Preferences, Segments
-from .fit_files import decided_held_out, pair_accuracy, read_fit, save_state, write_fit
+from .fit_files import decided_held_out, fit_users, pair_accuracy, read_fit, save_state, write_fit
 from .reward_bank import held_out_mask
 
 __all__ = ["IPLConfig", "IPLFit", "IPLNets", "expectile_loss", "fit_ipl", "load_ipl", "save_ipl"]
@@ -143,20 +144,25 @@ def fit_ipl(
     state_path: str | os.PathLike | None = None,
     progress: Callable[[int, int, dict], None] | None = None,
     held_out: float = BankConfig.held_out,
+    users: Sequence[int] | None = None,
 ) -> IPLFit:
-    """Train every user's IPL networks on its labelled training pairs (the bank's split) and the pool's
-    transitions (``next_obs``, ``terminated``: pool.replay_transitions). ``progress(step, steps, losses)``
-    every ``save_every`` steps; with ``state_path`` the fit saves its state there as often and resumes from it,
-    removing it when the fit ends."""
+    """Train the IPL networks of the users ``users`` (default: all of ``prefs``' rows; row j of the fit is
+    user ``users[j]``) on their labelled training pairs (the bank's split) and the pool's transitions
+    (``next_obs``, ``terminated``: pool.replay_transitions). Each user's draws come from its own generator,
+    seeded by (seed, user, step), so a user's fit does not depend on which other users share its batch.
+    ``progress(step, steps, losses)`` every ``save_every`` steps; with ``state_path`` the fit saves its state
+    there as often and resumes from it, removing it when the fit ends."""
     t0 = time.perf_counter()
-    n, p = prefs.idx0.shape
+    ids = fit_users(prefs, users)
+    n, p = len(ids), prefs.idx0.shape[1]
     m, length, d = pool.obs.shape
     if next_obs.shape != pool.obs.shape or terminated.shape != (m, length):
         raise ValueError(f"transitions {next_obs.shape}, {terminated.shape} do not match the pool's {pool.obs.shape}")
-    held = held_out_mask(n, p, held_out, seed)
-    labelled = [np.flatnonzero(~held[u] & np.isfinite(prefs.y[u])) for u in range(n)]
+    held = held_out_mask(prefs.n_users, p, held_out, seed)[ids]
+    prefs = prefs.rows(ids)
+    labelled = [np.flatnonzero(~held[j] & np.isfinite(prefs.y[j])) for j in range(n)]
     if any(len(ix) == 0 for ix in labelled):
-        empty = [len(i) for i in labelled].index(0)
+        empty = ids[[len(i) for i in labelled].index(0)]
         raise ValueError(f"IPL needs at least one labelled training pair per user; user {empty} has none")
     lim = 1 - cfg.action_eps
     obs = torch.from_numpy(np.asarray(pool.obs, np.float32))
@@ -184,10 +190,10 @@ def fit_ipl(
     fb = 2 * cfg.pairs * length  # labelled steps of a user's batch, then cfg.replay pool steps
     log_std_lo, log_std_hi = -5.0, 2.0
     for step in range(start, cfg.steps):
-        rng = np.random.default_rng([seed, 0x1B1, step])
-        pick = np.stack([rng.choice(ix, cfg.pairs) for ix in labelled])  # (N, pairs)
+        rngs = [np.random.default_rng([seed, 0x1B1, u, step]) for u in ids]
+        pick = np.stack([r.choice(ix, cfg.pairs) for r, ix in zip(rngs, labelled)])  # (N, pairs)
         segs = torch.from_numpy(np.concatenate([idx0[rows, pick], idx1[rows, pick]], 1))  # (N, 2 pairs)
-        flat = torch.from_numpy(rng.integers(0, m * length, (n, cfg.replay)))
+        flat = torch.from_numpy(np.stack([r.integers(0, m * length, cfg.replay) for r in rngs]))
         ri, rt = flat // length, flat % length
 
         o, a, no, dc = (torch.cat([x[segs].reshape(n, fb, *x.shape[2:]), x[ri, rt]], 1) for x in (obs, act, nobs, disc))

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import json
+import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..atomic import atomic_write_text
 from ..compute import Compute, LocalCompute
 from ..config import BankConfig, EvalConfig, PPOConfig
 from ..data import Preferences, Segments
@@ -67,11 +70,15 @@ class Setting:
 
 
 def evaluate_nodes(
-    task, policies: list[ActorCritic], pop: Population, ev: EvalConfig, seed: int, compute: Compute | None = None
-) -> tuple[np.ndarray, np.ndarray]:
+    task, policies: list[ActorCritic], pop: Population, ev: EvalConfig, seed: int, compute: Compute | None = None,
+    indices: Sequence[int] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """G_u of every user under every policy, each policy's rollouts shared by all users: (P, N) G and se; one
-    call per policy through ``compute`` (Ray tasks at once, or in turn here: the same numbers)."""
-    calls = [(task, pol, pop, ev, seed * 977 + w) for w, pol in enumerate(policies)]
+    call per policy through ``compute`` (Ray tasks at once, or in turn here: the same numbers). Policy w's
+    rollouts are seeded by its index ``indices[w]`` (default w), so a policy measured alone, by its index, gets
+    the numbers it gets among all of them."""
+    where = range(len(policies)) if indices is None else indices
+    calls = [(task, pol, pop, ev, seed * 977 + w) for w, pol in zip(where, policies, strict=True)]
     got = (compute or LocalCompute()).map(_evaluate_one, calls)
     if not got:
         return np.zeros((0, pop.n_users)), np.zeros((0, pop.n_users))
@@ -102,3 +109,81 @@ def per_user(
             row["competence"] = float(comp[assignment[u], u])
         out.append(row)
     return out
+
+
+MEASURED = "measured"
+"""The folder of a run's work directory that holds its measured policies, a file per policy
+(``row_IIII.json``): a unit of work a later process (a later session, through scripts/carry.py) reads back
+instead of fitting and measuring that policy again."""
+
+
+CPL_BC_FILE = "cpl_bc.safetensors"
+"""CPL's behaviour-cloned actor, which every user's fine-tuning starts from, in the run's work directory."""
+
+CARRIED: tuple[str, ...] = ("setting.json", f"{MEASURED}/row_*.json", CPL_BC_FILE)
+"""The files of a run's work directory that scripts/carry.py carries into a later session (through the
+repository, as a session's runs/ does not survive it): each small, each a finished unit (a measured policy, the
+cloned actor), with the setting they belong to, so a run longer than a session still finishes."""
+
+
+def row_path(work: Path, index: int) -> Path:
+    return work / MEASURED / f"row_{index:04d}.json"
+
+
+def measured_row(work: Path, index: int) -> dict | None:
+    """Policy ``index``'s measured row, if a process measured it (else None)."""
+    path = row_path(work, index)
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def measure_rows(s: Setting, policies: Mapping[int, Any], extra: Mapping[int, dict] | None = None) -> None:
+    """Measure each policy ``policies[i]`` (anything with the PPO policies' ``act(obs, rng, deterministic)``)
+    and write its row: its competence for every user under the bank ``s.bank`` (the probe of index i), every
+    user's G under it (rollouts seeded by i) and ``extra[i]`` (what else the method keeps of that unit: its
+    fit's accuracy, its seconds). The numbers equal those of measuring all the policies together."""
+    from ..traversal import TraversalConfig, probe_competence
+
+    if not policies:
+        return
+    t0 = time.perf_counter()
+    tcfg = TraversalConfig(probe_episodes=s.prof.probe_episodes, probe_steps=s.prof.probe_steps)
+    probe = probe_competence(s.task, s.bank, s.stats, tcfg, s.seed, s.segment_len, s.members)
+    keys = sorted(policies)
+    comp = [probe(policies[i], i)[0] for i in keys]
+    G, se = evaluate_nodes(s.task, [policies[i] for i in keys], s.pop, s.ev, s.seed, s.compute, keys)
+    each = (time.perf_counter() - t0) / len(keys)
+    for k, i in enumerate(keys):
+        row = {"index": i, "comp": comp[k].tolist(), "G": G[k].tolist(), "se": se[k].tolist(), "measure_s": each}
+        atomic_write_text(row_path(s.work, i), json.dumps({**row, **((extra or {}).get(i) or {})}))
+
+
+def measure_policies(s: Setting, policies: Sequence[Any] | Callable[[int], Any], train_s: float) -> dict:
+    """User u's satisfaction under its own policy, policy u, and the "served from own pool" variant (Tables
+    3/4): Eq. serve over the method's own policies under the bank ``s.bank``, the same ruler for every method.
+    Each policy is measured once (:func:`measure_rows`); a row already written is read back, so ``policies``
+    may be a function of the index that is called only for the rows missing."""
+    from ..metrics import welfare
+    from ..traversal import serve
+
+    pop = s.pop
+    n = pop.n_users
+    missing = [i for i in range(n) if not row_path(s.work, i).exists()]
+    get = policies if callable(policies) else policies.__getitem__
+    measure_rows(s, {i: get(i) for i in missing})
+    rows = [measured_row(s.work, i) for i in range(n)]
+    comp = np.array([r["comp"] for r in rows])  # type: ignore[index]
+    G_table = np.array([r["G"] for r in rows])  # type: ignore[index]
+    se_table = np.array([r["se"] for r in rows])  # type: ignore[index]
+    own = np.arange(n)
+    pooled = serve(comp)
+    G, G_pool = G_table[own, own], G_table[pooled, own]
+    return {
+        "per_user": per_user(pop, G, se_table[own, own], own, comp),
+        "train_time_s": round(train_s, 1),
+        "served_from_pool": {
+            **welfare(G_pool),
+            "per_user": per_user(pop, G_pool, se_table[pooled, own], pooled, comp),
+        },
+        "comp": comp.tolist(),
+        "G_nodes": G_table.tolist(),
+    }

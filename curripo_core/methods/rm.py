@@ -14,11 +14,10 @@ import numpy as np
 
 from ..config import PPOConfig
 from ..following import FollowingRuler
-from ..metrics import welfare
 from ..policy import ActorCritic, load_checkpoint, make_pi0, save_checkpoint
 from ..reward_bank import user_reward
-from ..traversal import TraversalConfig, probe_competence, serve
-from .common import Log, RewardFn, Setting, evaluate_nodes, per_user
+from ..traversal import TraversalConfig
+from .common import Log, RewardFn, Setting, measure_policies
 
 if TYPE_CHECKING:
     from ..experiments import RunProfile
@@ -115,30 +114,6 @@ def per_user_ppo(
     out["env_steps"] = steps if real_steps else int(prof.rm_steps * pop.n_users)
     out["rollout_velocity"] = velocities
     return out
-
-
-def measure_policies(s: Setting, policies: list, train_s: float) -> dict:
-    """User u's satisfaction under its own policy ``policies[u]`` (anything with the PPO policies'
-    ``act(obs, rng, deterministic)``), and the "served from own pool" variant (Tables 3/4): Eq. serve over the
-    method's own policies under the bank ``s.bank``, the same ruler for every method."""
-    pop, seed, prof = s.pop, s.seed, s.prof
-    own = np.arange(pop.n_users)
-    tcfg = TraversalConfig(probe_episodes=prof.probe_episodes, probe_steps=prof.probe_steps)
-    probe = probe_competence(s.task, s.bank, s.stats, tcfg, seed, s.segment_len, s.members)
-    comp = np.stack([probe(p, i)[0] for i, p in enumerate(policies)])
-    pooled = serve(comp)
-    G_table, se_table = evaluate_nodes(s.task, policies, pop, s.ev, seed, s.compute)
-    G, G_pool = G_table[own, own], G_table[pooled, own]
-    return {
-        "per_user": per_user(pop, G, se_table[own, own], own, comp),
-        "train_time_s": round(train_s, 1),
-        "served_from_pool": {
-            **welfare(G_pool),
-            "per_user": per_user(pop, G_pool, se_table[pooled, own], pooled, comp),
-        },
-        "comp": comp.tolist(),
-        "G_nodes": G_table.tolist(),
-    }
 
 
 def _train_following(

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -318,16 +319,32 @@ def test_rm_killed_while_saving_its_batch_resumes_to_the_unbroken_result(data_di
     assert not (work / "batch_000").exists()
 
 
-@pytest.mark.slow  # two runs of each method and a report (~40 s each)
-@pytest.mark.parametrize("method, label, env_steps", [("vpl", "VPL", 3 * 2048), ("cpl", "CPL", 0), ("ipl", "IPL", 0)])
-def test_a_method_killed_after_its_fit_resumes_from_the_saved_fit_to_the_unbroken_result(
-    data_dir, tmp_path, method, label, env_steps
-):
-    """--method vpl (one latent model, then RM's per-user PPO on each user's conditioned reward) and --method cpl
-    (behaviour cloning, then each user's contrastive fine-tuning; no env steps): the fit is saved in the run's
-    directory, a kill after it reuses it (no second fit) and gives what an unbroken run gives; the report shows
-    the method under its paper name."""
+@pytest.mark.slow  # a run and a resumed one (~10 s)
+def test_a_policy_measured_alone_gets_the_numbers_it_gets_measured_with_the_others(data_dir, tmp_path):
+    """Each policy's measured row (its competence under the bank, every user's G under it) is written once and
+    read back by a resumed run; a row measured alone (the others read back) equals the one measured beside
+    them, so a run that resumes, or finishes in another session, reports the same numbers."""
     from curripo_core.experiments import run_setting
+
+    kwargs = dict(task="hc-1d", users=3, feedback="oracle", method="rm", seed=0, profile="tiny", data_dir=data_dir)
+    together = run_setting(**kwargs, out=tmp_path, log=lambda m: None)
+    work = tmp_path / "hc-1d-n3-oracle-rm-s0-tiny"
+    (work / "measured" / "row_0001.json").unlink()
+    (tmp_path / "hc-1d-n3-oracle-rm-s0-tiny.json").unlink()
+    alone = run_setting(**kwargs, out=tmp_path, log=lambda m: None)
+    assert sorted(p.name for p in (work / "measured").iterdir()) == [f"row_000{i}.json" for i in range(3)]
+    assert alone["G_nodes"] == together["G_nodes"] and alone["comp"] == together["comp"]
+    assert alone["served_from_pool"] == together["served_from_pool"]
+
+
+@pytest.mark.slow  # two runs and a report (~40 s)
+def test_vpl_killed_after_its_fit_resumes_from_the_saved_fit_to_the_unbroken_result(data_dir, tmp_path):
+    """--method vpl (one latent model, then RM's per-user PPO on each user's conditioned reward): the fit is saved
+    in the run's directory, a kill after it reuses it (no second fit) and gives what an unbroken run gives; the
+    report shows the method under its paper name."""
+    from curripo_core.experiments import run_setting
+
+    method, label, env_steps = "vpl", "VPL", 3 * 2048
 
     def killing_log(msg: str) -> None:
         if msg.startswith(f"{label}: held-out accuracy"):
@@ -348,6 +365,69 @@ def test_a_method_killed_after_its_fit_resumes_from_the_saved_fit_to_the_unbroke
     assert resumed.get("vpl", {}).get("latents") == unbroken.get("vpl", {}).get("latents")
     assert [u["G"] for u in resumed["per_user"]] == [u["G"] for u in unbroken["per_user"]]
     assert resumed["served_from_pool"] == unbroken["served_from_pool"]
+    rep = json.loads(run(["report", str(tmp_path / "unbroken"), "--json"], data_dir).stdout)
+    assert rep["runs"] == 1 and f"| {label} |" in (tmp_path / "unbroken" / "report.md").read_text()
+
+
+@pytest.mark.slow  # three runs of each method, a carry and a report (~60 s each)
+@pytest.mark.parametrize("method, label", [("cpl", "CPL"), ("ipl", "IPL")])
+def test_an_offline_method_resumes_by_user_and_its_carried_users_finish_it_in_another_session(
+    data_dir, tmp_path, method, label
+):
+    """--method cpl / ipl fit and measure one user at a time. Killed after user 1's fit was saved (not yet
+    measured), the run resumes without touching user 0's measured row or fitting user 1 again; and with only
+    scripts/carry.py's units of the killed run (a later session: runs/ gone), a fresh directory fits and
+    measures only users 1 and 2. Both give what an unbroken run gives; the carried run counts the carried
+    users' seconds in its wall time."""
+    from curripo_core.experiments import run_setting
+
+    def killing_log(msg: str) -> None:
+        if msg.startswith(f"{label} user 1: held-out accuracy"):
+            raise KeyboardInterrupt(f"killed after user 1's {label} fit was saved")
+
+    def carry(what: str, runs, to) -> str:
+        argv = [
+            sys.executable,
+            str(Path(__file__).parents[2] / "scripts" / "carry.py"),
+            what,
+            "--runs",
+            str(runs),
+            "--carry",
+            str(to),
+        ]
+        return subprocess.run(argv, capture_output=True, text=True, check=True).stdout
+
+    name = f"hc-1d-n3-oracle-{method}-s0-tiny"
+    kwargs = dict(task="hc-1d", users=3, feedback="oracle", method=method, seed=0, profile="tiny", data_dir=data_dir)
+    with pytest.raises(KeyboardInterrupt):
+        run_setting(**kwargs, out=tmp_path / "runs" / "q", log=killing_log)
+    work = tmp_path / "runs" / "q" / name
+    row0, fit1 = work / "measured" / "row_0000.json", work / f"{method}_user_001.safetensors"
+    assert row0.exists() and fit1.exists() and not (work / "measured" / "row_0001.json").exists()
+    saved = carry("save", tmp_path / "runs", tmp_path / "carry")
+    assert f"q/{name}: {1 + (method == 'cpl')} unit(s) carried" in saved  # (and CPL's clone)
+    carried = sorted(str(p.relative_to(tmp_path / "carry" / "q" / name)) for p in (tmp_path / "carry").rglob("*.*"))
+    assert carried == sorted(["setting.json", "measured/row_0000.json"] + (["cpl_bc.safetensors"] * (method == "cpl")))
+    stamps = {p: p.stat().st_mtime_ns for p in (row0, fit1)}
+    resumed = run_setting(**kwargs, out=tmp_path / "runs" / "q", log=lambda m: None)
+    assert {p: p.stat().st_mtime_ns for p in (row0, fit1)} == stamps  # neither measured nor fitted again
+
+    carry("restore", tmp_path / "next", tmp_path / "carry")
+    logs: list[str] = []
+    later = run_setting(**kwargs, out=tmp_path / "next" / "q", log=logs.append)
+    assert not [m for m in logs if m.startswith(f"{label} user 0") or "behaviour-cloning updates" in m], logs
+    assert [m for m in logs if m.startswith(f"{label} user 1: held-out")]  # fitted again: its fit was not carried
+    assert later["wall_time_earlier_s"] > 0 and resumed["wall_time_earlier_s"] > 0  # user 0's, read back
+
+    unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
+    assert set(unbroken) >= RESULT_KEYS | {"served_from_pool", method} and unbroken["env_steps"] == 0
+    for got in (resumed, later):
+        assert got[method]["held_out_accuracy"] == unbroken[method]["held_out_accuracy"]
+        assert [u["G"] for u in got["per_user"]] == [u["G"] for u in unbroken["per_user"]]
+        assert got["served_from_pool"] == unbroken["served_from_pool"]
+        assert got["comp"] == unbroken["comp"] and got["G_nodes"] == unbroken["G_nodes"]
+    after = carry("save", tmp_path / "next", tmp_path / "carry")
+    assert "finished, its carried units removed" in after and not (tmp_path / "carry" / "q" / name).exists()
     rep = json.loads(run(["report", str(tmp_path / "unbroken"), "--json"], data_dir).stdout)
     assert rep["runs"] == 1 and f"| {label} |" in (tmp_path / "unbroken" / "report.md").read_text()
 

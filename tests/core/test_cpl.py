@@ -13,6 +13,7 @@ from curripo_core.cpl import (
     CPLConfig,
     _actors,
     _pair_lp,
+    behaviour_clone,
     cpl_loss,
     fit_cpl,
     load_cpl,
@@ -148,3 +149,25 @@ def test_cpl_refuses_a_user_without_labelled_pairs_and_a_file_of_another_kind(po
     save_file({"x": np.zeros(2, np.float32)}, str(tmp_path / "o.safetensors"), metadata={"format": "curripo.vpl"})
     with pytest.raises(ValueError, match="not a CPL actors file"):
         load_cpl(tmp_path / "o.safetensors")
+
+
+def test_a_users_cpl_fine_tuning_draws_the_same_whoever_shares_its_batch(pool):
+    """Each user's fine-tuning draws come from its own generator (seed, user, step): changing user 0's labels
+    leaves user 1's actor bit for bit as it was, a clone made beforehand (``bc``) gives what the fit's own
+    clone gives, and ``users`` picks and orders the rows (row j is users[j]); a bad list is refused."""
+    cfg = CPLConfig(hidden=16, bc_steps=6, steps=8, warmup=2)
+    prefs = labelled(pool, [1, -1, 1], 40, seed=8)
+    flipped = Preferences(prefs.idx0, prefs.idx1, prefs.y.copy(), prefs.y_oracle)
+    flipped.y[0] = 1 - flipped.y[0]
+    clone = behaviour_clone(pool, cfg, seed=1)
+    a = fit_cpl(pool, prefs, cfg, seed=1, users=[0, 1])
+    b = fit_cpl(pool, flipped, cfg, seed=1, users=[0, 1], bc=clone)
+    c = fit_cpl(pool, prefs, cfg, seed=1, users=[2, 1], bc=clone)
+    for k, x in a.actors.state_dict().items():
+        y, z = b.actors.state_dict()[k], c.actors.state_dict()[k]
+        if x.dim() and x.shape[0] == 2:  # (the shared input statistics have no user rows)
+            assert torch.equal(x[1], y[1]) and torch.equal(x[1], z[1]), k
+    assert a.accuracy[1] == b.accuracy[1] == c.accuracy[1] and c.actors.n == 2
+    for bad in ([], [1, 1], [-1]):
+        with pytest.raises(ValueError, match="distinct rows"):
+            fit_cpl(pool, prefs, cfg, seed=1, users=bad, bc=clone)

@@ -157,3 +157,26 @@ def test_pool_replay_gives_the_stored_observations_and_their_successors(task, tm
     bad = Segments(obs=seg.obs, act=-seg.act, features=seg.features, start=seg.start)
     with pytest.raises(ValueError, match="do not replay"):
         replay_transitions(t, bad)
+
+
+def test_a_users_ipl_fit_draws_the_same_whoever_shares_its_batch(chain):
+    """Each user's draws come from its own generator (seed, user, step): changing user 0's labels leaves user
+    1's fitted networks bit for bit as they were, and ``users`` picks and orders the rows it fits (row j is
+    users[j]); a bad list of users is refused."""
+    pool, nxt, term = chain
+    cfg = IPLConfig(hidden=16, steps=12)
+    prefs = labelled(nxt, [1, -1, 1], 30, 7)
+    flipped = Preferences(prefs.idx0, prefs.idx1, prefs.y.copy(), prefs.y_oracle)
+    flipped.y[0] = 1 - flipped.y[0]
+    a = fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=[0, 1])
+    b = fit_ipl(pool, nxt, term, flipped, cfg, seed=2, users=[0, 1])
+    c = fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=[2, 1])
+    for k, x in a.nets.state_dict().items():
+        y, z = b.nets.state_dict()[k], c.nets.state_dict()[k]
+        rows = (slice(1, 2), slice(3, 4)) if x.shape[0] == 4 else (slice(1, 2),)  # q's twins: rows u and n + u
+        for r in rows:
+            assert torch.equal(x[r], y[r]) and torch.equal(x[r], z[r]), k
+    assert a.accuracy[1] == b.accuracy[1] == c.accuracy[1] and c.nets.n == 2
+    for bad in ([], [0, 0], [3]):
+        with pytest.raises(ValueError, match="distinct rows"):
+            fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=bad)
