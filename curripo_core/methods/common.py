@@ -130,10 +130,25 @@ def row_path(work: Path, index: int) -> Path:
     return work / MEASURED / f"row_{index:04d}.json"
 
 
-def measured_row(work: Path, index: int) -> dict | None:
-    """Policy ``index``'s measured row, if a process measured it (else None)."""
+def measured_row(work: Path, index: int, config: dict | None = None) -> dict | None:
+    """Policy ``index``'s measured row, if a process measured it (else None). With ``config`` (the method's own
+    settings, as :func:`measure_rows` recorded them in the row's ``config``): a row of other settings is refused,
+    as is a file that is not a row of this index (a damaged or hand-edited carried file)."""
     path = row_path(work, index)
-    return json.loads(path.read_text()) if path.exists() else None
+    if not path.exists():
+        return None
+    try:
+        row = json.loads(path.read_text())
+        ok = row["index"] == index and all(isinstance(row[k], list) for k in ("comp", "G", "se"))
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path} is not a measured row ({e}); remove it to measure that policy again") from e
+    if not ok:
+        raise ValueError(f"{path} is not the measured row of policy {index}; remove it to measure that policy again")
+    if config is not None and row.get("config") != json.loads(json.dumps(config)):
+        raise ValueError(
+            f"{path} was measured with {row.get('config')}, this run asks for {config}: use another --out or --tag"
+        )
+    return row
 
 
 def measure_rows(s: Setting, policies: Mapping[int, Any], extra: Mapping[int, dict] | None = None) -> None:
@@ -155,6 +170,23 @@ def measure_rows(s: Setting, policies: Mapping[int, Any], extra: Mapping[int, di
     for k, i in enumerate(keys):
         row = {"index": i, "comp": comp[k].tolist(), "G": G[k].tolist(), "se": se[k].tolist(), "measure_s": each}
         atomic_write_text(row_path(s.work, i), json.dumps({**row, **((extra or {}).get(i) or {})}))
+
+
+def fit_and_measure_by_user(
+    s: Setting, config: dict, fit_user: Callable[[int], tuple[Any, float, float]]
+) -> tuple[list[dict], float]:
+    """A method that fits each user alone (CPL, IPL): for every user without a measured row of this ``config``,
+    ``fit_user(u)`` -> (its policy, its held-out accuracy, the seconds its fit took in all processes), then
+    that policy is measured and its row written at once (with the config, the accuracy and ``fit_s``), so a run
+    resumes by user. -> (every user's row, the seconds this process spent here)."""
+    t0 = time.perf_counter()
+    for u in range(s.pop.n_users):
+        if measured_row(s.work, u, config) is not None:
+            continue
+        policy, accuracy, fit_s = fit_user(u)
+        measure_rows(s, {u: policy}, {u: {"config": config, "accuracy": float(accuracy), "fit_s": float(fit_s)}})
+    rows = [measured_row(s.work, u, config) or {} for u in range(s.pop.n_users)]
+    return rows, time.perf_counter() - t0
 
 
 def measure_policies(s: Setting, policies: Sequence[Any] | Callable[[int], Any], train_s: float) -> dict:

@@ -5,7 +5,6 @@ every method."""
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict
 
 import numpy as np
@@ -13,71 +12,66 @@ import numpy as np
 from ..batched_mlp import BatchedMLP, MeanPolicy
 from ..cpl import CPLConfig, behaviour_clone, fit_cpl, load_cpl, save_cpl
 from ..fit_files import read_fit, write_fit
-from .common import CPL_BC_FILE, Setting, measure_policies, measure_rows, measured_row
+from .common import CPL_BC_FILE, Setting, fit_and_measure_by_user, measure_policies
 
 
 def run(s: Setting) -> dict:
     """Behaviour cloning once (saved in the run's work directory), then each user's fine-tuning alone
     (fine-tuning users together is no faster on this CPU: docs/performance.md), each resumable (its state saved
     every ``save_every`` updates, its actor once) and measured as soon as it is fitted
-    (methods.common.measure_rows), so a run resumes by user, and scripts/carry.py carries the cloned actor and
-    the measured users into a later session."""
+    (methods.common.fit_and_measure_by_user), so a run resumes by user, and scripts/carry.py carries the cloned
+    actor and the measured users into a later session."""
     if s.pool is None or s.prefs is None:
         raise ValueError("CPL learns from the users' labels: the setting must carry the pool and its labels")
+    pool, prefs = s.pool, s.prefs
     cfg = CPLConfig(bc_steps=s.prof.cpl_bc_steps, steps=s.prof.cpl_steps)
     s.work.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    earlier = 0.0
+    bc_path = s.work / CPL_BC_FILE
+    clone: list = []
 
     def progress(phase: str, k: int, n: int, loss: float) -> None:
         s.log(f"CPL {phase} {k:,}/{n:,}: loss {loss:.4f}")
 
-    bc_path = s.work / CPL_BC_FILE
-    bc: tuple | None = None
-    for u in range(s.pop.n_users):
-        row = measured_row(s.work, u)
-        if row is not None:
-            earlier += row["fit_s"] + row["measure_s"]
-            continue
+    def fit_user(u: int) -> tuple[MeanPolicy, float, float]:
         path = s.work / f"cpl_user_{u:03d}.safetensors"
         if path.exists():
             fit, have, _ = load_cpl(path)
             if have != cfg:
                 raise ValueError(f"{path} was fitted with {asdict(have)}, this run asks for {asdict(cfg)}")
         else:
-            if bc is None:
-                bc = _cloned(s, cfg, bc_path, progress)
+            if not clone:
+                clone.append(_cloned(s, cfg, bc_path, progress))
 
-            def user_progress(phase: str, k: int, n: int, loss: float, u: int = u) -> None:
+            def user_progress(phase: str, k: int, n: int, loss: float) -> None:
                 progress(f"user {u} {phase}", k, n, loss)
 
             fit = fit_cpl(
-                s.pool, s.prefs, cfg, s.seed, state_path=s.work / f"cpl_fit_{u:03d}.pt", held_out=s.held_out,
-                users=[u], bc=(bc[0], 0.0), progress=user_progress,
+                pool, prefs, cfg, s.seed, state_path=s.work / f"cpl_fit_{u:03d}.pt", held_out=s.held_out,
+                users=[u], bc=(clone[0], 0.0), progress=user_progress,
             )  # fmt: skip
             save_cpl(path, fit, cfg, {"user": u})
         s.log(f"CPL user {u}: held-out accuracy {fit.accuracy[0]:.3f}, fine-tuned in {fit.seconds:.0f}s")
-        measure_rows(s, {u: MeanPolicy(fit.actors, 0)}, {u: {"accuracy": float(fit.accuracy[0]), "fit_s": fit.seconds}})
-    rows = [measured_row(s.work, u) or {} for u in range(s.pop.n_users)]
+        return MeanPolicy(fit.actors, 0), float(fit.accuracy[0]), fit.seconds
+
+    rows, here = fit_and_measure_by_user(s, {"cpl": asdict(cfg), "held_out": s.held_out}, fit_user)
     acc = [r["accuracy"] for r in rows]
-    bc_s = _bc_seconds(bc_path)
-    if bc is None:  # every user was fine-tuned by an earlier process: so was the clone
-        earlier += bc_s
     s.log(f"CPL: held-out accuracy mean {np.mean(acc):.3f} (min {np.min(acc):.3f})")
-    out = measure_policies(s, [], time.perf_counter() - t0 + earlier)
+    bc_s = _bc_seconds(bc_path)
+    fit_s = bc_s + sum(r["fit_s"] for r in rows)
+    out = measure_policies(s, [], fit_s)
     out["config"] = {"cpl": asdict(cfg), "held_out": s.held_out}
     out["env_steps"] = 0  # offline: it never steps the environment
     out["cpl"] = {
         "held_out_accuracy": [round(float(a), 4) for a in acc],
-        "fit_time_s": round(bc_s + sum(r["fit_s"] for r in rows), 1),
+        "fit_time_s": round(fit_s, 1),
         "bc_time_s": round(bc_s, 1),
     }
-    out["earlier_s"] = round(earlier, 1)
+    out["earlier_s"] = round(max(0.0, fit_s + sum(r["measure_s"] for r in rows) - here), 1)
     return out
 
 
-def _cloned(s: Setting, cfg: CPLConfig, path, progress) -> tuple[BatchedMLP, float]:
-    """The cloned actor and its seconds: read from ``path``, or cloned (resumable) and written there."""
+def _cloned(s: Setting, cfg: CPLConfig, path, progress) -> BatchedMLP:
+    """The cloned actor: read from ``path``, or cloned (resumable) and written there with its seconds."""
     assert s.pool is not None  # (run checked it)
     if path.exists():
         tensors, fields = read_fit(path, "curripo.cpl-bc", "a CPL behaviour-cloning file")
@@ -85,13 +79,13 @@ def _cloned(s: Setting, cfg: CPLConfig, path, progress) -> tuple[BatchedMLP, flo
             raise ValueError(f"{path} was cloned with {fields['config']}, this run asks for {asdict(cfg)}")
         actor = BatchedMLP.from_config(fields["actor"])
         actor.load_state_dict(tensors)
-        return actor, float(fields["meta"]["seconds"])
+        return actor
     s.log(f"CPL: {cfg.bc_steps:,} behaviour-cloning updates, then {cfg.steps:,} fine-tuning updates a user ...")
     actor, seconds = behaviour_clone(s.pool, cfg, s.seed, s.work / "cpl_bc_fit.pt", progress)
     write_fit(path, "curripo.cpl-bc", actor.state_dict(), actor=actor.config(), config=asdict(cfg),
               meta={"seconds": seconds})  # fmt: skip
     (s.work / "cpl_bc_fit.pt").unlink(missing_ok=True)
-    return actor, seconds
+    return actor
 
 
 def _bc_seconds(path) -> float:

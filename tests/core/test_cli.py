@@ -418,6 +418,8 @@ def test_an_offline_method_resumes_by_user_and_its_carried_users_finish_it_in_an
     assert not [m for m in logs if m.startswith(f"{label} user 0") or "behaviour-cloning updates" in m], logs
     assert [m for m in logs if m.startswith(f"{label} user 1: held-out")]  # fitted again: its fit was not carried
     assert later["wall_time_earlier_s"] > 0 and resumed["wall_time_earlier_s"] > 0  # user 0's, read back
+    for got in (resumed, later):  # every fit's seconds are in the wall time, the carried ones' too
+        assert got["wall_time_s"] >= got[method]["fit_time_s"] > 0
 
     unbroken = run_setting(**kwargs, out=tmp_path / "unbroken", log=lambda m: None)
     assert set(unbroken) >= RESULT_KEYS | {"served_from_pool", method} and unbroken["env_steps"] == 0

@@ -152,22 +152,28 @@ def test_cpl_refuses_a_user_without_labelled_pairs_and_a_file_of_another_kind(po
 
 
 def test_a_users_cpl_fine_tuning_draws_the_same_whoever_shares_its_batch(pool):
-    """Each user's fine-tuning draws come from its own generator (seed, user, step): changing user 0's labels
-    leaves user 1's actor bit for bit as it was, a clone made beforehand (``bc``) gives what the fit's own
-    clone gives, and ``users`` picks and orders the rows (row j is users[j]); a bad list is refused."""
+    """Each user's fine-tuning draws come from its own generator (seed, user, step), not its row's or the
+    batch's: user 1 fine-tuned beside user 0 (row 1), before it (row 0), beside user 2, with user 0's labels
+    changed, or alone ends with the same actor bit for bit; a clone made beforehand (``bc``) gives what the
+    fit's own clone gives; ``users`` picks and orders the rows; a bad list is refused."""
     cfg = CPLConfig(hidden=16, bc_steps=6, steps=8, warmup=2)
     prefs = labelled(pool, [1, -1, 1], 40, seed=8)
     flipped = Preferences(prefs.idx0, prefs.idx1, prefs.y.copy(), prefs.y_oracle)
     flipped.y[0] = 1 - flipped.y[0]
     clone = behaviour_clone(pool, cfg, seed=1)
-    a = fit_cpl(pool, prefs, cfg, seed=1, users=[0, 1])
-    b = fit_cpl(pool, flipped, cfg, seed=1, users=[0, 1], bc=clone)
-    c = fit_cpl(pool, prefs, cfg, seed=1, users=[2, 1], bc=clone)
-    for k, x in a.actors.state_dict().items():
-        y, z = b.actors.state_dict()[k], c.actors.state_dict()[k]
-        if x.dim() and x.shape[0] == 2:  # (the shared input statistics have no user rows)
-            assert torch.equal(x[1], y[1]) and torch.equal(x[1], z[1]), k
-    assert a.accuracy[1] == b.accuracy[1] == c.accuracy[1] and c.actors.n == 2
+    fits = {
+        (0, 1): (fit_cpl(pool, prefs, cfg, seed=1, users=[0, 1]), 1),
+        (1, 0): (fit_cpl(pool, prefs, cfg, seed=1, users=[1, 0], bc=clone), 0),
+        (2, 1): (fit_cpl(pool, prefs, cfg, seed=1, users=[2, 1], bc=clone), 1),
+        "flipped": (fit_cpl(pool, flipped, cfg, seed=1, users=[0, 1], bc=clone), 1),
+        "alone": (fit_cpl(pool, prefs, cfg, seed=1, users=[1], bc=clone), 0),
+    }
+    ref, r0 = fits[(0, 1)]
+    for key, (fit, row) in fits.items():
+        for (k, x), y in zip(ref.actors.state_dict().items(), fit.actors.state_dict().values()):
+            if k.startswith(("weights", "biases")):
+                assert torch.equal(x[r0], y[row]), (key, k)
+        assert fit.accuracy[row] == ref.accuracy[r0], key
     for bad in ([], [1, 1], [-1]):
         with pytest.raises(ValueError, match="distinct rows"):
             fit_cpl(pool, prefs, cfg, seed=1, users=bad, bc=clone)

@@ -160,23 +160,40 @@ def test_pool_replay_gives_the_stored_observations_and_their_successors(task, tm
 
 
 def test_a_users_ipl_fit_draws_the_same_whoever_shares_its_batch(chain):
-    """Each user's draws come from its own generator (seed, user, step): changing user 0's labels leaves user
-    1's fitted networks bit for bit as they were, and ``users`` picks and orders the rows it fits (row j is
-    users[j]); a bad list of users is refused."""
+    """Each user's draws come from its own generator (seed, user, step), not its row's or the batch's: user 1
+    fitted beside user 0 (row 1), before it (row 0), beside user 2 or with user 0's labels changed ends with
+    the same networks bit for bit; alone (a batch of one: the output layers' matrix-vector kernel rounds
+    differently) to float precision. ``users`` picks and orders the rows; a bad list of users is refused."""
     pool, nxt, term = chain
     cfg = IPLConfig(hidden=16, steps=12)
     prefs = labelled(nxt, [1, -1, 1], 30, 7)
     flipped = Preferences(prefs.idx0, prefs.idx1, prefs.y.copy(), prefs.y_oracle)
     flipped.y[0] = 1 - flipped.y[0]
-    a = fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=[0, 1])
-    b = fit_ipl(pool, nxt, term, flipped, cfg, seed=2, users=[0, 1])
-    c = fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=[2, 1])
-    for k, x in a.nets.state_dict().items():
-        y, z = b.nets.state_dict()[k], c.nets.state_dict()[k]
-        rows = (slice(1, 2), slice(3, 4)) if x.shape[0] == 4 else (slice(1, 2),)  # q's twins: rows u and n + u
-        for r in rows:
-            assert torch.equal(x[r], y[r]) and torch.equal(x[r], z[r]), k
-    assert a.accuracy[1] == b.accuracy[1] == c.accuracy[1] and c.nets.n == 2
+    fits = {
+        (0, 1): fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=[0, 1]),
+        (1, 0): fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=[1, 0]),
+        (2, 1): fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=[2, 1]),
+        "flipped": fit_ipl(pool, nxt, term, flipped, cfg, seed=2, users=[0, 1]),
+    }
+    alone = fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=[1])
+
+    def user1(fit, row: int) -> dict:  # user 1's rows of every network (q's twins at row and n + row)
+        n = fit.nets.n
+        out = {}
+        for k, x in fit.nets.state_dict().items():
+            if x.dim() and x.shape[0] == 2 * n:
+                out[k] = torch.cat([x[row : row + 1], x[n + row : n + row + 1]])
+            elif x.dim() and x.shape[0] == n and not k.endswith(("in_mean", "in_std")):
+                out[k] = x[row : row + 1]
+        return out
+
+    want = user1(fits[(0, 1)], 1)
+    for key, row in (((1, 0), 0), ((2, 1), 1), ("flipped", 1)):
+        got = user1(fits[key], row)
+        assert all(torch.equal(want[k], got[k]) for k in want), key
+        assert fits[key].accuracy[row] == fits[(0, 1)].accuracy[1]
+    got = user1(alone, 0)
+    assert all(torch.allclose(want[k], got[k], atol=1e-5) for k in want) and alone.nets.n == 1
     for bad in ([], [0, 0], [3]):
         with pytest.raises(ValueError, match="distinct rows"):
             fit_ipl(pool, nxt, term, prefs, cfg, seed=2, users=bad)

@@ -4,7 +4,7 @@ SNAP=$(cat /work/main/docs/runs/issue20/SNAP)
 cd /work/main
 while pgrep -f "queue_check3.sh|issue17/queue_rest.sh|issue19/grow.sh|issue19/queue_active.sh|issue21/queue_k.sh" > /dev/null; do sleep 20; done  # (2026-12-22: and issue 21's k runs)
 export PYTHONPATH=/work/snap-$SNAP OMP_NUM_THREADS=1
-.venv/bin/python scripts/carry.py restore  # (2026-12-22) the finished units an earlier session carried
+.venv/bin/python scripts/carry.py restore --done i20=docs/runs/issue20  # (2026-12-22) what an earlier session carried
 D=docs/runs/issue20
 one() {  # one <task> <profile> <method>
   local name=$1-n12-oracle-$3-s0-$2.json
