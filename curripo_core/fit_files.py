@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,7 +17,7 @@ import torch
 from .atomic import atomic_path, atomic_save_safetensors
 from .data import Preferences
 
-__all__ = ["decided_held_out", "fit_users", "pair_accuracy", "read_fit", "save_state", "write_fit"]
+__all__ = ["decided_held_out", "fit_users", "pair_accuracy", "read_fit", "save_state", "saved_fit", "write_fit"]
 
 
 def fit_users(prefs: Preferences, users: Sequence[int] | None) -> list[int]:
@@ -24,6 +26,17 @@ def fit_users(prefs: Preferences, users: Sequence[int] | None) -> list[int]:
     if not ids or len(set(ids)) != len(ids) or not all(0 <= u < prefs.n_users for u in ids):
         raise ValueError(f"users must be distinct rows of the {prefs.n_users} users' labels, got {list(users or [])}")
     return ids
+
+
+def saved_fit(path: Path, load: Callable[[Path], tuple[Any, Any, dict]], cfg: Any) -> Any | None:
+    """The fit an earlier process saved at ``path`` (``load``: load_cpl, load_ipl), or None where there is none;
+    a fit of another config than ``cfg`` is refused."""
+    if not path.exists():
+        return None
+    fit, have, _ = load(path)
+    if have != cfg:
+        raise ValueError(f"{path} was fitted with {asdict(have)}, this run asks for {asdict(cfg)}")
+    return fit
 
 
 def write_fit(path: str | os.PathLike, fmt: str, tensors: dict[str, torch.Tensor], **fields: Any) -> None:

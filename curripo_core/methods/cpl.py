@@ -11,7 +11,7 @@ import numpy as np
 
 from ..batched_mlp import BatchedMLP, MeanPolicy
 from ..cpl import CPLConfig, behaviour_clone, fit_cpl, load_cpl, save_cpl
-from ..fit_files import read_fit, write_fit
+from ..fit_files import read_fit, saved_fit, write_fit
 from .common import CPL_BC_FILE, Setting, fit_and_measure_by_user, measure_policies
 
 
@@ -34,11 +34,8 @@ def run(s: Setting) -> dict:
 
     def fit_user(u: int) -> tuple[MeanPolicy, float, float]:
         path = s.work / f"cpl_user_{u:03d}.safetensors"
-        if path.exists():
-            fit, have, _ = load_cpl(path)
-            if have != cfg:
-                raise ValueError(f"{path} was fitted with {asdict(have)}, this run asks for {asdict(cfg)}")
-        else:
+        fit = saved_fit(path, load_cpl, cfg)
+        if fit is None:
             if not clone:
                 clone.append(_cloned(s, cfg, bc_path, progress))
 

@@ -10,6 +10,7 @@ from dataclasses import asdict
 import numpy as np
 
 from ..batched_mlp import MeanPolicy
+from ..fit_files import saved_fit
 from ..ipl import IPLConfig, fit_ipl, load_ipl, save_ipl
 from ..pool import replay_transitions
 from .common import Setting, fit_and_measure_by_user, measure_policies
@@ -29,11 +30,8 @@ def run(s: Setting) -> dict:
 
     def fit_user(u: int) -> tuple[MeanPolicy, float, float]:
         path = s.work / f"ipl_user_{u:03d}.safetensors"
-        if path.exists():
-            fit, have, _ = load_ipl(path)
-            if have != cfg:
-                raise ValueError(f"{path} was fitted with {asdict(have)}, this run asks for {asdict(cfg)}")
-        else:
+        fit = saved_fit(path, load_ipl, cfg)
+        if fit is None:
             if not replayed:
                 replayed.extend(replay_transitions(s.task, pool))
                 s.log(f"IPL: {cfg.steps:,} steps a user; the pool replayed: {int(replayed[1].sum())} falls")

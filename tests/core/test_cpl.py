@@ -177,3 +177,17 @@ def test_a_users_cpl_fine_tuning_draws_the_same_whoever_shares_its_batch(pool):
     for bad in ([], [1, 1], [-1]):
         with pytest.raises(ValueError, match="distinct rows"):
             fit_cpl(pool, prefs, cfg, seed=1, users=bad, bc=clone)
+
+
+def test_a_saved_fit_is_read_back_only_under_its_own_config(pool, tmp_path):
+    """fit_files.saved_fit, which a resumed CPL or IPL run reads a user's saved fit through: none where there is
+    no file, the fit where its config is the run's, refused (naming both) where it is another's."""
+    from curripo_core.fit_files import saved_fit
+
+    cfg = CPLConfig(hidden=8, bc_steps=2, steps=2, warmup=1)
+    path = tmp_path / "cpl_user_000.safetensors"
+    assert saved_fit(path, load_cpl, cfg) is None
+    save_cpl(path, fit_cpl(pool, labelled(pool, [1], 20, seed=9), cfg, seed=0), cfg)
+    assert saved_fit(path, load_cpl, cfg).actors.config()["hidden"] == 8
+    with pytest.raises(ValueError, match="was fitted with .*'steps': 2.*this run asks for .*'steps': 3"):
+        saved_fit(path, load_cpl, CPLConfig(hidden=8, bc_steps=2, steps=3, warmup=1))
