@@ -32,7 +32,7 @@ one hc-1d-n12-noisy-rm-s0-quick.json --task hc-1d --users 12 --feedback noisy --
 # (2026-12-22, fourth session) N = 100 with the check's settings needs about 2 h 45 min of one core (measured: its
 # 500-model bank 38 min, then each stage's refit of 500 models about 9 min, 12 stages), more than a session leaves
 # beside its tests, and a traversal's state (a 17 MB bank a stage) cannot be carried to the next session. It runs
-# with both cores' threads (torch's matmuls: 1.44x measured, /tmp/thr.py in that session's note), first in its
+# with both cores' threads (torch's matmuls: 1.44x measured, docs/runs/issue17/thread_timing.py), first in its
 # session, with nothing beside it; no setting changes (the thread count is no setting of the method).
 OMP_NUM_THREADS=2 one hc-1d-n100-oracle-curripo-service-all-s0-quick.json --task hc-1d --users 100 --feedback oracle --seed 0 --method curripo-service $W
 OUT=$D/simulate-defaults-s0.json
