@@ -130,8 +130,12 @@ def _process(args: list[str], env: dict[str, str], port: int, ready: str = "/hea
     """A server process (``python args``) in a process group of its own, yielded once it answers ``ready``;
     stopped, the whole group (a server and its workers), on exit."""
     proc = subprocess.Popen(
-        [sys.executable, *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
-    )
+        [sys.executable, "-P", *args],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # (-P: this code, not the working directory's: supervisor.WORKER_CMD)
     try:
         c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
         for _ in range(600):

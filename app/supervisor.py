@@ -26,7 +26,11 @@ from .settings import Settings
 
 log = logging.getLogger("curripo.serve")
 STABLE_S = 60.0  # a worker that lived this long before it died restarts after the first backoff again
-WORKER_CMD = [sys.executable, "-m", "app.cli", "worker", "--die-with-parent"]
+WORKER_CMD = [sys.executable, "-P", "-m", "app.cli", "worker", "--die-with-parent"]
+"""A worker runs the service's own code: -P keeps the working directory off its import path, where `-m` puts it
+first, so a service started from another checkout's directory (an experiment's code snapshot on PYTHONPATH, run
+from the main checkout) had its workers import that checkout's app and curripo_core instead (found 2026-12-22:
+the API read checkpoint paths its workers had written in another version's form, and answered 500)."""
 
 
 class WorkerSupervisor:

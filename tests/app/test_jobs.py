@@ -1190,3 +1190,26 @@ def test_a_stop_or_an_absent_database_mid_job_queues_it_again_and_a_cancel_asked
     out, job = one(db_gone, cancel=True)  # nor is a job re-queued for its database once its cancel was asked
     assert (out, job.status) == ("cancelled", "cancelled"), job
     eng.dispose()
+
+
+def test_a_worker_runs_the_services_own_code_whatever_directory_it_starts_in(tmp_path):
+    """supervisor.WORKER_CMD from a working directory that holds another `app` package (another checkout: an
+    experiment's code snapshot on PYTHONPATH, run from the main checkout) still imports the service's own app;
+    with `python -m` alone the directory's copy won (its workers wrote paths the API could not read)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import app as ours
+    from app.supervisor import WORKER_CMD
+
+    other = tmp_path / "app"
+    other.mkdir()
+    (other / "__init__.py").write_text("")
+    (other / "cli.py").write_text("print('THE OTHER CHECKOUT')\n")
+    probe = [*WORKER_CMD[: WORKER_CMD.index("-m")], "-c", "import app; print(app.__file__)"]
+    got = subprocess.run(probe, cwd=tmp_path, capture_output=True, text=True, check=True).stdout.strip()
+    assert Path(got).resolve() == Path(ours.__file__).resolve()
+    worker = subprocess.run([*WORKER_CMD[:-1], "--help"], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert "THE OTHER CHECKOUT" not in worker.stdout and "worker" in worker.stdout, worker.stdout + worker.stderr
+    assert sys.executable == WORKER_CMD[0]

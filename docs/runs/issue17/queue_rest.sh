@@ -38,8 +38,11 @@ OMP_NUM_THREADS=2 one hc-1d-n100-oracle-curripo-service-all-s0-quick.json --task
 OUT=$D/simulate-defaults-s0.json
 if [ ! -f $OUT ]; then
   d=runs/i17sim; rm -rf $d; mkdir -p $d
-  export CURRIPO_DATA_DIR=$d/data CURRIPO_PORT=8126 CURRIPO_ADMIN_TOKEN=i17-sim-token
-  .venv/bin/curripo serve > $d/serve.log 2>&1 &
+  export CURRIPO_DATA_DIR=/work/main/$d/data CURRIPO_PORT=8126 CURRIPO_ADMIN_TOKEN=i17-sim-token
+  # (2026-12-22) serve starts in the snapshot's own directory, its data by absolute path: its supervisor starts
+  # workers with `python -m app.cli`, which puts the working directory first on the import path, so from /work/main
+  # the workers ran the main checkout's code, not the snapshot's (app/supervisor.py now passes -P)
+  (cd /work/snap-$SNAP && exec /work/main/.venv/bin/curripo serve) > $d/serve.log 2>&1 &
   SERVE=$!
   for i in $(seq 180); do curl -sf http://127.0.0.1:8126/health > /dev/null && break; sleep 1; done
   nice -n 10 .venv/bin/curripo simulate --url http://127.0.0.1:8126 --admin-token i17-sim-token --users 12 \

@@ -17,8 +17,11 @@ for s in 0 1 2; do
   OUT=docs/runs/issue19/grow-sim-s$s.json
   [ -f $OUT ] && continue
   D=runs/grow/s$s; rm -rf $D; mkdir -p $D
-  export CURRIPO_DATA_DIR=$D/data CURRIPO_PORT=8124 CURRIPO_ADMIN_TOKEN=grow-bench-token
-  .venv/bin/curripo serve > $D/serve.log 2>&1 &
+  export CURRIPO_DATA_DIR=/work/main/$D/data CURRIPO_PORT=8124 CURRIPO_ADMIN_TOKEN=grow-bench-token
+  # (2026-12-22) serve starts in the snapshot's own directory, its data by absolute path: its supervisor starts
+  # workers with `python -m app.cli`, which puts the working directory first on the import path, so from /work/main
+  # the workers ran the main checkout's code, not the snapshot's (app/supervisor.py now passes -P)
+  (cd /work/snap-5791b18 && exec /work/main/.venv/bin/curripo serve) > $D/serve.log 2>&1 &
   SERVE=$!
   for i in $(seq 180); do curl -sf http://127.0.0.1:8124/health > /dev/null && break; sleep 1; done
   .venv/bin/curripo simulate --url http://127.0.0.1:8124 --admin-token grow-bench-token --users 12 --targets 0.5:4.5 \

@@ -18,8 +18,11 @@ run() {  # run <strategy> <labels> <round> <seed>
   local out=docs/runs/issue19/active-$1-$2-s$4.json d=runs/active/$1-$2-s$4
   [ -f $out ] && { echo "skip $out"; return; }
   rm -rf $d; mkdir -p $d
-  export CURRIPO_DATA_DIR=$d/data CURRIPO_PORT=8125 CURRIPO_ADMIN_TOKEN=active-bench-token
-  .venv/bin/curripo serve > $d/serve.log 2>&1 &
+  export CURRIPO_DATA_DIR=/work/main/$d/data CURRIPO_PORT=8125 CURRIPO_ADMIN_TOKEN=active-bench-token
+  # (2026-12-22) serve starts in the snapshot's own directory, its data by absolute path: its supervisor starts
+  # workers with `python -m app.cli`, which puts the working directory first on the import path, so from /work/main
+  # the workers ran the main checkout's code, not the snapshot's (app/supervisor.py now passes -P)
+  (cd /work/snap-$SNAP && exec /work/main/.venv/bin/curripo serve) > $d/serve.log 2>&1 &
   local serve=$!
   for i in $(seq 180); do curl -sf http://127.0.0.1:8125/health > /dev/null && break; sleep 1; done
   nice -n 10 .venv/bin/curripo simulate --url http://127.0.0.1:8125 --admin-token active-bench-token --users 12 \
