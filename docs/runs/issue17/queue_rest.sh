@@ -29,12 +29,6 @@ done
 one hc-1d-n12-noisy-curripo-service-all-s0-quick.json --task hc-1d --users 12 --feedback noisy --seed 0 --method curripo-service $W
 one hc-1d-n12-noisy-rm-follow-s0-quick.json --task hc-1d --users 12 --feedback noisy --seed 0 --method rm $F
 one hc-1d-n12-noisy-rm-s0-quick.json --task hc-1d --users 12 --feedback noisy --seed 0 --method rm
-# (2026-12-22, fourth session) N = 100 with the check's settings needs about 2 h 45 min of one core (measured: its
-# 500-model bank 38 min, then each stage's refit of 500 models about 9 min, 12 stages), more than a session leaves
-# beside its tests, and a traversal's state (a 17 MB bank a stage) cannot be carried to the next session. It runs
-# with both cores' threads (torch's matmuls: 1.44x measured, docs/runs/issue17/thread_timing.py), first in its
-# session, with nothing beside it; no setting changes (the thread count is no setting of the method).
-OMP_NUM_THREADS=2 one hc-1d-n100-oracle-curripo-service-all-s0-quick.json --task hc-1d --users 100 --feedback oracle --seed 0 --method curripo-service $W
 OUT=$D/simulate-defaults-s0.json
 if [ ! -f $OUT ]; then
   d=runs/i17sim; rm -rf $d; mkdir -p $d
@@ -50,4 +44,10 @@ if [ ! -f $OUT ]; then
     > $d/simulate.txt 2> $d/simulate.log && cp $d/sim.json $OUT && echo "done $OUT $(date -u +%H:%M)"
   kill $SERVE; wait $SERVE
 fi
+# (2026-12-22, fourth session) N = 100 with the check's settings needs about 2 h 45 min of one core (measured: its
+# 500-model bank 38 min, then each stage's refit of 500 models about 9 min, 12 stages), more than a session leaves
+# beside its tests, and a traversal's state (a 17 MB bank a stage) cannot be carried to the next session. It runs
+# with both cores' threads (torch's matmuls: 1.44x measured, docs/runs/issue17/thread_timing.py), after the simulate run
+# (the more certain to finish in a session; 2026-12-22 order), with nothing beside it; no setting changes (the thread count is no setting of the method).
+OMP_NUM_THREADS=2 one hc-1d-n100-oracle-curripo-service-all-s0-quick.json --task hc-1d --users 100 --feedback oracle --seed 0 --method curripo-service $W
 echo REST_DONE
