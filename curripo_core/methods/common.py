@@ -189,19 +189,18 @@ def fit_and_measure_by_user(
     return rows, time.perf_counter() - t0
 
 
-def measure_policies(s: Setting, policies: Sequence[Any] | Callable[[int], Any], train_s: float) -> dict:
+def measure_policies(s: Setting, policies: Sequence[Any], train_s: float) -> dict:
     """User u's satisfaction under its own policy, policy u, and the "served from own pool" variant (Tables
     3/4): Eq. serve over the method's own policies under the bank ``s.bank``, the same ruler for every method.
     Each policy is measured once (:func:`measure_rows`); a row already written is read back, so ``policies``
-    may be a function of the index that is called only for the rows missing."""
+    need hold only the rows missing (none: ``[]``, once :func:`fit_and_measure_by_user` measured every user)."""
     from ..metrics import welfare
     from ..traversal import serve
 
     pop = s.pop
     n = pop.n_users
     missing = [i for i in range(n) if not row_path(s.work, i).exists()]
-    get = policies if callable(policies) else policies.__getitem__
-    measure_rows(s, {i: get(i) for i in missing})
+    measure_rows(s, {i: policies[i] for i in missing})
     rows = [measured_row(s.work, i) for i in range(n)]
     comp = np.array([r["comp"] for r in rows])  # type: ignore[index]
     G_table = np.array([r["G"] for r in rows])  # type: ignore[index]
