@@ -81,6 +81,19 @@ def _traversal_row(s: Session, tid: int) -> TraversalRun:
     return trav
 
 
+def _write_traversal(s: Session, rep: Reporter, tid: int, **values: Any) -> TraversalRun:
+    """In ``s``'s open transaction: the job's fence (its row locked until commit, Superseded if it is no longer this
+    run's), then ``values`` on the traversal row. The job row first, as every writer of both rows takes them (the
+    stale sweep, a cancel, a run's end): with the traversal row first, a sweep holding the job row would wait on the
+    traversal row while this waited on the job row, a deadlock PostgreSQL breaks by aborting one of the two."""
+    rep.fence(s)
+    trav = _traversal_row(s, tid)
+    for k, v in values.items():
+        setattr(trav, k, v)
+    s.add(trav)
+    return trav
+
+
 def bank_rows(bank_members: list) -> tuple[list[tuple[str, int]], int]:
     """A traversal's members (per user [bank file, index] or [bank file, index, K]: its K models at rows
     index * K ... + K - 1) -> the bank rows to assemble, user-major, and the models per user. Users whose latest
@@ -402,10 +415,7 @@ class Executors:
             raise RuntimeError("the pool is not built yet")
         tid = int(job.params["traversal_id"])
         with Session(self.engine) as s:
-            trav = _traversal_row(s, tid)
-            trav.status = JobStatus.running
-            s.add(trav)
-            rep.fence(s)  # a cancel or a re-queue meanwhile: this run writes nothing
+            trav = _write_traversal(s, rep, tid, status=JobStatus.running)  # a cancel or a re-queue: nothing written
             s.commit()
             if not trav.bank_members:
                 raise RuntimeError(f"traversal {tid} has no reward models to train against")
@@ -467,10 +477,7 @@ class Executors:
         )
         if core.state.inherited:
             with Session(self.engine) as s:
-                trav = _traversal_row(s, tid)
-                trav.inherited = core.state.inherited
-                s.add(trav)
-                rep.fence(s)
+                _write_traversal(s, rep, tid, inherited=core.state.inherited)
                 s.commit()
         res = core.run()
         self._record_wake(tid, core, users, rep, measure)
@@ -482,11 +489,6 @@ class Executors:
             for i, u in sorted(enumerate(users), key=lambda iu: iu[1]):  # the writers' one order
                 w = int(assignment[i])
                 upsert_assignment(s, u, pk(ck[w]), tid, float(comp[w, i]), AssignedBy.traversal)
-            trav = _traversal_row(s, tid)
-            trav.status, trav.stop_reason = JobStatus.succeeded, res.state.stop_reason
-            trav.stop_detail = (res.state.stop_detail or "")[:500] or None
-            trav.stage_count, trav.env_steps, trav.finished_at = own_stages(res.state), res.state.steps_used, utcnow()
-            s.add(trav)
             result = {
                 "traversal_id": tid,
                 "stop_reason": res.state.stop_reason,
@@ -494,7 +496,12 @@ class Executors:
                 "stages": len(res.wake) - 1,
                 "env_steps": res.state.steps_used,
             }
-            rep.finish(s, result)  # still this run's job, and its end in the results' own commit
+            rep.finish(s, result)  # still this run's job, and its end in the results' own commit; its row first
+            trav = _traversal_row(s, tid)  # (_write_traversal's order: the job row, then the traversal row)
+            trav.status, trav.stop_reason = JobStatus.succeeded, res.state.stop_reason
+            trav.stop_detail = (res.state.stop_detail or "")[:500] or None
+            trav.stage_count, trav.env_steps, trav.finished_at = own_stages(res.state), res.state.steps_used, utcnow()
+            s.add(trav)
             s.commit()
         return result
 
@@ -566,11 +573,9 @@ class Executors:
                         for i, v in enumerate(st.comp[node.index])
                     ]
                 )
-            trav = _traversal_row(s, tid)
-            trav.stage_count, trav.env_steps = own_stages(st), st.steps_used
-            s.add(trav)
             # the checkpoints, their probes and the state so far, with the rows that name them: another replica
             # serves them, another worker resumes from them
             publish_tree(s, self.settings, core.out_dir)
-            rep.fence(s)  # still this run's job: results and a re-queue cannot interleave
+            # still this run's job: results and a re-queue cannot interleave
+            _write_traversal(s, rep, tid, stage_count=own_stages(st), env_steps=st.steps_used)
             s.commit()

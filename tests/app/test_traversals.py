@@ -4,10 +4,12 @@ of every checkpoint, coverage and agreement; who may see them."""
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
 from conftest import ADMIN, TINY, auth, count, detail, forget_artifact, label, make_user, run_worker, train_and_traverse
+from sqlalchemy import event
 from sqlmodel import Session, col, select
 
 from app.models import (
@@ -460,3 +462,40 @@ def test_continuing_a_traversal_unknown_unfinished_of_another_task_or_without_pr
     r = client.post("/traversals", json={"continue": tid}, headers=auth(ADMIN))
     assert r.status_code == 409 and "no stored probe segments of checkpoints [0]" in detail(r)
     assert (count(client, TraversalRun), count(client, Job)) == (before[0] + 1, before[1] + 1)  # the queued one only
+
+
+def test_every_transaction_that_writes_a_job_and_its_traversal_row_locks_the_job_row_first(client):
+    """One lock order for the two rows (the stale sweep, a cancel and a run's end write the job, then the traversal):
+    a transaction taking them the other way round deadlocks against the sweep on PostgreSQL. Read from the SQL the
+    engine sends, over a whole traversal run by the worker and a cancelled one."""
+    eng = client.app.state.engine
+    writes: list[list[str]] = []
+
+    def begin(conn):
+        conn.info["rows"] = []
+
+    def sent(conn, cursor, statement, parameters, context, executemany):
+        m = re.match(r"\s*UPDATE (job|traversal)\b", statement, re.IGNORECASE)
+        if m is not None:
+            conn.info.setdefault("rows", []).append(m.group(1).lower())
+
+    def commit(conn):
+        writes.append(conn.info.pop("rows", []))
+
+    for name, fn in (("begin", begin), ("before_cursor_execute", sent), ("commit", commit)):
+        event.listen(eng, name, fn)
+    try:
+        users = [make_user(client, n) for n in ("ann", "bob")]
+        for (uid, tok), target in zip(users, (0.0, 1.0)):
+            label(client, uid, tok, 8, target)
+        tid = train_and_traverse(client)
+        r = client.post("/traversals", json={"params": TINY}, headers=auth(ADMIN))
+        assert r.status_code == 202, r.text
+        assert client.post(f"/jobs/{r.json()['job_id']}/cancel", headers=auth(ADMIN)).status_code == 200
+    finally:
+        for name, fn in (("begin", begin), ("before_cursor_execute", sent), ("commit", commit)):
+            event.remove(eng, name, fn)
+    assert client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()["status"] == "succeeded"
+    both = [w for w in writes if "job" in w and "traversal" in w]
+    assert len(both) >= 3  # the traversal's start, each stage's rows, its end; the cancel
+    assert all(w.index("job") < w.index("traversal") for w in both), both
