@@ -172,6 +172,11 @@ def simulate_cmd(
     round_labels: int = typer.Option(
         0, help="label in rounds of this many pairs each, a training after each (0: all labels, then one training)"
     ),
+    stage_labels: int = typer.Option(
+        0,
+        help="while the traversal runs, after each of its stages every user answers this many more pairs and all "
+        "are trained again (the traversal reads the new models from its next round on); 0: no labels during it",
+    ),
     admin_token: str = typer.Option(None, help="default: CURRIPO_ADMIN_TOKEN or data_dir/admin_token"),
     out: Path = typer.Option(None, "--out", help="also write the result JSON to this file"),
     as_json: bool = typer.Option(False, "--json"),
@@ -206,8 +211,8 @@ def simulate_cmd(
             raise ValueError("--grow continues the wake for the users who join: give --join")
         if query_strategy is not None and query_strategy not in QUERY_STRATEGIES:
             raise ValueError(f"--query-strategy must be one of {', '.join(QUERY_STRATEGIES)}")
-        if not 0 <= round_labels <= SIM_MAX_LABELS:
-            raise ValueError(f"--round-labels must be in [0, {SIM_MAX_LABELS}]")
+        if not 0 <= round_labels <= SIM_MAX_LABELS or not 0 <= stage_labels <= SIM_MAX_LABELS:
+            raise ValueError(f"--round-labels and --stage-labels must be in [0, {SIM_MAX_LABELS}]")
         params = core_cli._parse_overrides(set_)
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -233,6 +238,7 @@ def simulate_cmd(
             grow=grow,
             query_strategy=query_strategy,
             round_labels=round_labels,
+            stage_labels=stage_labels,
         )
     except (RuntimeError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)

@@ -30,6 +30,7 @@ from sqlmodel import Session, col, select
 from curripo_core.compute import Compute, LocalCompute, RayCompute
 from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
+from curripo_core.following import LatestModels
 from curripo_core.policy import load_checkpoint
 from curripo_core.pool import build_pool, file_sha256
 from curripo_core.probes import PROBE_DIR, wake_competence
@@ -443,6 +444,21 @@ class Executors:
         seed = tid
         work = self.settings.traversal_dir(tid)
         restore_tree(self.engine, self.settings, work)  # its stages so far, if another worker ran them
+        # the users' models follow the policies through the people: a model trained while the traversal runs
+        # (on labels of the wake's gaits, which the queries offer) is read from the end of the next round on
+        ruler = LatestModels(
+            pool.task,
+            bank,
+            stats,
+            cfg,
+            seed,
+            pool.segments.length,
+            K,
+            work,
+            key=rows_,
+            latest=lambda: self._latest_rows(tid, users, K),
+            load=self._assemble,
+        )
 
         def callback(ev: dict) -> None:
             frac = min(ev["steps_used"] / cfg.budget_steps, 1.0)
@@ -473,6 +489,7 @@ class Executors:
             store_probes=True,  # every checkpoint's probe segments: users who join later are served from them
             grow=grow,
             members=K,
+            ruler=ruler,  # (it stores the probes: its re-reading needs them)
             compute=self.compute,
         )
         if core.state.inherited:
@@ -504,6 +521,24 @@ class Executors:
             s.add(trav)
             s.commit()
         return result
+
+    def _latest_rows(self, tid: int, users: list[int], K: int) -> list[tuple[str, int]] | None:
+        """The bank rows of ``users``' latest models now (LatestModels' key), or None to keep the ones the
+        traversal reads: a user without a model (deleted meanwhile), or latest models of another K than its."""
+        with Session(self.engine) as s:
+            latest = latest_reward_models(s, users)
+        if set(latest) != set(users):
+            log.warning(
+                "traversal %s: users %s have no model now; it keeps reading its own", tid, set(users) - set(latest)
+            )
+            return None
+        rows, k = bank_rows([[latest[u].bank_path, latest[u].bank_index, latest[u].members] for u in users])
+        if k != K:
+            log.warning(
+                "traversal %s reads %d models a user; its users' latest models hold %d: it keeps its own", tid, K, k
+            )
+            return None
+        return rows
 
     @staticmethod
     def _ground_truth(
@@ -546,6 +581,20 @@ class Executors:
                     G[node.index] = measure(node.index, core.out_dir / node.checkpoint)
         with Session(self.engine) as s:
             have = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
+            if have:  # the recorded checkpoints' competences as the table now reads them (newer models re-read it)
+                now = {
+                    (pk(have[n.index]), users[i]): float(v)
+                    for n in st.wake
+                    if n.index in have
+                    for i, v in enumerate(st.comp[n.index])
+                }
+                for row in s.exec(
+                    select(Competence).where(col(Competence.checkpoint_id).in_([pk(c) for c in have.values()]))
+                ):
+                    v = now.get((row.checkpoint_id, row.user_id))
+                    if v is not None and v != row.value:
+                        row.value = v
+                        s.add(row)
             for node in st.wake:
                 if node.index in have:
                     continue

@@ -114,6 +114,7 @@ def simulate(
     grow: bool = False,
     query_strategy: str | None = None,
     round_labels: int = 0,
+    stage_labels: int = 0,
     log=lambda m: print(m, file=sys.stderr, flush=True),
 ) -> dict:
     """With ``join_targets``: after the traversal, one user per target joins (while a second traversal over the
@@ -121,13 +122,18 @@ def simulate(
     ``/act`` answer from its onboarded checkpoint, that checkpoint's G, and the G a fresh traversal over
     everyone then serves it (``joined`` in the result). With ``grow`` besides: before that fresh traversal, the
     first traversal's wake is continued over everyone (``POST /traversals {"continue": id}``), and every user's G
-    from the grown wake and from the fresh one, with each one's env steps, are in ``joined.grown`` / ``.fresh``."""
+    from the grown wake and from the fresh one, with each one's env steps, are in ``joined.grown`` / ``.fresh``.
+    With ``stage_labels``: while the first traversal runs, each time it has finished stages it had not before,
+    every user answers that many more queries (the strategy's: an active list is prepared again after each stage,
+    over the pool and the wake's probe segments) and one training refits them all, which the traversal reads
+    from its next round's end (the service's following); ``stage_rounds`` in the result says what was asked.
+    Labelling and training take time the traversal does not wait for, so a fast stage may go by unasked."""
     if grow and not join_targets:
         raise ValueError("grow continues the wake for users who join: give join_targets")
     if query_strategy is not None and query_strategy not in QUERY_STRATEGIES:
         raise ValueError(f"query_strategy must be one of {', '.join(QUERY_STRATEGIES)}, got {query_strategy!r}")
-    if round_labels < 0:
-        raise ValueError("round_labels must be >= 0")
+    if round_labels < 0 or stage_labels < 0:
+        raise ValueError("round_labels and stage_labels must be >= 0")
     ask = {} if query_strategy is None else {"params": {"strategy": query_strategy}}
     t0 = time.perf_counter()
     t = get_task(task)
@@ -158,10 +164,14 @@ def simulate(
     rng = np.random.default_rng(seed + 99)
     cfg = TeacherConfig()
     seg_cache: dict[int, np.ndarray] = {}
+    probe_segments: set[int] = set()
 
     def feats(sid: int, token: str) -> np.ndarray:
         if sid not in seg_cache:
-            seg_cache[sid] = np.asarray(c.call("GET", f"/segments/{sid}", token).json()["features"], dtype=np.float64)
+            got = c.call("GET", f"/segments/{sid}", token).json()
+            seg_cache[sid] = np.asarray(got["features"], dtype=np.float64)
+            if got.get("checkpoint_id") is not None:
+                probe_segments.add(sid)
         return seg_cache[sid]
 
     def create(u: int, name: str) -> tuple[int, str]:
@@ -176,8 +186,9 @@ def simulate(
         answer(u, uid, tok, labels)
         return uid, tok, time.monotonic()
 
-    def answer(u: int, uid: int, tok: str, n: int) -> None:
-        """User ``u`` (service id ``uid``) asks for n pairs (by ``query_strategy``) and answers them by its rule."""
+    def answer(u: int, uid: int, tok: str, n: int) -> int:
+        """User ``u`` (service id ``uid``) asks for n pairs (by ``query_strategy``) and answers them by its rule;
+        returns how many of them showed a probe segment (a gait of the wake)."""
         queries = [c.call("GET", f"/users/{uid}/queries/next", tok, **ask).json() for _ in range(n)]
         rbar = None
         if feedback == "noisy":  # the teacher's mean myopic return over the segments it was shown
@@ -192,6 +203,25 @@ def simulate(
         for i in range(0, len(items), 200):
             c.call("POST", f"/users/{uid}/preferences", tok, json={"items": items[i : i + 200]})
         log(f"user {uid}: target {pop.targets[u, 0]:.2f}, {n} labels")  # the service's id, as the table
+        return sum(any(sid in probe_segments for sid in q["segments"]) for q in queries)
+
+    def follow(job_id: int, tid: int) -> list[dict]:
+        """``stage_labels`` more labels of every user and a training, after each stage of running traversal
+        ``tid`` (polled) that was not asked about yet; until the traversal's job ends."""
+        rounds: list[dict] = []
+        seen = 0
+        while c.call("GET", f"/jobs/{job_id}").json()["status"] in ("queued", "running"):
+            n = c.call("GET", f"/traversals/{tid}").json()["stage_count"]
+            if n <= seen:
+                time.sleep(1.0)
+                continue
+            seen = n
+            shown = sum(answer(u, uid, tok, stage_labels) for u, (uid, tok) in enumerate(zip(ids, tokens)))
+            train = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
+            c.wait_job(train, f"reward models after stage {n}", log)
+            acc = [c.call("GET", f"/users/{uid}").json()["reward_model"]["accuracy"] for uid in ids]
+            rounds.append({"after_stages": n, "labels": stage_labels, "pairs_showing_a_probe": shown, "accuracy": acc})
+        return rounds
 
     def served(cols: list[int], ids: list[int], tokens: list[str], agree: dict) -> list[dict]:
         """Each user's served checkpoint, downloaded and driven as the user's robot runs it (curripo_client): its
@@ -312,6 +342,7 @@ def simulate(
             rm = c.call("GET", f"/users/{uid}").json()["reward_model"]
             trace[u].append((given, rm["accuracy"]))
     r = c.call("POST", "/traversals", json={"params": p, "user_ids": ids}).json()  # its own users alone
+    stage_rounds = follow(r["job_id"], r["traversal_id"]) if stage_labels else []
     c.wait_job(r["job_id"], "traversal", log)
     first = r["traversal_id"]
     trav = c.call("GET", f"/traversals/{r['traversal_id']}").json()
@@ -329,6 +360,9 @@ def simulate(
         "labels": labels,
         "query_strategy": query_strategy,
         "round_labels": round_labels,
+        "stage_labels": stage_labels,
+        "stage_rounds": stage_rounds,
+        "labels_per_user": labels + stage_labels * len(stage_rounds),
         **welfare(G),
         "traversal_id": r["traversal_id"],
         "stop_reason": trav["stop_reason"],

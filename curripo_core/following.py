@@ -84,6 +84,8 @@ class FollowingRuler:
     ``members`` models per user; ``lcb_kappa`` as TraversalConfig's. ``bank`` and ``stats`` are replaced
     after every refit: the stage reward and the probe always read the current ones."""
 
+    continues_wake = False  # its labels and refits are its own traversal's history
+
     def __init__(
         self,
         task,
@@ -346,6 +348,104 @@ class FollowingRuler:
             "labels_given": self.labels_given,
             "history": self.history,
         }
+
+
+class LatestModels:
+    """traversal.Ruler whose models are replaced from outside instead of refitted: the service's, whose people
+    are asked about the wake's gaits (its probe segments are query candidates) and are trained while a traversal
+    runs. At the end of every round ``latest()`` names the models current now by a JSON-able key (the service's
+    bank rows; None: keep the current ones) and ``load(key)`` gives their (bank, stats). When the key changed,
+    every stored probe of the wake is read again by the new models (exact, no rollout), as a following ruler's
+    refit re-reads it; the stage reward, the probe and Eq. serve read them from then on. Each round's key
+    is saved (``models_KKKK.json``) before the state that names it (``bank_version``), so a killed traversal
+    resumes with the models it had. Unlike a :class:`FollowingRuler` it holds no history of its own, so it
+    can continue a wake (``continues_wake``)."""
+
+    continues_wake = True
+
+    def __init__(
+        self,
+        task,
+        bank: RewardBank,
+        stats,
+        cfg,
+        seed: int,
+        segment_len: int,
+        members: int,
+        out_dir: str | os.PathLike,
+        key,
+        latest,
+        load,
+    ):
+        from .traversal import ProbeCompetence
+
+        self.out_dir = Path(out_dir)
+        self.probe_fn = ProbeCompetence(task, bank, stats, cfg, seed, segment_len, members, store=self.out_dir)
+        self.members, self.lcb_kappa = int(members), float(cfg.lcb_kappa)
+        key = _plain(key)
+        self.key, self.initial = key, (key, bank, stats)
+        self.latest, self.load = latest, load
+        self.changes: list[int] = []
+        """the rounds (their last stage) after which the models changed, in this process's run."""
+
+    @property
+    def bank(self):
+        return self.probe_fn.bank
+
+    @property
+    def stats(self):
+        return self.probe_fn.stats
+
+    def _use(self, key, bank: RewardBank, stats) -> None:
+        self.key, self.probe_fn.bank, self.probe_fn.stats = _plain(key), bank, stats
+
+    # ---------------------------------------------------------------- the probe (traversal.ProbeFn)
+    def __call__(self, policy, index: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.probe_fn(policy, index)
+
+    def rollout_args(self, policy, index: int) -> tuple:
+        return self.probe_fn.rollout_args(policy, index)
+
+    def take(self, index: int, seg, alive) -> tuple[np.ndarray, np.ndarray]:
+        return self.probe_fn.take(index, seg, alive)
+
+    # ---------------------------------------------------------------- traversal.Ruler
+    def models_path(self, stage: int) -> Path:
+        return self.out_dir / f"models_{stage:04d}.json"
+
+    def refit(self, state, stage: int, sources: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The models current now (``sources`` is a following ruler's: nobody is asked here) and the wake's
+        comp table by them: the state's own when they did not change, else every stored probe read again."""
+        from .probes import wake_competence
+
+        got = self.latest()
+        changed = got is not None and _plain(got) != self.key
+        if changed:
+            self._use(got, *self.load(got))
+            self.changes.append(stage)
+        atomic_write_text(self.models_path(stage), json.dumps({"key": self.key}))
+        if not changed:
+            return np.asarray(state.comp, dtype=np.float64), np.asarray(state.comp_se, dtype=np.float64)
+        idx = [n.index for n in state.wake]
+        return wake_competence(self.bank, self.stats, self.out_dir, idx, self.members, self.lcb_kappa)
+
+    def restore(self, state) -> None:
+        """The models that wrote the saved comp table: those of ``state.bank_version``'s round, else the first."""
+        key, bank, stats = self.initial
+        if state.bank_version is not None:
+            path = self.models_path(state.bank_version)
+            if not path.exists():
+                raise FileNotFoundError(f"{path}: the models of round {state.bank_version}, which the state names")
+            saved = json.loads(path.read_text())["key"]
+            if saved != key:
+                bank, stats = self.load(saved)
+                key = saved
+        self._use(key, bank, stats)
+
+
+def _plain(key):
+    """``key`` as JSON gives it back (tuples as lists): the form keys are compared in."""
+    return json.loads(json.dumps(key))
 
 
 def _pair_scores(bank: RewardBank, comb: Segments, idx: np.ndarray, rows: np.ndarray, members: int) -> np.ndarray:

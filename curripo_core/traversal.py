@@ -488,6 +488,9 @@ class Ruler(Protocol):
     """Reward models that follow the policies: after each stage they learn about the new checkpoint and
     the whole comp table is re-read before any rule reads it (curripo_core/following.py)."""
 
+    continues_wake: bool
+    """whether it can continue a finished wake (one whose models hold no history of their own)."""
+
     def refit(
         self, state: TraversalState, stage: int, sources: list[int] | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -564,7 +567,7 @@ class Traversal:
             self._take_up(*start)
 
     def _take_up(self, state: TraversalState, policies: list[ActorCritic]) -> None:
-        if self.ruler is not None:
+        if self.ruler is not None and not self.ruler.continues_wake:
             raise ValueError("a following ruler cannot continue a wake (its models' history is the parent's)")
         if state.n_users != self.n_users or len(policies) != len(state.wake) or not wake_is_tree(state.wake):
             raise ValueError(
@@ -1076,8 +1079,8 @@ def build_traversal(
 
     start = None
     if grow is not None:
-        if ruler is not None or out_dir is None:
-            raise ValueError("a continued traversal needs an out_dir and no following ruler")
+        if out_dir is None or (ruler is not None and not ruler.continues_wake):
+            raise ValueError("a continued traversal needs an out_dir and no ruler with a history of its own")
         if not (Path(out_dir) / "state.json").exists():
             start = continuation(grow, bank, stats, members, cfg.lcb_kappa)
             if store_probes:

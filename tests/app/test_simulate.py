@@ -8,11 +8,13 @@ import os
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import httpx
 import numpy as np
 import pytest
-from conftest import ADMIN, TINY, live_server, make_settings
+from conftest import ADMIN, TINY, auth, live_server, make_settings
 from sqlmodel import Session, select
 
 from app.executors import Executors
@@ -24,6 +26,7 @@ from app.simulate import parse_targets, population, simulate
 from curripo_core.tasks import get_task
 
 HC = get_task("hc-1d")
+TINY_SETS = [a for k, v in TINY.items() if k not in ("budget_steps", "stage_steps") for a in ("--set", f"{k}={v}")]
 
 
 def test_targets_lo_hi_are_evenly_spaced_with_both_ends_and_a_list_is_taken_as_given():
@@ -71,7 +74,8 @@ def test_given_targets_get_the_tasks_tolerance_and_bandwidth_like_sampled_users(
         (["--users", "1000", "--join", "1"], "together create at most 1000"),
         (["--grow"], "give --join"),
         (["--query-strategy", "clever"], "--query-strategy must be one of active, uniform"),
-        (["--round-labels", "-1"], "--round-labels must be in [0, 10000]"),
+        (["--round-labels", "-1"], "--round-labels and --stage-labels must be in [0, 10000]"),
+        (["--stage-labels", "10001"], "--round-labels and --stage-labels must be in [0, 10000]"),
     ],
 )
 def test_the_cli_refuses_bad_input_with_exit_2_before_it_calls_the_service(tmp_path, args, words):
@@ -114,16 +118,14 @@ def test_bench_serve_drives_act_health_a_batch_and_both_ceilings_without_an_erro
     assert res["batch_actions_per_s"] > 0 and res["act_of_ceiling_protocol"] > 0
 
 
-@pytest.mark.slow  # the CLI against a live service: four trainings and three traversals (~60 s)
-def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
-    """The command itself (a subprocess, as a person runs it) against a live service: users at the given
-    targets, a traversal that ran stages, each served checkpoint measured; the JSON written to --out. A user
-    who joins afterwards (--join) is served by onboarding, then by the first wake grown for everyone (--grow)
-    and by a fresh traversal over everyone."""
+@contextmanager
+def _service(data_dir, tmp_path) -> Iterator[tuple]:
+    """A live service on a SQLite file with serve's two lanes of workers (one of any kind, one for training
+    alone), as threads: (app, port)."""
     app = create_app(make_settings(f"sqlite:///{tmp_path / 'sim.db'}", data_dir, tmp_path / "artifacts"))
     st = app.state.settings
     stop = threading.Event()
-    workers = [  # serve's two lanes: one worker of any kind, one for training alone
+    workers = [
         threading.Thread(
             target=work_loop,
             args=(app.state.engine, Executors(st, app.state.engine, PoolState(st)).table()),
@@ -132,27 +134,44 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
         )
         for lane in ("any", "short")
     ]
-    sets = [a for k, v in TINY.items() if k not in ("budget_steps", "stage_steps") for a in ("--set", f"{k}={v}")]
-    out = tmp_path / "results" / "sim.json"
     with live_server(app) as port:
         for w in workers:
             w.start()
         try:
-            r = subprocess.run(
-                [sys.executable, "-m", "app.cli", "simulate", "--url", f"http://127.0.0.1:{port}"]
-                + ["--users", "2", "--labels", "10", "--targets", "0.3,1.2", "--admin-token", ADMIN]
-                + ["--query-strategy", "active", "--round-labels", "6"]
-                + ["--budget", str(TINY["budget_steps"]), "--stage-steps", str(TINY["stage_steps"]), *sets]
-                + ["--join", "0.8", "--grow", "--out", str(out)],
-                capture_output=True,
-                text=True,
-                timeout=300,
-                env=dict(os.environ, CURRIPO_DATA_DIR=str(tmp_path / "cli")),
-            )
+            yield app, port
         finally:
             stop.set()
             for w in workers:
                 w.join(60)
+
+
+def _simulate_cli(port: int, tmp_path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", "simulate", "--url", f"http://127.0.0.1:{port}", "--admin-token", ADMIN]
+        + list(args),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, CURRIPO_DATA_DIR=str(tmp_path / "cli")),
+    )
+
+
+@pytest.mark.slow  # the CLI against a live service: four trainings and three traversals (~60 s)
+def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_served(data_dir, tmp_path):
+    """The command itself (a subprocess, as a person runs it) against a live service: users at the given
+    targets, a traversal that ran stages, each served checkpoint measured; the JSON written to --out. A user
+    who joins afterwards (--join) is served by onboarding, then by the first wake grown for everyone (--grow)
+    and by a fresh traversal over everyone."""
+    out = tmp_path / "results" / "sim.json"
+    with _service(data_dir, tmp_path) as (app, port):
+        r = _simulate_cli(
+            port,
+            tmp_path,
+            *["--users", "2", "--labels", "10", "--targets", "0.3,1.2"],
+            *["--query-strategy", "active", "--round-labels", "6"],
+            *["--budget", str(TINY["budget_steps"]), "--stage-steps", str(TINY["stage_steps"]), *TINY_SETS],
+            *["--join", "0.8", "--grow", "--out", str(out)],
+        )
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
     assert [u["target"] for u in res["per_user"]] == [0.3, 1.2]
@@ -182,6 +201,53 @@ def test_simulated_users_at_given_targets_are_labelled_trained_traversed_and_ser
         assert w["joined_W"]["W_util"] == pytest.approx(w["per_user"][-1]["G"])
     assert fresh["per_user"][-1]["G"] == pytest.approx(j["fresh"]["G"])  # the same checkpoint, the same rollouts
     assert f"grown: traversal {grown['traversal_id']} (from {res['traversal_id']}" in r.stdout
+
+
+@pytest.mark.slow  # the CLI against a live service: trainings while a traversal of three small stages runs (~60 s)
+def test_simulated_users_labelling_during_a_traversal_are_trained_again_and_the_traversal_reads_them(
+    data_dir, tmp_path
+):
+    """--stage-labels: after the traversal's stages, every user answers 3 more pairs and is trained again while
+    it runs; the result counts them, the users' models have a version for each training, every round of the
+    traversal saved the models it read (models_KKKK.json), and the table it reports is the last ones' reading."""
+    from app.models import RewardModel
+    from app.store import local
+    from curripo_core.probes import wake_competence
+    from curripo_core.reward_bank import assemble_bank
+
+    out = tmp_path / "sim.json"
+    with _service(data_dir, tmp_path) as (app, port):
+        r = _simulate_cli(
+            port,
+            tmp_path,
+            *["--users", "2", "--labels", "8", "--targets", "0.3,1.2", "--stage-labels", "3"],
+            *["--budget", str(3 * 4 * TINY["stage_steps"]), "--stage-steps", str(4 * TINY["stage_steps"]), *TINY_SETS],
+            *["--set", "c_stop=1.0", "--out", str(out)],
+        )
+        assert r.returncode == 0, r.stderr[-2000:]
+        tid = json.loads(out.read_text())["traversal_id"]
+        t = httpx.get(f"http://127.0.0.1:{port}/traversals/{tid}", headers=auth(ADMIN)).json()
+    res = json.loads(out.read_text())
+    rounds = res["stage_rounds"]
+    assert res["stages"] == 3, res  # (stages of seconds, polled every second: the first is seen while it runs)
+    assert res["stage_labels"] == 3 and len(rounds) >= 1 and res["labels_per_user"] == 8 + 3 * len(rounds)
+    assert [x["after_stages"] for x in rounds] == sorted({x["after_stages"] for x in rounds})  # each stage once
+    assert all(0 <= x["pairs_showing_a_probe"] <= 2 * 3 and len(x["accuracy"]) == 2 for x in rounds)
+    with Session(app.state.engine) as s:
+        models = s.exec(select(RewardModel)).all()
+    assert {m.version for m in models} == set(range(1, len(rounds) + 2))  # a training before, one after each round
+    banks, K = {m.bank_path for m in models}, models[0].members
+    # whichever models each round read (that depends on when the trainings ended), the table it reports is
+    # the last round's models' reading of its stored probes
+    st = app.state.settings
+    work = st.artifacts / "traversals" / f"t{res['traversal_id']}"
+    keys = [json.loads(f.read_text())["key"] for f in sorted(work.glob("models_*.json"))]
+    assert len(keys) >= res["stages"] and {p for k in keys for p, _ in k} <= banks
+    bank, stats = assemble_bank([(local(st, p), row) for p, row in keys[-1]])
+    want = wake_competence(bank, stats, work, list(range(len(t["wake"]))), K)[0]
+    for w, node in enumerate(t["wake"]):
+        for i, u in enumerate(t["user_ids"]):
+            assert t["competence"][str(node["checkpoint_id"])][str(u)]["c"] == pytest.approx(want[w, i], abs=1e-9)
 
 
 @pytest.mark.parametrize("params", [{"c_low": 0.5}, {"c_lo": 1.5}, {"on_empty": "wait"}])

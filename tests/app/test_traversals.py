@@ -499,3 +499,69 @@ def test_every_transaction_that_writes_a_job_and_its_traversal_row_locks_the_job
     both = [w for w in writes if "job" in w and "traversal" in w]
     assert len(both) >= 3  # the traversal's start, each stage's rows, its end; the cancel
     assert all(w.index("job") < w.index("traversal") for w in both), both
+
+
+@pytest.mark.slow  # two trainings and a traversal on each database (~40 s each; the fast tier is at its edge)
+def test_a_model_trained_while_a_traversal_runs_rereads_its_wake_from_the_next_round_on(client):
+    """The service's models follow the policies through its people: ann changes her mind (8 more labels, to
+    run fast) and is trained again after the traversal was asked for, with her first model; from its first
+    round's end the traversal reads her new one. Every competence it reports, the ones recorded before the
+    change included, is then the new models' reading of the stored probes, and she is served its argmax."""
+    import json
+
+    from app.executors import Executors
+    from app.jobs import work_loop
+    from app.models import Assignment, RewardModel
+    from app.pool_state import PoolState
+    from curripo_core.probes import wake_competence
+    from curripo_core.reward_bank import assemble_bank, member_rows
+
+    ann, bob = make_user(client, "ann"), make_user(client, "bob")
+    for (uid, tok), target in ((ann, 0.0), (bob, 1.0)):
+        label(client, uid, tok, 8, target)
+    assert client.post("/reward-models/train", json={}, headers=auth(ADMIN)).status_code == 202
+    run_worker(client)
+    r = client.post("/traversals", json={"params": {**TINY, "c_stop": 1.0}}, headers=auth(ADMIN))
+    assert r.status_code == 202, r.text
+    tid = r.json()["traversal_id"]
+    label(client, ann[0], ann[1], 8, 3.0)
+    assert client.post("/reward-models/train", json={"user_ids": [ann[0]]}, headers=auth(ADMIN)).status_code == 202
+    app = client.app
+    st = app.state.settings
+    work_loop(
+        app.state.engine,
+        Executors(st, app.state.engine, PoolState(st, app.state.engine)).table(),
+        once=True,
+        lane="short",
+    )
+    run_worker(client)  # the traversal, begun with ann's first model
+
+    t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
+    assert t["status"] == "succeeded" and t["stage_count"] >= 1, t
+    with Session(app.state.engine) as s:
+        models = {
+            m.user_id: m for m in s.exec(select(RewardModel)).all() if m.version == (2 if m.user_id == ann[0] else 1)
+        }
+        trav = s.get(TraversalRun, tid)
+        assert trav is not None and trav.bank_members is not None
+        first = [m[0] for m in trav.bank_members]
+        served = s.get(Assignment, ann[0])
+    K = models[ann[0]].members
+    assert first[0] != models[ann[0]].bank_path  # it was asked for with ann's first model
+    rows = [(local(st, models[u].bank_path), r) for u in (ann[0], bob[0]) for r in member_rows(models[u].bank_index, K)]
+    bank, stats = assemble_bank(rows)
+    work = st.artifacts / "traversals" / f"t{tid}"
+    idx = list(range(len(t["wake"])))  # (the answer lists the wake in index order)
+    want = wake_competence(bank, stats, work, idx, K)[0]
+    old_bank, old_stats = assemble_bank([(local(st, first[0]), r) for r in member_rows(trav.bank_members[0][1], K)])
+    before = wake_competence(old_bank, old_stats, work, idx, K)[0][:, 0]
+    assert np.abs(before - want[:, 0]).max() > 1e-3  # her first model reads the wake otherwise
+    for w, node in zip(idx, t["wake"]):
+        for i, u in enumerate((ann[0], bob[0])):
+            assert t["competence"][str(node["checkpoint_id"])][str(u)]["c"] == pytest.approx(want[w, i], abs=1e-9)
+    saved = json.loads((work / "models_0001.json").read_text())["key"]  # round 1's models, for a resume
+    assert saved == [[models[ann[0]].bank_path, r] for r in member_rows(models[ann[0]].bank_index, K)] + [
+        [models[bob[0]].bank_path, r] for r in member_rows(models[bob[0]].bank_index, K)
+    ]
+    assert served is not None and served.traversal_id == tid
+    assert served.checkpoint_id == t["wake"][int(np.argmax(want[:, 0]))]["checkpoint_id"]

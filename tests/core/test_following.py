@@ -123,3 +123,64 @@ def test_a_held_out_mask_that_is_not_rectangular_is_refused(world):
         fit_bank(pool, prefs, CFG, seed=0, held_out=mask[:, :-1])
     with pytest.raises(ValueError, match="held_out must be"):
         fit_bank(pool, prefs, CFG, seed=0, held_out=np.zeros_like(mask))
+
+
+@pytest.fixture(scope="module")
+def slow_user_bank(world):
+    """A second user's model, for the same pool: one who wants to stand still (what a retraining that changed
+    its mind gives the service)."""
+    pool = world[0]
+    pop = Population(targets=np.array([[0.0]]), eta=np.array([[1.0]]), b=np.array([1.0]), task="toy")
+    fit = fit_bank(pool, make_preferences(pop, pool, 400, "oracle", seed=5), CFG, seed=1)
+    return fit.bank, compute_stats(fit.bank, pool)
+
+
+@pytest.mark.slow  # a second bank fitted (~20 s with the module's world; the fast tier is at its edge)
+def test_latest_models_reread_the_whole_wake_when_they_change_and_a_resume_takes_up_the_round_s_models(
+    world, slow_user_bank, tmp_path
+):
+    """The service's ruler: while the key the outside names stays, the table is the state's own; a new key
+    re-reads every stored probe by the new models (the same numbers as reading them fresh); a restored ruler
+    reads by the models of the state's round, and a state that names a round with no saved key is refused."""
+    from curripo_core.following import LatestModels
+    from curripo_core.probes import wake_competence
+    from curripo_core.traversal import TraversalConfig
+
+    _, _, _, bank, stats, fool, honest = world
+    models = {"fast": (bank, stats), "slow": slow_user_bank}
+    now: dict = {"key": "fast"}
+
+    def make() -> LatestModels:
+        return LatestModels(
+            None, bank, stats, TraversalConfig(), 0, L, 1, tmp_path, "fast", lambda: now["key"], models.get
+        )
+
+    ruler = make()
+    st = _state(2)
+    rows = [ruler.take(w, seg, np.ones(len(seg), bool)) for w, seg in ((0, honest), (1, fool))]  # stored, read
+    st.comp, st.comp_se = [r[0].tolist() for r in rows], [r[1].tolist() for r in rows]
+    comp, _ = ruler.refit(st, 1)
+    np.testing.assert_array_equal(comp, np.asarray(st.comp))  # unchanged models: the table as it was
+    assert ruler.changes == [] and ruler.bank is bank
+
+    now["key"] = "slow"  # the user was trained again meanwhile
+    comp, se = ruler.refit(st, 2)
+    want, want_se = wake_competence(*slow_user_bank, tmp_path, [0, 1])
+    np.testing.assert_array_equal(comp, want)
+    np.testing.assert_array_equal(se, want_se)
+    assert ruler.changes == [2] and ruler.bank is slow_user_bank[0]
+    assert comp[0, 0] < st.comp[0][0]  # running at 1.5 is worth less to one who wants to stand still
+    st.comp, st.comp_se = comp.tolist(), se.tolist()  # (what the traversal does with it)
+    now["key"] = None  # the outside has nothing to say: the current ones stay
+    assert np.array_equal(ruler.refit(st, 3)[0], comp) and ruler.bank is slow_user_bank[0]
+
+    st.bank_version = 2  # killed after round 2: a new process takes up round 2's models
+    again = make()
+    again.restore(st)
+    assert again.bank is slow_user_bank[0] and again.key == "slow"
+    st.bank_version = 1
+    again.restore(st)
+    assert again.bank is bank and again.key == "fast"
+    st.bank_version = 7
+    with pytest.raises(FileNotFoundError, match="round 7"):
+        again.restore(st)
