@@ -446,6 +446,7 @@ class Executors:
         restore_tree(self.engine, self.settings, work)  # its stages so far, if another worker ran them
         # the users' models follow the policies through the people: a model trained while the traversal runs
         # (on labels of the wake's gaits, which the queries offer) is read from the end of the next round on
+        ruler: LatestModels
         ruler = LatestModels(
             pool.task,
             bank,
@@ -456,7 +457,7 @@ class Executors:
             K,
             work,
             key=rows_,
-            latest=lambda: self._latest_rows(tid, users, K),
+            latest=lambda: self._latest_rows(tid, users, K, ruler.key),
             load=self._assemble,
         )
 
@@ -465,11 +466,17 @@ class Executors:
             if ev["event"] == "stage_start":
                 rep(frac, f"stage {ev['stage']}: user {users[ev['user']]}, {ev['steps_used']:,} steps", force=True)
             elif ev["event"] == "stage_done":
-                self._record_wake(tid, core, users, rep, measure)
+                record()
                 self._replan_quietly(users)
                 rep(frac, f"stage {ev['stage']} done; min coverage {ev['min_coverage']:.2f}", force=True)
             else:
                 rep.check_cancel()
+
+        recorded: list = [None]  # the models whose reading the recorded competences hold (None: not known here)
+
+        def record() -> None:  # the wake's new rows; the recorded ones read again only when the models changed
+            self._record_wake(tid, core, users, rep, measure, reread=recorded[0] != ruler.key)
+            recorded[0] = ruler.key
 
         def stage_progress(log: dict) -> None:  # every PPO rollout: progress (within the stage), heartbeat, cancel
             done = core.state.steps_used + core.steps_in_stage + log["steps"]  # finished stages, a race's first run
@@ -497,7 +504,7 @@ class Executors:
                 _write_traversal(s, rep, tid, inherited=core.state.inherited)
                 s.commit()
         res = core.run()
-        self._record_wake(tid, core, users, rep, measure)
+        record()
         self._replan_quietly(users)
         assignment = serve(res.state.comp_array)
         with Session(self.engine) as s:
@@ -522,22 +529,23 @@ class Executors:
             s.commit()
         return result
 
-    def _latest_rows(self, tid: int, users: list[int], K: int) -> list[tuple[str, int]] | None:
-        """The bank rows of ``users``' latest models now (LatestModels' key), or None to keep the ones the
-        traversal reads: a user without a model (deleted meanwhile), or latest models of another K than its."""
+    def _latest_rows(self, tid: int, users: list[int], K: int, current: list) -> list[tuple[str, int]]:
+        """The bank rows of ``users``' latest models now (LatestModels' key; ``current``: the rows it reads, K a
+        user). A user whose latest model cannot be read as K members (trained under another ensemble size while
+        the traversal reads K > 1), or who has none, keeps its rows of ``current`` (logged); with K = 1 (a
+        traversal over users of different K) every user is read by its first member, as bank_rows does."""
         with Session(self.engine) as s:
             latest = latest_reward_models(s, users)
-        if set(latest) != set(users):
-            log.warning(
-                "traversal %s: users %s have no model now; it keeps reading its own", tid, set(users) - set(latest)
-            )
-            return None
-        rows, k = bank_rows([[latest[u].bank_path, latest[u].bank_index, latest[u].members] for u in users])
-        if k != K:
-            log.warning(
-                "traversal %s reads %d models a user; its users' latest models hold %d: it keeps its own", tid, K, k
-            )
-            return None
+        rows: list[tuple[str, int]] = []
+        for i, u in enumerate(users):
+            m = latest.get(u)
+            if m is None or (K > 1 and m.members != K):
+                log.warning(
+                    "traversal %s keeps reading user %s's model it read: its latest has no %d members", tid, u, K
+                )
+                rows += [(str(p), int(r)) for p, r in current[i * K : (i + 1) * K]]
+            else:
+                rows += [(m.bank_path, r) for r in member_rows(m.bank_index, m.members)[:K]]
         return rows
 
     @staticmethod
@@ -566,9 +574,11 @@ class Executors:
         users: list[int],
         rep: Reporter,
         measure: Callable[[int, Path], dict[int, float]] | None = None,
+        reread: bool = True,
     ) -> None:
         """Rows for every wake node not yet recorded (idempotent: a resumed job re-runs it safely), with
-        the scripted users' G measured first, outside the transaction that writes the rows."""
+        the scripted users' G measured first, outside the transaction that writes the rows; with ``reread``,
+        the competences already recorded are set to the table's (newer models read it again)."""
         st = core.state
         if core.out_dir is None:
             raise ValueError("the traversal has no out_dir, so its checkpoints have no files to record")
@@ -581,7 +591,7 @@ class Executors:
                     G[node.index] = measure(node.index, core.out_dir / node.checkpoint)
         with Session(self.engine) as s:
             have = {c.wake_index: c for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid)).all()}
-            if have:  # the recorded checkpoints' competences as the table now reads them (newer models re-read it)
+            if have and reread:  # the recorded checkpoints' competences as the table now reads them
                 now = {
                     (pk(have[n.index]), users[i]): float(v)
                     for n in st.wake

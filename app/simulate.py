@@ -213,14 +213,23 @@ def simulate(
         while c.call("GET", f"/jobs/{job_id}").json()["status"] in ("queued", "running"):
             n = c.call("GET", f"/traversals/{tid}").json()["stage_count"]
             if n <= seen:
-                time.sleep(1.0)
+                time.sleep(2.0)
                 continue
             seen = n
             shown = sum(answer(u, uid, tok, stage_labels) for u, (uid, tok) in enumerate(zip(ids, tokens)))
             train = c.call("POST", "/reward-models/train", json={"user_ids": ids}).json()["job_id"]
             c.wait_job(train, f"reward models after stage {n}", log)
+            running = c.call("GET", f"/jobs/{job_id}").json()["status"] == "running"
             acc = [c.call("GET", f"/users/{uid}").json()["reward_model"]["accuracy"] for uid in ids]
-            rounds.append({"after_stages": n, "labels": stage_labels, "pairs_showing_a_probe": shown, "accuracy": acc})
+            rounds.append(
+                {
+                    "after_stages": n,
+                    "labels": stage_labels,
+                    "pairs_showing_a_probe": shown,
+                    "accuracy": acc,
+                    "trained_while_running": running,  # False: the traversal ended first and never read them
+                }
+            )
         return rounds
 
     def served(cols: list[int], ids: list[int], tokens: list[str], agree: dict) -> list[dict]:

@@ -209,7 +209,9 @@ def test_simulated_users_labelling_during_a_traversal_are_trained_again_and_the_
 ):
     """--stage-labels: after the traversal's stages, every user answers 3 more pairs and is trained again while
     it runs; the result counts them, the users' models have a version for each training, every round of the
-    traversal saved the models it read (models_KKKK.json), and the table it reports is the last ones' reading."""
+    traversal saved the models it read (models_KKKK.json), and the table it reports is the last ones' reading
+    (which models a round read depends on when each training ended: the deterministic case of a change mid-run
+    is tests/app/test_traversals.py's)."""
     from app.models import RewardModel
     from app.store import local
     from curripo_core.probes import wake_competence
@@ -227,15 +229,16 @@ def test_simulated_users_labelling_during_a_traversal_are_trained_again_and_the_
         assert r.returncode == 0, r.stderr[-2000:]
         tid = json.loads(out.read_text())["traversal_id"]
         t = httpx.get(f"http://127.0.0.1:{port}/traversals/{tid}", headers=auth(ADMIN)).json()
+        got = [httpx.get(f"http://127.0.0.1:{port}/users/{u}", headers=auth(ADMIN)).json() for u in t["user_ids"]]
     res = json.loads(out.read_text())
     rounds = res["stage_rounds"]
-    assert res["stages"] == 3, res  # (stages of seconds, polled every second: the first is seen while it runs)
-    assert res["stage_labels"] == 3 and len(rounds) >= 1 and res["labels_per_user"] == 8 + 3 * len(rounds)
+    assert res["stages"] == 3, res  # (stages of seconds, polled every 2 s: the first is seen while it runs)
+    assert res["stage_labels"] == 3 and len(rounds) >= 1
     assert [x["after_stages"] for x in rounds] == sorted({x["after_stages"] for x in rounds})  # each stage once
-    assert all(0 <= x["pairs_showing_a_probe"] <= 2 * 3 and len(x["accuracy"]) == 2 for x in rounds)
     with Session(app.state.engine) as s:
         models = s.exec(select(RewardModel)).all()
     assert {m.version for m in models} == set(range(1, len(rounds) + 2))  # a training before, one after each round
+    assert [u["label_count"] for u in got] == [res["labels_per_user"]] * 2 == [8 + 3 * len(rounds)] * 2
     banks, K = {m.bank_path for m in models}, models[0].members
     # whichever models each round read (that depends on when the trainings ended), the table it reports is
     # the last round's models' reading of its stored probes

@@ -501,13 +501,17 @@ def test_every_transaction_that_writes_a_job_and_its_traversal_row_locks_the_job
     assert all(w.index("job") < w.index("traversal") for w in both), both
 
 
-@pytest.mark.slow  # two trainings and a traversal on each database (~40 s each; the fast tier is at its edge)
+@pytest.mark.slow  # two trainings and a traversal, handed back and resumed, on each database (~40 s each)
 def test_a_model_trained_while_a_traversal_runs_rereads_its_wake_from_the_next_round_on(client):
-    """The service's models follow the policies through its people: ann changes her mind (8 more labels, to
-    run fast) and is trained again after the traversal was asked for, with her first model; from its first
-    round's end the traversal reads her new one. Every competence it reports, the ones recorded before the
-    change included, is then the new models' reading of the stored probes, and she is served its argmax."""
+    """The service's models follow the policies through its people. ann's traversal runs with her first model
+    until it has recorded a stage, and its worker is stopped (a restart: the job is handed back); ann changes her
+    mind (8 more labels, to run fast) and is trained again; the resumed traversal reads her first model again
+    (its saved round) and her new one from its next round's end. Every competence it then reports, those it had
+    recorded under her first model included, is the new models' reading of the stored probes, and she is
+    served its argmax."""
     import json
+    import threading
+    import time
 
     from app.executors import Executors
     from app.jobs import work_loop
@@ -516,52 +520,69 @@ def test_a_model_trained_while_a_traversal_runs_rereads_its_wake_from_the_next_r
     from curripo_core.probes import wake_competence
     from curripo_core.reward_bank import assemble_bank, member_rows
 
+    app = client.app
+    st, engine = app.state.settings, app.state.engine
+    table = Executors(st, engine, PoolState(st, engine)).table()
     ann, bob = make_user(client, "ann"), make_user(client, "bob")
     for (uid, tok), target in ((ann, 0.0), (bob, 1.0)):
         label(client, uid, tok, 8, target)
     assert client.post("/reward-models/train", json={}, headers=auth(ADMIN)).status_code == 202
     run_worker(client)
-    r = client.post("/traversals", json={"params": {**TINY, "c_stop": 1.0}}, headers=auth(ADMIN))
+    params = {**TINY, "c_stop": 1.0, "budget_steps": 4 * TINY["stage_steps"]}
+    r = client.post("/traversals", json={"params": params}, headers=auth(ADMIN))
     assert r.status_code == 202, r.text
-    tid = r.json()["traversal_id"]
+    tid, jid = r.json()["traversal_id"], r.json()["job_id"]
+
+    stop = threading.Event()
+    worker = threading.Thread(target=work_loop, args=(engine, table, stop, 0.02), daemon=True)
+    worker.start()
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        with Session(engine) as s:
+            trav = s.get(TraversalRun, tid)
+            if trav is not None and trav.stage_count >= 1:
+                break
+        time.sleep(0.02)
+    stop.set()  # handed back at its next report, in its second stage
+    worker.join(120)
+    with Session(engine) as s:
+        job = s.get(Job, jid)
+        assert job is not None and job.status == "queued", (job.status, job.message)
+        before_ids = {c.wake_index: c.id for c in s.exec(select(Checkpoint).where(Checkpoint.traversal_id == tid))}
+    assert len(before_ids) >= 2  # pi_0 and the first stage, recorded under ann's first model
+
     label(client, ann[0], ann[1], 8, 3.0)
     assert client.post("/reward-models/train", json={"user_ids": [ann[0]]}, headers=auth(ADMIN)).status_code == 202
-    app = client.app
-    st = app.state.settings
-    work_loop(
-        app.state.engine,
-        Executors(st, app.state.engine, PoolState(st, app.state.engine)).table(),
-        once=True,
-        lane="short",
-    )
-    run_worker(client)  # the traversal, begun with ann's first model
+    work_loop(engine, table, once=True, lane="short")
+    run_worker(client)  # the traversal resumed
 
     t = client.get(f"/traversals/{tid}", headers=auth(ADMIN)).json()
-    assert t["status"] == "succeeded" and t["stage_count"] >= 1, t
-    with Session(app.state.engine) as s:
-        models = {
-            m.user_id: m for m in s.exec(select(RewardModel)).all() if m.version == (2 if m.user_id == ann[0] else 1)
-        }
+    assert t["status"] == "succeeded" and t["stage_count"] > len(before_ids) - 1, t
+    with Session(engine) as s:
+        rms = s.exec(select(RewardModel)).all()
         trav = s.get(TraversalRun, tid)
-        assert trav is not None and trav.bank_members is not None
-        first = [m[0] for m in trav.bank_members]
         served = s.get(Assignment, ann[0])
-    K = models[ann[0]].members
-    assert first[0] != models[ann[0]].bank_path  # it was asked for with ann's first model
-    rows = [(local(st, models[u].bank_path), r) for u in (ann[0], bob[0]) for r in member_rows(models[u].bank_index, K)]
-    bank, stats = assemble_bank(rows)
+    assert trav is not None and trav.bank_members is not None
+    now = {m.user_id: m for m in rms if m.version == (2 if m.user_id == ann[0] else 1)}
+    first = {m.user_id: m for m in rms if m.version == 1}
+    K = now[ann[0]].members
+
+    def rows(models) -> list:
+        return [[models[u].bank_path, r] for u in (ann[0], bob[0]) for r in member_rows(models[u].bank_index, K)]
+
     work = st.artifacts / "traversals" / f"t{tid}"
-    idx = list(range(len(t["wake"])))  # (the answer lists the wake in index order)
-    want = wake_competence(bank, stats, work, idx, K)[0]
-    old_bank, old_stats = assemble_bank([(local(st, first[0]), r) for r in member_rows(trav.bank_members[0][1], K)])
-    before = wake_competence(old_bank, old_stats, work, idx, K)[0][:, 0]
-    assert np.abs(before - want[:, 0]).max() > 1e-3  # her first model reads the wake otherwise
-    for w, node in zip(idx, t["wake"]):
+    keys = [json.loads(f.read_text())["key"] for f in sorted(work.glob("models_*.json"))]
+    assert keys[0] == rows(first) and keys[-1] == rows(now)  # her first model's rounds, then her new one's
+
+    def reading(models) -> np.ndarray:
+        bank, stats = assemble_bank([(local(st, p), r) for p, r in rows(models)])
+        return wake_competence(bank, stats, work, list(range(len(t["wake"]))), K)[0]
+
+    want, old = reading(now), reading(first)
+    assert np.abs(old[:, 0] - want[:, 0]).max() > 1e-3  # her first model reads the wake otherwise
+    assert [n["checkpoint_id"] for n in t["wake"][: len(before_ids)]] == [before_ids[w] for w in sorted(before_ids)]
+    for w, node in enumerate(t["wake"]):  # the checkpoints recorded before the change included
         for i, u in enumerate((ann[0], bob[0])):
             assert t["competence"][str(node["checkpoint_id"])][str(u)]["c"] == pytest.approx(want[w, i], abs=1e-9)
-    saved = json.loads((work / "models_0001.json").read_text())["key"]  # round 1's models, for a resume
-    assert saved == [[models[ann[0]].bank_path, r] for r in member_rows(models[ann[0]].bank_index, K)] + [
-        [models[bob[0]].bank_path, r] for r in member_rows(models[bob[0]].bank_index, K)
-    ]
     assert served is not None and served.traversal_id == tid
     assert served.checkpoint_id == t["wake"][int(np.argmax(want[:, 0]))]["checkpoint_id"]

@@ -142,8 +142,8 @@ def test_a_scripted_user_shows_as_scripted_and_its_profile_only_to_the_admin(cli
 @pytest.mark.pg_slow  # a training and a traversal: PostgreSQL in the slow tier
 def test_the_users_list_is_paged_read_in_a_fixed_number_of_queries_and_says_what_each_user_page_says(client):
     """GET /users answers each user as GET /users/{id} does (labels, latest model, policy), in pages (limit,
-    offset; out-of-range ones refused), and its query count does not grow with the users it lists (it made
-    three per user)."""
+    offset; out-of-range ones refused) that say the total, and its query count does not grow with the users it
+    lists (it made three per user)."""
     from conftest import label, train_and_traverse
     from sqlalchemy import event
 
@@ -178,7 +178,9 @@ def test_the_users_list_is_paged_read_in_a_fixed_number_of_queries_and_says_what
     many, listed = queries_of_list()
     assert len(listed) == 12 and many == few, (few, many)
     ids = [u["id"] for u in listed]
-    page = client.get("/users", params={"limit": 2, "offset": 1}, headers=auth(ADMIN)).json()
-    assert [u["id"] for u in page] == ids[1:3]
+    r = client.get("/users", params={"limit": 2, "offset": 1}, headers=auth(ADMIN))
+    assert [u["id"] for u in r.json()] == ids[1:3]
+    assert r.headers["X-Total-Count"] == "12"  # a page says how many there are in all (the dashboard shows it)
+    assert client.get("/users", params={"offset": 20}, headers=auth(ADMIN)).headers["X-Total-Count"] == "12"
     for bad in ({"limit": 0}, {"limit": 1001}, {"offset": -1}, {"offset": 2**31}):
         assert client.get("/users", params=bad, headers=auth(ADMIN)).status_code == 422, bad

@@ -6,6 +6,7 @@ import secrets
 from typing import Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
+from sqlalchemy import func
 from sqlmodel import col, select
 
 from curripo_core.queries import QueryStrategy
@@ -74,12 +75,14 @@ def create_user(body: UserCreate, request: Request, session: SessionDep, _: Admi
 def list_users(
     session: SessionDep,
     _: AdminDep,
+    response: Response,
     limit: int = Query(1000, ge=1, le=1000),
     offset: DbOffset = 0,
 ) -> list[UserPublic]:
     """The users (admin), by id, with label counts, reward models and policies: a page (limit, offset), read in
-    4 queries whatever its size."""
+    5 queries whatever its size; ``X-Total-Count`` says how many users there are in all."""
     page = session.exec(select(User).order_by(col(User.id)).offset(offset).limit(limit)).all()
+    response.headers["X-Total-Count"] = str(session.exec(select(func.count()).select_from(User)).one())
     return users_public(session, list(page), admin=True)
 
 
