@@ -1,12 +1,12 @@
 #!/bin/bash
 # issue 17, the HTTP check again with the service's following (settings fixed 2026-12-22 14:55 UTC, before the run;
-# code: /work/snap-7cae0af, the commit that makes the service's traversal read each user's latest model at every
+# code: /work/snap-b95fe1a (first 7cae0af; moved before the run to the reviewed commit, no setting changed), the commit that makes the service's traversal read each user's latest model at every
 # round's end). The same command as simulate-defaults-s0 (queue_rest.sh), except that the scripted users give 228
 # labels before the traversal and 6 after each of its stages while it runs (--stage-labels 6): at most 300 a user
 # with 12 stages, the experiments' share of on-policy labels (960 of 4,000, 24 %). One in five of every user's
 # queries is its held-out set's, never trained on, in both runs. Runs after queue_rest.sh (N = 100), before issue 19's
 # grow.sh (which waits for this script). simulate starts over when killed; a JSON in docs/runs/issue17 is skipped.
-SNAP=7cae0af
+SNAP=b95fe1a
 cd /work/main
 while pgrep -f "issue17/queue_rest.sh" > /dev/null; do sleep 20; done
 export PYTHONPATH=/work/snap-$SNAP OMP_NUM_THREADS=1
