@@ -823,3 +823,31 @@ def test_a_new_person_answers_20_pairs_and_undoes_one_and_is_shown_exactly_the_p
         # of the second ten: two were drawn before the training (the page keeps the pair shown and the next one
         # waiting), two are held-out pairs, and the other six came from the prepared list, in its order
         assert p == 6
+
+
+def test_the_dashboard_says_how_many_users_it_does_not_list(data_dir, tmp_path, browser):
+    """GET /users answers a page of at most 1,000; with 1,003 users the dashboard lists the first 1,000 and says
+    that there are 1,003 (it used to show the page as if it were everyone); with 3 it says nothing."""
+    from app.models import User
+
+    with serve_live(data_dir, tmp_path, "hc-1d") as lv:
+        page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
+
+        def listed() -> tuple[int, str]:
+            page.wait_for_function("() => document.body.dataset.loaded === '1'")
+            return page.locator("#users tr[data-user]").count(), page.locator("#usersnote").inner_text()
+
+        for i in range(3):
+            new_user(lv, f"p{i}")
+        page.goto(lv.url + "/dashboard")
+        page.fill("#token", ADMIN)
+        page.click("#login button")
+        assert listed() == (3, "")
+        with Session(lv.app.state.engine) as s:  # the rest straight into the table: 1,000 POSTs cost minutes
+            s.add_all([User(name=f"bulk{i}", token_hash=f"{i:064x}") for i in range(1000)])
+            s.commit()
+        page.reload()  # (the token stays in the tab's session storage)
+        n, note = listed()
+        assert n == 1000 and "first 1,000 of 1,003 users" in note, note
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SHOTS / "dashboard-many-users.png"), full_page=False)
