@@ -8,7 +8,8 @@
 # grow.sh (which waits for this script). simulate starts over when killed; a JSON in docs/runs/issue17 is skipped.
 SNAP=b95fe1a
 cd /work/main
-while pgrep -f "issue17/queue_rest.sh" > /dev/null; do sleep 20; done
+# (/tmp/hold-queues: a session holds the queue while its test suite runs alone; the file does not outlive the machine)
+while pgrep -f "issue17/queue_rest.sh" > /dev/null || [ -f /tmp/hold-queues ]; do sleep 20; done
 export PYTHONPATH=/work/snap-$SNAP OMP_NUM_THREADS=1
 OUT=docs/runs/issue17/simulate-follow-s0.json
 if [ ! -f $OUT ]; then
