@@ -49,5 +49,7 @@ fi
 # beside its tests, and a traversal's state (a 17 MB bank a stage) cannot be carried to the next session. It runs
 # with both cores' threads (torch's matmuls: 1.44x measured, docs/runs/issue17/thread_timing.py), after the simulate run
 # (the more certain to finish in a session; 2026-12-22 order), with nothing beside it; no setting changes (the thread count is no setting of the method).
+# (2026-12-22, sixth session) its bank took about 44 min with two threads (stopped after it: PAUSES.txt); the twelve
+# stages need about 2 h more, so it must start in a session's first minutes and run unpaused to the end.
 OMP_NUM_THREADS=2 one hc-1d-n100-oracle-curripo-service-all-s0-quick.json --task hc-1d --users 100 --feedback oracle --seed 0 --method curripo-service $W
 echo REST_DONE
