@@ -361,9 +361,16 @@ def test_pages_only_talk_to_their_own_origin(live, browser):
     blocked = []
     page.on("console", lambda m: blocked.append(m.text) if "Content Security Policy" in m.text else None)
     page.goto(live.url + "/label/viser/?playbackPath=" + "http://localhost:9/evil.viser")
-    page.wait_for_timeout(3000)
+
+    def refused() -> bool:
+        return any("connect-src" in t and "localhost:9" in t for t in blocked)
+
+    for _ in range(300):  # until the client has tried (3 s used to be enough, but not on a loaded machine)
+        if refused():
+            break
+        page.wait_for_timeout(100)
     ctx.close()
-    assert any("connect-src" in t and "localhost:9" in t for t in blocked), blocked
+    assert refused(), blocked
 
 
 def test_the_playback_speed_a_person_picks_stays_set_for_the_next_pairs_and_after_a_reload(live, browser):
