@@ -385,8 +385,6 @@ class LatestModels:
         key = _plain(key)
         self.key, self.initial = key, (key, bank, stats)
         self.latest, self.load = latest, load
-        self.changes: list[int] = []
-        """the rounds (their last stage) after which the models changed, in this process's run."""
 
     @property
     def bank(self):
@@ -422,7 +420,6 @@ class LatestModels:
         changed = got is not None and _plain(got) != self.key
         if changed:
             self._use(got, *self.load(got))
-            self.changes.append(stage)
         atomic_write_text(self.models_path(stage), json.dumps({"key": self.key}))
         if not changed:
             return np.asarray(state.comp, dtype=np.float64), np.asarray(state.comp_se, dtype=np.float64)

@@ -9,6 +9,8 @@ the truth, and the refit must learn that dim 3 is worth nothing.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -161,14 +163,16 @@ def test_latest_models_reread_the_whole_wake_when_they_change_and_a_resume_takes
     st.comp, st.comp_se = [r[0].tolist() for r in rows], [r[1].tolist() for r in rows]
     comp, _ = ruler.refit(st, 1)
     np.testing.assert_array_equal(comp, np.asarray(st.comp))  # unchanged models: the table as it was
-    assert ruler.changes == [] and ruler.bank is bank
+    assert ruler.key == "fast" and ruler.bank is bank
 
     now["key"] = "slow"  # the user was trained again meanwhile
     comp, se = ruler.refit(st, 2)
     want, want_se = wake_competence(*slow_user_bank, tmp_path, [0, 1])
     np.testing.assert_array_equal(comp, want)
     np.testing.assert_array_equal(se, want_se)
-    assert ruler.changes == [2] and ruler.bank is slow_user_bank[0]
+    assert ruler.key == "slow" and ruler.bank is slow_user_bank[0]
+    saved = [json.loads(ruler.models_path(k).read_text())["key"] for k in (1, 2)]
+    assert saved == ["fast", "slow"]  # each round's models, as a resume reads them
     assert comp[0, 0] < st.comp[0][0]  # running at 1.5 is worth less to one who wants to stand still
     st.comp, st.comp_se = comp.tolist(), se.tolist()  # (what the traversal does with it)
     now["key"] = None  # the outside has nothing to say: the current ones stay
