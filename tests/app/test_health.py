@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import event
 from sqlmodel import Session
 
+from app.api.routes.health import THREAD_NAME
 from app.jobs import claim, enqueue
 from app.main import create_app
 
@@ -71,7 +72,7 @@ def test_health_answers_from_the_background_snapshot_without_a_query_per_request
             assert r.status_code == 200 and r.json()["status"] == "ok", r.text
     finally:
         event.remove(eng, "before_cursor_execute", seen)
-    assert set(by_thread) <= {"health-refresh"}, f"/health queried the database itself: {by_thread}"
+    assert set(by_thread) <= {THREAD_NAME}, f"/health queried the database itself: {by_thread}"
 
     with Session(eng) as s:  # a job appears: the snapshot shows it within a second, deep=true at once
         enqueue(s, "noop")

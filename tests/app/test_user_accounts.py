@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 from conftest import ADMIN, PROFILE, auth, count, detail, make_user
 from sqlmodel import Session, col, select
 
+from app.api.routes.health import THREAD_NAME
 from app.models import User
 
 
@@ -154,7 +157,10 @@ def test_the_users_list_is_paged_read_in_a_fixed_number_of_queries_and_says_what
     statements: list[str] = []
 
     def seen(conn, cursor, statement, *rest):
-        statements.append(statement)
+        # the request's statements only: the health monitor's thread reads the job table on its own beat, and one
+        # of its reads landing inside a listing made the counts differ by one (CI, PostgreSQL: 6 against 5)
+        if threading.current_thread().name != THREAD_NAME:
+            statements.append(statement)
 
     engine = client.app.state.engine
 

@@ -35,6 +35,8 @@ SHORT_KINDS = [str(k) for k in LANES["short"] or ()]
 log = logging.getLogger("curripo.health")
 MAX_AGE_S = 1.0  # an older snapshot is not served: the request checks now instead
 
+THREAD_NAME = "health-refresh"  # the monitor's thread: the tests tell its statements from a request's by it
+
 
 class HealthMonitor:
     """The state /health answers from, checked by a background thread and kept as JSON bytes."""
@@ -140,7 +142,7 @@ class HealthMonitor:
         self.refresh()
         if self._thread is None:
             self._stop.clear()
-            self._thread = threading.Thread(target=self._loop, name="health-refresh", daemon=True)
+            self._thread = threading.Thread(target=self._loop, name=THREAD_NAME, daemon=True)
             self._thread.start()
 
     def stop(self) -> None:
