@@ -133,6 +133,8 @@ def worker(
         heartbeat_s=st.heartbeat_s,
         stale_s=st.stale_s,
         lane=lane,
+        stall_s=st.job_stall_s,
+        exit_on_stall=True,
     )
 
 

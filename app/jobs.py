@@ -8,6 +8,9 @@
   the queue (its executor resumes from what it saved), up to ``MAX_ATTEMPTS``, then fails it with
   the reason.
 * ``Reporter`` is the executor's handle: progress (throttled writes) and the cancel flag.
+* A job that heartbeats but reports no progress for ``stall_s`` (its executor hung: a deadlock, a wait that never
+  ends) is re-queued, or failed after MAX_ATTEMPTS, with the reason; a worker process then exits, so its supervisor
+  (``serve``'s, or a container's) starts a fresh one, since the hung thread cannot be stopped from inside.
 * Fencing: a run owns its job only while the row is running under the same attempt number it was
   claimed with. Every write a run makes to its job row is one conditional UPDATE on exactly that
   (so a re-queue in between makes it match nothing), and executors call ``Reporter.fence(session)``
@@ -41,6 +44,12 @@ log = logging.getLogger("curripo.jobs")
 MAX_ATTEMPTS = 3
 HEARTBEAT_S = 2.0
 STALE_S = 20.0
+STALL_WATCHED: tuple[str, ...] = (JobKind.train_reward_models, JobKind.traversal)
+"""the kinds watched for a stall (Settings.job_stall_s): their executors report progress every few minutes at most
+(a fitting step, a PPO update, a stage's end); a pool build reports once per pool policy trained, which can take
+longer than any fixed limit, so it is not watched."""
+STALL_EXIT = 75
+"""the exit code of a worker process that gave its hung job back (EX_TEMPFAIL: start it again)."""
 
 
 class Cancelled(Exception):
@@ -124,6 +133,13 @@ def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
     return _requeue(engine, [col(Job.heartbeat_at) < cutoff], "stopped heartbeating")
 
 
+def requeue_stalled(engine: Engine, job_id: int, attempt: int, stall_s: float) -> bool:
+    """The job's attempt ``attempt``, still running, taken for hung: queued again, or failed after MAX_ATTEMPTS,
+    saying so (whether it matched)."""
+    why = f"stalled (no progress reported for {stall_s:g} s)"
+    return bool(_requeue(engine, [col(Job.id) == job_id, col(Job.attempts) == attempt], why))
+
+
 def requeue_dead(engine: Engine, worker_ids: list[str]) -> list[int]:
     """Jobs held by workers known to be dead (``serve`` reaped the process): back to queued at once,
     or failed after MAX_ATTEMPTS, without waiting for their heartbeat to go stale."""
@@ -198,6 +214,7 @@ class Reporter:
         """``stopping``: set when the worker is to stop; the next report then hands the job back (HandBack)."""
         self.engine, self.job_id, self.attempt, self.stopping = engine, job_id, attempt, stopping
         self._frac = 0.0  # the latest report's
+        self.reported_at = time.monotonic()  # the latest report's (written or throttled), for the stall watch
         self._last = 0.0
         self._lock = threading.Lock()
         self.cancelled = False
@@ -237,7 +254,7 @@ class Reporter:
 
     def __call__(self, frac: float, message: str = "", force: bool = False) -> None:
         now = time.monotonic()
-        self._frac = frac
+        self._frac, self.reported_at = frac, now
         with self._lock:
             if not force and now - self._last < 0.5:
                 self.check_cancel()
@@ -287,10 +304,16 @@ def run_one(
     executors: dict[str, Executor],
     heartbeat_s: float = HEARTBEAT_S,
     stopping: threading.Event | None = None,
+    stall_s: float | None = None,
+    on_stall: Callable[[int], None] | None = None,
 ) -> str:
     """Run a claimed job to its end state, heartbeating every ``heartbeat_s``; returns that status
     ("superseded": the job was taken from this run meanwhile, and its row was left to its new owner; "queued":
-    ``stopping`` was set, and its next report handed the job back, this attempt not counted)."""
+    ``stopping`` was set, and its next report handed the job back, this attempt not counted).
+
+    ``stall_s``: a job of a STALL_WATCHED kind that reports no progress this long is given back (requeue_stalled),
+    the heartbeat stops, and ``on_stall(job_id)`` is called from the heartbeat thread (a worker process exits
+    there); the executor, should it ever report again, stops as a superseded one does and writes nothing."""
     with Session(engine) as s:
         job = s.get(Job, job_id)
         if job is None:
@@ -299,8 +322,27 @@ def run_one(
     rep = Reporter(engine, job_id, attempt=job.attempts, stopping=stopping)
     stop = threading.Event()
 
+    limit = stall_s if job.kind in STALL_WATCHED else None
+
     def beat() -> None:
         while not stop.wait(heartbeat_s):
+            if limit is not None and time.monotonic() - rep.reported_at > limit:
+                rep.superseded = True  # its next report or fence raises Superseded, writing nothing
+                try:
+                    given = requeue_stalled(engine, job_id, job.attempts, limit)
+                except Exception:  # the database away: the heartbeat stops anyway, and the stale sweep gives it back
+                    log.exception("job %s: its stall could not be written", job_id)
+                    given = False
+                log.error(
+                    "job %s (%s) reported no progress for %g s: %s",
+                    job_id,
+                    job.kind,
+                    limit,
+                    "given back" if given else "no longer this run's",
+                )
+                if on_stall is not None:
+                    on_stall(job_id)
+                return
             try:
                 rep.heartbeat()
             except Exception:  # a transient DB error must not kill the heartbeat
@@ -427,6 +469,16 @@ def _first(e: BaseException) -> str:
     return str(e).splitlines()[0] if str(e) else type(e).__name__
 
 
+def _exit(job_id: int) -> None:
+    """A worker process's end after its job ``job_id`` stalled (called from the heartbeat thread: the hung one never
+    returns)."""
+    log.error(
+        "worker %s: exiting (code %d) after job %s stalled, to be started afresh", worker_id(), STALL_EXIT, job_id
+    )
+    logging.shutdown()
+    os._exit(STALL_EXIT)
+
+
 def worker_id(pid: int | None = None, nonce: str | None = None) -> str:
     """How a worker process names itself in ``job.worker_id``: host, pid and a random word of the process's
     (``CURRIPO_WORKER_NONCE`` from ``serve``, else its own), so containers of one host name and their small pids,
@@ -445,9 +497,13 @@ def work_loop(
     heartbeat_s: float = HEARTBEAT_S,
     stale_s: float = STALE_S,
     lane: str = "any",
+    stall_s: float | None = None,
+    exit_on_stall: bool = False,
 ) -> None:
     """Claim and run jobs of ``lane`` (LANES) until ``stop`` is set (or none is queued, with ``once``); every
-    ``stale_s / 4`` (at most 5 s) between jobs, re-queue the jobs of workers that stopped heartbeating."""
+    ``stale_s / 4`` (at most 5 s) between jobs, re-queue the jobs of workers that stopped heartbeating. A job that
+    stalls for ``stall_s`` (run_one) is given back; with ``exit_on_stall`` (a worker process) the process then exits
+    with STALL_EXIT, since its hung thread would hold it forever, and its supervisor starts a fresh one."""
     if lane not in LANES:
         raise ValueError(f"lane must be one of {', '.join(LANES)}, not {lane!r}")
     wid = worker_id()
@@ -474,7 +530,15 @@ def work_loop(
             continue
         log.info("job %s started (worker %s, lane %s)", jid, wid, lane)
         try:
-            run_one(engine, jid, executors, heartbeat_s, stopping=stop)
+            run_one(
+                engine,
+                jid,
+                executors,
+                heartbeat_s,
+                stopping=stop,
+                stall_s=stall_s,
+                on_stall=_exit if exit_on_stall else None,
+            )
         except DBAPIError as e:  # its first read or its hand-back: the stale sweep gives the job back
             log.warning("worker %s: job %s: the database did not answer (%s)", wid, jid, _first(e))
             stop.wait(wait)

@@ -1213,3 +1213,129 @@ def test_a_worker_runs_the_services_own_code_whatever_directory_it_starts_in(tmp
     worker = subprocess.run([*WORKER_CMD[:-1], "--help"], cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert "THE OTHER CHECKOUT" not in worker.stdout and "worker" in worker.stdout, worker.stdout + worker.stderr
     assert sys.executable == WORKER_CMD[0]
+
+
+@pytest.mark.pg_slow  # seconds of waiting for stalls: its PostgreSQL half in the slow tier
+def test_a_job_that_heartbeats_but_reports_no_progress_is_given_back_then_failed_and_its_late_end_is_not_written(
+    db_url,
+):
+    """A hung executor (its thread blocked, the heartbeat thread alive) kept its job "running" forever. With a stall
+    limit, a watched kind reporting nothing for that long is queued again with the reason, its on_stall is called
+    (a worker process exits there), and what the executor returns once it wakes is written nowhere; the third stall
+    fails the job. A job that keeps reporting, and a pool build (not watched: it reports once per pool policy),
+    outlive the limit untouched."""
+    from app.jobs import MAX_ATTEMPTS
+
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        jid = enqueue(s, "traversal").id
+
+    def stall_once() -> tuple[list[int], threading.Event, threading.Thread, list[str]]:
+        """run_one of a hung executor in a thread, until its stall is noticed: (stalled ids, the release, the
+        thread, run_one's status once released)."""
+        release, stalled, ran = threading.Event(), [], []
+
+        def hung(job, rep):
+            rep(0.2, "started", force=True)
+            release.wait(60)  # a deadlock, until the test lets go
+            return {"late": True}
+
+        def run() -> None:
+            ran.append(run_one(eng, jid, {"traversal": hung}, heartbeat_s=0.05, stall_s=0.3, on_stall=stalled.append))
+
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        deadline = time.monotonic() + 30
+        while not stalled:
+            assert time.monotonic() < deadline, "the stall was never noticed"
+            time.sleep(0.02)
+        return stalled, release, t, ran
+
+    for attempt in range(1, MAX_ATTEMPTS + 1):
+        assert claim(eng, f"w-{attempt}") == jid
+        stalled, release, t, ran = stall_once()
+        with Session(eng) as s:
+            job = s.get(Job, jid)
+            assert job is not None and stalled == [jid] and job.attempts == attempt
+            if attempt < MAX_ATTEMPTS:
+                assert (job.status, job.worker_id) == ("queued", None), job
+                assert (
+                    job.message == f"re-queued: its worker stalled (no progress reported for 0.3 s) (attempt {attempt})"
+                )
+            else:
+                assert job.status == "failed" and "stalled (no progress reported for 0.3 s) 3 times" in job.error
+        release.set()
+        t.join(30)
+        assert ran == ["superseded"]  # it woke up and wrote nothing
+        with Session(eng) as s:
+            job = s.get(Job, jid)
+            assert job.result is None and job.progress == 0.2 and job.status == ("queued" if attempt < 3 else "failed")
+
+    def steady(job, rep):
+        for _ in range(40):  # 0.8 s, more than twice the limit, reporting every 20 ms
+            rep(0.5, "working")
+            time.sleep(0.02)
+        return {"steady": True}
+
+    def silent(job, rep):
+        time.sleep(0.8)  # a pool policy's training: no report for longer than the limit
+        return {"pool": True}
+
+    for kind, fn, out in (("traversal", steady, {"steady": True}), ("pool_build", silent, {"pool": True})):
+        with Session(eng) as s:
+            j = enqueue(s, kind).id
+        assert claim(eng, "w") == j
+        stalled = []
+        assert run_one(eng, j, {kind: fn}, heartbeat_s=0.05, stall_s=0.3, on_stall=stalled.append) == "succeeded"
+        with Session(eng) as s:
+            assert s.get(Job, j).result == out and stalled == []
+    eng.dispose()
+
+
+def test_a_worker_process_whose_job_hangs_exits_and_its_supervisor_starts_one_that_finishes_the_job(tmp_path):
+    """A real worker process (work_loop with exit_on_stall, as `curripo worker` runs it) whose training hangs on its
+    first attempt: it gives the job back and exits with STALL_EXIT; the supervisor serve runs starts a fresh worker,
+    which finishes the job at its second attempt."""
+    from app.jobs import STALL_EXIT
+    from app.settings import Settings
+    from app.supervisor import WorkerSupervisor
+
+    db_url = f"sqlite:///{tmp_path / 'stall.db'}"
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        jid = enqueue(s, "train_reward_models").id
+    script = f"""
+import threading
+from app.db import make_engine
+from app.jobs import work_loop
+
+def train(job, rep):
+    rep(0.1, "fitting", force=True)
+    if job.attempts == 1:
+        threading.Event().wait()  # hangs for good
+    return {{"attempt": job.attempts}}
+
+work_loop(make_engine({db_url!r}), {{"train_reward_models": train}}, poll_s=0.05, heartbeat_s=0.05, stall_s=1.0,
+          exit_on_stall=True)
+"""
+    st = Settings(data_dir=tmp_path, database_url=db_url, worker_restart_s=0.2)
+    sup = WorkerSupervisor(1, eng, st, poll_s=0.05, cmd=[sys.executable, "-c", script])
+    sup.start()
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            with Session(eng) as s:
+                job = s.get(Job, jid)
+                assert job is not None
+                if job.status not in ("queued", "running"):
+                    break
+            assert time.monotonic() < deadline, f"the job did not end: {job}, {list(sup.events)}"
+            time.sleep(0.1)
+    finally:
+        sup.stop()
+    assert (job.status, job.attempts, job.result) == ("succeeded", 2, {"attempt": 2}), job
+    exits = [code for *_, what, _, code in sup.events if what == "exited"]
+    assert exits[0] == STALL_EXIT, list(sup.events)
+    eng.dispose()
