@@ -42,11 +42,11 @@ lint: $(STAMP)
 ## the test suite (CI): lint first, then the tests in two worker processes (pytest-xdist, one per core; three
 ## were slower); under 10 minutes on 2 cores (docs/development.md)
 test: $(STAMP) browser lint
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=30
 
 ## long checks kept out of `make test` (minutes each); CI (.ci/run) runs them after it
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m slow --durations=15
 
 ## the pictures and the console capture the last test run took (test-output/, ignored), into docs/: on purpose
 screenshots:

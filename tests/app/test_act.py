@@ -152,10 +152,14 @@ def test_an_expired_assignment_answers_while_one_background_read_renews_it_and_a
     assert client.post(url, json=obs, headers=auth(tok)).status_code == 200
     assert state.metrics.act_fast == n0 + 1  # answered from the stale entry, on the fast path
     deadline = time.monotonic() + 10
-    while state.assignment_cache[uid][0] <= time.monotonic():  # the background read renews it
-        assert time.monotonic() < deadline, "the background read did not renew the assignment"
+    # the background read renews it, then its task ends (on the event loop, a moment after the read wrote the cache
+    # from its thread: under load a check between the two found the task still there)
+    while state.assignment_cache[uid][0] <= time.monotonic() or state.assignment_refresh:
+        assert time.monotonic() < deadline, (
+            f"the background read did not renew the assignment and end: {state.assignment_refresh}"
+        )
         time.sleep(0.01)
-    assert state.assignment_cache[uid][1:] == tuple(rest) and not state.assignment_refresh
+    assert state.assignment_cache[uid][1:] == tuple(rest)
     # too old to answer: the route reads it (and answers alike)
     state.assignment_cache[uid] = (time.monotonic() - ASSIGNMENT_TTL_S - ASSIGNMENT_STALE_S, *rest)
     n0 = state.metrics.act_fast

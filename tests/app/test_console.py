@@ -13,6 +13,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import pytest
 from conftest import free_port
 
 OUT = Path(__file__).resolve().parents[2] / "test-output"
@@ -23,6 +24,7 @@ class NoRedirect(urllib.request.HTTPRedirectHandler):
         return None
 
 
+@pytest.mark.slow  # a real serve process through a training and a traversal, ~30 s
 def test_serve_says_where_it_listens_when_the_pool_is_ready_and_each_jobs_end_and_nothing_else(tmp_path):
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("CURRIPO_")}

@@ -575,6 +575,7 @@ def test_dashboard_shows_users_jobs_the_wake_tree_and_g_beside_c_for_scripted_us
         ctx.close()
 
 
+@pytest.mark.slow  # a browser over a training and two traversals, ~30-50 s (the dashboard test beside it stays fast)
 def test_dashboard_trains_starts_and_cancels_from_its_buttons_lists_earlier_traversals_and_fits_1280_px(live, browser):
     """The operator's buttons do what the API does (train the ticked users, start a traversal of them,
     cancel a queued job), the traversals list shows the earlier ones and shows the one clicked, and at

@@ -36,6 +36,7 @@ def _trained(c) -> None:
     run_worker(c)
 
 
+@pytest.mark.slow  # a traversal job on Ray, ~40-80 s (test_compute.py keeps a traversal on Ray in the fast tier)
 def test_a_traversal_job_on_ray_writes_the_wake_of_in_process_stages(tmp_path, data_dir):
     import ray
 

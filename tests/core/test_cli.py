@@ -434,7 +434,13 @@ def test_an_offline_method_resumes_by_user_and_its_carried_users_finish_it_in_an
     assert rep["runs"] == 1 and f"| {label} |" in (tmp_path / "unbroken" / "report.md").read_text()
 
 
-@pytest.mark.parametrize("method, where", [("cpl", ("config", "held_out")), ("vpl", ("config", "vpl", "held_out"))])
+@pytest.mark.parametrize(
+    "method, where",
+    [
+        pytest.param("cpl", ("config", "held_out"), marks=pytest.mark.slow),  # CPL's two phases: ~20-40 s
+        ("vpl", ("config", "vpl", "held_out")),
+    ],
+)
 def test_a_method_that_learns_from_the_labels_holds_out_the_banks_pairs(data_dir, tmp_path, method, where):
     """--bank held_out=0.3: the bank holds out 30 % of each user's pairs, and VPL / CPL hold out the same ones
     (the same fraction, seed and reward_bank.held_out_mask), so every method trains on the same labels."""

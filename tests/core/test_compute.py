@@ -188,6 +188,7 @@ def test_rm_run_on_ray_gives_the_local_results(ray_compute, tmp_path):
     assert there["W_util"] == here["W_util"]
 
 
+@pytest.mark.slow  # two pool builds, ~25-50 s
 def test_a_pool_built_on_ray_is_the_pool_built_here_array_for_array(ray_compute, tmp_path):
     """The pool's policy batches as Ray tasks: the same segments, bit for bit (the shipped pools' premise: a
     rebuild from their command gives their arrays; docs/runs/issue21 checks the HC-1D paper pool on Ray)."""

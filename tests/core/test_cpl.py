@@ -73,6 +73,7 @@ def test_a_step_on_one_pair_raises_the_preferred_segments_likelihood_over_the_ot
     assert after1 - after0 > before1 - before0
 
 
+@pytest.mark.slow  # a learning run, ~25-45 s (the loss by hand and one step stay fast)
 def test_users_with_opposite_tastes_get_opposite_actors_and_no_loss_is_nan_at_the_action_bounds(pool):
     prefs = labelled(pool, [1, -1], 300, seed=1)
     losses = []

@@ -46,6 +46,7 @@ def tensors(chain, cfg):
     return torch.from_numpy(pool.obs), torch.from_numpy(pool.act), torch.from_numpy(nxt), disc
 
 
+@pytest.mark.slow  # a learning run, ~20-40 s (the terminal step and the expectile stay fast)
 def test_ipl_implicit_reward_recovers_a_known_rewards_order_and_the_actors_move_their_way(chain):
     pool, nxt, term = chain
     cfg = IPLConfig(hidden=64, steps=800, save_every=100)
