@@ -28,39 +28,41 @@ def live(settings):
 
 
 @pytest.mark.pg_slow  # a live service with a training and two traversals: PostgreSQL in the slow tier
-@pytest.mark.parametrize("backend", ["onnx", "numpy"])
-def test_the_local_policy_acts_as_act_does_samples_as_its_checkpoint_and_follows_a_new_assignment(
-    live, backend, tmp_path
-):
-    (uid, tok) = live.users[0]
-    pol = Client(live.url, tok, uid).policy(backend=backend, refresh_s=0)
-    assert pol.backend == backend and (pol.obs_dim, pol.act_dim) == (17, 6)
-    obs = np.random.default_rng(1).standard_normal((8, 17)) * 2
-    remote = live.c.post(f"/users/{uid}/act", json={"observations": obs.tolist()}, headers=auth(tok)).json()
-    np.testing.assert_allclose(pol.act(obs), np.array(remote["actions"]), atol=1e-5)
-    assert pol.act(obs[0]).shape == (6,) and pol.refresh() is False  # same checkpoint: nothing downloaded
-    # the stochastic policy: the checkpoint's own samples (ActorCritic.act, as the experiments draw them)
+def test_the_local_policy_acts_as_act_does_samples_as_its_checkpoint_and_follows_a_new_assignment(live, tmp_path):
+    """Both backends (onnx, numpy) against one live service: one training and traversal for the two (a
+    parametrized test built the service twice)."""
     from curripo_core.policy import load_checkpoint
 
-    weights = tmp_path / "served.safetensors"
-    weights.write_bytes(live.c.get(f"/checkpoints/{pol.checkpoint_id}/weights", headers=auth(tok)).content)
-    own, _ = load_checkpoint(weights)
-    np.testing.assert_allclose(pol.std, np.exp(own.log_std), rtol=1e-6)
-    for s in (3, 4):
-        sample = pol.act(obs, np.random.default_rng(s), deterministic=False)
-        np.testing.assert_allclose(sample, own.act(obs, np.random.default_rng(s)), atol=1e-5)
-        assert np.abs(sample).max() <= 1.0 and not np.allclose(sample, pol.act(obs))
-    with pytest.raises(ValueError, match="needs an rng"):
-        pol.act(obs, deterministic=False)
-    before = pol.checkpoint_id
+    (uid, tok) = live.users[0]
+    pols = {b: Client(live.url, tok, uid).policy(backend=b, refresh_s=0) for b in ("onnx", "numpy")}
+    obs = np.random.default_rng(1).standard_normal((8, 17)) * 2
+    remote = live.c.post(f"/users/{uid}/act", json={"observations": obs.tolist()}, headers=auth(tok)).json()
+    for backend, pol in pols.items():
+        assert pol.backend == backend and (pol.obs_dim, pol.act_dim) == (17, 6)
+        np.testing.assert_allclose(pol.act(obs), np.array(remote["actions"]), atol=1e-5, err_msg=backend)
+        assert pol.act(obs[0]).shape == (6,) and pol.refresh() is False  # same checkpoint: nothing downloaded
+        # the stochastic policy: the checkpoint's own samples (ActorCritic.act, as the experiments draw them)
+        weights = tmp_path / f"served-{backend}.safetensors"
+        weights.write_bytes(live.c.get(f"/checkpoints/{pol.checkpoint_id}/weights", headers=auth(tok)).content)
+        own, _ = load_checkpoint(weights)
+        np.testing.assert_allclose(pol.std, np.exp(own.log_std), rtol=1e-6)
+        for s in (3, 4):
+            sample = pol.act(obs, np.random.default_rng(s), deterministic=False)
+            np.testing.assert_allclose(sample, own.act(obs, np.random.default_rng(s)), atol=1e-5, err_msg=backend)
+            assert np.abs(sample).max() <= 1.0 and not np.allclose(sample, pol.act(obs))
+        with pytest.raises(ValueError, match="needs an rng"):
+            pol.act(obs, deterministic=False)
+    before = pols["onnx"].checkpoint_id
     r = live.c.post("/traversals", json={"params": {**TINY, "budget_steps": 2048}}, headers=auth(ADMIN))
     assert r.status_code == 202
     run_worker(live.c)  # a new wake: the user is served one of its checkpoints
     now = live.c.get(f"/users/{uid}/policy", headers=auth(tok)).json()["checkpoint_id"]
-    assert now != before and pol.refresh() is True and pol.checkpoint_id == now
+    assert now != before
     live.c.app.state.assignment_cache.clear()  # /act remembers an assignment for ASSIGNMENT_TTL_S (2 s)
     remote = live.c.post(f"/users/{uid}/act", json={"observations": obs.tolist()}, headers=auth(tok)).json()
-    np.testing.assert_allclose(pol.act(obs), np.array(remote["actions"]), atol=1e-5)
+    for backend, pol in pols.items():
+        assert pol.refresh() is True and pol.checkpoint_id == now, backend
+        np.testing.assert_allclose(pol.act(obs), np.array(remote["actions"]), atol=1e-5, err_msg=backend)
 
 
 @pytest.mark.pg_slow
