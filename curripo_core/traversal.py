@@ -45,7 +45,14 @@ START_RULES = ("best", "race")
 """what TraversalConfig.start_rule may be."""
 KL_MODES = ("logratio", "loss")
 """what TraversalConfig.stage_kl_mode may be (PPOConfig.kl_mode's forms)."""
-CHOICES: dict[str, tuple[str, ...]] = {"on_empty": ON_EMPTY, "start_rule": START_RULES, "stage_kl_mode": KL_MODES}
+PICK_RULES = ("paper", "uncovered")
+"""what TraversalConfig.pick may be."""
+CHOICES: dict[str, tuple[str, ...]] = {
+    "on_empty": ON_EMPTY,
+    "start_rule": START_RULES,
+    "stage_kl_mode": KL_MODES,
+    "pick": PICK_RULES,
+}
 """the values each string field of TraversalConfig may take: the one source of the core's check and the
 service's schema."""
 MAX_REUSE_MARGIN = 10.0
@@ -116,6 +123,12 @@ class TraversalConfig:
     nearest the frontier, from the checkpoint that serves it best (Chain: the newest; docs/decisions.md),
     or "fresh": the same user, from pi_0, the wake's root (a warm start is a trap for a long hop:
     shared/DESIGN.md; Chain: still the newest)."""
+    pick: str = "paper"
+    """who may be picked: "paper", every admissible user with a stage left (U_k of Eq. pick: a covered user,
+    C_k(u) >= c_stop, stays a candidate while a reuse triggers), or "uncovered": only admissible users below
+    c_stop, so that with nobody uncovered admissible the stage goes to on_empty's choice, the unserved user
+    nearest the frontier, instead of a covered user's reuse (beyond the paper; issue 17's HTTP run spent three
+    of its twelve stages on covered users while everyone above 1.59 m/s stayed below c_lo)."""
     start_rule: str = "best"
     """where a selected user's stage starts: "best" (the paper: the checkpoint serving it best), or
     "race": when that checkpoint is not pi_0, a warm stage from it and a fresh one from pi_0 of
@@ -316,7 +329,8 @@ def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None
     Candidates: admissible (C_k(u) >= c_lo) and either never optimised or reuse-triggered with reuses
     left (at most q after the first stage; Chain: never optimised only). Users already at c_stop stay
     candidates, as in the paper's U_k: a user "covered" by the pool-percentile measure may still be far
-    from its target, and optimising it is what moves the frontier (docs/decisions.md). u_k is the
+    from its target, and optimising it is what moves the frontier (docs/decisions.md); with pick =
+    "uncovered" they do not. u_k is the
     least-covered candidate (ties: lowest user index); w_k the checkpoint serving it best (ties: most
     recent); Chain always starts from the newest checkpoint. With no candidate and on_empty =
     "closest" or "fresh", the unserved selectable user with the highest coverage (``Selection.fallback``),
@@ -325,7 +339,7 @@ def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None
     comp = state.comp_array
     cov = coverage(comp)
     open_ = [u for u in range(state.n_users) if _selectable(state, cfg, u)]
-    cands = [u for u in open_ if cov[u] >= cfg.c_lo]
+    cands = [u for u in open_ if cov[u] >= cfg.c_lo and (cfg.pick == "paper" or cov[u] < cfg.c_stop)]
     if cands:
         u = min(cands, key=lambda i: (cov[i], i))
         fallback = False
@@ -411,6 +425,7 @@ def stop_explained(state: TraversalState, cfg: TraversalConfig, reason: str) -> 
     open_ = [u for u in range(state.n_users) if _selectable(state, cfg, u)]
     below = [u for u in open_ if cov[u] < cfg.c_lo]  # could be optimised, but are not admissible
     spent = [u for u in range(state.n_users) if u not in open_]
+    covered = [u for u in open_ if cov[u] >= cfg.c_stop] if cfg.pick == "uncovered" else []
     head = f"no{grown} stage ran: " if stages == 0 else f"after {n_stages}, "
     parts = []
     if below:
@@ -421,6 +436,8 @@ def stop_explained(state: TraversalState, cfg: TraversalConfig, reason: str) -> 
         )
     if spent:
         parts.append(f"{len(spent)} users already optimised have no reuse left or no better checkpoint")
+    if covered:
+        parts.append(f"{len(covered)} covered users are not picked again (pick 'uncovered')")
     return head + "no admissible user can be selected: " + "; ".join(parts or ["no user is open"])
 
 

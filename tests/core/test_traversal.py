@@ -21,6 +21,7 @@ from curripo_core.traversal import (
     reuse_triggered,
     select_next,
     serve,
+    stop_explained,
     stop_reason,
     wake_is_tree,
 )
@@ -309,6 +310,37 @@ def test_on_empty_fresh_starts_a_far_user_from_pi0_and_a_near_one_from_its_best_
     st.comp[1][2] = 0.65  # user 2 admissible at checkpoint 1: a short hop, warm as the paper does
     near = select_next(st, replace(CFG, on_empty="fresh"))
     assert (near.user, near.start, near.fallback) == (2, 1, False)
+
+
+def test_pick_uncovered_gives_a_covered_users_reuse_to_the_unserved_user_nearest_the_frontier():
+    """The paper's U_k keeps a covered user (C >= c_stop) whose reuse triggers, and Eq. pick takes it while nobody
+    uncovered is admissible; pick = "uncovered" leaves it out, so on_empty's choice gets the stage (or the traversal
+    stops, saying why); an uncovered admissible user is picked alike by both."""
+    st = state_from(
+        [[0.5, 0.2, 0.1], [0.92, 0.3, 0.2], [0.96, 0.5, 0.3]],  # user 0 covered; 1 spent; 2 far (.3 < c_lo)
+        users=[None, 0, 1],
+        parents=[None, 0, 1],
+        uses=[1, 1, 0],
+        last_start=[0, 1, None],
+        last_stage=[1, 2, None],
+    )
+    assert reuse_triggered(st, 0) and not reuse_triggered(st, 1)
+    paper = select_next(st, replace(CFG, on_empty="closest"))
+    assert (paper.user, paper.start, paper.reuse, paper.fallback) == (0, 2, True, False)
+    uncovered = replace(CFG, pick="uncovered")
+    assert select_next(st, uncovered) is None
+    said = stop_explained(st, uncovered, "no_candidate")
+    assert "1 covered users are not picked again (pick 'uncovered')" in said and "below c_lo 0.6" in said
+    closest = select_next(st, replace(uncovered, on_empty="closest"))
+    assert (closest.user, closest.start, closest.fallback) == (2, 2, True)
+    fresh = select_next(st, replace(uncovered, on_empty="fresh"))
+    assert (fresh.user, fresh.start, fresh.fallback) == (2, 0, True)
+    st.comp[1][2] = 0.7  # user 2 admissible and uncovered: Eq. pick's least covered under both rules
+    for cfg in (CFG, uncovered):
+        sel = select_next(st, cfg)
+        assert (sel.user, sel.start, sel.fallback) == (2, 1, False)
+    with pytest.raises(ValueError, match="pick must be one of paper, uncovered"):
+        TraversalConfig(pick="all")
 
 
 def test_a_hopper_like_start_where_every_competence_is_zero_still_starts_with_closest():
