@@ -11,7 +11,7 @@
 # resumable: a seed cut off starts over in a fresh data directory).
 cd /work/main
 # (2026-12-18: waits for the issue-17 check queue of this session, queue_check3.sh; nothing else changed)
-while pgrep -f "queue_check3.sh|issue17/queue_rest.sh|issue17/queue_follow.sh" > /dev/null || [ -f /tmp/hold-queues ]; do sleep 20; done  # (/tmp/hold-queues: a session holds the queue while its test suite runs alone)
+while pgrep -f "queue_check3.sh|issue17/queue_rest.sh|issue17/queue_follow.sh|issue17/queue_pick.sh" > /dev/null || [ -f /tmp/hold-queues ]; do sleep 20; done  # (/tmp/hold-queues: a session holds the queue while its test suite runs alone)
 export PYTHONPATH=/work/snap-5791b18 OMP_NUM_THREADS=1
 for s in 0 1 2; do
   OUT=docs/runs/issue19/grow-sim-s$s.json
