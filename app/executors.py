@@ -237,18 +237,19 @@ class Executors:
             )
         ]
 
-    def _replan_quietly(self, users: list[int]) -> None:
+    def _replan_quietly(self, users: list[int], touch: Callable[[], None] | None = None) -> None:
         """_replan, best-effort: a failure is logged and the traversal goes on (the lists prepared at the last
         training stay; they are still the model's most disagreed pool pairs)."""
         try:
-            self._replan(users)
+            self._replan(users, touch)
         except Exception:
             log.exception("preparing the next pairs of users %s again after a stage failed; their lists stay", users)
 
-    def _replan(self, users: list[int]) -> int:
+    def _replan(self, users: list[int], touch: Callable[[], None] | None = None) -> int:
         """Prepare again the lists of ``users``' latest models (an ensemble's) over the segment set as it now
         is: after a stage, its checkpoint's probe segments are candidates. Same seed as the training's list:
-        the list is a function of the model, the asked pairs and the segment set. Returns the lists written."""
+        the list is a function of the model, the asked pairs and the segment set. Returns the lists written.
+        ``touch`` is called after each user's (the job's stall watch: Reporter.touch)."""
         with Session(self.engine) as s:
             latest = [m for m in latest_reward_models(s, users).values() if m.members >= 2]
             if not latest:
@@ -259,6 +260,8 @@ class Executors:
             bank, _ = self._assemble([(m.bank_path, r) for r in member_rows(m.bank_index, m.members)])
             seed = plan_seed(m.user_id, m.version)
             plans[pk(m)] = self._plan(bank, m.members, lab.segments, 0, seed, lab.asked[m.user_id])
+            if touch is not None:
+                touch()
         with Session(self.engine) as s:
             for mid, plan in plans.items():
                 row = s.get(RewardModel, mid)
@@ -303,10 +306,10 @@ class Executors:
             {"user_ids": users, "members": K, "pool": str(pool.path), "job_id": job.id, "config": asdict(cfg)},
         )
         rep(0.9, "preparing each user's next pairs", force=True)
-        plans = [
-            self._plan(fit.bank, K, lab.segments, i, plan_seed(u, versions[i]), lab.asked[u])
-            for i, u in enumerate(users)
-        ]
+        plans = []
+        for i, u in enumerate(users):
+            plans.append(self._plan(fit.bank, K, lab.segments, i, plan_seed(u, versions[i]), lab.asked[u]))
+            rep.touch()
         accuracy = [float(np.nanmean(a)) if np.isfinite(a).any() else None for a in fit.accuracy.reshape(-1, K)]
         onboard = self._onboarding(users, fit.bank, stats, K)
         with Session(self.engine) as s:
@@ -467,9 +470,10 @@ class Executors:
                 rep(frac, f"stage {ev['stage']}: user {users[ev['user']]}, {ev['steps_used']:,} steps", force=True)
             elif ev["event"] == "stage_done":
                 record()
-                self._replan_quietly(users)
+                self._replan_quietly(users, rep.touch)
                 rep(frac, f"stage {ev['stage']} done; min coverage {ev['min_coverage']:.2f}", force=True)
-            else:
+            else:  # "running": a round's Ray tasks are being waited on, every second
+                rep.touch()
                 rep.check_cancel()
 
         recorded: list = [None]  # the models whose reading the recorded competences hold (None: not known here)

@@ -45,9 +45,10 @@ MAX_ATTEMPTS = 3
 HEARTBEAT_S = 2.0
 STALE_S = 20.0
 STALL_WATCHED: tuple[str, ...] = (JobKind.train_reward_models, JobKind.traversal)
-"""the kinds watched for a stall (Settings.job_stall_s): their executors report progress every few minutes at most
-(a fitting step, a PPO update, a stage's end); a pool build reports once per pool policy trained, which can take
-longer than any fixed limit, so it is not watched."""
+"""the kinds watched for a stall (Settings.job_stall_s): their executors report, or touch, at least every few minutes
+(a fitting step, a PPO rollout, each user's pairs prepared, every second while a round's Ray tasks run: a Ray task
+that hangs is not caught here, its cancel still works); a pool build reports once per pool policy trained, which can
+take longer than any fixed limit, so it is not watched."""
 STALL_EXIT = 75
 """the exit code of a worker process that gave its hung job back (EX_TEMPFAIL: start it again)."""
 
@@ -275,6 +276,11 @@ class Reporter:
                 log.warning("job %s: its progress could not be written (%s)", self.job_id, _first(e))
         self.check_cancel()
 
+    def touch(self) -> None:
+        """Alive, with nothing to write: a long stretch of work between reports (each user's pairs prepared again, a
+        round's Ray tasks waited on) keeps the stall watch off, without a report's write and its exceptions."""
+        self.reported_at = time.monotonic()
+
     def check_cancel(self) -> None:
         if self.superseded:
             raise self._lost()
@@ -326,20 +332,24 @@ def run_one(
 
     def beat() -> None:
         while not stop.wait(heartbeat_s):
-            if limit is not None and time.monotonic() - rep.reported_at > limit:
+            # (read again right before acting: a report, or the run's end, in between keeps the job its own)
+            if limit is not None and time.monotonic() - rep.reported_at > limit and not stop.is_set():
                 rep.superseded = True  # its next report or fence raises Superseded, writing nothing
                 try:
-                    given = requeue_stalled(engine, job_id, job.attempts, limit)
+                    given: bool | None = requeue_stalled(engine, job_id, job.attempts, limit)
                 except Exception:  # the database away: the heartbeat stops anyway, and the stale sweep gives it back
                     log.exception("job %s: its stall could not be written", job_id)
-                    given = False
-                log.error(
-                    "job %s (%s) reported no progress for %g s: %s",
-                    job_id,
-                    job.kind,
-                    limit,
-                    "given back" if given else "no longer this run's",
+                    given = None
+                if given is False and stop.wait(heartbeat_s):
+                    return  # no longer running under this attempt because the run just ended: nothing hangs
+                said = (
+                    "its stall was not written (the stale sweep gives it back)"
+                    if given is None
+                    else "queued again, or failed after its last attempt"
+                    if given
+                    else "no longer this run's"
                 )
+                log.error("job %s (%s) reported no progress for %g s: %s", job_id, job.kind, limit, said)
                 if on_stall is not None:
                     on_stall(job_id)
                 return
@@ -471,12 +481,13 @@ def _first(e: BaseException) -> str:
 
 def _exit(job_id: int) -> None:
     """A worker process's end after its job ``job_id`` stalled (called from the heartbeat thread: the hung one never
-    returns)."""
-    log.error(
-        "worker %s: exiting (code %d) after job %s stalled, to be started afresh", worker_id(), STALL_EXIT, job_id
-    )
-    logging.shutdown()
-    os._exit(STALL_EXIT)
+    returns). One line straight to stderr, not through logging: the hung thread may hold a handler's lock."""
+    try:
+        os.write(
+            2, f"worker {worker_id()}: exiting ({STALL_EXIT}) after job {job_id} stalled, to start afresh\n".encode()
+        )
+    finally:
+        os._exit(STALL_EXIT)
 
 
 def worker_id(pid: int | None = None, nonce: str | None = None) -> str:

@@ -200,7 +200,8 @@ class Selection:
     start: int
     reuse: bool
     fallback: bool = False
-    """chosen by on_empty="closest" (no user was admissible), not by Eq. pick."""
+    """chosen by on_empty (no candidate of Eq. pick: nobody admissible, or, with pick = "uncovered", nobody
+    admissible below c_stop), not by Eq. pick."""
 
 
 @dataclass
@@ -437,7 +438,7 @@ def stop_explained(state: TraversalState, cfg: TraversalConfig, reason: str) -> 
     if spent:
         parts.append(f"{len(spent)} users already optimised have no reuse left or no better checkpoint")
     if covered:
-        parts.append(f"{len(covered)} covered users are not picked again (pick 'uncovered')")
+        parts.append(f"{len(covered)} covered users are not picked (pick 'uncovered')")
     return head + "no admissible user can be selected: " + "; ".join(parts or ["no user is open"])
 
 

@@ -1242,7 +1242,7 @@ def test_a_job_that_heartbeats_but_reports_no_progress_is_given_back_then_failed
             return {"late": True}
 
         def run() -> None:
-            ran.append(run_one(eng, jid, {"traversal": hung}, heartbeat_s=0.05, stall_s=0.3, on_stall=stalled.append))
+            ran.append(run_one(eng, jid, {"traversal": hung}, heartbeat_s=0.05, stall_s=0.5, on_stall=stalled.append))
 
         t = threading.Thread(target=run, daemon=True)
         t.start()
@@ -1261,10 +1261,10 @@ def test_a_job_that_heartbeats_but_reports_no_progress_is_given_back_then_failed
             if attempt < MAX_ATTEMPTS:
                 assert (job.status, job.worker_id) == ("queued", None), job
                 assert (
-                    job.message == f"re-queued: its worker stalled (no progress reported for 0.3 s) (attempt {attempt})"
+                    job.message == f"re-queued: its worker stalled (no progress reported for 0.5 s) (attempt {attempt})"
                 )
             else:
-                assert job.status == "failed" and "stalled (no progress reported for 0.3 s) 3 times" in job.error
+                assert job.status == "failed" and "stalled (no progress reported for 0.5 s) 3 times" in job.error
         release.set()
         t.join(30)
         assert ran == ["superseded"]  # it woke up and wrote nothing
@@ -1273,21 +1273,32 @@ def test_a_job_that_heartbeats_but_reports_no_progress_is_given_back_then_failed
             assert job.result is None and job.progress == 0.2 and job.status == ("queued" if attempt < 3 else "failed")
 
     def steady(job, rep):
-        for _ in range(40):  # 0.8 s, more than twice the limit, reporting every 20 ms
+        for _ in range(80):  # 1.6 s, twice the limit, reporting every 20 ms
             rep(0.5, "working")
             time.sleep(0.02)
         return {"steady": True}
 
+    def touching(job, rep):
+        for _ in range(80):  # a long stretch between reports that says it is alive (Reporter.touch)
+            rep.touch()
+            time.sleep(0.02)
+        return {"touched": True}
+
     def silent(job, rep):
-        time.sleep(0.8)  # a pool policy's training: no report for longer than the limit
+        time.sleep(1.6)  # a pool policy's training: no report for longer than the limit
         return {"pool": True}
 
-    for kind, fn, out in (("traversal", steady, {"steady": True}), ("pool_build", silent, {"pool": True})):
+    # (a limit of 0.8 s here: a progress write under load, waiting on SQLite's lock, took a good part of 0.3 s)
+    for kind, fn, out in (
+        ("traversal", steady, {"steady": True}),
+        ("train_reward_models", touching, {"touched": True}),
+        ("pool_build", silent, {"pool": True}),
+    ):
         with Session(eng) as s:
             j = enqueue(s, kind).id
         assert claim(eng, "w") == j
         stalled = []
-        assert run_one(eng, j, {kind: fn}, heartbeat_s=0.05, stall_s=0.3, on_stall=stalled.append) == "succeeded"
+        assert run_one(eng, j, {kind: fn}, heartbeat_s=0.05, stall_s=0.8, on_stall=stalled.append) == "succeeded"
         with Session(eng) as s:
             assert s.get(Job, j).result == out and stalled == []
     eng.dispose()

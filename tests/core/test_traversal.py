@@ -330,7 +330,7 @@ def test_pick_uncovered_gives_a_covered_users_reuse_to_the_unserved_user_nearest
     uncovered = replace(CFG, pick="uncovered")
     assert select_next(st, uncovered) is None
     said = stop_explained(st, uncovered, "no_candidate")
-    assert "1 covered users are not picked again (pick 'uncovered')" in said and "below c_lo 0.6" in said
+    assert "1 covered users are not picked (pick 'uncovered')" in said and "below c_lo 0.6" in said
     closest = select_next(st, replace(uncovered, on_empty="closest"))
     assert (closest.user, closest.start, closest.fallback) == (2, 2, True)
     fresh = select_next(st, replace(uncovered, on_empty="fresh"))
