@@ -12,6 +12,7 @@ from sqlmodel import Session, select
 
 from app.main import create_app
 from app.models import Checkpoint
+from curripo_core.compute import RayCompute
 
 pytestmark = pytest.mark.xdist_group("ray")  # with tests/core/test_compute.py: one xdist worker starts Ray
 
@@ -60,6 +61,10 @@ def test_a_cancel_stops_a_stage_running_on_ray(tmp_path, data_dir):
         _trained(c)
         long = {**TINY, "stage_steps": 400_000, "budget_steps": 800_000}  # minutes a stage, were it not cancelled
         r = c.post("/traversals", json={"params": long}, headers=auth(ADMIN)).json()
+        # a worker process runs its jobs in its main thread, where its local Ray starts; this test's worker runs in a
+        # thread, so the Ray it uses is started here first, as the worker's would be (started in the thread, its
+        # process died at the cancel, found when the traversal test before it, which started Ray here, went slow)
+        RayCompute(address=c.app.state.settings.ray_address).start()
         worker = threading.Thread(target=run_worker, args=(c,))
         worker.start()
         deadline = time.monotonic() + 120
