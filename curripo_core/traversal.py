@@ -331,9 +331,8 @@ def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None
     left (at most q after the first stage; Chain: never optimised only). Users already at c_stop stay
     candidates, as in the paper's U_k: a user "covered" by the pool-percentile measure may still be far
     from its target, and optimising it is what moves the frontier (docs/decisions.md); with pick =
-    "uncovered" they do not. u_k is the
-    least-covered candidate (ties: lowest user index); w_k the checkpoint serving it best (ties: most
-    recent); Chain always starts from the newest checkpoint. With no candidate and on_empty =
+    "uncovered" they do not. u_k is the least-covered candidate (ties: lowest user index); w_k the
+    checkpoint serving it best (ties: most recent); Chain always starts from the newest checkpoint. With no candidate and on_empty =
     "closest" or "fresh", the unserved selectable user with the highest coverage (``Selection.fallback``),
     from its best checkpoint ("closest") or from pi_0 ("fresh").
     """
