@@ -332,9 +332,10 @@ def select_next(state: TraversalState, cfg: TraversalConfig) -> Selection | None
     candidates, as in the paper's U_k: a user "covered" by the pool-percentile measure may still be far
     from its target, and optimising it is what moves the frontier (docs/decisions.md); with pick =
     "uncovered" they do not. u_k is the least-covered candidate (ties: lowest user index); w_k the
-    checkpoint serving it best (ties: most recent); Chain always starts from the newest checkpoint. With no candidate and on_empty =
-    "closest" or "fresh", the unserved selectable user with the highest coverage (``Selection.fallback``),
-    from its best checkpoint ("closest") or from pi_0 ("fresh").
+    checkpoint serving it best (ties: most recent); Chain always starts from the newest checkpoint.
+    With no candidate and on_empty = "closest" or "fresh", the unserved selectable user with the
+    highest coverage (``Selection.fallback``), from its best checkpoint ("closest") or from pi_0
+    ("fresh").
     """
     comp = state.comp_array
     cov = coverage(comp)
