@@ -472,9 +472,10 @@ class Executors:
                 record()
                 self._replan_quietly(users, rep.touch)
                 rep(frac, f"stage {ev['stage']} done; min coverage {ev['min_coverage']:.2f}", force=True)
-            else:  # "running": a round's Ray tasks are being waited on, every second
+            elif ev["event"] == "alive":  # a round's call (a Ray task's PPO rollout or probe) made progress
                 rep.touch()
-                rep.check_cancel()
+            elif ev["event"] == "running":  # a round's Ray tasks are being waited on, every second: alive only
+                rep.check_cancel()  # if they beat ("alive"), so a hung task stalls its job (app/jobs.py)
 
         recorded: list = [None]  # the models whose reading the recorded competences hold (None: not known here)
 

@@ -10,10 +10,13 @@ its progress hook and resolves its following models)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
-from collections.abc import Callable, Sequence
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -30,14 +33,56 @@ RAY_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS
 """every Ray worker's threads: one, as the experiments run (and the bits of a PPO run depend on them)."""
 
 
+_SINK = threading.local()
+
+
+def beat() -> None:
+    """One unit of progress of a long call (train_ppo calls it after every rollout): it reaches the ``beat`` hook
+    of the map running the call, from this process or from a Ray task, at most once per POLL_S; outside a map
+    with a hook it does nothing. A call that hangs stops beating, which is how a job's stall watch tells a hung
+    Ray task from a slow one (app/jobs.py)."""
+    hook = getattr(_SINK, "hook", None)
+    if hook is not None:
+        hook()
+
+
+@contextlib.contextmanager
+def beating(hook: Callable[[], None] | None) -> Iterator[None]:
+    """:func:`beat` calls in this thread reach ``hook`` (throttled to one per POLL_S) while the block runs."""
+    prev = getattr(_SINK, "hook", None)
+    if hook is None:
+        _SINK.hook = None
+    else:
+        last = [float("-inf")]
+
+        def throttled() -> None:
+            now = time.monotonic()
+            if now - last[0] >= POLL_S:
+                last[0] = now
+                hook()
+
+        _SINK.hook = throttled
+    try:
+        yield
+    finally:
+        _SINK.hook = prev
+
+
 class Compute(Protocol):
     remote: bool
     """True when the calls leave this process (they must pickle, and cannot call back into it)."""
 
-    def map(self, fn: Callable[..., Any], calls: Sequence[tuple], poll: Callable[[], None] | None = None) -> list:
+    def map(
+        self,
+        fn: Callable[..., Any],
+        calls: Sequence[tuple],
+        poll: Callable[[], None] | None = None,
+        beat: Callable[[], None] | None = None,
+    ) -> list:
         """``[fn(*c) for c in calls]``, in order. ``poll`` is called about every POLL_S while remote calls run
         (a job's cancel check); what it raises cancels the calls still running and is raised here, and so does
-        the first call that fails."""
+        the first call that fails. ``beat`` is called (here, at most about once per POLL_S) when a call made
+        progress: it called :func:`beat`, or it ended; a call that hangs never calls it."""
         ...
 
     def slots(self) -> int:
@@ -50,8 +95,15 @@ class LocalCompute:
 
     remote = False
 
-    def map(self, fn: Callable[..., Any], calls: Sequence[tuple], poll: Callable[[], None] | None = None) -> list:
-        return [fn(*c) for c in calls]  # in-process calls report (and cancel) through their own hooks
+    def map(
+        self,
+        fn: Callable[..., Any],
+        calls: Sequence[tuple],
+        poll: Callable[[], None] | None = None,
+        beat: Callable[[], None] | None = None,
+    ) -> list:
+        with beating(beat):  # in-process calls report (and cancel) through their own hooks; their beats reach ``beat``
+            return [fn(*c) for c in calls]
 
     def slots(self) -> int:
         return 1
@@ -65,14 +117,31 @@ _REMOTE: dict[str, Any] = {}
 
 
 _RUN_SOURCE = """
-def curripo_run(root, fn_bytes, args_bytes):
+def curripo_run(root, fn_bytes, args_bytes, board=None, key=None):
     import sys
     if sys.path[:1] != [root]:
         sys.path.insert(0, root)
     import ray
     from ray import cloudpickle
-    out = cloudpickle.loads(fn_bytes)(*cloudpickle.loads(args_bytes))
+    from curripo_core.compute import beating
+    with beating(None if board is None else (lambda: board.beat.remote(key))):
+        out = cloudpickle.loads(fn_bytes)(*cloudpickle.loads(args_bytes))
     return cloudpickle.dumps(out), ray.get_runtime_context().get_node_id()
+
+
+class Board:
+    # the beats of the Ray tasks of each running map (by its key), counted: no clocks of other nodes are read
+    def __init__(self):
+        self.beats = {}
+
+    def beat(self, key):
+        self.beats[key] = self.beats.get(key, 0) + 1
+
+    def count(self, key):
+        return self.beats.get(key, 0)
+
+    def drop(self, key):
+        self.beats.pop(key, None)
 """
 
 
@@ -85,9 +154,15 @@ def _make_run() -> Callable[..., tuple[Any, str]]:
     bytes too), and this function is compiled outside any importable module so that Ray ships it by value
     (unpickling it imports nothing). On a node where that directory does not exist, the node's own installation
     is used."""
+    return _task_namespace()["curripo_run"]
+
+
+def _task_namespace() -> dict[str, Any]:
+    """_RUN_SOURCE compiled: ``curripo_run`` and the ``Board`` actor's class that counts its tasks' beats (a
+    class of no module, so that Ray ships it by value too)."""
     ns: dict[str, Any] = {"__name__": "__curripo_ray_task__"}
     exec(_RUN_SOURCE, ns)
-    return ns["curripo_run"]
+    return ns
 
 
 SOURCE_ROOT = str(Path(__file__).resolve().parents[1])
@@ -153,13 +228,36 @@ class RayCompute:
             if "run" not in _REMOTE:
                 _REMOTE["run"] = ray.remote(_make_run())
 
+    def _board(self) -> Any:
+        """This process's Board actor (no CPU of its own), made once per Ray session (a handle does not outlive
+        ray.shutdown); None when it cannot be made, and a map then counts every poll as progress."""
+        import ray
+
+        session = ray.get_runtime_context().get_job_id()
+        with _INIT_LOCK:
+            got = _REMOTE.get("board")
+            if got is None or got[0] != session:
+                try:
+                    cls = ray.remote(num_cpus=0, max_restarts=-1)(_task_namespace()["Board"])
+                    got = (session, cls.remote())
+                except Exception:  # noqa: BLE001 (a board is for the stall watch only: its loss fails no job)
+                    return None
+                _REMOTE["board"] = got
+            return got[1]
+
     def slots(self) -> int:
         import ray
 
         self.start()
         return max(1, int(ray.cluster_resources().get("CPU", 1) // self.num_cpus))
 
-    def map(self, fn: Callable[..., Any], calls: Sequence[tuple], poll: Callable[[], None] | None = None) -> list:
+    def map(
+        self,
+        fn: Callable[..., Any],
+        calls: Sequence[tuple],
+        poll: Callable[[], None] | None = None,
+        beat: Callable[[], None] | None = None,
+    ) -> list:
         import ray
 
         if not calls:
@@ -169,6 +267,9 @@ class RayCompute:
         if self.resources:
             opts["resources"] = self.resources
         remote = _REMOTE["run"].options(**opts)
+        board = self._board() if beat is not None else None
+        key = uuid.uuid4().hex
+        beats = 0  # the tasks' beats the board had counted at the last poll
         refs: list = []
         pending: list = []
         got: dict = {}  # ref -> (result bytes, node), fetched once, as each call ends
@@ -177,21 +278,42 @@ class RayCompute:
 
             fn_ref = ray.put(cloudpickle.dumps(fn))  # pickled once for every call of this map
             for c in calls:
-                refs.append(remote.remote(SOURCE_ROOT, fn_ref, cloudpickle.dumps(tuple(c))))
+                refs.append(remote.remote(SOURCE_ROOT, fn_ref, cloudpickle.dumps(tuple(c)), board, key))
                 pending.append(refs[-1])
             while pending:
                 ready, pending = ray.wait(pending, num_returns=len(pending), timeout=POLL_S)
                 got.update(zip(ready, ray.get(ready)))  # a call that failed raises here, before its siblings end
+                if beat is not None:
+                    now = _board_count(board, key, beats)
+                    if ready or now != beats:
+                        beat()
+                    beats = now
                 if pending and poll is not None:
                     poll()
         except BaseException:
             for r in pending:  # failed, cancelled or interrupted here: the calls still running stop there too
                 ray.cancel(r, force=True)
             raise
+        finally:
+            if board is not None:
+                board.drop.remote(key)
         self.nodes = [got[r][1] for r in refs]
         # (a result comes back as bytes: arrays unpickled from them are this process's own and writable, where
         # Ray's zero-copy arrays are read-only views of its object store, which torch warned about)
         return [cloudpickle.loads(got[r][0]) for r in refs]
+
+
+def _board_count(board: Any, key: str, last: int) -> int:
+    """The beats ``board`` counted for map ``key``; with no board, or one that does not answer within POLL_S,
+    one more than ``last`` (every poll then counts as progress: a job is never failed for its watch's loss)."""
+    import ray
+
+    if board is None:
+        return last + 1
+    try:
+        return int(ray.get(board.count.remote(key), timeout=POLL_S))
+    except Exception:  # noqa: BLE001
+        return last + 1
 
 
 CONNECT_S = 10.0
@@ -237,5 +359,7 @@ __all__ = [
     "Compute",
     "LocalCompute",
     "RayCompute",
+    "beat",
+    "beating",
     "default_compute",
 ]

@@ -62,7 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path, atomic_write_text, temporaries
-from .compute import Compute
+from .compute import Compute, beat
 from .config import PPOConfig, from_dict
 from .policy import ActorCritic, flat_views, gaussian_kl, gaussian_log_prob
 from .rnd import RND
@@ -738,6 +738,7 @@ class PPO:
                 bar.set_postfix({"v_min": f"{min(v):.2f}", "v_max": f"{max(v):.2f}"})
             elif callable(progress):
                 progress(logs)
+            beat()  # the map running this call (a Ray task's included) sees it alive: compute.beat
         if bar is not None:
             bar.close()
         return self.results()

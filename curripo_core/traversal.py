@@ -655,7 +655,12 @@ class Traversal:
         rollouts run as tasks at once and are read here, in order; otherwise each is probed here in turn."""
         args_of, take = getattr(self.probe_fn, "rollout_args", None), getattr(self.probe_fn, "take", None)
         if self.compute.remote and args_of is not None and take is not None and items:
-            got = self.compute.map(probe_rollout, [args_of(p, i) for p, i in items], poll=lambda: self._emit("running"))
+            got = self.compute.map(
+                probe_rollout,
+                [args_of(p, i) for p, i in items],
+                poll=lambda: self._emit("running"),
+                beat=lambda: self._emit("alive"),
+            )
             out = []
             for (_, i), (seg, alive) in zip(items, got, strict=True):
                 again = functools.partial(self._take, take, i, seg, alive)
@@ -768,7 +773,7 @@ class Traversal:
                     self.steps_in_stage += int(out[1])
                     return out
 
-            outs = self.compute.map(fn, flat, poll=lambda: self._emit("running"))
+            outs = self.compute.map(fn, flat, poll=lambda: self._emit("running"), beat=lambda: self._emit("alive"))
             self.steps_in_stage = sum(int(o[1]) for o in outs)
             trained = time.perf_counter() - t0
             ks = [base + i for i, cs in enumerate(calls) for _ in cs]

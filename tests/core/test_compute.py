@@ -83,6 +83,56 @@ def test_local_and_ray_map_give_the_calls_results_in_order(ray_compute):
     assert res["CPU"] == 2 and res["object_store_memory"] == pytest.approx(OBJECT_STORE_BYTES, rel=0.01)
 
 
+def beats_for(seconds):
+    import time
+
+    from curripo_core.compute import beat
+
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        beat()
+        time.sleep(0.05)
+    return seconds
+
+
+def silent_for(seconds):  # a task that hangs this long: no beat until it ends
+    import time
+
+    time.sleep(seconds)
+    return seconds
+
+
+def test_a_ray_task_that_beats_is_seen_alive_while_one_that_hangs_is_seen_only_at_its_end(ray_compute):
+    """The stall watch of a Ray traversal: every poll counted as alive, so a hung task kept its job running
+    forever. Now only a task's beats (train_ppo's, after each rollout) and its end reach ``beat``."""
+    import time
+
+    seen: dict[str, list[float]] = {}
+    for name, fn in (("beating", beats_for), ("silent", silent_for)):
+        seen[name] = []
+        t0 = time.monotonic()
+        assert ray_compute.map(fn, [(3.5,)], beat=lambda n=name: seen[n].append(time.monotonic())) == [3.5]
+        seen[name] = [t - t0 for t in seen[name]]
+    assert len(seen["silent"]) == 1 and seen["silent"][0] >= 3.5  # its end only
+    assert len(seen["beating"]) >= 3  # at least two while it ran (about one a second), then its end
+
+
+def test_a_call_here_reaches_the_maps_beat_hook_at_most_once_a_poll_interval():
+    from curripo_core.compute import beat
+
+    calls: list[int] = []
+
+    def busy(n):
+        for _ in range(n):
+            beat()
+        return n
+
+    assert LocalCompute().map(busy, [(1000,), (1000,)], beat=lambda: calls.append(1)) == [1000, 1000]
+    assert calls == [1]  # 2,000 beats within a second: throttled to one
+    beat()  # outside a map with a hook: nothing
+    assert LocalCompute().map(busy, [(10,)]) == [10] and calls == [1]
+
+
 def test_a_failing_ray_task_raises_its_own_error_here(ray_compute):
     with pytest.raises(ValueError, match="no good: 2"):
         ray_compute.map(fails, [(2,)])
@@ -143,13 +193,15 @@ def test_a_traversal_on_ray_writes_the_local_wake_file_for_file(ray_compute, set
     cfg = TraversalConfig(c_lo=0.0, stage_steps=512, budget_steps=2048, probe_episodes=2, probe_steps=100)
     cfg = replace(cfg, start_rule="race", on_empty="closest", parallel=parallel)
     runs = {}
+    events: dict[str, list[str]] = {"here": [], "ray": []}
     for name, compute in (("here", LocalCompute()), ("ray", ray_compute)):
         d = tmp_path / name
         res = build_traversal(
             pool.task, fit.bank, stats, cfg, PPOConfig(n_steps=64), 0, pool.segments.length, d,
-            store_probes=True, compute=compute,
+            store_probes=True, compute=compute, callback=lambda ev, n=name: events[n].append(ev["event"]),
         ).run()  # fmt: skip
         runs[name] = (res, _files(d))
+    assert "alive" in events["ray"]  # a round's tasks beat, which is what the service's stall watch reads
     res = runs["ray"][0]
     assert wake_is_tree(res.wake) and res.state.stop_reason == "budget"
     assert runs["here"][1] == runs["ray"][1]
