@@ -136,14 +136,32 @@ def behaviour_clone(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if (step + 1) % cfg.save_every == 0:
-            if state is not None and step + 1 < cfg.bc_steps:
-                seconds = before + time.perf_counter() - t0
-                save_state(state, {"phase": "bc", "model": bc.state_dict(), "opt": opt.state_dict(),
-                                   "step": step + 1, "seconds": seconds})  # fmt: skip
-            if progress is not None:
-                progress("bc", step + 1, cfg.bc_steps, loss.item())
+        _saved_every(cfg, state, ("bc", "bc"), step + 1, cfg.bc_steps, bc, opt, before + time.perf_counter() - t0,
+                     progress, loss)  # fmt: skip
     return bc, before + time.perf_counter() - t0
+
+
+def _saved_every(
+    cfg: CPLConfig,
+    state: Path | None,
+    phase: tuple[str, str],
+    done: int,
+    steps: int,
+    model: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    seconds: float,
+    progress: Callable[[str, int, int, float], None] | None,
+    loss: float | torch.Tensor,
+) -> None:
+    """After ``done`` of a phase's ``steps`` updates, every ``save_every``: its state (phase[0] in the file; not
+    after the last update, which the fit's end writes for good) and ``progress`` (named phase[1])."""
+    if done % cfg.save_every:
+        return
+    if state is not None and done < steps:
+        save_state(state, {"phase": phase[0], "model": model.state_dict(), "opt": opt.state_dict(), "step": done,
+                           "seconds": seconds})  # fmt: skip
+    if progress is not None:
+        progress(phase[1], done, steps, float(loss))
 
 
 def fit_cpl(
@@ -206,13 +224,8 @@ def fit_cpl(
             loss.backward()
             total += loss.item()
         opt.step()
-        if (step + 1) % cfg.save_every == 0:
-            if state is not None and step + 1 < cfg.steps:
-                seconds = before + time.perf_counter() - t0
-                save_state(state, {"phase": "ft", "model": actors.state_dict(), "opt": opt.state_dict(),
-                                   "step": step + 1, "seconds": seconds})  # fmt: skip
-            if progress is not None:
-                progress("fine-tune", step + 1, cfg.steps, total / n)
+        _saved_every(cfg, state, ("ft", "fine-tune"), step + 1, cfg.steps, actors, opt,
+                     before + time.perf_counter() - t0, progress, total / n)  # fmt: skip
     actors.eval()
     acc = np.zeros(n)
     with torch.no_grad():
