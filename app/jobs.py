@@ -135,11 +135,12 @@ def requeue_stale(engine: Engine, stale_s: float = STALE_S) -> list[int]:
     return _requeue(engine, [col(Job.heartbeat_at) < cutoff], "stopped heartbeating")
 
 
-def requeue_stalled(engine: Engine, job_id: int, attempt: int, stall_s: float) -> bool:
-    """The job's attempt ``attempt``, still running, taken for hung: queued again, or failed after MAX_ATTEMPTS,
-    saying so (whether it matched)."""
+def requeue_stalled(engine: Engine, job_id: int, attempt: int, stall_s: float, worker: str | None = None) -> bool:
+    """The job's attempt ``attempt`` (by ``worker``, when given), still running, taken for hung: queued again, or
+    failed after MAX_ATTEMPTS, saying so (whether it matched)."""
     why = f"stalled (no progress reported for {stall_s:g} s)"
-    return bool(_requeue(engine, [col(Job.id) == job_id, col(Job.attempts) == attempt], why))
+    mine = [col(Job.id) == job_id, col(Job.attempts) == attempt]
+    return bool(_requeue(engine, mine if worker is None else [*mine, col(Job.worker_id) == worker], why))
 
 
 def requeue_dead(engine: Engine, worker_ids: list[str]) -> list[int]:
@@ -211,10 +212,17 @@ class Reporter:
     """Progress and cancel for one running job (thread-safe; DB writes at most every 0.5 s)."""
 
     def __init__(
-        self, engine: Engine, job_id: int, attempt: int | None = None, stopping: threading.Event | None = None
+        self,
+        engine: Engine,
+        job_id: int,
+        attempt: int | None = None,
+        stopping: threading.Event | None = None,
+        worker: str | None = None,
     ):
-        """``stopping``: set when the worker is to stop; the next report then hands the job back (HandBack)."""
+        """``attempt`` and ``worker``: the claim this run owns the job by (None: any). ``stopping``: set when the
+        worker is to stop; the next report then hands the job back (HandBack)."""
         self.engine, self.job_id, self.attempt, self.stopping = engine, job_id, attempt, stopping
+        self.worker = worker
         self._frac = 0.0  # the latest report's
         self.reported_at = time.monotonic()  # the latest report's (written or throttled), for the stall watch
         self._last = 0.0
@@ -225,8 +233,14 @@ class Reporter:
         """the result ``finish`` wrote with the executor's own results (run_one then writes no end of its own)."""
 
     def _mine(self) -> list[ColumnElement[bool]]:
+        # the attempt alone does not name a run: a hand-back takes its attempt back (attempts - 1), so the next
+        # claim, by another worker, runs under the same number; the claiming worker's id tells the two apart
         cond = [col(Job.id) == self.job_id, col(Job.status) == JobStatus.running]
-        return cond if self.attempt is None else cond + [col(Job.attempts) == self.attempt]
+        if self.attempt is not None:
+            cond.append(col(Job.attempts) == self.attempt)
+        if self.worker is not None:
+            cond.append(col(Job.worker_id) == self.worker)
+        return cond
 
     def _lost(self) -> Superseded:
         self.superseded = True
@@ -326,7 +340,7 @@ def run_one(
         if job is None:
             raise LookupError(f"job {job_id} does not exist")
         s.expunge(job)
-    rep = Reporter(engine, job_id, attempt=job.attempts, stopping=stopping)
+    rep = Reporter(engine, job_id, attempt=job.attempts, stopping=stopping, worker=job.worker_id)
     stop = threading.Event()
 
     limit = stall_s if job.kind in STALL_WATCHED else None
@@ -337,7 +351,7 @@ def run_one(
             if limit is not None and time.monotonic() - rep.reported_at > limit and not stop.is_set():
                 rep.superseded = True  # its next report or fence raises Superseded, writing nothing
                 try:
-                    given: bool | None = requeue_stalled(engine, job_id, job.attempts, limit)
+                    given: bool | None = requeue_stalled(engine, job_id, job.attempts, limit, job.worker_id)
                 except Exception:  # the database away: the heartbeat stops anyway, and the stale sweep gives it back
                     log.exception("job %s: its stall could not be written", job_id)
                     given = None

@@ -19,7 +19,7 @@ from sqlalchemy import inspect
 from sqlmodel import Session, SQLModel, select
 
 from app.db import make_engine, upgrade
-from app.jobs import Superseded, claim, end_traversal_row, enqueue, requeue_stale, run_one, work_loop
+from app.jobs import Superseded, claim, end_traversal_row, enqueue, requeue_stale, requeue_stalled, run_one, work_loop
 from app.models import (  # importing app.models registers every table for the drift check
     Checkpoint,
     Competence,
@@ -1130,6 +1130,42 @@ def test_a_worker_asked_to_stop_hands_its_running_job_back_at_its_next_report_wi
     assert claim(eng, "next-worker") == jid  # another worker takes it, as its first attempt
     with Session(eng) as s:
         assert s.get(Job, jid).attempts == 1
+    eng.dispose()
+
+
+def test_a_run_that_handed_its_job_back_cannot_write_over_the_next_claim_of_the_same_attempt_number(db_url):
+    """A hand-back takes its attempt back, so the next worker's claim runs under the same attempt number; the fence
+    (and the stall watch's re-queue) read the attempt only, so a late write of the run that handed back (its
+    heartbeat thread outlives run_one's 5 s join on a slow database) landed on the new run's row as its own. Now a
+    run is its attempt and its worker: the first run's fence and stall re-queue match nothing."""
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        jid = enqueue(s, "long").id
+    stopping, kept = threading.Event(), []
+
+    def long(job, rep):
+        kept.append(rep)
+        stopping.set()  # the worker is asked to stop: the next report hands the job back
+        rep(0.1, "working", force=True)
+        return {}
+
+    assert claim(eng, "A") == jid
+    assert run_one(eng, jid, {"long": long}, stopping=stopping) == "queued"
+    assert claim(eng, "B") == jid
+    with Session(eng) as s:
+        assert (s.get(Job, jid).attempts, s.get(Job, jid).worker_id) == (1, "B")  # A's attempt number, B's run
+    (a,) = kept
+    assert a.attempt == 1 and a.worker == "A"
+    with Session(eng) as s:
+        s.add(Job(kind="side-effect"))
+        with pytest.raises(Superseded):
+            a.fence(s)  # A's results would be committed in this transaction
+    assert not requeue_stalled(eng, jid, 1, 60.0, "A")  # A's stall watch gives back nothing of B's
+    with Session(eng) as s:
+        job = s.get(Job, jid)
+        assert (job.status, job.worker_id, job.attempts) == ("running", "B", 1)
+        assert s.exec(select(Job).where(Job.kind == "side-effect")).first() is None
     eng.dispose()
 
 
