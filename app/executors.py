@@ -522,7 +522,7 @@ class Executors:
                 "traversal_id": tid,
                 "stop_reason": res.state.stop_reason,
                 "stop_detail": res.state.stop_detail,
-                "stages": len(res.wake) - 1,
+                "stages": own_stages(res.state),  # as stage_count: a continuation's own, as its env_steps
                 "env_steps": res.state.steps_used,
             }
             rep.finish(s, result)  # still this run's job, and its end in the results' own commit; its row first

@@ -76,6 +76,12 @@ def test_traversal_params_the_core_refuses_answer_422_and_queue_nothing(client):
     r = client.post("/traversals", json={"params": {"beta": 101.0}}, headers=auth(ADMIN))
     # the core's bound, stated in the schema (TRAVERSAL_BOUNDS), names the field itself
     assert r.json()["detail"][0]["loc"] == ["body", "params", "beta"] and "100" in r.json()["detail"][0]["msg"]
+    # shorter than a segment: valid for the schema, but its first probe failed in the worker, the job written
+    for steps in (1, 24):
+        r = client.post("/traversals", json={"params": {"probe_steps": steps}}, headers=auth(ADMIN))
+        assert r.status_code == 422, r.text
+        err = r.json()["detail"][0]
+        assert err["loc"] == ["body", "params", "probe_steps"] and "segments (25 steps)" in err["msg"]
     assert client.post("/traversals", json={}, headers=auth(ADMIN)).status_code == 409  # no bank yet
     assert count(client, Job) == 0
 
@@ -379,6 +385,8 @@ def test_a_continued_traversal_rereads_the_wake_and_grows_stages_only_for_the_us
     new = grown["wake"][W0]
     assert new["user_id"] == dan[0] and new["parent_id"] in [n["checkpoint_id"] for n in grown["wake"][:W0]]
     assert grown["stage_count"] == 1 and 2048 <= grown["env_steps"] < 2048 + TINY["stage_steps"]
+    job = client.get(f"/jobs/{grown['job_id']}", headers=auth(ADMIN)).json()  # its job says the same (it said
+    assert (job["result"]["stages"], job["result"]["env_steps"]) == (1, grown["env_steps"])  # 1 + the parent's)
     # the inherited checkpoints read again by ann's and bob's unchanged models: the parent's competences
     for old, again in zip(parent["wake"], grown["wake"]):
         for u in (ann[0], bob[0]):
@@ -397,6 +405,7 @@ def test_a_continued_traversal_rereads_the_wake_and_grows_stages_only_for_the_us
     again = client.get(f"/traversals/{r.json()['traversal_id']}", headers=auth(ADMIN)).json()
     assert again["status"] == "succeeded" and again["inherited"] == W0 + 1 and again["stage_count"] == 0
     assert again["stop_reason"] == "no_candidate" and again["env_steps"] == 0
+    assert client.get(f"/jobs/{again['job_id']}", headers=auth(ADMIN)).json()["result"]["stages"] == 0
 
 
 def test_continuing_a_traversal_unknown_unfinished_of_another_task_or_without_probes_is_refused_and_writes_nothing(

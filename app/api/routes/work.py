@@ -11,6 +11,7 @@ from pydantic import ValidationError
 from sqlalchemy import update
 from sqlmodel import Session, col, select
 
+from curripo_core.pool import resolve_profile
 from curripo_core.traversal import TraversalConfig
 
 from ...crud import latest_reward_models, ready_pool
@@ -97,6 +98,15 @@ def start_traversal(body: TraversalBody, request: Request, session: SessionDep, 
     With ``continue``: grows that finished traversal's wake instead of starting from pi_0."""
     parent = None if body.continue_from is None else continuable(request, session, body.continue_from)
     cfg = traversal_config(body, parent)
+    seg = segment_length(request)
+    if cfg.probe_steps < seg:  # its first probe (of pi_0) would fail in the worker, the job and rows written
+        raise unprocessable(
+            f"probe_steps {cfg.probe_steps} is shorter than one of the pool's segments ({seg} steps): a probe "
+            "would have no segment to read competence from",
+            "body",
+            "params",
+            "probe_steps",
+        )
     latest = latest_reward_models(session, None if body.user_ids is None else sorted(set(body.user_ids)))
     if body.user_ids is not None:
         refuse_unknown_users(session, sorted(set(body.user_ids)))
@@ -128,6 +138,16 @@ def start_traversal(body: TraversalBody, request: Request, session: SessionDep, 
     session.add(job)
     session.commit()
     return TraversalStarted(traversal_id=pk(trav), job_id=pk(job), user_ids=users)
+
+
+def segment_length(request: Request) -> int:
+    """The steps of one of the pool's segments: the loaded pool's, else its profile's (the same number)."""
+    pool = request.app.state.pool.get()
+    return (
+        int(pool.segments.length)
+        if pool is not None
+        else resolve_profile(request.app.state.settings.pool_profile)[1].segment_len
+    )
 
 
 def continuable(request: Request, session: Session, tid: int) -> TraversalRun:
