@@ -10,20 +10,52 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from curripo_core import cli as core_cli
 
+if TYPE_CHECKING:
+    from .settings import Settings
+
 __all__ = ["app", "build_cli"]
+
+
+MAX_WORKERS = 64
+"""the most worker processes one ``serve`` starts (each imports torch and holds a few hundred MB)."""
+
+
+def settings_or_exit(with_token: bool = False) -> Settings:
+    """The service's settings (and, ``with_token``, its admin token made or read), or exit 2 saying which setting is
+    wrong and why, without a traceback and without echoing the value (a token is one)."""
+    from pydantic import ValidationError
+
+    from .settings import Settings, UnusableSettings, get_settings
+
+    try:
+        st = get_settings()
+        if with_token:
+            st.ensure_admin_token()
+        return st
+    except ValidationError as e:
+        env = str(Settings.model_config.get("env_prefix", ""))
+        why = "; ".join(f"{env}{'.'.join(map(str, err['loc'])).upper()}: {err['msg']}" for err in e.errors())
+        typer.echo(f"error: the service's settings are not usable: {why}", err=True)
+        raise typer.Exit(2) from None
+    except UnusableSettings as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
 
 
 def serve(
     host: str = typer.Option(None, help="bind address (default CURRIPO_HOST, 127.0.0.1)"),
-    port: int = typer.Option(None, help="port (default CURRIPO_PORT, 8000)"),
-    workers: int = typer.Option(1, help="worker processes started beside the API (0: none)"),
+    port: int = typer.Option(None, min=1, max=65535, help="port (default CURRIPO_PORT, 8000)"),
+    workers: int = typer.Option(1, min=0, max=MAX_WORKERS, help="worker processes started beside the API (0: none)"),
     short_workers: int = typer.Option(
         1,
+        min=0,
+        max=MAX_WORKERS,
         help="workers beside those that run only reward-model training (a person's model never waits behind "
         "a traversal); none when --workers is 0",
     ),
@@ -32,11 +64,10 @@ def serve(
     import uvicorn
 
     from .main import create_app, server_config
-    from .settings import get_settings
     from .supervisor import WorkerSupervisor
 
     quiet_libraries()
-    st = get_settings()
+    st = settings_or_exit(with_token=True)
     st.keep_private()
     api = create_app(st)
     if api.state.admin_token_created:
@@ -114,11 +145,10 @@ def worker(
     from .executors import Executors
     from .jobs import work_loop
     from .pool_state import PoolState
-    from .settings import get_settings
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(message)s")
     quiet_libraries()
-    st = get_settings()
+    st = settings_or_exit()
     st.keep_private()
     upgrade(st.db_url)
     engine = make_engine(st.db_url)
@@ -189,7 +219,6 @@ def simulate_cmd(
     from curripo_core.queries import QUERY_STRATEGIES
     from curripo_core.tasks import get_task
 
-    from .settings import get_settings
     from .simulate import parse_targets, simulate
 
     if feedback not in ("oracle", "noisy"):
@@ -223,7 +252,7 @@ def simulate_cmd(
         raise typer.Exit(2) from e
     if stage_steps:
         params["stage_steps"] = stage_steps
-    token = admin_token or get_settings().ensure_admin_token()[0]
+    token = admin_token or settings_or_exit(with_token=True).ensure_admin_token()[0]
     try:
         res = simulate(
             url,

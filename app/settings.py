@@ -4,6 +4,7 @@ and tests build their own ``Settings`` instead of touching a global."""
 from __future__ import annotations
 
 import os
+import re
 import secrets
 from functools import lru_cache
 from pathlib import Path
@@ -20,6 +21,16 @@ REWARD_ENSEMBLE = 5
 """the service's models per user: K = 5 as the issue-17 runs (docs/decisions.md, "queries that teach")."""
 
 
+ADMIN_TOKEN_PATTERN = r"^[!-~]{8,512}$"
+"""an admin token: 8-512 visible ASCII characters. A header carries nothing else as the client wrote it (a CR from an
+env file's line end, a space, a non-ASCII letter: the token would be accepted here and never match a request)."""
+
+
+class UnusableSettings(ValueError):
+    """A setting read from a file of the service's (not the environment's, which pydantic checks) that it cannot
+    use; what the commands say in words, without a traceback."""
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CURRIPO_", extra="ignore")
 
@@ -34,9 +45,7 @@ class Settings(BaseSettings):
     )
     admin_token: str | None = Field(
         default=None,
-        min_length=8,
-        max_length=512,
-        description="admin bearer token (generated on first start if unset)",
+        description="admin bearer token, 8-512 visible ASCII characters (generated on first start if unset)",
     )
     host: str = Field(default="127.0.0.1", min_length=1, max_length=253, description="the address serve listens on")
     port: int = Field(default=8000, ge=1, le=65535, description="the port serve listens on")
@@ -120,6 +129,17 @@ class Settings(BaseSettings):
             raise ValueError(f"CURRIPO_TASK must be one of {', '.join(TASKS)}, got {v!r}")
         return v
 
+    @field_validator("admin_token")
+    @classmethod
+    def _usable_token(cls, v: str | None) -> str | None:
+        if v is not None and not re.fullmatch(ADMIN_TOKEN_PATTERN, v):
+            raise ValueError(
+                f"the admin token must be 8-512 visible ASCII characters, no spaces (this one has {len(v)} "
+                "characters): a CR from an env file's line end, a space or a non-ASCII letter never reaches the "
+                "service as written, so no request could match it"
+            )
+        return v
+
     @field_validator("pool_profile")
     @classmethod
     def _profile(cls, v: str) -> str:
@@ -170,7 +190,13 @@ class Settings(BaseSettings):
             return self.admin_token, False
         path = self.data_dir / "admin_token"
         if path.exists():
-            return path.read_text().strip(), False
+            token = path.read_text(errors="replace").strip()
+            if not re.fullmatch(ADMIN_TOKEN_PATTERN, token):  # "" or a character no header carries: no admin
+                raise UnusableSettings(
+                    f"{path} holds no usable admin token (it must be 8-512 visible ASCII characters, no spaces; "
+                    f"it has {len(token)} characters): write one there, or remove the file and a new one is made"
+                )
+            return token, False
         self.data_dir.mkdir(parents=True, exist_ok=True)
         token = secrets.token_urlsafe(32)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)

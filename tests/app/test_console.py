@@ -71,3 +71,58 @@ def test_serve_says_where_it_listens_when_the_pool_is_ready_and_each_jobs_end_an
     assert "job 1 started" in text and "job 1 (pool_build) succeeded in" in text
     for chatter in ("setup plugin", "Context impl", "non-transactional DDL", "viser", "Uvicorn running"):
         assert chatter not in text, chatter
+
+
+@pytest.mark.parametrize(
+    "env, token_file, says",
+    [
+        ({"CURRIPO_ADMIN_TOKEN": "secret-token-123\r"}, None, "CURRIPO_ADMIN_TOKEN: Value error, the admin token must"),
+        ({"CURRIPO_PORT": "0"}, None, "CURRIPO_PORT: Input should be greater than or equal to 1"),
+        ({}, "\n", "holds no usable admin token"),
+    ],
+)
+def test_serve_refuses_settings_it_cannot_use_in_one_line_without_echoing_them_and_starts_nothing(
+    tmp_path, env, token_file, says
+):
+    """A token with an env file's CR was accepted and then matched no request (the admin locked out, every call
+    401), and an empty admin_token file gave the token ""; a bad setting answered with a traceback that printed
+    the token. Now each exits 2 saying which setting and why, and serves nothing."""
+    data = tmp_path / "data"
+    if token_file is not None:
+        data.mkdir()
+        (data / "admin_token").write_text(token_file)
+    base = {k: v for k, v in os.environ.items() if not k.startswith("CURRIPO_")}
+    base.update(CURRIPO_DATA_DIR=str(data), CURRIPO_POOL_PROFILE="tiny", CURRIPO_PORT=str(free_port()))
+    r = subprocess.run(
+        [sys.executable, "-m", "app.cli", "serve"], env={**base, **env}, capture_output=True, text=True, timeout=120
+    )
+    out = r.stdout + r.stderr
+    assert r.returncode == 2 and says in out, out
+    assert "Traceback" not in out and "secret-token-123" not in out
+    assert not (data / "curripo.db").exists()  # nothing migrated, nothing served
+
+
+@pytest.mark.parametrize("args", [["--port", "70000"], ["--port", "0"], ["--workers", "1000"], ["--workers", "-1"]])
+def test_serve_options_out_of_range_are_refused_before_anything_starts(args):
+    """--port 70000 bound port 4464 (70000 modulo 65536) while the console said 70000, --port 0 meant 8000, and
+    --workers had no ceiling (a thousand processes, each importing torch)."""
+    from typer.testing import CliRunner
+
+    from app.cli import build_cli
+
+    r = CliRunner().invoke(build_cli(), ["serve", *args])
+    assert r.exit_code == 2 and args[0] in r.output, r.output
+
+
+def test_an_admin_token_no_header_can_carry_is_refused_as_a_setting(tmp_path):
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    for bad in ("pässwort-1234", "has a space in it", "secret-token-123\n", "short"):
+        with pytest.raises(ValidationError, match="8-512 visible ASCII characters"):
+            Settings(admin_token=bad, data_dir=tmp_path)
+    assert Settings(admin_token="A-good_token.123~", data_dir=tmp_path).ensure_admin_token() == (
+        "A-good_token.123~",
+        False,
+    )
