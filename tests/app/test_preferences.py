@@ -28,6 +28,13 @@ def test_a_query_is_a_pair_of_pool_segments_each_replayable_by_its_features_and_
     assert seg["feature_names"] == ["velocity"] and len(seg["features"]) == seg["length"] == 25
     assert len(seg["qpos"][0]) == 9
     assert client.get("/segments/999999", headers=auth(tok)).status_code == 404
+    with Session(client.app.state.engine) as s:  # a segment of an earlier pool (the service's pool was changed)
+        old = Segment(task="hc-1d", pool_key="an-earlier-pool", pool_index=0)
+        s.add(old)
+        s.commit()
+        s.refresh(old)
+    r = client.get(f"/segments/{old.id}", headers=auth(tok))  # it exists: gone, as its pair page says (it said 404)
+    assert r.status_code == 410 and "another behaviour pool" in r.json()["detail"], r.text
 
 
 def test_queries_and_answers_are_the_users_own_another_user_reads_them_as_unknown(client):

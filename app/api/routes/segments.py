@@ -15,8 +15,12 @@ router = APIRouter(tags=["segments"], route_class=SessionRoute)
 def get_segment(segment_id: DbId, request: Request, session: SessionDep, _: CallerDep) -> SegmentPublic:
     seg = session.get(Segment, segment_id)
     pool_state = request.app.state.pool
-    if seg is None or seg.pool_key != pool_state.key:
+    if seg is None:
         raise not_found("segment", segment_id)
+    if seg.pool_key != pool_state.key:  # it exists: of an earlier pool (REFUSALS[410]; the pair page says the same)
+        raise HTTPException(
+            status.HTTP_410_GONE, f"segment {segment_id} is from another behaviour pool than the one loaded"
+        )
     pool = pool_state.get()
     if pool is None:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the behaviour pool is not loaded yet")

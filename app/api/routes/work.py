@@ -90,7 +90,10 @@ def train(body: TrainBody, request: Request, session: SessionDep, _: AdminDep) -
 
 
 @router.post(
-    "/traversals", status_code=202, response_model=TraversalStarted, responses=refusals(*BODY, 401, 403, 404, 409)
+    "/traversals",
+    status_code=202,
+    response_model=TraversalStarted,
+    responses=refusals(*BODY, 401, 403, 404, 409, 503),  # 503: a continuation reads the pool, not loaded yet
 )
 def start_traversal(body: TraversalBody, request: Request, session: SessionDep, _: AdminDep) -> TraversalStarted:
     """CurriPO with these TraversalConfig fields over every user with a trained reward model (or the
