@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from sqlalchemy import event
+from sqlalchemy import exc as sa_exc
 from sqlalchemy.engine import Engine
 from sqlmodel import create_engine
 
@@ -114,6 +115,32 @@ def make_revision(message: str, script_location: Path = MIGRATIONS) -> Path:
         command.upgrade(cfg, "head")
         command.revision(cfg, message=message.strip(), autogenerate=True, rev_id=rev)
     return next(versions.glob(f"{rev}_*.py"))
+
+
+SQLITE_AWAY = ("database is locked", "unable to open database file", "disk i/o error", "database is busy")
+PG_AWAY_CLASSES = ("08", "40", "53", "57P")
+"""SQLSTATE prefixes of a PostgreSQL that is away, overloaded or in a passing conflict: connection exceptions,
+transaction rollback (a deadlock or a serialization failure: the same statements succeed when run again),
+insufficient resources (too many connections), operator intervention (shutting down, starting up)."""
+
+
+def db_unavailable(exc: Exception) -> bool:
+    """Whether a database error says the database is away for the moment (retry later: 503), not that
+    a statement is wrong (a defect: 500). A connection that failed or was cut, the pool's timeout, a
+    SQLite database locked past its busy timeout, PostgreSQL's connection and shutdown states."""
+    if isinstance(exc, (sa_exc.TimeoutError, sa_exc.InterfaceError)):
+        return True
+    if not isinstance(exc, sa_exc.DBAPIError):
+        return False
+    if exc.connection_invalidated:
+        return True
+    orig = exc.orig
+    state = getattr(orig, "sqlstate", None)
+    if state is not None:
+        return str(state).startswith(PG_AWAY_CLASSES) or str(state) == "55P03"  # lock_not_available
+    if type(orig).__module__.startswith("sqlite3"):
+        return any(m in str(orig).lower() for m in SQLITE_AWAY)
+    return type(orig).__module__.startswith("psycopg")  # no SQLSTATE: failed before the server answered
 
 
 if __name__ == "__main__":  # make migration m="..."

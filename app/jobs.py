@@ -35,9 +35,10 @@ from typing import Any, cast
 
 from sqlalchemy import ColumnElement, DateTime, bindparam, text, update
 from sqlalchemy.engine import CursorResult, Engine, Result
-from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
+from sqlalchemy.exc import DBAPIError
 from sqlmodel import Session, col, select
 
+from .db import db_unavailable
 from .models import Job, JobKind, JobStatus, TraversalRun, pk, utcnow
 
 log = logging.getLogger("curripo.jobs")
@@ -389,14 +390,16 @@ def run_one(
         status, error = "cancelled", "cancelled on request"
     except HandBack:
         status = "queued"
-    except (OperationalError, InterfaceError) as e:  # the database away mid-job: the job is not at fault
-        status, error = "requeued", f"{type(e).__name__}: {_first(e)}"
-        log.warning("job %s (%s): the database did not answer (%s); queued again", job_id, job.kind, error)
-    except Exception as e:  # the job fails loudly, with the reason; the worker goes on
-        status, error = "failed", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
-        log.error(
-            "job %s (%s) failed after %.1f s: %s: %s", job_id, job.kind, time.monotonic() - t0, type(e).__name__, e
-        )
+    except Exception as e:
+        if db_unavailable(e):  # the database away mid-job: the job is not at fault, it runs again
+            status, error = "requeued", f"{type(e).__name__}: {_first(e)}"
+            log.warning("job %s (%s): the database did not answer (%s); queued again", job_id, job.kind, error)
+        else:  # the job fails loudly, with the reason (a statement's own error too: "no such table" or a full disk
+            # is not the database being away, and would fail the same way again); the worker goes on
+            status, error = "failed", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
+            log.error(
+                "job %s (%s) failed after %.1f s: %s: %s", job_id, job.kind, time.monotonic() - t0, type(e).__name__, e
+            )
     finally:
         stop.set()
         t.join(timeout=5)
@@ -405,7 +408,11 @@ def run_one(
     if status == "requeued":  # as a stale job is: queued again, failed once its attempts are used up
         status = "failed" if job.attempts >= MAX_ATTEMPTS else "queued"
         values: dict[str, Any] = (
-            {"status": status, "finished_at": utcnow(), "error": f"the database did not answer {job.attempts} times"}
+            {
+                "status": status,
+                "finished_at": utcnow(),
+                "error": f"the database did not answer {job.attempts} times (the last: {error})",
+            }
             if status == "failed"
             else {"status": status, "worker_id": None, "message": f"re-queued: the database did not answer ({error})"}
         )
@@ -544,7 +551,10 @@ def work_loop(
                 last_sweep = time.monotonic()
             jid = claim(engine, wid, LANES[lane])
         except DBAPIError as e:  # the database away (a restart, the network): wait for it, the worker lives on
-            log.warning("worker %s: the database did not answer (%s); trying again in %.1f s", wid, _first(e), wait)
+            said = "did not answer" if db_unavailable(e) else "refused the job queue's statements"  # (a defect)
+            (log.warning if db_unavailable(e) else log.error)(
+                "worker %s: the database %s (%s); trying again in %.1f s", wid, said, _first(e), wait
+            )
             stop.wait(wait)
             wait = min(2 * wait, DB_RETRY_S[1])
             continue

@@ -29,7 +29,7 @@ from curripo_core.vecenv import observation_dim
 from . import __version__
 from .api.act import ACT_PATH, ActFastPath
 from .api.routes import health, policies, segments, users, work
-from .db import make_engine, upgrade
+from .db import db_unavailable, make_engine, upgrade
 from .pool_state import PoolState
 from .segment_source import SegmentSource
 from .serving import PolicyCache
@@ -235,29 +235,6 @@ ROUTERS = (users.router, segments.router, work.router, policies.router, health.r
 """Every router of the service, in the order they are included."""
 DB_RETRY_AFTER_S = 2
 """``Retry-After`` of the 503 answered while the database is away."""
-SQLITE_AWAY = ("database is locked", "unable to open database file", "disk i/o error", "database is busy")
-PG_AWAY_CLASSES = ("08", "53", "57P")
-"""SQLSTATE prefixes of a PostgreSQL that is away or overloaded: connection exceptions, insufficient
-resources (too many connections), operator intervention (shutting down, starting up)."""
-
-
-def db_unavailable(exc: Exception) -> bool:
-    """Whether a database error says the database is away for the moment (retry later: 503), not that
-    a statement is wrong (a defect: 500). A connection that failed or was cut, the pool's timeout, a
-    SQLite database locked past its busy timeout, PostgreSQL's connection and shutdown states."""
-    if isinstance(exc, (sa_exc.TimeoutError, sa_exc.InterfaceError)):
-        return True
-    if not isinstance(exc, sa_exc.DBAPIError):
-        return False
-    if exc.connection_invalidated:
-        return True
-    orig = exc.orig
-    state = getattr(orig, "sqlstate", None)
-    if state is not None:
-        return str(state).startswith(PG_AWAY_CLASSES) or str(state) == "55P03"  # lock_not_available
-    if type(orig).__module__.startswith("sqlite3"):
-        return any(m in str(orig).lower() for m in SQLITE_AWAY)
-    return type(orig).__module__.startswith("psycopg")  # no SQLSTATE: failed before the server answered
 
 
 HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")

@@ -1386,3 +1386,88 @@ work_loop(make_engine({db_url!r}), {{"train_reward_models": train}}, poll_s=0.05
     exits = [code for *_, what, _, code in sup.events if what == "exited"]
     assert exits[0] == STALL_EXIT, list(sup.events)
     eng.dispose()
+
+
+def test_a_statement_the_database_refuses_fails_the_job_at_once_with_its_reason_and_only_an_away_database_requeues(
+    db_url, tmp_path
+):
+    """Every OperationalError counted as "the database did not answer": a table gone (a migration not run) was
+    run three times and then failed as "the database did not answer 3 times", its reason lost. Now the service's
+    one rule (db.db_unavailable, the API's 503 rule) decides: a statement's own error fails the job at once with
+    it; a database locked past its busy timeout queues the job again, and the third time fails it saying the last."""
+    import sqlite3
+
+    import sqlalchemy as sa
+
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        broken, locked = enqueue(s, "broken").id, enqueue(s, "locked").id
+
+    def broken_fn(job, rep):
+        with Session(eng) as s:
+            s.execute(sa.text("SELECT * FROM no_such_table"))
+        return {}
+
+    held = tmp_path / "held.db"
+    holder = sqlite3.connect(held, isolation_level=None)
+    holder.execute("BEGIN EXCLUSIVE")  # another process's write lock, held past the busy timeout (0 s)
+    other = sa.create_engine(f"sqlite:///{held}", connect_args={"timeout": 0})
+
+    def locked_fn(job, rep):
+        with other.connect() as c:
+            c.execute(sa.text("CREATE TABLE t (x INTEGER)"))
+        return {}
+
+    table = {"broken": broken_fn, "locked": locked_fn}
+    assert claim(eng, "w", ("broken",)) == broken and run_one(eng, broken, table) == "failed"
+    with Session(eng) as s:
+        job = s.get(Job, broken)
+        assert job.attempts == 1 and "no_such_table" in job.error and "did not answer" not in job.error
+    for attempt in (1, 2, 3):
+        assert claim(eng, "w", ("locked",)) == locked
+        assert run_one(eng, locked, table) == ("failed" if attempt == 3 else "queued")
+    holder.execute("ROLLBACK")
+    holder.close()
+    other.dispose()
+    with Session(eng) as s:
+        job = s.get(Job, locked)
+        assert job.status == "failed" and "did not answer 3 times (the last: OperationalError" in job.error
+        assert "database is locked" in job.error
+    eng.dispose()
+
+
+def test_a_postgresql_deadlock_is_a_passing_conflict_that_runs_again(pg_url):
+    """A deadlock (SQLSTATE 40P01, found within PostgreSQL's deadlock_timeout, 1 s) is not a defect of the
+    statements: run again, they succeed. So db_unavailable, the one rule of a job's re-queue and of the API's 503
+    with Retry-After, takes it for passing (it took it for a defect: a 500, a failed job)."""
+    import sqlalchemy as sa
+
+    from app.db import db_unavailable
+
+    _reset = sa.create_engine(pg_url)
+    with _reset.begin() as c:
+        c.execute(sa.text("DROP TABLE IF EXISTS dl"))
+        c.execute(sa.text("CREATE TABLE dl (id INTEGER PRIMARY KEY, x INTEGER)"))
+        c.execute(sa.text("INSERT INTO dl VALUES (1, 0), (2, 0)"))
+    both, errors = threading.Barrier(2), []
+
+    def lock(first: int, second: int) -> None:
+        with _reset.connect() as c, c.begin():
+            c.execute(sa.text("UPDATE dl SET x = x + 1 WHERE id = :i"), {"i": first})
+            both.wait(10)
+            try:
+                c.execute(sa.text("UPDATE dl SET x = x + 1 WHERE id = :i"), {"i": second})
+            except sa.exc.DBAPIError as e:
+                errors.append(e)
+
+    ts = [threading.Thread(target=lock, args=ab) for ab in ((1, 2), (2, 1))]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(30)
+    with _reset.begin() as c:
+        c.execute(sa.text("DROP TABLE dl"))
+    _reset.dispose()
+    assert len(errors) == 1 and errors[0].orig.sqlstate == "40P01"
+    assert db_unavailable(errors[0])

@@ -250,7 +250,7 @@ def test_a_broken_statement_is_a_500_and_only_an_unavailable_database_a_503(clie
 
     import sqlalchemy as sa
 
-    from app.main import db_unavailable
+    from app.db import db_unavailable
 
     uid, tok = make_user(client)
     with client.app.state.engine.begin() as c:
