@@ -7,6 +7,7 @@ import gc
 import json
 import logging
 import math
+import re
 import time
 from bisect import bisect_left
 from contextlib import asynccontextmanager
@@ -27,7 +28,7 @@ from curripo_core.tasks import get_task
 from curripo_core.vecenv import observation_dim
 
 from . import __version__
-from .api.act import ACT_PATH, ActFastPath
+from .api.act import ACT_PATH, ActFastPath, act_body_limit
 from .api.routes import health, policies, segments, users, work
 from .db import db_unavailable, make_engine, upgrade
 from .pool_state import PoolState
@@ -169,14 +170,19 @@ class Guard:
     * An exception that escapes the app after its answer was sent (Starlette's ServerErrorMiddleware
       sends the 500, JSON by the app's handler, then re-raises it for the server to log) is logged here
       and ends here: uvicorn closes the connection on any exception the app raises, so without this a
-      500 drops the client's keep-alive connection. One raised before any answer gets a JSON 500."""
+      500 drops the client's keep-alive connection. One raised before any answer gets a JSON 500.
+    * A route whose valid bodies are small (``tight``: its path's pattern -> its limit) is held to that, below
+      ``max_body_bytes``: a body is parsed (json.loads, on the event loop) before the route's token is checked,
+      so a client with no valid token could keep the loop busy for ~0.1 s a request with 4 MB bodies."""
 
-    def __init__(self, app, max_body_bytes: int):
-        self.app, self.limit = app, max_body_bytes
+    def __init__(self, app, max_body_bytes: int, tight: dict[str, int] | None = None):
+        self.app, self.max = app, max_body_bytes
+        self.tight = [(re.compile(p), min(n, max_body_bytes)) for p, n in (tight or {}).items()]
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        limit = next((n for p, n in self.tight if p.fullmatch(scope["path"])), self.max)
         length = None
         for k, v in scope["headers"]:
             if k == b"content-length":
@@ -184,11 +190,11 @@ class Guard:
                 break
         if length is not None:
             try:
-                too_big = int(length) > self.limit
+                too_big = int(length) > limit
             except ValueError:  # uvicorn refuses a malformed Content-Length before the app sees it
                 too_big = False
             if too_big:
-                for m in _json_response(413, f"request body over {self.limit} bytes", close=True):
+                for m in _json_response(413, f"request body over {limit} bytes", close=True):
                     await send(m)
                 return
             inner_receive = receive  # the server stops at Content-Length: nothing more to count
@@ -200,8 +206,8 @@ class Guard:
                 msg = await receive()
                 if msg["type"] == "http.request":
                     seen += len(msg.get("body", b""))
-                    if seen > self.limit:
-                        raise BodyTooLarge(self.limit)
+                    if seen > limit:
+                        raise BodyTooLarge(limit)
                 return msg
 
         started = done = False
@@ -273,7 +279,18 @@ class CurripoAPI(FastAPI):
 
     def build_middleware_stack(self):
         inner = ActFastPath(super().build_middleware_stack(), self)
-        return Guard(inner, self.state.settings.max_body_bytes)
+        st = self.state.settings
+        return Guard(inner, st.max_body_bytes, tight_body_limits(self.state))
+
+
+LABEL_SESSION_BODY_BYTES = 4096
+"""POST /label/session's body: one link code (SessionBody), unauthenticated by nature."""
+
+
+def tight_body_limits(state: Any) -> dict[str, int]:
+    """Guard's limits of the routes whose valid bodies are small: /act's (``state.act_body_bytes``,
+    api.act.act_body_limit), the label page's session exchange."""
+    return {ACT_PATH.replace("{user_id}", "[^/]+"): state.act_body_bytes, "/label/session": LABEL_SESSION_BODY_BYTES}
 
 
 def server_config(app: Any, host: str, port: int, http: Any = None, **extra: Any) -> Any:
@@ -343,6 +360,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     # the task's shape, read once here (loading the MuJoCo model is blocking: never on the event loop)
     task = get_task(settings.task)
     app.state.task_shape = (task.n_features, observation_dim(task))
+    app.state.act_body_bytes = act_body_limit(settings.max_batch, observation_dim(task), settings.max_body_bytes)
     app.openapi = lambda: task_openapi(app)  # type: ignore[method-assign]
 
     @app.exception_handler(Exception)

@@ -32,6 +32,18 @@ DECLINED = "curripo.act_declined"
 the route at once instead of asking ``fast_answer`` the same question again (the same state, the same answer)."""
 ACT_PATH = "/users/{user_id}/act"
 """The route's path template (its /metrics label too)."""
+FLOAT_JSON_BYTES = 48
+"""the most bytes one number of a valid /act body takes in its JSON: "-1.7976931348623157e+308," is 25, the rest
+room for a client's indentation."""
+
+
+def act_body_limit(max_batch: int, obs_dim: int, max_body_bytes: int) -> int:
+    """The largest body a valid /act request can have: ``max_batch`` observations of ``obs_dim`` numbers (~0.8 MB
+    for HalfCheetah's 17 at the default 1,024), within the service's ``max_body_bytes``. A body is parsed on the
+    event loop before the route checks its token, so a larger one is refused (413) unread."""
+    return min(max_body_bytes, max_batch * (obs_dim * FLOAT_JSON_BYTES + 8) + 1024)
+
+
 ASSIGNMENT_TTL_S = 2.0
 """How long a user's cached assignment is trusted (a finishing traversal in the worker process may reassign)."""
 ASSIGNMENT_STALE_S = 10.0
@@ -307,11 +319,11 @@ class ActProtocol(HttpToolsProtocol):
         super()._start_asgi_task(cycle, app)
 
     def _small(self, headers: Iterable[tuple[bytes, bytes]]) -> bool:  # (a method: the bench's ceiling has no app)
-        """A Content-Length within the hold limit and the app's body limit: a body with none (chunked) or a larger
-        one goes to the app at once, whose ``Guard`` refuses one over its limit before reading it."""
+        """A Content-Length within the hold limit and the app's /act body limit: a body with none (chunked) or a
+        larger one goes to the app at once, whose ``Guard`` refuses one over its limit before reading it."""
         for k, v in headers:
             if k == b"content-length":
-                return v.isdigit() and int(v) <= min(self.HOLD_LIMIT, self.state.settings.max_body_bytes)
+                return v.isdigit() and int(v) <= min(self.HOLD_LIMIT, self.state.act_body_bytes)
         return False
 
     def _release(self) -> None:

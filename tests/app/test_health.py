@@ -171,10 +171,15 @@ def test_metrics_need_the_admin_token_unless_configured_public_and_hold_latency_
         assert r.status_code == 200 and "# TYPE curripo_requests_total counter" in r.text
 
 
+def limits(app) -> list[tuple[str, int]]:
+    """A route under the service's body limit, and /act under its own (the smaller of the two)."""
+    return [("/users/1/preferences", app.state.settings.max_body_bytes), ("/users/1/act", app.state.act_body_bytes)]
+
+
 def test_a_body_over_the_limit_is_refused_by_content_length_before_it_is_read(settings):
     app = create_app(settings.model_copy(update={"max_body_bytes": 64 * 1024}))
     with live_server(app) as port:
-        for path in ("/users/1/preferences", "/users/1/act"):  # a route, and the /act fast path in front
+        for path, limit in limits(app):  # a route, and the /act fast path in front
             c = Raw(port)
             # a 23 MB body announced; not a byte of it sent: the answer must come from the header alone
             c.send(
@@ -184,7 +189,7 @@ def test_a_body_over_the_limit_is_refused_by_content_length_before_it_is_read(se
             t0 = time.monotonic()
             status, headers, body = c.response()
             assert status == 413 and time.monotonic() - t0 < 5, (path, status, body)
-            assert "65536 bytes" in json.loads(body)["detail"] and headers["connection"] == "close"
+            assert f"{limit} bytes" in json.loads(body)["detail"] and headers["connection"] == "close"
             c.close()
         c = Raw(port)  # a body under the limit is read and answered as before (here: no token, 401)
         c.request("POST", "/users/1/preferences", {"Content-Type": "application/json"}, b'{"items": []}')
@@ -192,10 +197,46 @@ def test_a_body_over_the_limit_is_refused_by_content_length_before_it_is_read(se
         c.close()
 
 
+def test_act_and_the_label_session_are_held_to_the_largest_body_they_can_validly_take(settings):
+    """A body is parsed (json.loads on the event loop) before its route checks the token, and every route took up
+    to max_body_bytes (4 MiB: ~0.1 s of the loop each, from clients with no valid token). /act is now held to
+    max_batch observations of the task's numbers, each as long as JSON writes one and indented, and the label
+    page's session exchange (one code, no credentials) to 4 KiB; other routes keep the service's limit."""
+    from app.main import LABEL_SESSION_BODY_BYTES
+
+    assert settings.max_body_bytes == 4 << 20  # the default
+    app = create_app(settings)
+    obs_dim = app.state.task_shape[1]
+    act = app.state.act_body_bytes
+    largest = json.dumps({"observations": [[-1.7976931348623157e308] * obs_dim] * settings.max_batch}, indent=2)
+    assert len(largest) < act < settings.max_body_bytes // 4
+
+    def status(c: Raw, path: str, length: int, body: bytes = b"") -> tuple[int, dict]:
+        head = f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {length}\r\n\r\n"
+        c.send(head.encode() + body)
+        got, _, text = c.response()
+        return got, json.loads(text)
+
+    with live_server(app) as port:
+        c = Raw(port)
+        code, _ = status(c, "/users/1/act", len(largest), largest.encode())
+        assert code == 401  # the largest valid batch is read (no token here: 401), not refused for its size
+        c.close()
+        for path, limit in (("/users/1/act", act), ("/label/session", LABEL_SESSION_BODY_BYTES)):
+            c = Raw(port)  # (a body /act's protocol would hold is sent: it waits for one within 64 KiB)
+            code, body = status(c, path, limit + 1, b" " * (limit + 1) if limit < 64 * 1024 else b"")
+            assert code == 413 and f"{limit} bytes" in body["detail"], (path, body)
+            c.close()
+        c = Raw(port)  # a route with no tighter limit reads such a body (no token: 401)
+        filler = b'{"items": []' + b" " * (act - 11) + b"}"
+        assert status(c, "/users/1/preferences", len(filler), filler)[0] == 401
+        c.close()
+
+
 def test_a_chunked_body_over_the_limit_is_refused_while_it_streams(settings):
     app = create_app(settings.model_copy(update={"max_body_bytes": 64 * 1024}))
     with live_server(app) as port:
-        for path in ("/users/1/preferences", "/users/1/act"):
+        for path, limit in limits(app):
             c = Raw(port)
             c.send(
                 f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
@@ -205,7 +246,7 @@ def test_a_chunked_body_over_the_limit_is_refused_while_it_streams(settings):
             for _ in range(5):  # 80 KiB, past the 64 KiB limit, and the body never ends (no last chunk)
                 c.send(f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n")
             status, headers, body = c.response()
-            assert status == 413 and "65536 bytes" in json.loads(body)["detail"], (path, status, body)
+            assert status == 413 and f"{limit} bytes" in json.loads(body)["detail"], (path, status, body)
             assert headers["connection"] == "close"
             c.close()
 
