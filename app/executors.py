@@ -27,7 +27,7 @@ import numpy as np
 from sqlalchemy import func
 from sqlmodel import Session, col, select
 
-from curripo_core.compute import Compute, LocalCompute, RayCompute
+from curripo_core.compute import Compute, LocalCompute, RayCompute, beating
 from curripo_core.config import BankConfig, PPOConfig
 from curripo_core.data import Preferences
 from curripo_core.following import LatestModels
@@ -159,9 +159,10 @@ class Executors:
     # ------------------------------------------------------------------ pool
     def pool_build(self, job: Job, rep: Reporter) -> dict:
         st = self.settings
-        p = build_pool(
-            st.task, st.pool_profile, st.data_dir, progress=lambda f, m: rep(0.95 * f, m), compute=self.compute
-        )
+        with beating(rep.touch):  # its policies' PPO rollouts beat, here, in its processes or as Ray tasks
+            p = build_pool(
+                st.task, st.pool_profile, st.data_dir, progress=lambda f, m: rep(0.95 * f, m), compute=self.compute
+            )
         with Session(self.engine) as s:
             if not self.pool.shipped():  # built here: processes elsewhere load it from the store
                 publish(s, st, p.path)

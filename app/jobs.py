@@ -45,12 +45,11 @@ log = logging.getLogger("curripo.jobs")
 MAX_ATTEMPTS = 3
 HEARTBEAT_S = 2.0
 STALE_S = 20.0
-STALL_WATCHED: tuple[str, ...] = (JobKind.train_reward_models, JobKind.traversal)
+STALL_WATCHED: tuple[str, ...] = (JobKind.train_reward_models, JobKind.traversal, JobKind.pool_build)
 """the kinds watched for a stall (Settings.job_stall_s): their executors report, or touch, at least every few minutes
-(a fitting step, a PPO rollout, each user's pairs prepared; a round's Ray tasks beat after every PPO rollout and at
-their end, curripo_core.compute.beat, so a Ray task that hangs stalls its job too); a pool build reports once per
-pool policy trained, in processes of its own that do not beat, which can take longer than any fixed limit, so it is
-not watched."""
+(a fitting step, a PPO rollout, each user's pairs prepared; PPO beats after every rollout, curripo_core.compute.beat,
+wherever it runs: in the executor's thread, in a pool build's worker processes, as a Ray task, so a Ray task or a
+pool process that hangs stalls its job too)."""
 STALL_EXIT = 75
 """the exit code of a worker process that gave its hung job back (EX_TEMPFAIL: start it again)."""
 

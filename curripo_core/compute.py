@@ -46,22 +46,34 @@ def beat() -> None:
         hook()
 
 
-@contextlib.contextmanager
-def beating(hook: Callable[[], None] | None) -> Iterator[None]:
-    """:func:`beat` calls in this thread reach ``hook`` (throttled to one per POLL_S) while the block runs."""
-    prev = getattr(_SINK, "hook", None)
+def current_beat() -> Callable[[], None] | None:
+    """The hook :func:`beat` reaches in this thread now (None: none), for a map that runs calls elsewhere to pass
+    on as its ``beat``, so that their beats reach it too."""
+    return getattr(_SINK, "hook", None)
+
+
+def set_beat(hook: Callable[[], None] | None, every: float = POLL_S) -> None:
+    """From now on, :func:`beat` calls in this thread reach ``hook``, throttled to one per ``every`` seconds (None:
+    nothing); for a process whose every call beats into one place (a pool build's worker processes)."""
     if hook is None:
         _SINK.hook = None
-    else:
-        last = [float("-inf")]
+        return
+    last = [float("-inf")]
 
-        def throttled() -> None:
-            now = time.monotonic()
-            if now - last[0] >= POLL_S:
-                last[0] = now
-                hook()
+    def throttled() -> None:
+        now = time.monotonic()
+        if now - last[0] >= every:
+            last[0] = now
+            hook()
 
-        _SINK.hook = throttled
+    _SINK.hook = throttled
+
+
+@contextlib.contextmanager
+def beating(hook: Callable[[], None] | None, every: float = POLL_S) -> Iterator[None]:
+    """:func:`beat` calls in this thread reach ``hook`` (throttled to one per ``every`` s) while the block runs."""
+    prev = current_beat()
+    set_beat(hook, every)
     try:
         yield
     finally:
@@ -361,5 +373,7 @@ __all__ = [
     "RayCompute",
     "beat",
     "beating",
+    "current_beat",
+    "set_beat",
     "default_compute",
 ]

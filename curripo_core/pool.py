@@ -26,11 +26,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .atomic import atomic_path
-from .compute import Compute
+from .compute import POLL_S, Compute, beat, current_beat, set_beat
 from .config import POOL_PROFILES, PoolConfig, PPOConfig, to_dict
 from .data import Segments
 from .policy import ActorCritic
@@ -582,6 +583,11 @@ def build_pool(
     return load_pool(task, path)
 
 
+def set_beat_to(q: Any) -> None:
+    """A pool build's worker process starts here: its PPO rollouts' beats go into ``q`` (one a POLL_S at most)."""
+    set_beat(lambda: q.put_nowait(None))
+
+
 def _train_policies(
     task: Task, cfg: PoolConfig, workers: int | None, progress: Progress | None, compute: Compute | None = None
 ) -> Segments:
@@ -608,19 +614,38 @@ def _train_policies(
     jobs = [(task.name, to_dict(cfg), list(range(lo, min(len(specs), lo + size)))) for lo in range(0, len(specs), size)]
     by_policy: dict[int, list[Segments]] = {}
     if compute is not None and compute.remote:
-        # (progress moves when the batches end; the poll lets a job's cancel check run while they train)
-        for got in compute.map(_train_pool_group, [(job,) for job in jobs], poll=lambda: report(len(by_policy))):
+        # (progress moves when the batches end; the poll lets a job's cancel check run while they train, and
+        # their PPO rollouts' beats reach whoever watches this thread: a job's stall watch)
+        calls = [(job,) for job in jobs]
+        for got in compute.map(_train_pool_group, calls, poll=lambda: report(len(by_policy)), beat=current_beat()):
             by_policy.update(got)
         report(len(by_policy))
     elif workers > 1:
         import multiprocessing as mp
+        import queue
 
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         os.environ.setdefault("OMP_NUM_THREADS", "1")
-        with mp.get_context("spawn").Pool(workers) as ex:
-            for got in ex.imap_unordered(_train_pool_group, jobs):
-                by_policy.update(got)
-                report(len(by_policy))
+        ctx = mp.get_context("spawn")
+        beats = ctx.Queue()  # the workers' PPO rollouts beat into it; this thread passes them on (compute.beat)
+        with ctx.Pool(workers, initializer=set_beat_to, initargs=(beats,)) as ex:
+            it = ex.imap_unordered(_train_pool_group, jobs)
+            left = len(jobs)
+            while left:
+                try:
+                    got = it.next(timeout=POLL_S)
+                except mp.TimeoutError:
+                    got = None
+                try:
+                    while True:
+                        beats.get_nowait()
+                        beat()
+                except queue.Empty:
+                    pass
+                if got is not None:
+                    by_policy.update(got)
+                    left -= 1
+                    report(len(by_policy))
     else:
         for job in jobs:
             by_policy.update(_train_pool_group(job))

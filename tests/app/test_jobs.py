@@ -1258,7 +1258,7 @@ def test_a_job_that_heartbeats_but_reports_no_progress_is_given_back_then_failed
     """A hung executor (its thread blocked, the heartbeat thread alive) kept its job "running" forever. With a stall
     limit, a watched kind reporting nothing for that long is queued again with the reason, its on_stall is called
     (a worker process exits there), and what the executor returns once it wakes is written nowhere; the third stall
-    fails the job. A job that keeps reporting, and a pool build (not watched: it reports once per pool policy),
+    fails the job. A job that keeps reporting, and a pool build (its processes' PPO rollouts beat: compute.beat),
     outlive the limit untouched."""
     from app.jobs import MAX_ATTEMPTS
 
@@ -1320,15 +1320,20 @@ def test_a_job_that_heartbeats_but_reports_no_progress_is_given_back_then_failed
             time.sleep(0.02)
         return {"touched": True}
 
-    def silent(job, rep):
-        time.sleep(1.6)  # a pool policy's training: no report for longer than the limit
+    def beating_build(job, rep):  # as the pool build's executor: no report, its processes' PPO rollouts beat
+        from curripo_core.compute import beat, beating
+
+        with beating(rep.touch, every=0.1):  # (the executor's: one a second, against an hour's limit)
+            for _ in range(80):
+                beat()
+                time.sleep(0.02)
         return {"pool": True}
 
     # (a limit of 0.8 s here: a progress write under load, waiting on SQLite's lock, took a good part of 0.3 s)
     for kind, fn, out in (
         ("traversal", steady, {"steady": True}),
         ("train_reward_models", touching, {"touched": True}),
-        ("pool_build", silent, {"pool": True}),
+        ("pool_build", beating_build, {"pool": True}),
     ):
         with Session(eng) as s:
             j = enqueue(s, kind).id

@@ -148,9 +148,18 @@ def test_stratify_caps_every_bin_and_keeps_small_bins_whole():
 
 # ---------------------------------------------------------------- reproducibility and the cache key
 @pytest.mark.slow  # two pool builds (~25 s)
-def test_the_tiny_pool_builds_identically_twice(tmp_path):
-    a = build_pool("hc-1d", "tiny", tmp_path / "a", workers=1)
-    b = build_pool("hc-1d", "tiny", tmp_path / "b", workers=2)
+def test_the_tiny_pool_builds_identically_twice_and_its_processes_ppo_beats_reach_the_builder(tmp_path):
+    """Here and in two worker processes, the same bits; and the processes' PPO rollouts beat into the builder's
+    thread (compute.beat), which is what a pool build job's stall watch reads (it was not watched at all)."""
+    from curripo_core.compute import beating
+
+    here: list[int] = []
+    there: list[int] = []
+    with beating(lambda: here.append(1), every=0.0):
+        a = build_pool("hc-1d", "tiny", tmp_path / "a", workers=1)
+    with beating(lambda: there.append(1), every=0.0):
+        b = build_pool("hc-1d", "tiny", tmp_path / "b", workers=2)
+    assert len(here) >= 2 and len(there) >= 2  # (the workers throttle their own: one a second each)
     assert a.path.name == b.path.name
     for f in ("obs", "act", "features", "qpos", "qvel", "source"):
         np.testing.assert_array_equal(getattr(a.segments, f), getattr(b.segments, f), err_msg=f)
