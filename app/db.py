@@ -118,10 +118,12 @@ def make_revision(message: str, script_location: Path = MIGRATIONS) -> Path:
 
 
 SQLITE_AWAY = ("database is locked", "unable to open database file", "disk i/o error", "database is busy")
-PG_AWAY_CLASSES = ("08", "40", "53", "57P")
-"""SQLSTATE prefixes of a PostgreSQL that is away, overloaded or in a passing conflict: connection exceptions,
-transaction rollback (a deadlock or a serialization failure: the same statements succeed when run again),
-insufficient resources (too many connections), operator intervention (shutting down, starting up)."""
+PG_AWAY_CLASSES = ("08", "53", "57P")
+"""SQLSTATE prefixes of a PostgreSQL that is away or overloaded: connection exceptions, insufficient resources (too
+many connections), operator intervention (shutting down, starting up)."""
+PG_PASSING_STATES = ("55P03", "40001", "40P01")
+"""SQLSTATEs of a passing conflict, where the same statements succeed when run again: lock not available, a
+serialization failure, a deadlock (not the rest of class 40: an integrity violation found at commit is not)."""
 
 
 def db_unavailable(exc: Exception) -> bool:
@@ -137,7 +139,7 @@ def db_unavailable(exc: Exception) -> bool:
     orig = exc.orig
     state = getattr(orig, "sqlstate", None)
     if state is not None:
-        return str(state).startswith(PG_AWAY_CLASSES) or str(state) == "55P03"  # lock_not_available
+        return str(state).startswith(PG_AWAY_CLASSES) or str(state) in PG_PASSING_STATES
     if type(orig).__module__.startswith("sqlite3"):
         return any(m in str(orig).lower() for m in SQLITE_AWAY)
     return type(orig).__module__.startswith("psycopg")  # no SQLSTATE: failed before the server answered

@@ -224,7 +224,8 @@ class Reporter:
         self.engine, self.job_id, self.attempt, self.stopping = engine, job_id, attempt, stopping
         self.worker = worker
         self._frac = 0.0  # the latest report's
-        self.reported_at = time.monotonic()  # the latest report's (written or throttled), for the stall watch
+        self.reported_at = time.monotonic()  # the latest report's that said something new, for the stall watch
+        self._said: tuple[float, str] | None = None
         self._last = 0.0
         self._lock = threading.Lock()
         self.cancelled = False
@@ -270,7 +271,9 @@ class Reporter:
 
     def __call__(self, frac: float, message: str = "", force: bool = False) -> None:
         now = time.monotonic()
-        self._frac, self.reported_at = frac, now
+        if (frac, message) != self._said:  # the same words again (a poll while work runs elsewhere) are not progress
+            self._said, self.reported_at = (frac, message), now
+        self._frac = frac
         with self._lock:
             if not force and now - self._last < 0.5:
                 self.check_cancel()
@@ -293,7 +296,8 @@ class Reporter:
 
     def touch(self) -> None:
         """Alive, with nothing to write: a long stretch of work between reports (each user's pairs prepared again, a
-        round's Ray tasks waited on) keeps the stall watch off, without a report's write and its exceptions."""
+        beat of a PPO rollout run elsewhere: compute.beat) keeps the stall watch off, without a report's write and
+        its exceptions."""
         self.reported_at = time.monotonic()
 
     def check_cancel(self) -> None:

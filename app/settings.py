@@ -82,8 +82,8 @@ class Settings(BaseSettings):
         default=3600.0,
         ge=1.0,
         le=86400,
-        description="a training or traversal job reporting no progress this long is taken for hung: given back (failed "
-        "after 3 attempts), and its worker process restarts",
+        description="a training, traversal or pool build job reporting no progress this long is taken for hung: "
+        "given back (failed after 3 attempts), and its worker process restarts",
     )
     worker_restart_s: float = Field(
         default=1.0, ge=0.05, le=60, description="serve restarts a dead worker after this, doubling per quick death"

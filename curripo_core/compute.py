@@ -114,7 +114,9 @@ class LocalCompute:
         poll: Callable[[], None] | None = None,
         beat: Callable[[], None] | None = None,
     ) -> list:
-        with beating(beat):  # in-process calls report (and cancel) through their own hooks; their beats reach ``beat``
+        # in-process calls report (and cancel) through their own hooks; their beats reach ``beat``, or with none
+        # the hook this thread already has (a watched job's)
+        with beating(beat) if beat is not None else contextlib.nullcontext():
             return [fn(*c) for c in calls]
 
     def slots(self) -> int:
@@ -242,18 +244,25 @@ class RayCompute:
 
     def _board(self) -> Any:
         """This process's Board actor (no CPU of its own), made once per Ray session (a handle does not outlive
-        ray.shutdown); None when it cannot be made, and a map then counts every poll as progress."""
+        ray.shutdown); None when it could not be made in that session, and a map then counts every poll as progress."""
         import ray
 
-        session = ray.get_runtime_context().get_job_id()
+        # this driver's connection: its job and worker ids start again at 1 on a new local Ray (and a stale actor
+        # handle aborts the process, inside Ray); an unnamed namespace is random per connection, a node id per start
+        ctx = ray.get_runtime_context()
+        session = (ctx.namespace, ctx.get_node_id(), ctx.get_job_id())
         with _INIT_LOCK:
             got = _REMOTE.get("board")
             if got is None or got[0] != session:
                 try:
                     cls = ray.remote(num_cpus=0, max_restarts=-1)(_task_namespace()["Board"])
-                    got = (session, cls.remote())
+                    board = cls.remote()
+                    # up before the first map reads it: an actor's process takes seconds to start on a busy
+                    # machine, and a task shorter than that would have had no beat read at all
+                    ray.get(board.count.remote(""), timeout=BOARD_START_S)
+                    got = (session, board)
                 except Exception:  # noqa: BLE001 (a board is for the stall watch only: its loss fails no job)
-                    return None
+                    got = (session, None)  # not tried again in this session: each try may wait BOARD_START_S
                 _REMOTE["board"] = got
             return got[1]
 
@@ -282,6 +291,7 @@ class RayCompute:
         board = self._board() if beat is not None else None
         key = uuid.uuid4().hex
         beats = 0  # the tasks' beats the board had counted at the last poll
+        unread = 0  # polls in a row at which the board did not answer
         refs: list = []
         pending: list = []
         got: dict = {}  # ref -> (result bytes, node), fetched once, as each call ends
@@ -296,10 +306,11 @@ class RayCompute:
                 ready, pending = ray.wait(pending, num_returns=len(pending), timeout=POLL_S)
                 got.update(zip(ready, ray.get(ready)))  # a call that failed raises here, before its siblings end
                 if beat is not None:
-                    now = _board_count(board, key, beats)
-                    if ready or now != beats:
-                        beat()
-                    beats = now
+                    now = _board_count(board, key)
+                    unread = 0 if now is not None else unread + 1
+                    if ready or (now is not None and now != beats) or board is None or unread >= BOARD_UNREAD_MAX:
+                        beat()  # (with no board, or one long silent, every poll: the watch's loss fails no job)
+                    beats = beats if now is None else now
                 if pending and poll is not None:
                     poll()
         except BaseException:
@@ -315,17 +326,23 @@ class RayCompute:
         return [cloudpickle.loads(got[r][0]) for r in refs]
 
 
-def _board_count(board: Any, key: str, last: int) -> int:
-    """The beats ``board`` counted for map ``key``; with no board, or one that does not answer within POLL_S,
-    one more than ``last`` (every poll then counts as progress: a job is never failed for its watch's loss)."""
+BOARD_START_S = 60.0
+"""how long the board actor may take to start (a process of its own); past it, maps count every poll as progress."""
+BOARD_UNREAD_MAX = 60
+"""polls in a row (about a minute) with no answer from the board after which every poll counts as progress."""
+
+
+def _board_count(board: Any, key: str) -> int | None:
+    """The beats ``board`` counted for map ``key``; None with no board, or one that did not answer within POLL_S
+    (a slow answer is no beat, and no made-up one either)."""
     import ray
 
     if board is None:
-        return last + 1
+        return None
     try:
         return int(ray.get(board.count.remote(key), timeout=POLL_S))
     except Exception:  # noqa: BLE001
-        return last + 1
+        return None
 
 
 CONNECT_S = 10.0

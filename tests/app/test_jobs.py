@@ -1309,8 +1309,8 @@ def test_a_job_that_heartbeats_but_reports_no_progress_is_given_back_then_failed
             assert job.result is None and job.progress == 0.2 and job.status == ("queued" if attempt < 3 else "failed")
 
     def steady(job, rep):
-        for _ in range(80):  # 1.6 s, twice the limit, reporting every 20 ms
-            rep(0.5, "working")
+        for i in range(80):  # 1.6 s, twice the limit, reporting every 20 ms how far it got
+            rep(0.5, f"step {i}")
             time.sleep(0.02)
         return {"steady": True}
 
@@ -1342,6 +1342,34 @@ def test_a_job_that_heartbeats_but_reports_no_progress_is_given_back_then_failed
         assert run_one(eng, j, {kind: fn}, heartbeat_s=0.05, stall_s=0.8, on_stall=stalled.append) == "succeeded"
         with Session(eng) as s:
             assert s.get(Job, j).result == out and stalled == []
+    eng.dispose()
+
+
+def test_a_report_that_says_the_same_again_is_not_progress(db_url):
+    """A pool build on Ray reports "policy 0/4 trained" at every poll of its tasks (its cancel check) while they run:
+    every report counted as alive, so a pool task that hung kept its build running forever. Words said again are
+    not progress; the build stalls, and the run that said them stops as a superseded one does."""
+    upgrade(db_url)
+    eng = make_engine(db_url)
+    with Session(eng) as s:
+        jid = enqueue(s, "pool_build").id
+
+    def polling(job, rep):
+        rep(0.0, "policy 0/4 trained", force=True)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:  # a Ray map's polls, its tasks hung: the same report each time
+            rep(0.0, "policy 0/4 trained")
+            time.sleep(0.02)
+        return {"pool": True}
+
+    assert claim(eng, "w") == jid
+    stalled: list[int] = []
+    assert run_one(eng, jid, {"pool_build": polling}, heartbeat_s=0.05, stall_s=0.8, on_stall=stalled.append) == (
+        "superseded"
+    )
+    with Session(eng) as s:
+        job = s.get(Job, jid)
+        assert stalled == [jid] and job.status == "queued" and "stalled" in job.message
     eng.dispose()
 
 

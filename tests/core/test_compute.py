@@ -118,7 +118,7 @@ def test_a_ray_task_that_beats_is_seen_alive_while_one_that_hangs_is_seen_only_a
 
 
 def test_a_call_here_reaches_the_maps_beat_hook_at_most_once_a_poll_interval():
-    from curripo_core.compute import beat
+    from curripo_core.compute import beat, beating
 
     calls: list[int] = []
 
@@ -131,6 +131,24 @@ def test_a_call_here_reaches_the_maps_beat_hook_at_most_once_a_poll_interval():
     assert calls == [1]  # 2,000 beats within a second: throttled to one
     beat()  # outside a map with a hook: nothing
     assert LocalCompute().map(busy, [(10,)]) == [10] and calls == [1]
+    outer: list[int] = []
+    with beating(lambda: outer.append(1)):  # a map given no hook keeps the one its thread has (a watched job's)
+        assert LocalCompute().map(busy, [(10,)]) == [10]
+    assert outer == [1]
+
+
+@pytest.mark.slow  # a Ray restart (~10 s)
+def test_a_ray_started_again_in_the_same_process_gets_a_board_of_its_own(ray_compute):
+    """The board was kept by Ray's job id, which a new local Ray starts again at 1: after a shutdown and a new
+    init, a map handed its tasks the old session's actor handle."""
+    import ray
+
+    assert ray_compute.map(beats_for, [(1.5,)], beat=lambda: None) == [1.5]
+    ray.shutdown()
+    ray_compute.start()  # the same settings: the module's later tests use it
+    seen: list[int] = []
+    assert ray_compute.map(beats_for, [(2.5,)], beat=lambda: seen.append(1)) == [2.5]
+    assert len(seen) >= 2
 
 
 def test_a_failing_ray_task_raises_its_own_error_here(ray_compute):
