@@ -82,13 +82,16 @@ SERVICE_TRAVERSAL_DEFAULTS: dict[str, str | float | int | bool] = {
     "on_empty": "closest",
     "start_rule": "race",
     "lcb_kappa": 1.0,
+    "pick": "uncovered",
 }
 """Where the service's default traversal departs from the core's (which is the paper's): a person who asks
 for a traversal gets one that runs stages even when nobody is admissible at pi_0, that races a warm and a fresh
 stage for a user away from pi_0, and that reads each user's ensemble by its lower bound, mean - 1 std (the
-setting chosen on issue 17's seeds 3 and 4 and checked on 0-2: docs/results.md, docs/decisions.md);
-``{"on_empty": "stop", "start_rule": "best", "lcb_kappa": 0}`` asks for the paper's rules. The one source of the
-service's defaults and of ``curripo run --method curripo-service`` (the profile still sets the budgets)."""
+setting chosen on issue 17's seeds 3 and 4 and checked on 0-2: docs/results.md, docs/decisions.md), and that picks
+only users not yet covered (chosen over HTTP on the same seeds, checked on seed 0, 2026-12-24);
+``{"on_empty": "stop", "start_rule": "best", "lcb_kappa": 0, "pick": "paper"}`` asks for the paper's rules. The one
+source of the service's defaults and of ``curripo run --method curripo-service`` (the profile still sets the
+budgets; its runs before 2026-12-24 picked by the paper's rule: ``--set pick=paper`` runs them again)."""
 
 
 @dataclass(frozen=True)

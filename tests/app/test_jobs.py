@@ -1174,7 +1174,8 @@ def test_a_stop_or_an_absent_database_mid_job_queues_it_again_and_a_cancel_asked
     queued again with its attempt counted (it was failed for good); a worker stopping hands a job back only before
     its last tenth (after it, the job writes what it made); and a job handed back whose cancel was asked meanwhile
     ends cancelled, not queued again."""
-    from sqlalchemy.exc import OperationalError
+    import sqlalchemy as sa
+    from conftest import free_port
 
     from app.jobs import Reporter
 
@@ -1195,8 +1196,14 @@ def test_a_stop_or_an_absent_database_mid_job_queues_it_again_and_a_cancel_asked
         with Session(eng) as s:
             return out, s.get(Job, jid)
 
-    def db_gone(job, rep):
-        raise OperationalError("SELECT 1", {}, Exception("server closed the connection unexpectedly"))
+    def db_gone(job, rep):  # a PostgreSQL nobody answers for (a restart, the network): the driver's own error
+        gone = sa.create_engine(f"postgresql+psycopg://postgres@127.0.0.1:{free_port()}/curripo")
+        try:
+            with gone.connect():
+                pass
+        finally:
+            gone.dispose()
+        raise AssertionError("connected to a port nobody listens on")
 
     out, job = one(db_gone)
     assert (out, job.status, job.attempts, job.worker_id) == ("queued", "queued", 1, None), job

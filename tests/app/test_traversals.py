@@ -97,12 +97,14 @@ def test_traversal_params_are_every_field_of_the_core_config_with_its_default_an
     assert SERVICE_HIDDEN_FIELDS == {"reward_kappa"} and not SERVICE_HIDDEN_FIELDS & set(props)
     with pytest.raises(ValueError, match="reward_kappa"):
         TraversalParams.model_validate({"reward_kappa": 1.0})  # extra fields are refused: 422 over HTTP
-    assert SERVICE_TRAVERSAL_DEFAULTS == {"on_empty": "closest", "start_rule": "race", "lcb_kappa": 1.0}
-    assert (TraversalConfig().on_empty, TraversalConfig().start_rule, TraversalConfig().lcb_kappa) == (
-        "stop",
-        "best",
-        0,
-    )
+    assert SERVICE_TRAVERSAL_DEFAULTS == {
+        "on_empty": "closest",
+        "start_rule": "race",
+        "lcb_kappa": 1.0,
+        "pick": "uncovered",
+    }
+    core = TraversalConfig()
+    assert (core.on_empty, core.start_rule, core.lcb_kappa, core.pick) == ("stop", "best", 0, "paper")
     for f in fields:
         default = SERVICE_TRAVERSAL_DEFAULTS.get(f.name, f.default)
         assert props[f.name]["default"] == default and props[f.name]["description"] == docs[f.name], f.name
