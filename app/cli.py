@@ -5,10 +5,12 @@ and ``bench serve``."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,18 +28,16 @@ MAX_WORKERS = 64
 """the most worker processes one ``serve`` starts (each imports torch and holds a few hundred MB)."""
 
 
-def settings_or_exit(with_token: bool = False) -> Settings:
-    """The service's settings (and, ``with_token``, its admin token made or read), or exit 2 saying which setting is
-    wrong and why, without a traceback and without echoing the value (a token is one)."""
+@contextlib.contextmanager
+def settings_in_words() -> Iterator[None]:
+    """A setting the service cannot use, raised in the block, exits 2 saying which and why, without a traceback
+    and without echoing the value (a token is one)."""
     from pydantic import ValidationError
 
-    from .settings import Settings, UnusableSettings, get_settings
+    from .settings import Settings, UnusableSettings
 
     try:
-        st = get_settings()
-        if with_token:
-            st.ensure_admin_token()
-        return st
+        yield
     except ValidationError as e:
         env = str(Settings.model_config.get("env_prefix", ""))
         why = "; ".join(f"{env}{'.'.join(map(str, err['loc'])).upper()}: {err['msg']}" for err in e.errors())
@@ -46,6 +46,15 @@ def settings_or_exit(with_token: bool = False) -> Settings:
     except UnusableSettings as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
+
+
+def settings_or_exit() -> Settings:
+    """The service's settings, or exit 2 saying which one is wrong (settings_in_words)."""
+    from .settings import get_settings
+
+    with settings_in_words():
+        return get_settings()
+    raise AssertionError("unreachable")  # (settings_in_words exits)
 
 
 def serve(
@@ -67,9 +76,10 @@ def serve(
     from .supervisor import WorkerSupervisor
 
     quiet_libraries()
-    st = settings_or_exit(with_token=True)
+    st = settings_or_exit()
     st.keep_private()
-    api = create_app(st)
+    with settings_in_words():  # an admin_token file that holds no usable token
+        api = create_app(st)
     if api.state.admin_token_created:
         typer.echo(
             f"admin token (shown once; also in {st.data_dir / 'admin_token'}, mode 0600): {api.state.admin_token}",
@@ -252,7 +262,10 @@ def simulate_cmd(
         raise typer.Exit(2) from e
     if stage_steps:
         params["stage_steps"] = stage_steps
-    token = admin_token or settings_or_exit(with_token=True).ensure_admin_token()[0]
+    if admin_token is None:
+        with settings_in_words():
+            admin_token = settings_or_exit().ensure_admin_token()[0]
+    token = admin_token
     try:
         res = simulate(
             url,

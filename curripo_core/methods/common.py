@@ -178,15 +178,22 @@ def fit_and_measure_by_user(
     """A method that fits each user alone (CPL, IPL): for every user without a measured row of this ``config``,
     ``fit_user(u)`` -> (its policy, its held-out accuracy, the seconds its fit took in all processes), then
     that policy is measured and its row written at once (with the config, the accuracy and ``fit_s``), so a run
-    resumes by user. -> (every user's row, the seconds this process spent here)."""
-    t0 = time.perf_counter()
+    resumes by user. -> (every user's row, the seconds earlier processes spent on what this one read back: the
+    fits and measurements of the rows read back, and of a fit read from its file the part of its seconds not
+    spent here; counted unit by unit, not as the difference of two totals, which this process's own extra work,
+    such as IPL's pool replay, could make 0)."""
+    earlier = 0.0
     for u in range(s.pop.n_users):
-        if measured_row(s.work, u, config) is not None:
+        row = measured_row(s.work, u, config)
+        if row is not None:
+            earlier += float(row.get("fit_s", 0.0)) + float(row.get("measure_s", 0.0))
             continue
+        t0 = time.perf_counter()
         policy, accuracy, fit_s = fit_user(u)
+        earlier += max(0.0, fit_s - (time.perf_counter() - t0))  # a fit read back: its seconds were spent before
         measure_rows(s, {u: policy}, {u: {"config": config, "accuracy": float(accuracy), "fit_s": float(fit_s)}})
     rows = [measured_row(s.work, u, config) or {} for u in range(s.pop.n_users)]
-    return rows, time.perf_counter() - t0
+    return rows, earlier
 
 
 def measure_policies(s: Setting, policies: Sequence[Any], train_s: float) -> dict:

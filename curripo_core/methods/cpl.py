@@ -50,7 +50,8 @@ def run(s: Setting) -> dict:
         s.log(f"CPL user {u}: held-out accuracy {fit.accuracy[0]:.3f}, fine-tuned in {fit.seconds:.0f}s")
         return MeanPolicy(fit.actors, 0), float(fit.accuracy[0]), fit.seconds
 
-    rows, here = fit_and_measure_by_user(s, {"cpl": asdict(cfg), "held_out": s.held_out}, fit_user)
+    cloned_before = bc_path.exists()  # a clone read back (a carried one): its seconds were spent earlier
+    rows, earlier = fit_and_measure_by_user(s, {"cpl": asdict(cfg), "held_out": s.held_out}, fit_user)
     acc = [r["accuracy"] for r in rows]
     s.log(f"CPL: held-out accuracy mean {np.mean(acc):.3f} (min {np.min(acc):.3f})")
     bc_s = _bc_seconds(bc_path)
@@ -63,7 +64,7 @@ def run(s: Setting) -> dict:
         "fit_time_s": round(fit_s, 1),
         "bc_time_s": round(bc_s, 1),
     }
-    out["earlier_s"] = round(max(0.0, fit_s + sum(r["measure_s"] for r in rows) - here), 1)
+    out["earlier_s"] = round(earlier + (bc_s if cloned_before else 0.0), 1)
     return out
 
 

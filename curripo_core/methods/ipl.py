@@ -47,7 +47,7 @@ def run(s: Setting) -> dict:
         s.log(f"IPL user {u}: held-out accuracy {fit.accuracy[0]:.3f}, fit {fit.seconds:.0f}s")
         return MeanPolicy(fit.nets.actor, 0), float(fit.accuracy[0]), fit.seconds
 
-    rows, here = fit_and_measure_by_user(s, {"ipl": asdict(cfg), "held_out": s.held_out}, fit_user)
+    rows, earlier = fit_and_measure_by_user(s, {"ipl": asdict(cfg), "held_out": s.held_out}, fit_user)
     acc = [r["accuracy"] for r in rows]
     s.log(f"IPL: held-out accuracy mean {np.mean(acc):.3f} (min {np.min(acc):.3f})")
     fit_s = sum(r["fit_s"] for r in rows)
@@ -55,5 +55,5 @@ def run(s: Setting) -> dict:
     out["config"] = {"ipl": asdict(cfg), "held_out": s.held_out}
     out["env_steps"] = 0  # offline: it never steps the environment (the replay re-steps the pool's own steps)
     out["ipl"] = {"held_out_accuracy": [round(float(a), 4) for a in acc], "fit_time_s": round(fit_s, 1)}
-    out["earlier_s"] = round(max(0.0, fit_s + sum(r["measure_s"] for r in rows) - here), 1)
+    out["earlier_s"] = round(earlier, 1)
     return out
