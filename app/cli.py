@@ -78,8 +78,9 @@ def serve(
     quiet_libraries()
     st = settings_or_exit()
     st.keep_private()
-    with settings_in_words():  # an admin_token file that holds no usable token
-        api = create_app(st)
+    with settings_in_words():  # an admin_token file that holds no usable token: said before anything is made
+        st.stored_admin_token()
+    api = create_app(st)
     if api.state.admin_token_created:
         typer.echo(
             f"admin token (shown once; also in {st.data_dir / 'admin_token'}, mode 0600): {api.state.admin_token}",

@@ -183,20 +183,29 @@ class Settings(BaseSettings):
             if p.exists():
                 p.chmod(0o600)
 
+    def stored_admin_token(self) -> str | None:
+        """The configured admin token, else the one in data_dir/admin_token, else None (nothing is made);
+        UnusableSettings when that file holds none a request could carry."""
+        if self.admin_token:
+            return self.admin_token
+        path = self.data_dir / "admin_token"
+        if not path.exists():
+            return None
+        token = path.read_text(errors="replace").strip()
+        if not re.fullmatch(ADMIN_TOKEN_PATTERN, token):  # "" or a character no header carries: no admin
+            raise UnusableSettings(
+                f"{path} holds no usable admin token (it must be 8-512 visible ASCII characters, no spaces; it has "
+                f"{len(token)} characters): write one there, or remove the file and a new one is made"
+            )
+        return token
+
     def ensure_admin_token(self) -> tuple[str, bool]:
         """The admin token: the configured one, else the one in data_dir/admin_token (mode 0600), else a new
         one written there. Returns (token, created_now)."""
-        if self.admin_token:
-            return self.admin_token, False
+        found = self.stored_admin_token()
+        if found is not None:
+            return found, False
         path = self.data_dir / "admin_token"
-        if path.exists():
-            token = path.read_text(errors="replace").strip()
-            if not re.fullmatch(ADMIN_TOKEN_PATTERN, token):  # "" or a character no header carries: no admin
-                raise UnusableSettings(
-                    f"{path} holds no usable admin token (it must be 8-512 visible ASCII characters, no spaces; "
-                    f"it has {len(token)} characters): write one there, or remove the file and a new one is made"
-                )
-            return token, False
         self.data_dir.mkdir(parents=True, exist_ok=True)
         token = secrets.token_urlsafe(32)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
