@@ -360,7 +360,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     # the task's shape, read once here (loading the MuJoCo model is blocking: never on the event loop)
     task = get_task(settings.task)
     app.state.task_shape = (task.n_features, observation_dim(task))
-    app.state.act_body_bytes = act_body_limit(settings.max_batch, observation_dim(task), settings.max_body_bytes)
+    app.state.act_body_bytes = act_body_limit(settings.max_batch, app.state.task_shape[1], settings.max_body_bytes)
     app.openapi = lambda: task_openapi(app)  # type: ignore[method-assign]
 
     @app.exception_handler(Exception)
